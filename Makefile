@@ -1,0 +1,31 @@
+# Every target creates .venv and installs the project first, so a fresh machine needs nothing else.
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: demo test test-slow bench fuzz figures clean
+
+$(STAMP): pyproject.toml
+	$(PY) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	$(BIN)/pip install -q -e '.[test]'
+	touch $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/stmpc demo
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -q
+
+test-slow: $(STAMP)
+	$(BIN)/python -m pytest -q -m slow
+
+figures: $(STAMP)
+	$(BIN)/stmpc figures --scenario seed --out docs/figures
+
+fuzz: $(STAMP)
+	$(BIN)/stmpc fuzz --count 100000 --json
+
+clean:
+	rm -rf $(VENV) build *.egg-info

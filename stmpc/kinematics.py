@@ -1,0 +1,88 @@
+"""The holonomic kinematic model of eqs. 1-3, integrated exactly, and the local law.
+
+State x = [x_m, y_m, heading_rad] in the world frame; input u = [surge_mps, sway_mps,
+yaw_rate_radps] in the body frame. With u and the disturbance alpha held constant over a step,
+eq. 6 has a closed form (the heading is affine in time, the position an integral of a rotating
+vector), so the simulator adds no integration error: the plant and the prediction model differ
+only by alpha. Both processes import this module; it knows nothing of the network.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = [
+    "rotation",
+    "f",
+    "step_exact",
+    "rollout",
+    "local_law",
+    "planar_turn_integrals",
+]
+
+
+def rotation(heading_rad: float) -> np.ndarray:
+    """R(heading) of eq. 3, shape (3, 3): body-frame velocities to world-frame rates."""
+    c, s = np.cos(heading_rad), np.sin(heading_rad)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def f(x: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """Nominal vector field of eq. 1, shape (3,)."""
+    return rotation(float(x[2])) @ np.asarray(u, dtype=float)
+
+
+def planar_turn_integrals(rate_radps: float, h_s: float) -> tuple[float, float]:
+    """(S, C) = (int_0^h cos(w s) ds, int_0^h sin(w s) ds), smooth through w = 0."""
+    z = rate_radps * h_s
+    sinc = np.sinc(z / np.pi)  # sin(z)/z
+    half = np.sinc(z / (2 * np.pi))  # sin(z/2)/(z/2)
+    return float(h_s * sinc), float(h_s * 0.5 * z * half * half)
+
+
+def step_exact(
+    x: np.ndarray, u: np.ndarray, h_s: float, alpha: np.ndarray | None = None
+) -> np.ndarray:
+    """Exact solution of eq. 6 after h_s seconds with u and alpha constant.
+
+    Parameters
+    ----------
+    x : ndarray, shape (3,)   world-frame state [x_m, y_m, heading_rad]
+    u : ndarray, shape (3,)   body-frame input [surge_mps, sway_mps, yaw_rate_radps]
+    alpha : ndarray, shape (3,), optional   world-frame disturbance rate (eq. 6)
+    """
+    a = np.zeros(3) if alpha is None else np.asarray(alpha, dtype=float)
+    mu, nu, om = float(u[0]), float(u[1]), float(u[2])
+    w = om + a[2]
+    big_s, big_c = planar_turn_integrals(w, h_s)
+    c, s = np.cos(x[2]), np.sin(x[2])
+    # int_0^h R2(g0 + w t) v dt = R2(g0) [[S, -C], [C, S]] v
+    bx = big_s * mu - big_c * nu
+    by = big_c * mu + big_s * nu
+    return np.array(
+        [
+            x[0] + c * bx - s * by + a[0] * h_s,
+            x[1] + s * bx + c * by + a[1] * h_s,
+            x[2] + w * h_s,
+        ]
+    )
+
+
+def rollout(x0: np.ndarray, inputs: np.ndarray, dt_s: float) -> np.ndarray:
+    """Nominal states at the sample instants, shape (len(inputs) + 1, 3)."""
+    inputs = np.asarray(inputs, dtype=float).reshape(-1, 3)
+    out = np.empty((len(inputs) + 1, 3))
+    out[0] = x0
+    for k, u in enumerate(inputs):
+        out[k + 1] = step_exact(out[k], u, dt_s)
+    return out
+
+
+def local_law(x: np.ndarray, gain: np.ndarray, target: np.ndarray | None = None) -> np.ndarray:
+    """The local law of the dual mode, body frame: u = -R(heading)^T K (x - x_d).
+
+    With K = diag(k, k, k3) the nominal closed loop is exactly x_dot = -K (x - x_d) in the world
+    frame: the rotation cancels, which is what makes the terminal ingredients exact.
+    """
+    e = np.asarray(x, dtype=float) - (np.zeros(3) if target is None else np.asarray(target))
+    return rotation(float(x[2])).T @ (-np.asarray(gain, dtype=float).reshape(3, 3) @ e)

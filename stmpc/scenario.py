@@ -1,0 +1,310 @@
+"""Scenario files: the one place where a run's numbers come from.
+
+A scenario is TOML with four required tables (``run``, ``limits``, ``disturbance``, ``ocp``)
+and one optional (``trigger``). Rule: an unknown key, a missing key or a value of the wrong type
+is a :class:`ScenarioError` that names the key (``"ocp.horizon_samples"``); nothing is guessed.
+
+Derived quantities (P, rho_f, the local gain as a matrix) are computed here once, so the
+vehicle and the controller, which load the same file, cannot disagree about them.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import MISSING, dataclass, field, fields, replace
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "Scenario",
+    "ScenarioError",
+    "RunConfig",
+    "Limits",
+    "DisturbanceConfig",
+    "OcpConfig",
+    "TriggerConfig",
+    "load_scenario",
+    "parse_scenario",
+]
+
+
+class ScenarioError(ValueError):
+    """A scenario file is malformed; ``key`` names the offending key (dotted)."""
+
+    def __init__(self, key: str, message: str) -> None:
+        super().__init__(f"{key}: {message}")
+        self.key = key
+
+
+def _vector(key: str, value: Any, length: int) -> tuple[float, ...]:
+    if not isinstance(value, list) or len(value) != length:
+        raise ScenarioError(key, f"expected a list of {length} numbers, got {value!r}")
+    out = []
+    for i, v in enumerate(value):
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise ScenarioError(f"{key}[{i}]", f"expected a finite number, got {v!r}")
+        out.append(float(v))
+    return tuple(out)
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """Run length and clock. Times in seconds; states are [x_m, y_m, heading_rad] (world frame)."""
+
+    samples: int
+    sample_period_s: float
+    initial_state: tuple[float, float, float]
+    target_state: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    @property
+    def period_ms(self) -> int:
+        return round(self.sample_period_s * 1000)
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Input limits, body frame: |mu| <= surge, |nu| <= sway, |omega| <= yaw rate, ||u|| <= norm."""
+
+    surge_max_mps: float
+    sway_max_mps: float
+    yaw_rate_max_radps: float
+    input_norm_max: float
+
+    @property
+    def box(self) -> np.ndarray:
+        """ndarray, shape (3,): the per-component bounds [mu_bar, nu_bar, omega_bar]."""
+        return np.array([self.surge_max_mps, self.sway_max_mps, self.yaw_rate_max_radps])
+
+
+@dataclass(frozen=True)
+class DisturbanceConfig:
+    """Disturbance alpha of eq. 6. ``model``: bounded_random | constant | none."""
+
+    model: str
+    bound: float = 0.0
+    substeps: int = 5
+    current_mps: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+
+@dataclass(frozen=True)
+class OcpConfig:
+    """The OCP of eqs. 8-9 and its terminal ingredients."""
+
+    horizon_samples: int
+    state_weights: tuple[float, float, float]
+    input_weights: tuple[float, float, float]
+    local_gain: tuple[float, float, float]
+    terminal_margin: float
+    terminal_set_radius: float
+    local_set_radius: float
+    solver: str = "fast"
+    state_box_m: tuple[float, float] | None = None
+
+
+@dataclass(frozen=True)
+class TriggerConfig:
+    psi: float = 0.9
+    fixed_interval_samples: int = 4
+    event_threshold_m: float = 1.0
+    reserve_samples: int = 0
+
+
+_MODELS = ("bounded_random", "constant", "none")
+_SOLVERS = ("fast", "ipopt")
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    run: RunConfig
+    limits: Limits
+    disturbance: DisturbanceConfig
+    ocp: OcpConfig
+    trigger: TriggerConfig = field(default_factory=TriggerConfig)
+
+    # -- derived, in one place -------------------------------------------------------------
+    @property
+    def dt(self) -> float:
+        return self.run.sample_period_s
+
+    @property
+    def Q(self) -> np.ndarray:  # noqa: N802 - the paper's name
+        return np.diag(self.ocp.state_weights)
+
+    @property
+    def R(self) -> np.ndarray:  # noqa: N802
+        return np.diag(self.ocp.input_weights)
+
+    @property
+    def K(self) -> np.ndarray:  # noqa: N802
+        """Local gain; the local law is u = -R(heading)^T K x (body frame), see kinematics."""
+        return np.diag(self.ocp.local_gain)
+
+    @property
+    def P(self) -> np.ndarray:  # noqa: N802
+        """Terminal weight: per axis the exact discrete cost-to-go of the local law, times margin.
+
+        With u = -R^T K x held over one sample, each axis contracts by (1 - k dt) (exactly for
+        heading, and for position up to the coupling through omega, checked by a test), so
+        p = dt (q + r k^2) / (1 - (1 - k dt)^2) satisfies E(x+) - E(x) = -dt F(x, u).
+        """
+        q = np.array(self.ocp.state_weights)
+        r = np.array(self.ocp.input_weights)
+        k = np.array(self.ocp.local_gain)
+        a = 1.0 - k * self.dt
+        p = self.dt * (q + r * k**2) / (1.0 - a**2)
+        return np.diag(p * self.ocp.terminal_margin)
+
+    @property
+    def rho_f(self) -> float:
+        """Terminal set xi_f = {x : x^T P x <= rho_f}, holding the ball of terminal_set_radius."""
+        return float(np.min(np.diag(self.P)) * self.ocp.terminal_set_radius**2)
+
+    @property
+    def rho_local(self) -> float:
+        """rho_xi of Assumption 3: the level set where the local law respects the input limits."""
+        return float(np.min(np.diag(self.P)) * self.ocp.local_set_radius**2)
+
+    def in_terminal_set(self, x: np.ndarray) -> bool:
+        e = np.asarray(x, dtype=float) - np.array(self.run.target_state)
+        return bool(e @ self.P @ e <= self.rho_f)
+
+    def with_overrides(self, **changes: Any) -> Scenario:
+        return replace(self, **changes)
+
+
+_TABLES: dict[str, type] = {
+    "run": RunConfig,
+    "limits": Limits,
+    "disturbance": DisturbanceConfig,
+    "ocp": OcpConfig,
+    "trigger": TriggerConfig,
+}
+_VECTORS = {
+    "run.initial_state": 3,
+    "run.target_state": 3,
+    "disturbance.current_mps": 3,
+    "ocp.state_weights": 3,
+    "ocp.input_weights": 3,
+    "ocp.local_gain": 3,
+    "ocp.state_box_m": 2,
+}
+
+
+def _build(table: str, cls: type, raw: Any) -> Any:
+    if not isinstance(raw, dict):
+        raise ScenarioError(table, "expected a table")
+    known = {f.name: f for f in fields(cls)}
+    for key in raw:
+        if key not in known:
+            raise ScenarioError(f"{table}.{key}", f"unknown key (known: {', '.join(known)})")
+    kwargs: dict[str, Any] = {}
+    for name, f in known.items():
+        key = f"{table}.{name}"
+        if name not in raw:
+            if f.default is MISSING and f.default_factory is MISSING:
+                raise ScenarioError(key, "missing")
+            continue
+        value = raw[name]
+        if key in _VECTORS:
+            kwargs[name] = _vector(key, value, _VECTORS[key])
+            continue
+        want = f.type
+        if want in ("int", int):
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise ScenarioError(key, f"expected an integer, got {value!r}")
+        elif want in ("float", float):
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ScenarioError(key, f"expected a number, got {value!r}")
+            if not math.isfinite(value):
+                raise ScenarioError(key, f"expected a finite number, got {value!r}")
+            value = float(value)
+        elif want in ("str", str) and not isinstance(value, str):
+            raise ScenarioError(key, f"expected a string, got {value!r}")
+        kwargs[name] = value
+    return cls(**kwargs)
+
+
+def _check(s: Scenario) -> None:
+    def positive(key: str, v: float) -> None:
+        if not v > 0:
+            raise ScenarioError(key, f"must be > 0, got {v}")
+
+    positive("run.samples", s.run.samples)
+    positive("run.sample_period_s", s.run.sample_period_s)
+    if abs(s.run.period_ms - s.run.sample_period_s * 1000) > 1e-9:
+        raise ScenarioError("run.sample_period_s", "must be a whole number of milliseconds")
+    for name in ("surge_max_mps", "sway_max_mps", "yaw_rate_max_radps", "input_norm_max"):
+        positive(f"limits.{name}", getattr(s.limits, name))
+    if s.disturbance.model not in _MODELS:
+        raise ScenarioError("disturbance.model", f"must be one of {_MODELS}")
+    if s.disturbance.bound < 0:
+        raise ScenarioError("disturbance.bound", "must be >= 0")
+    positive("disturbance.substeps", s.disturbance.substeps)
+    positive("ocp.horizon_samples", s.ocp.horizon_samples)
+    if s.ocp.horizon_samples > 80:
+        raise ScenarioError("ocp.horizon_samples", "at most 80 (one trajectory frame)")
+    for i, w in enumerate(s.ocp.state_weights + s.ocp.input_weights):
+        positive("ocp.state_weights" if i < 3 else "ocp.input_weights", w)
+    if s.ocp.input_weights[0] != s.ocp.input_weights[1]:
+        raise ScenarioError("ocp.input_weights", "r1 must equal r2 (rotation-invariant input cost)")
+    for k in s.ocp.local_gain:
+        if not 0 < k * s.run.sample_period_s < 2:
+            raise ScenarioError("ocp.local_gain", "each k must satisfy 0 < k * dt < 2")
+    if s.ocp.local_gain[0] != s.ocp.local_gain[1]:
+        raise ScenarioError("ocp.local_gain", "k1 must equal k2 (the local law is rotation-invariant)")
+    if s.ocp.terminal_margin < 1:
+        raise ScenarioError("ocp.terminal_margin", "must be >= 1")
+    positive("ocp.terminal_set_radius", s.ocp.terminal_set_radius)
+    if not s.ocp.local_set_radius > s.ocp.terminal_set_radius:
+        raise ScenarioError("ocp.local_set_radius", "must exceed ocp.terminal_set_radius")
+    if s.ocp.solver not in _SOLVERS:
+        raise ScenarioError("ocp.solver", f"must be one of {_SOLVERS}")
+    if not 0 < s.trigger.psi < 1:
+        raise ScenarioError("trigger.psi", "must lie in (0, 1)")
+    positive("trigger.fixed_interval_samples", s.trigger.fixed_interval_samples)
+    positive("trigger.event_threshold_m", s.trigger.event_threshold_m)
+    if s.trigger.reserve_samples < 0:
+        raise ScenarioError("trigger.reserve_samples", "must be >= 0")
+
+
+def parse_scenario(data: dict[str, Any]) -> Scenario:
+    """Build a validated :class:`Scenario` from a parsed TOML document."""
+    allowed = {"name", *_TABLES}
+    for key in data:
+        if key not in allowed:
+            raise ScenarioError(key, f"unknown key (known: {', '.join(sorted(allowed))})")
+    name = data.get("name")
+    if not isinstance(name, str) or not name:
+        raise ScenarioError("name", "missing or not a string")
+    parts: dict[str, Any] = {}
+    for table, cls in _TABLES.items():
+        if table not in data:
+            if table == "trigger":
+                continue
+            raise ScenarioError(table, "missing table")
+        parts[table] = _build(table, cls, data[table])
+    scenario = Scenario(name=name, **parts)
+    _check(scenario)
+    return scenario
+
+
+def load_scenario(name_or_path: str | Path) -> Scenario:
+    """Load a scenario by bundled name (``"seed"``) or by path to a TOML file."""
+    path = Path(name_or_path)
+    if path.suffix == ".toml" or path.exists():
+        text = path.read_text()
+    else:
+        res = resources.files("stmpc.scenarios").joinpath(f"{name_or_path}.toml")
+        if not res.is_file():
+            raise ScenarioError("scenario", f"no bundled scenario named {name_or_path!r}")
+        text = res.read_text()
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError("scenario", f"not valid TOML: {exc}") from exc
+    return parse_scenario(data)
