@@ -1,0 +1,143 @@
+"""The controller as a sans-IO object: a state in, a packed trajectory (or nothing) out.
+
+Per trigger: solve the OCP from the measured state (warm-started from the shifted previous
+plan), quantize the whole plan as the vehicle will receive it, let the trigger policy pick
+t_{n+1} on that committed plan, and check the previous trigger's promise (eq. 24).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from controller.ocp import Ocp, OcpSolution
+from controller.policies import TriggerContext, TriggerDecision, TriggerPolicy, lq
+from protocol import InputTrajectory, Mode, Reason, TrajectoryFlags, VehicleState
+from protocol import dequantize, quantize
+from stmpc.kinematics import rollout
+from stmpc.scenario import Scenario
+
+__all__ = ["Controller", "TriggerRecord"]
+
+
+@dataclass(frozen=True)
+class TriggerRecord:
+    """One wake-up that led to a solve. Times in ms of the vehicle clock; solve in wall ms."""
+
+    time_ms: int
+    solved: bool
+    solve_ms: float
+    interval_samples: int
+    cost: float
+    promise: float | None
+    lq: float
+    fallback: bool
+
+
+class Controller:
+    def __init__(self, scenario: Scenario, policy: TriggerPolicy, solver: str | None = None):
+        self.scenario = scenario
+        self.policy = policy
+        self.ocp = Ocp(scenario, solver)
+        self.records: list[TriggerRecord] = []
+        self.lyapunov_violations = 0
+        self.lyapunov_checks = 0
+        self.wakeups = 0
+        self._prev: OcpSolution | None = None
+        self._prev_time_ms = 0
+        self._prev_decision: TriggerDecision | None = None
+        self._prev_cost = 0.0
+        self._next_id = 1
+        self.plans: dict[int, np.ndarray] = {}  # time_ms -> committed inputs (N, 3)
+        self.bounds: dict[int, tuple[float, ...]] = {}  # time_ms -> beta(j dt) relied on
+
+    @property
+    def solves(self) -> int:
+        return sum(1 for r in self.records if r.solved)
+
+    def _trajectory(self, start_ms: int, codes: tuple[int, ...], decision: TriggerDecision,
+                    next_ms: int) -> InputTrajectory:
+        tid = self._next_id
+        self._next_id = self._next_id % 65535 + 1
+        return InputTrajectory(
+            trajectory_id=tid,
+            start_ms=start_ms,
+            period_ms=self.scenario.run.period_ms,
+            next_trigger_ms=next_ms,
+            flags=decision.flags,
+            event_threshold_cm=int(round(decision.event_threshold_m * 100)),
+            codes=codes,
+        )
+
+    def on_state(self, state: VehicleState) -> InputTrajectory | None:
+        """React to one state message; return the trajectory to publish, or None."""
+        self.wakeups += 1
+        if state.reason in (Reason.END, Reason.LOCAL_ENTERED) or state.mode == Mode.LOCAL:
+            self._prev_decision = None  # xi_f reached: the local law takes over, nothing owed
+            return None
+        s = self.scenario
+        x = np.array([state.x_m, state.y_m, state.heading_rad], dtype=float)
+        period = s.run.period_ms
+        if self.policy.dual_mode and s.in_terminal_set(x):
+            self._prev_decision = None
+            d = TriggerDecision(1, 0, None, TrajectoryFlags.DUAL_MODE)
+            return self._trajectory(state.time_ms, (), d, state.time_ms)
+        warm = None
+        if self._prev is not None:
+            shift = (state.time_ms - self._prev_time_ms) // period
+            if 0 < shift < s.ocp.horizon_samples:
+                warm = self.ocp.warm_start(self._prev, shift)
+        t0 = time.perf_counter()
+        sol = self.ocp.solve(x, warm)
+        solve_ms = (time.perf_counter() - t0) * 1e3
+        fallback = not sol.success
+        if fallback:
+            inputs = self._fallback_inputs(state.time_ms)
+        else:
+            inputs = sol.inputs
+        codes = quantize(inputs, s.limits.box, s.limits.input_norm_max)
+        applied = dequantize(codes, s.limits.box)
+        states = rollout(x, applied, s.dt)
+        cost = self.ocp.cost_of(states, applied)
+        ctx = TriggerContext(s, states, applied, cost)
+        decision = self.policy.decide(ctx)
+        if fallback:  # retry at the next sample; claim nothing
+            decision = TriggerDecision(1, min(1 + s.trigger.reserve_samples, len(applied)), None,
+                                       decision.flags, decision.event_threshold_m)
+        self._check_promise(cost)
+        self.records.append(
+            TriggerRecord(state.time_ms, not fallback, solve_ms, decision.interval_samples, cost,
+                          decision.promise, lq(ctx, decision.interval_samples), fallback)
+        )
+        self._prev = OcpSolution(True, "committed", states, applied, cost, solve_ms, 0)
+        self._prev_time_ms = state.time_ms
+        self._prev_decision = decision
+        self._prev_cost = cost
+        self.plans[state.time_ms] = applied
+        self.bounds[state.time_ms] = decision.bound_m
+        next_ms = state.time_ms + decision.interval_samples * period
+        return self._trajectory(state.time_ms, codes[: 3 * decision.send_samples], decision, next_ms)
+
+    def _check_promise(self, cost: float) -> None:
+        """Eq. 24 at t_{n+1}: J(t_{n+1}) - J(t_n) <= -(promise), promise from t_n's decision."""
+        d = self._prev_decision
+        if d is None or self._prev is None:
+            return
+        promise = d.promise
+        if promise is None:
+            return
+        self.lyapunov_checks += 1
+        if cost - self._prev_cost > -promise + 1e-9 * max(1.0, abs(self._prev_cost)):
+            self.lyapunov_violations += 1
+
+    def _fallback_inputs(self, time_ms: int) -> np.ndarray:
+        """A failed solve never reaches the vehicle: send the shifted previous plan (the
+        feasible candidate of eq. 14) or, without one, zero velocity."""
+        n = self.scenario.ocp.horizon_samples
+        if self._prev is not None:
+            shift = (time_ms - self._prev_time_ms) // self.scenario.run.period_ms
+            if 0 <= shift < n:
+                return self.ocp.warm_start(self._prev, shift)[1] if shift else self._prev.inputs
+        return np.zeros((n, 3))

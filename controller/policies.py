@@ -1,0 +1,330 @@
+"""Trigger policies: given the plan made at t_n, when must the controller wake again?
+
+One small interface: ``decide(ctx) -> TriggerDecision``. Every policy sees the same context
+(the committed plan: states predicted from the measured x(t_n) under the quantized inputs the
+vehicle will apply) and answers with the interval m (next trigger at t_n + m dt), how many
+inputs to send, and what it promises about the cost decrease (eq. 24) so that the controller
+can check the promise at the next trigger. Derivations: docs/theory.md.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from protocol import TrajectoryFlags
+from stmpc.scenario import Scenario
+
+__all__ = [
+    "TriggerContext",
+    "TriggerDecision",
+    "TriggerPolicy",
+    "Periodic",
+    "Fixed",
+    "SeedRule",
+    "StructuredRule",
+    "EventTriggered",
+    "make_policy",
+    "POLICY_NAMES",
+    "seed_constants",
+    "stage_costs",
+]
+
+
+@dataclass(frozen=True)
+class TriggerContext:
+    """The plan committed at t_n.
+
+    states : ndarray, shape (N + 1, 3)  x_hat(t_n + k dt; t_n), world frame, absolute
+    inputs : ndarray, shape (N, 3)      u(t_n + k dt), body frame, as the vehicle will apply them
+    cost : float                        J of this plan (eq. 8, discretised)
+    """
+
+    scenario: Scenario
+    states: np.ndarray
+    inputs: np.ndarray
+    cost: float
+
+
+@dataclass(frozen=True)
+class TriggerDecision:
+    """interval_samples: m >= 1; send_samples >= m inputs go on the wire.
+
+    promise: the decrease claimed, J(t_n+m) - J(t_n) <= -promise, or None where the policy
+    claims nothing (then the controller checks eq. 24 with L_Q, for information only).
+    bound_m: the deviation bound beta(j dt) the rule relied on, j = 0..m (for the tests).
+    """
+
+    interval_samples: int
+    send_samples: int
+    promise: float | None
+    flags: TrajectoryFlags
+    event_threshold_m: float = 0.0
+    bound_m: tuple[float, ...] = ()
+
+
+class TriggerPolicy(Protocol):
+    name: str
+    dual_mode: bool
+
+    def decide(self, ctx: TriggerContext) -> TriggerDecision: ...
+
+
+def stage_costs(ctx: TriggerContext) -> np.ndarray:
+    """dt * F(x_hat_k, u_k) for k = 0..N-1, shape (N,)."""
+    s = ctx.scenario
+    e = ctx.states[:-1] - np.array(s.run.target_state)
+    q = np.array(s.ocp.state_weights)
+    r = np.array(s.ocp.input_weights)
+    return s.dt * (np.sum(q * e * e, axis=1) + np.sum(r * ctx.inputs * ctx.inputs, axis=1))
+
+
+def lq(ctx: TriggerContext, m: int) -> float:
+    """L_Q(t_n + m dt) of eq. 19: min weight times the integral of ||x_hat||^2 (rectangle rule)."""
+    s = ctx.scenario
+    e = ctx.states[:m] - np.array(s.run.target_state)
+    w = min(s.ocp.state_weights + s.ocp.input_weights)
+    return float(w * s.dt * np.sum(e * e))
+
+
+def _flags(dual: bool, event: bool = False) -> TrajectoryFlags:
+    f = TrajectoryFlags.NONE
+    if dual:
+        f |= TrajectoryFlags.DUAL_MODE
+    if event:
+        f |= TrajectoryFlags.EVENT_CHECK
+    return f
+
+
+def _eq24(ctx: TriggerContext, m: int) -> float:
+    return (1.0 - ctx.scenario.trigger.psi) * lq(ctx, m)
+
+
+class Periodic:
+    """Solve at every sample: the seed's time-triggered baseline (with or without dual mode)."""
+
+    def __init__(self, scenario: Scenario, dual_mode: bool = False) -> None:
+        self.scenario = scenario
+        self.dual_mode = dual_mode
+        self.name = "periodic-dual" if dual_mode else "periodic"
+
+    def decide(self, ctx: TriggerContext) -> TriggerDecision:
+        r = self.scenario.trigger.reserve_samples
+        return TriggerDecision(1, min(1 + r, len(ctx.inputs)), None, _flags(self.dual_mode))
+
+
+class Fixed:
+    """Solve every m samples (m from the scenario or the CLI), with dual mode."""
+
+    def __init__(self, scenario: Scenario, interval: int | None = None) -> None:
+        self.scenario = scenario
+        self.dual_mode = True
+        self.m = interval or scenario.trigger.fixed_interval_samples
+        self.name = "fixed"
+
+    def decide(self, ctx: TriggerContext) -> TriggerDecision:
+        n = len(ctx.inputs)
+        m = min(self.m, n)
+        send = min(m + self.scenario.trigger.reserve_samples, n)
+        return TriggerDecision(m, send, None, _flags(True))
+
+
+@dataclass(frozen=True)
+class SeedConstants:
+    """The constants of eqs. 13, 17-25 as we read them (docs/theory.md, 'The seed rule')."""
+
+    beta_rate: float  # d beta / dt of eq. 13: 2 sqrt(2 (mu_bar^2 + nu_bar^2)) + alpha_bar
+    L_F: float  # noqa: N815 - Lemma 3
+    L_E: float  # noqa: N815 - Lipschitz constant of E on xi
+    L_max_m: float  # noqa: N815
+
+
+def seed_constants(s: Scenario) -> SeedConstants:
+    mu, nu = s.limits.surge_max_mps, s.limits.sway_max_mps
+    # Eq. 13 as printed reads (2 sqrt(2 (mu^2 + nu)^2) + omega_bar) t; we read the square as
+    # mu^2 + nu^2 (Lemma 1's constant) and omega_bar as the garbled disturbance bound alpha_bar.
+    beta_rate = 2.0 * math.sqrt(2.0 * (mu**2 + nu**2)) + s.disturbance.bound
+    x0 = np.array(s.run.initial_state) - np.array(s.run.target_state)
+    l_max = float(np.linalg.norm(x0[:2]))
+    l_f = 2.0 * math.sqrt(l_max**2 + (math.pi / 2) ** 2) * float(np.max(s.ocp.state_weights))
+    l_e = 2.0 * float(np.max(np.diag(s.P))) * s.ocp.local_set_radius
+    return SeedConstants(beta_rate, l_f, l_e, l_max)
+
+
+class SeedRule:
+    """Eq. 25 as the paper gives it: the largest t with
+    beta_rate [L_F (t_n + T - t) + L_E] (t - t_n) <= Psi L_Q(t), checked on the sample grid;
+    the trigger comes at the first sample where it fails (at least one sample on)."""
+
+    name = "seed"
+    dual_mode = True
+
+    def __init__(self, scenario: Scenario) -> None:
+        self.scenario = scenario
+        self.c = seed_constants(scenario)
+
+    def decide(self, ctx: TriggerContext) -> TriggerDecision:
+        s = self.scenario
+        n = len(ctx.inputs)
+        horizon_s = n * s.dt
+        m_ok = 0
+        for j in range(1, n + 1):
+            t = j * s.dt
+            lhs = self.c.beta_rate * (self.c.L_F * (horizon_s - t) + self.c.L_E) * t
+            if lhs > s.trigger.psi * lq(ctx, j):
+                break
+            m_ok = j
+        m = max(m_ok, 1)
+        send = min(m + s.trigger.reserve_samples, n)
+        bound = tuple(self.c.beta_rate * j * s.dt for j in range(m + 1))
+        # Where eq. 23 fails even one sample on, the rule triggers at once and claims nothing.
+        promise = _eq24(ctx, m) if m_ok else None
+        return TriggerDecision(m, send, promise, _flags(True), bound_m=bound)
+
+
+class StructuredRule:
+    """Our sharper self-triggered rule: the same Lyapunov argument (eqs. 15-24), a deviation
+    bound from the model's structure, and constants taken along the predicted trajectory.
+
+    Deviation over [t_n, t_n + t] under ||alpha|| <= alpha_bar, same inputs (docs/theory.md):
+      |e_heading(t)| <= alpha_bar t                                      (eq. 6, third row)
+      ||e_pos(t)||   <= alpha_bar int_0^t sqrt(1 + D(r, t)^2) dr,  D(r, t) = int_r^t ||v||
+    (the heading error rotates the planned velocity; Cauchy-Schwarz splits alpha_bar jointly).
+    Candidate at t_n+m (replaces eq. 14): the plan's inputs rotated by -e_heading up to a
+    switch sample k_f, which keeps the world-frame velocity, so the candidate's error stays
+    exactly e; from k_f on the local law. Its extra cost over the committed plan is at most
+    2 e^T g + e^T W e + (E(x_hat_kf) - tail_kf) with g = sum_{m<=k<kf} dt Q x_hat_k + P x_hat_kf,
+    W = (kf - m) dt Q + P, minimised over k_f. The rule picks the largest m such that, for
+    every m' <= m, some k_f makes the candidate feasible (rotated inputs in the box,
+    x_hat_kf + e in the local-law region, the local samples reach xi_f) and its extra cost is
+    at most Psi times the plan's cost over [t_n, t_n + m'].
+    """
+
+    name = "structured"
+    dual_mode = True
+    _QUAD = 16  # trapezoid nodes per sample; the integrand is convex per sample, so this bounds
+
+    def __init__(self, scenario: Scenario) -> None:
+        self.scenario = scenario
+        s = scenario
+        self._target = np.array(s.run.target_state)
+        # Local law contraction per sample: heading exactly |1 - k3 dt|; position
+        # ||I - k M(omega)|| with |omega dt| <= omega_bar dt, maximised on a grid.
+        k, k3 = s.ocp.local_gain[0], s.ocp.local_gain[2]
+        z = np.linspace(-s.limits.yaw_rate_max_radps * s.dt, s.limits.yaw_rate_max_radps * s.dt, 201)
+        sinc = np.sinc(z / np.pi)
+        half = np.sinc(z / (2 * np.pi))
+        c = 0.5 * z * half**2
+        sigma_p = np.sqrt((1 - k * s.dt * sinc) ** 2 + (k * s.dt * c) ** 2)
+        self.contraction = float(max(np.max(sigma_p), abs(1 - k3 * s.dt)))
+
+    def deviation_bounds(self, inputs: np.ndarray, m: int) -> tuple[np.ndarray, np.ndarray]:
+        """(b_pos, b_heading) for j = 0..m samples after t_n, shape (m + 1,) each."""
+        s = self.scenario
+        a = s.disturbance.bound
+        dt = s.dt
+        speed = np.linalg.norm(inputs[:m, :2], axis=1)
+        b_heading = a * dt * np.arange(m + 1)
+        b_pos = np.zeros(m + 1)
+        u = np.linspace(0.0, 1.0, self._QUAD + 1)
+        # distance still to run from the start of sample i to the end of sample j-1
+        run_to = np.concatenate([[0.0], np.cumsum(speed * dt)])
+        for j in range(1, m + 1):
+            total = 0.0
+            for i in range(j):
+                d = (run_to[j] - run_to[i + 1]) + speed[i] * dt * (1.0 - u)
+                total += np.trapezoid(np.sqrt(1.0 + d * d), dx=dt / self._QUAD)
+            b_pos[j] = a * total
+        return b_pos, b_heading
+
+    def _local_region(self, e: np.ndarray, bp: float, bh: float) -> np.ndarray:
+        """Worst ||x_hat_k + e - x_d|| over admissible e, NaN where outside the local region."""
+        s = self.scenario
+        worst = np.hypot(np.linalg.norm(e[:, :2], axis=1) + bp, np.abs(e[:, 2]) + bh)
+        ok = (worst <= s.ocp.local_set_radius) & (
+            s.ocp.local_gain[2] * (np.abs(e[:, 2]) + bh) <= s.limits.yaw_rate_max_radps
+        )
+        return np.where(ok, worst, np.nan)
+
+    def decide(self, ctx: TriggerContext) -> TriggerDecision:
+        s = self.scenario
+        n = len(ctx.inputs)
+        q = np.array(s.ocp.state_weights)
+        p = np.diag(s.P)
+        e_hat = ctx.states - self._target
+        costs = stage_costs(ctx)
+        energy = np.sum(p * e_hat * e_hat, axis=1)  # E(x_hat_k)
+        tail = np.concatenate([np.cumsum(costs[::-1])[::-1], [0.0]]) + energy[n]  # T_k
+        b_pos, b_head = self.deviation_bounds(ctx.inputs, n)
+        speed = np.linalg.norm(ctx.inputs[:, :2], axis=1)
+        planar_max = min(s.limits.surge_max_mps, s.limits.sway_max_mps)
+        weighted = s.dt * q * e_hat[:-1]
+        prefix = np.vstack([np.zeros((1, 3)), np.cumsum(weighted, axis=0)])  # sum_{k<j}
+        m_ok = 0
+        promise = None
+        for m in range(1, n + 1):
+            bp, bh = float(b_pos[m]), float(b_head[m])
+            kf = np.arange(m, n + 1)
+            worst = self._local_region(e_hat[kf], bp, bh)
+            steps = n + m - kf
+            reach = worst * self.contraction**steps <= s.ocp.terminal_set_radius
+            rotated_ok = np.array([not np.any(speed[m:k] > planar_max + 1e-12) for k in kf])
+            valid = reach & rotated_ok  # NaN compares False
+            if not np.any(valid):
+                break
+            g = prefix[kf] - prefix[m] + p * e_hat[kf]
+            w_xy = (kf - m) * s.dt * max(q[0], q[1]) + max(p[0], p[1])
+            w_h = (kf - m) * s.dt * q[2] + p[2]
+            extra = 2 * (bp * np.linalg.norm(g[:, :2], axis=1) + bh * np.abs(g[:, 2]))
+            extra += w_xy * bp * bp + w_h * bh * bh + (energy[kf] - tail[kf])
+            best = float(np.min(np.where(valid, extra, np.inf)))
+            gained = float(np.sum(costs[:m]))
+            if best > s.trigger.psi * gained:
+                break
+            m_ok = m
+            promise = gained - best
+        m = max(m_ok, 1)
+        send = min(m + s.trigger.reserve_samples, n)
+        bound = tuple(float(math.hypot(b_pos[j], b_head[j])) for j in range(m + 1))
+        return TriggerDecision(m, send, promise, _flags(True), bound_m=bound)
+
+
+class EventTriggered:
+    """Vehicle-side event trigger: the whole horizon is sent, and the vehicle asks again when
+    ||x - x_hat|| exceeds the threshold (or the buffer ends). Not self-triggered: the vehicle
+    must carry the nominal model and the whole plan."""
+
+    name = "event"
+    dual_mode = True
+
+    def __init__(self, scenario: Scenario, threshold_m: float | None = None) -> None:
+        self.scenario = scenario
+        self.threshold_m = threshold_m or scenario.trigger.event_threshold_m
+
+    def decide(self, ctx: TriggerContext) -> TriggerDecision:
+        n = len(ctx.inputs)
+        return TriggerDecision(
+            n, n, None, _flags(True, event=True), event_threshold_m=self.threshold_m
+        )
+
+
+POLICY_NAMES = ("periodic", "periodic-dual", "seed", "structured", "fixed", "event")
+
+
+def make_policy(name: str, scenario: Scenario, fixed_interval: int | None = None) -> TriggerPolicy:
+    if name == "periodic":
+        return Periodic(scenario)
+    if name == "periodic-dual":
+        return Periodic(scenario, dual_mode=True)
+    if name == "seed":
+        return SeedRule(scenario)
+    if name == "structured":
+        return StructuredRule(scenario)
+    if name == "fixed":
+        return Fixed(scenario, fixed_interval)
+    if name == "event":
+        return EventTriggered(scenario)
+    raise ValueError(f"unknown policy {name!r} (known: {', '.join(POLICY_NAMES)})")

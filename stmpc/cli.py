@@ -1,0 +1,181 @@
+"""`stmpc` command line. Every measuring command prints one JSON object with --json."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import Any
+
+__all__ = ["main"]
+
+
+def _emit(obj: dict[str, Any]) -> None:
+    sys.stdout.write(json.dumps(obj) + "\n")
+    sys.stdout.flush()
+
+
+def _policies(arg: str) -> list[str]:
+    from controller.policies import POLICY_NAMES
+
+    if arg == "all":
+        return list(POLICY_NAMES)
+    names = [p.strip() for p in arg.split(",") if p.strip()]
+    for n in names:
+        if n not in POLICY_NAMES:
+            raise SystemExit(f"stmpc: unknown policy {n!r} (known: {', '.join(POLICY_NAMES)})")
+    return names
+
+
+def _scenario(name: str):  # noqa: ANN202
+    from stmpc.scenario import ScenarioError, load_scenario
+
+    try:
+        return load_scenario(name)
+    except ScenarioError as exc:
+        raise SystemExit(f"stmpc: scenario error: {exc}") from exc
+
+
+def cmd_simulate(a: argparse.Namespace) -> int:
+    from stmpc.compare import compare_policies
+
+    scenario = _scenario(a.scenario)
+    policies = _policies(a.policy)
+    seeds = list(range(a.seeds)) if a.seed is None else [a.seed]
+
+    def progress(name: str, seed: int) -> None:
+        print(f"  {name} seed {seed}", file=sys.stderr, flush=True)
+
+    out = compare_policies(scenario, policies, seeds, solver=a.solver,
+                           fixed_interval=a.fixed_interval,
+                           progress=progress if a.verbose else None)
+    if a.json:
+        _emit(out)
+        return 0
+    print(f"scenario {out['scenario']}, {out['samples']} samples, seeds {seeds[0]}..{seeds[-1]}")
+    print(f"{'policy':<15}{'solves':>8}{'cost':>12}{'in xi_f':>9}{'max dev m':>11}{'lyap viol':>11}")
+    for name, p in out["policies"].items():
+        viol = sum(r["lyapunov_violations"] for r in p["runs"])
+        checks = sum(r["lyapunov_checks"] for r in p["runs"])
+        med = p["median"]
+        print(f"{name:<15}{med['solves']:>8}{med['cost']:>12.1f}"
+              f"{p['in_terminal_set']:>5}/{len(p['runs']):<3}"
+              f"{med['max_deviation_from_periodic_m']:>11.3f}{viol:>6}/{checks:<4}")
+    return 0
+
+
+def cmd_figures(a: argparse.Namespace) -> int:
+    from logs.figures import figures_from_simulation
+
+    paths = figures_from_simulation(_scenario(a.scenario), a.policy, a.seed, a.out)
+    for p in paths:
+        print(p)
+    return 0
+
+
+def cmd_bench(a: argparse.Namespace) -> int:
+    if a.what == "solver":
+        from controller.bench_solver import run_bench
+
+        out = run_bench(_scenario(a.scenario), repeats=a.repeats)
+    elif a.what == "latency":
+        from stmpc.bench_latency import run_latency_bench
+
+        out = run_latency_bench(_scenario(a.scenario), count=a.count)
+    else:
+        from logs.bandwidth import run_bandwidth_bench
+
+        out = run_bandwidth_bench(_scenario(a.scenario), seeds=a.seeds, link=a.link, loss=a.loss,
+                                  policies=_policies(a.policy) if a.policy else None,
+                                  out_dir=a.out)
+    if a.json:
+        _emit(out)
+    else:
+        print(json.dumps(out, indent=2))
+    return 0
+
+
+def cmd_fuzz(a: argparse.Namespace) -> int:
+    from protocol.fuzz import run_fuzz
+
+    out = run_fuzz(a.count, seed=a.seed)
+    if a.json:
+        _emit(out)
+    else:
+        print(json.dumps(out, indent=2))
+    return 0 if out["crashes"] == 0 and out["hangs"] == 0 else 1
+
+
+def cmd_keygen(a: argparse.Namespace) -> int:
+    from protocol import generate_key
+
+    generate_key(a.path, overwrite=a.force)
+    print(a.path)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="stmpc", description=__doc__)
+    sub = p.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser("simulate", help="in-process comparison of trigger policies")
+    s.add_argument("--scenario", default="seed")
+    s.add_argument("--policy", default="all", help="a policy name, a comma list, or 'all'")
+    s.add_argument("--seeds", type=int, default=20, help="disturbance seeds 0..N-1")
+    s.add_argument("--seed", type=int, default=None, help="one seed only")
+    s.add_argument("--solver", choices=["fast", "ipopt"], default=None)
+    s.add_argument("--fixed-interval", type=int, default=None, help="m for the `fixed` policy")
+    s.add_argument("--json", action="store_true")
+    s.add_argument("--verbose", action="store_true")
+    s.set_defaults(func=cmd_simulate)
+
+    f = sub.add_parser("figures", help="PNG figures like the seed's Figures 1-4")
+    f.add_argument("--scenario", default="seed")
+    f.add_argument("--policy", default="structured")
+    f.add_argument("--seed", type=int, default=0)
+    f.add_argument("--out", default="docs/figures")
+    f.set_defaults(func=cmd_figures)
+
+    b = sub.add_parser("bench", help="benchmarks (print figures, never assert)")
+    b.add_argument("what", choices=["solver", "latency", "bandwidth"])
+    b.add_argument("--scenario", default="seed")
+    b.add_argument("--repeats", type=int, default=3)
+    b.add_argument("--count", type=int, default=200)
+    b.add_argument("--seeds", type=int, default=5)
+    b.add_argument("--policy", default=None)
+    b.add_argument("--link", default=None, help="link preset, e.g. acoustic-400")
+    b.add_argument("--loss", type=float, default=0.0)
+    b.add_argument("--out", default="runs/bench")
+    b.add_argument("--json", action="store_true")
+    b.set_defaults(func=cmd_bench)
+
+    z = sub.add_parser("fuzz", help="fuzz the MAVLink codec")
+    z.add_argument("--count", type=int, default=10000)
+    z.add_argument("--seed", type=int, default=0)
+    z.add_argument("--json", action="store_true")
+    z.set_defaults(func=cmd_fuzz)
+
+    k = sub.add_parser("keygen", help="write a 32-byte MAVLink signing key (mode 0600)")
+    k.add_argument("path")
+    k.add_argument("--force", action="store_true")
+    k.set_defaults(func=cmd_keygen)
+
+    try:  # the process commands register themselves where their modules exist
+        from stmpc.processes import register
+
+        register(sub)
+    except ImportError:
+        pass
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,77 @@
+"""Policies compared on the same scenario and disturbance seeds (`stmpc simulate`)."""
+
+from __future__ import annotations
+
+import statistics
+from typing import Any
+
+import numpy as np
+
+from controller.policies import POLICY_NAMES
+from stmpc.scenario import Scenario
+from stmpc.simulate import RunResult, run_inprocess
+
+__all__ = ["compare_policies", "max_deviation_m"]
+
+
+def max_deviation_m(run: RunResult, reference: RunResult) -> float:
+    """Largest position distance between two runs at the same sample instants (m)."""
+    d = run.history.states[:, :2] - reference.history.states[:, :2]
+    return float(np.max(np.linalg.norm(d, axis=1)))
+
+
+def _run_json(run: RunResult, dev: float) -> dict[str, Any]:
+    return {
+        "seed": run.seed,
+        "solves": run.solves,
+        "cost": run.cost,
+        "in_terminal_set": run.in_terminal_set,
+        "final_state": run.final_state,
+        "trigger_times_s": run.trigger_times_s,
+        "max_deviation_from_periodic_m": dev,
+        "lyapunov_violations": run.lyapunov_violations,
+        "lyapunov_checks": run.lyapunov_checks,
+    }
+
+
+def compare_policies(
+    scenario: Scenario,
+    policies: list[str],
+    seeds: list[int],
+    *,
+    solver: str | None = None,
+    fixed_interval: int | None = None,
+    keep_runs: dict[tuple[str, int], RunResult] | None = None,
+    progress: Any = None,
+) -> dict[str, Any]:
+    """The JSON object of `stmpc simulate --json` (shape fixed by issue 2)."""
+    for name in policies:
+        if name not in POLICY_NAMES:
+            raise ValueError(f"unknown policy {name!r} (known: {', '.join(POLICY_NAMES)})")
+    runs: dict[tuple[str, int], RunResult] = {} if keep_runs is None else keep_runs
+    needed = list(dict.fromkeys(["periodic", *policies]))
+    for name in needed:
+        for seed in seeds:
+            runs[(name, seed)] = run_inprocess(scenario, name, seed, solver=solver,
+                                               fixed_interval=fixed_interval)
+            if progress is not None:
+                progress(name, seed)
+    out: dict[str, Any] = {"scenario": scenario.name, "samples": scenario.run.samples,
+                           "policies": {}}
+    for name in policies:
+        rows = []
+        for seed in seeds:
+            run = runs[(name, seed)]
+            rows.append(_run_json(run, max_deviation_m(run, runs[("periodic", seed)])))
+        out["policies"][name] = {
+            "median": {
+                "solves": statistics.median(r["solves"] for r in rows),
+                "cost": statistics.median(r["cost"] for r in rows),
+                "max_deviation_from_periodic_m": statistics.median(
+                    r["max_deviation_from_periodic_m"] for r in rows
+                ),
+            },
+            "in_terminal_set": sum(1 for r in rows if r["in_terminal_set"]),
+            "runs": rows,
+        }
+    return out

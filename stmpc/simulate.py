@@ -1,0 +1,128 @@
+"""The in-process simulation: one Vehicle and one Controller joined by a perfect link that
+still encodes and decodes every frame, so packing, quantization and signing are all in the
+loop. The two-process system runs the same two objects; only the link differs.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from controller.controller import Controller, TriggerRecord
+from controller.policies import TriggerPolicy, make_policy
+from protocol import Codec, ContentLimits, InputTrajectory, VehicleState
+from stmpc.scenario import Scenario
+from vehicle_sim.vehicle import Vehicle, VehicleHistory
+
+__all__ = ["RunResult", "run_inprocess", "closed_loop_cost", "CodecPair", "VEHICLE_SYSID",
+           "CONTROLLER_SYSID"]
+
+VEHICLE_SYSID = 1
+CONTROLLER_SYSID = 255
+
+
+def closed_loop_cost(scenario: Scenario, states: np.ndarray, inputs: np.ndarray) -> float:
+    """sum_k dt (e_k^T Q e_k + u_k^T R u_k) + e_K^T P e_K over the run, e = x - x_d."""
+    e = states - np.array(scenario.run.target_state)
+    q = np.array(scenario.ocp.state_weights)
+    r = np.array(scenario.ocp.input_weights)
+    running = scenario.dt * (np.sum(q * e[:-1] ** 2) + np.sum(r * inputs**2))
+    return float(running + e[-1] @ scenario.P @ e[-1])
+
+
+@dataclass
+class RunResult:
+    scenario: str
+    policy: str
+    seed: int
+    history: VehicleHistory
+    records: list[TriggerRecord]
+    solves: int
+    cost: float
+    in_terminal_set: bool
+    trigger_times_s: list[float]
+    lyapunov_violations: int
+    lyapunov_checks: int
+    wakeups: int
+    bytes_to_vehicle: int = 0
+    bytes_to_controller: int = 0
+    frames_to_vehicle: int = 0
+    frames_to_controller: int = 0
+    bounds: dict[int, tuple[float, ...]] = field(default_factory=dict)  # plan start ms -> beta
+    dry_samples: int = 0
+    wall_s: float = 0.0
+
+    @property
+    def final_state(self) -> list[float]:
+        return [float(v) for v in self.history.states[-1]]
+
+
+class CodecPair:
+    """The vehicle's and the controller's codecs, sharing one signing key."""
+
+    def __init__(self, scenario: Scenario, key: bytes | None = None) -> None:
+        key = os.urandom(32) if key is None else key
+        limits = ContentLimits(box=scenario.limits.box, norm_max=scenario.limits.input_norm_max,
+                               max_count=scenario.ocp.horizon_samples)
+        self.vehicle = Codec(system_id=VEHICLE_SYSID, key=key, clock=time.time, limits=limits)
+        self.controller = Codec(system_id=CONTROLLER_SYSID, key=key, clock=time.time,
+                                limits=limits)
+
+
+def run_inprocess(
+    scenario: Scenario,
+    policy: str | TriggerPolicy,
+    seed: int,
+    *,
+    solver: str | None = None,
+    fixed_interval: int | None = None,
+) -> RunResult:
+    """Run one scenario, one policy, one disturbance seed, lockstep, in this process."""
+    pol = make_policy(policy, scenario, fixed_interval) if isinstance(policy, str) else policy
+    t0 = time.perf_counter()
+    vehicle = Vehicle(scenario, seed)
+    controller = Controller(scenario, pol, solver)
+    codecs = CodecPair(scenario)
+    res = RunResult(scenario.name, pol.name, seed, vehicle.history, controller.records, 0, 0.0,
+                    False, [], 0, 0, 0)
+    outbox: list = vehicle.begin()
+    while True:
+        for msg in outbox:
+            frame = codecs.vehicle.encode(msg)
+            res.bytes_to_controller += len(frame)
+            res.frames_to_controller += 1
+            decoded = codecs.controller.decode(frame)
+            if not isinstance(decoded, VehicleState):
+                continue
+            reply = controller.on_state(decoded)
+            if reply is None:
+                continue
+            frame = codecs.controller.encode(reply)
+            res.bytes_to_vehicle += len(frame)
+            res.frames_to_vehicle += 1
+            traj = codecs.vehicle.decode(frame)
+            assert isinstance(traj, InputTrajectory)
+            vehicle.receive(traj)
+        if vehicle.done:
+            break
+        outbox = vehicle.tick()
+    return finish(res, scenario, vehicle, controller, time.perf_counter() - t0)
+
+
+def finish(res: RunResult, scenario: Scenario, vehicle: Vehicle, controller: Controller,
+           wall_s: float) -> RunResult:
+    h = vehicle.history
+    res.solves = controller.solves
+    res.cost = closed_loop_cost(scenario, h.states, h.inputs)
+    res.in_terminal_set = scenario.in_terminal_set(h.states[-1])
+    res.trigger_times_s = [r.time_ms / 1000.0 for r in controller.records if r.solved]
+    res.lyapunov_violations = controller.lyapunov_violations
+    res.lyapunov_checks = controller.lyapunov_checks
+    res.wakeups = controller.wakeups
+    res.bounds = dict(controller.bounds)
+    res.dry_samples = vehicle.dry_samples
+    res.wall_s = wall_s
+    return res

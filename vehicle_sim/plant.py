@@ -1,0 +1,53 @@
+"""The perturbed plant of eq. 6 and the vehicle's own input limits."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from stmpc.kinematics import step_exact
+from stmpc.scenario import Limits, Scenario
+from vehicle_sim.disturbance import disturbance_sequence
+
+__all__ = ["Plant", "enforce_limits"]
+
+
+def enforce_limits(u: np.ndarray, limits: Limits) -> np.ndarray:
+    """The input the thrusters actually produce: clipped to the box, then scaled into the ball.
+
+    Rule: whatever a trajectory says, |mu| <= mu_bar, |nu| <= nu_bar, |omega| <= omega_bar and
+    ||u|| <= u_bar hold for the applied input. Non-finite components become zero.
+    """
+    v = np.nan_to_num(np.asarray(u, dtype=float), nan=0.0, posinf=0.0, neginf=0.0)
+    v = np.clip(v, -limits.box, limits.box)
+    n = float(np.linalg.norm(v))
+    if n > limits.input_norm_max:
+        v = v * (limits.input_norm_max / n)
+    return v
+
+
+class Plant:
+    """x_dot = R(heading) u + alpha, integrated exactly substep by substep.
+
+    The clock here is the sample index ``k``; ``step(u)`` applies u over [t_k, t_k+1).
+    """
+
+    def __init__(self, scenario: Scenario, seed: int) -> None:
+        self.scenario = scenario
+        self.x = np.array(scenario.run.initial_state, dtype=float)
+        self.k = 0
+        self._alpha = disturbance_sequence(scenario, seed)
+        self._substeps = scenario.disturbance.substeps
+
+    def step(self, u: np.ndarray) -> np.ndarray:
+        u = enforce_limits(u, self.scenario.limits)
+        h = self.scenario.dt / self._substeps
+        x = self.x
+        base = self.k * self._substeps
+        for j in range(self._substeps):
+            i = base + j
+            if i >= len(self._alpha):
+                raise RuntimeError(f"plant stepped past the run's {self.scenario.run.samples} samples")
+            x = step_exact(x, u, h, self._alpha[i])
+        self.x = x
+        self.k += 1
+        return x.copy()

@@ -1,0 +1,293 @@
+"""The vehicle as a sans-IO state machine: plant, buffer, local law, failsafe, trigger checks.
+
+It takes decoded messages in and hands messages out; it owns the clock as a sample index.
+The same object runs in the in-process simulation and inside the vehicle process, so the two
+can only differ by what the link does to the frames.
+
+Failsafe (stated once, here): zero velocity command — thrusters stop; the vehicle drifts with
+the disturbance. It latches until a fresh trajectory (newer than any seen) is accepted.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from protocol import (
+    InputTrajectory,
+    Mode,
+    Reason,
+    TrajectoryFlags,
+    VehicleState,
+    VehicleStatus,
+    dequantize,
+)
+from stmpc.kinematics import local_law, rollout
+from stmpc.scenario import Scenario
+from vehicle_sim.buffer import TrajectoryBuffer
+from vehicle_sim.plant import Plant
+
+__all__ = ["Vehicle", "VehicleHistory", "TRANSITIONS"]
+
+# The mode table: (mode, event) -> next mode. Events not listed leave the mode unchanged.
+TRANSITIONS: dict[tuple[Mode, str], Mode] = {
+    (Mode.WAITING, "trajectory"): Mode.MPC,
+    (Mode.MPC, "trajectory"): Mode.MPC,
+    (Mode.FAILSAFE, "trajectory"): Mode.MPC,
+    (Mode.LOCAL, "trajectory"): Mode.MPC,  # only when the vehicle asked (it left xi_f)
+    (Mode.WAITING, "go_local"): Mode.LOCAL,
+    (Mode.MPC, "go_local"): Mode.LOCAL,
+    (Mode.FAILSAFE, "go_local"): Mode.LOCAL,
+    (Mode.MPC, "terminal_set"): Mode.LOCAL,
+    (Mode.LOCAL, "terminal_left"): Mode.MPC,
+    (Mode.MPC, "dry"): Mode.FAILSAFE,
+    (Mode.WAITING, "controller_lost"): Mode.FAILSAFE,
+    (Mode.MPC, "controller_lost"): Mode.FAILSAFE,
+    (Mode.WAITING, "untrusted"): Mode.FAILSAFE,
+    (Mode.MPC, "untrusted"): Mode.FAILSAFE,
+}
+
+
+@dataclass
+class VehicleHistory:
+    """What happened, sample by sample (preallocated; ``n`` samples filled).
+
+    states : ndarray, shape (samples + 1, 3)   true state at t_k
+    inputs : ndarray, shape (samples, 3)       applied input over [t_k, t_k+1)
+    modes : ndarray, shape (samples,)          mode in force over [t_k, t_k+1)
+    deviation_m : ndarray, shape (samples + 1,)  ||x(t_k) - x_hat(t_k; t_n)||, NaN without a plan
+    elapsed : ndarray, shape (samples + 1,)    k - n, samples since the plan's start (-1: none)
+    """
+
+    states: np.ndarray
+    inputs: np.ndarray
+    modes: np.ndarray
+    deviation_m: np.ndarray
+    elapsed: np.ndarray
+
+    @classmethod
+    def empty(cls, samples: int) -> VehicleHistory:
+        return cls(
+            states=np.full((samples + 1, 3), np.nan),
+            inputs=np.zeros((samples, 3)),
+            modes=np.zeros(samples, dtype=np.int8),
+            deviation_m=np.full(samples + 1, np.nan),
+            elapsed=np.full(samples + 1, -1, dtype=np.int32),
+        )
+
+
+class Vehicle:
+    """One vehicle. Drive it with :meth:`begin`, :meth:`receive`, :meth:`tick`.
+
+    In lockstep the runner calls ``tick()`` only once ``awaiting`` is None (or it gave up
+    waiting); in real time it calls ``tick()`` once per sample period whatever has arrived.
+    """
+
+    def __init__(self, scenario: Scenario, seed: int) -> None:
+        self.scenario = scenario
+        self.period_ms = scenario.run.period_ms
+        self.plant = Plant(scenario, seed)
+        self.mode = Mode.WAITING
+        self.buffer = TrajectoryBuffer(self.period_ms)
+        self.flags = TrajectoryFlags.NONE
+        self.event_threshold_m = 0.0
+        self.next_trigger_ms: int | None = None
+        self.awaiting_ms: int | None = None  # time of the state we asked a trajectory for
+        self.trajectory_id = 0
+        self._last_start_ms = -1
+        self._seen_ids: set[int] = set()
+        self._plan_start_k = -1
+        self._plan: np.ndarray | None = None  # x_hat(t_k; t_n) for k >= n, shape (count+1, 3)
+        self._sent: dict[int, np.ndarray] = {}  # time_ms -> state as published (float32)
+        self.history = VehicleHistory.empty(scenario.run.samples)
+        self.history.states[0] = self.plant.x
+        self.dry_samples = 0
+        self.accepted = 0
+        self.ignored = 0
+        self.refused_frames = 0  # set by the node from its codec's counters
+        self.transitions: list[tuple[int, Mode, Mode, str]] = []
+
+    # -- clock -----------------------------------------------------------------------------
+    @property
+    def k(self) -> int:
+        return self.plant.k
+
+    @property
+    def time_ms(self) -> int:
+        return self.k * self.period_ms
+
+    @property
+    def done(self) -> bool:
+        return self.k >= self.scenario.run.samples
+
+    # -- mode table ------------------------------------------------------------------------
+    def _event(self, event: str) -> bool:
+        new = TRANSITIONS.get((self.mode, event))
+        if new is None:
+            return False
+        if new != self.mode:
+            self.transitions.append((self.k, self.mode, new, event))
+        self.mode = new
+        return True
+
+    # -- messages out ----------------------------------------------------------------------
+    def _state(self, reason: Reason) -> VehicleState:
+        x = self.plant.x
+        msg = VehicleState(
+            time_ms=self.time_ms,
+            x_m=float(np.float32(x[0])),
+            y_m=float(np.float32(x[1])),
+            heading_rad=float(np.float32(x[2])),
+            mode=self.mode,
+            reason=reason,
+            trajectory_id=self.trajectory_id,
+        )
+        self._sent[msg.time_ms] = np.array([msg.x_m, msg.y_m, msg.heading_rad])
+        return msg
+
+    def status(self, reason: Reason) -> VehicleStatus:
+        return VehicleStatus(
+            time_ms=self.time_ms,
+            mode=self.mode,
+            reason=reason,
+            samples=self.k,
+            dry_samples=self.dry_samples,
+            refused_frames=self.refused_frames,
+            trajectories_accepted=self.accepted,
+            trajectories_ignored=self.ignored,
+        )
+
+    def _request(self, reason: Reason) -> VehicleState:
+        self.awaiting_ms = self.time_ms
+        return self._state(reason)
+
+    def begin(self) -> list[VehicleState]:
+        """At t = 0: publish the initial state and ask for the first trajectory."""
+        return [self._request(Reason.START)]
+
+    def retry(self) -> list[VehicleState]:
+        """The runner gave up waiting once: publish the current state again."""
+        return [self._request(Reason.RETRY)]
+
+    # -- messages in -----------------------------------------------------------------------
+    def receive(self, traj: InputTrajectory) -> bool:
+        """Accept a trajectory into the buffer, or ignore it (duplicate, stale, past).
+
+        Rule: ids are never reused within a run and start times never go back, so a
+        duplicated or reordered frame is recognised by (id, start) and ignored.
+        """
+        stale = (
+            traj.trajectory_id in self._seen_ids
+            or traj.start_ms < self._last_start_ms
+            or (self.awaiting_ms is not None and traj.start_ms < self.awaiting_ms)
+            or traj.start_ms > self.time_ms + self.period_ms * 1000  # absurdly far ahead
+        )
+        if traj.start_ms not in self._sent:
+            stale = True  # not an answer to any state we published
+        count = len(traj.codes) // 3
+        if not stale and count and traj.start_ms + count * self.period_ms <= self.time_ms:
+            stale = True  # entirely in the past
+        if stale:
+            self.ignored += 1
+            return False
+        self._seen_ids.add(traj.trajectory_id)
+        self._last_start_ms = traj.start_ms
+        self.accepted += 1
+        self.trajectory_id = traj.trajectory_id
+        self.flags = TrajectoryFlags(traj.flags)
+        self.event_threshold_m = traj.event_threshold_cm / 100.0
+        self.next_trigger_ms = traj.next_trigger_ms
+        self.awaiting_ms = None
+        if count == 0:
+            self.buffer.clear()
+            self._plan = None
+            if self.flags & TrajectoryFlags.DUAL_MODE:
+                self._event("go_local")
+            return True
+        inputs = dequantize(traj.codes, self.scenario.limits.box)
+        self.buffer.load(traj.start_ms, inputs)
+        self._plan = rollout(self._sent[traj.start_ms], inputs, self.scenario.dt)
+        self._plan_start_k = traj.start_ms // self.period_ms
+        self._event("trajectory")
+        return True
+
+    def controller_lost(self) -> list[VehicleState]:
+        return self._to_failsafe("controller_lost")
+
+    def link_untrusted(self) -> list[VehicleState]:
+        return self._to_failsafe("untrusted")
+
+    def _to_failsafe(self, event: str) -> list[VehicleState]:
+        before = self.mode
+        if self._event(event) and before != self.mode:
+            self.buffer.clear()
+            return [self._state(Reason.FAILSAFE_ENTERED)]
+        return []
+
+    # -- the sample ------------------------------------------------------------------------
+    def _deviation(self) -> None:
+        k = self.k
+        if self._plan is None or self.mode != Mode.MPC:
+            return
+        j = k - self._plan_start_k
+        if 0 <= j < len(self._plan):
+            self.history.deviation_m[k] = float(np.linalg.norm(self.plant.x - self._plan[j]))
+            self.history.elapsed[k] = j
+
+    def _input(self) -> np.ndarray:
+        if self.mode == Mode.LOCAL:
+            return local_law(self.plant.x, self.scenario.K, np.array(self.scenario.run.target_state))
+        if self.mode == Mode.MPC:
+            u = self.buffer.input_at(self.time_ms)
+            if u is not None:
+                return u
+            self.dry_samples += 1
+            self._event("dry")
+        elif self.mode == Mode.FAILSAFE and self.awaiting_ms is not None:
+            self.dry_samples += 1
+        return np.zeros(3)
+
+    def tick(self) -> list[VehicleState | VehicleStatus]:
+        """Apply the input for [t_k, t_k+1), step the plant, then run the checks at t_k+1."""
+        out: list[VehicleState | VehicleStatus] = []
+        before = self.mode
+        u = self._input()
+        if self.mode == Mode.FAILSAFE and before != Mode.FAILSAFE:
+            out.append(self._state(Reason.FAILSAFE_ENTERED))
+        k = self.k
+        self.history.modes[k] = self.mode
+        self.history.inputs[k] = u
+        self.plant.step(u)
+        self.history.states[self.k] = self.plant.x
+        self._deviation()
+        if self.done:
+            out.append(self.status(Reason.END))
+            return out
+        out.extend(self._checks())
+        return out
+
+    def _checks(self) -> list[VehicleState]:
+        """At t_k: dual-mode switch, trigger time, event threshold (eqs. 10, 23-25, Alg. 1)."""
+        s = self.scenario
+        x = self.plant.x
+        dual = bool(self.flags & TrajectoryFlags.DUAL_MODE)
+        if self.mode == Mode.MPC and dual and s.in_terminal_set(x):
+            self._event("terminal_set")
+            self.buffer.clear()
+            self._plan = None
+            return [self._state(Reason.LOCAL_ENTERED)]
+        if self.mode == Mode.LOCAL and not s.in_terminal_set(x):
+            self._event("terminal_left")
+            return [self._request(Reason.TERMINAL_LEFT)]
+        if self.mode != Mode.MPC:
+            return []
+        if self.next_trigger_ms is not None and self.time_ms >= self.next_trigger_ms:
+            return [self._request(Reason.TRIGGER)]
+        if self.flags & TrajectoryFlags.EVENT_CHECK and self._plan is not None:
+            j = self.k - self._plan_start_k
+            if 0 <= j < len(self._plan):
+                err = float(np.linalg.norm(x - self._plan[j]))
+                if err > self.event_threshold_m:
+                    return [self._request(Reason.EVENT)]
+        return []
