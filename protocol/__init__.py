@@ -1,0 +1,80 @@
+"""protocol: the stmpc MAVLink 2 dialect, sans-IO.
+
+This package contains no networking code, no threads and no clock of its own: bytes in,
+messages out (as h11 does for HTTP). Transports (Zenoh, the in-memory link, the link emulator)
+live elsewhere and call :meth:`Codec.encode`, :meth:`Codec.decode` and :meth:`Codec.feed`.
+
+Errors: :class:`RemoteProtocolError` (and subclasses, each with a ``reason``) for what a peer
+sent, :class:`LocalProtocolError` for misuse. See docs/protocol.md.
+"""
+
+from .codec import KEY_LEN, NEW_STREAM_MAX_AGE_S, Codec
+from .errors import (
+    BadCrc,
+    BadSignature,
+    IncompatFlags,
+    InvalidContent,
+    LocalProtocolError,
+    MalformedFrame,
+    Mavlink1Frame,
+    ProtocolError,
+    RemoteProtocolError,
+    Replayed,
+    TrajectoryTooLong,
+    UnknownMessage,
+    Unsigned,
+)
+from .keys import generate_key, load_key
+from .messages import (
+    MAX_SAMPLES_PER_FRAME,
+    InputTrajectory,
+    InvalidMessage,
+    Message,
+    Mode,
+    Reason,
+    TrajectoryFlags,
+    VehicleState,
+    VehicleStatus,
+)
+from .packing import dequantize, quantize
+from .validation import ContentLimits
+from .wire import wire_size
+
+__all__ = [
+    # messages
+    "Mode",
+    "Reason",
+    "TrajectoryFlags",
+    "VehicleState",
+    "InputTrajectory",
+    "VehicleStatus",
+    "Message",
+    "MAX_SAMPLES_PER_FRAME",
+    # codec
+    "Codec",
+    "ContentLimits",
+    "KEY_LEN",
+    "NEW_STREAM_MAX_AGE_S",
+    "wire_size",
+    # packing
+    "quantize",
+    "dequantize",
+    # keys
+    "generate_key",
+    "load_key",
+    # errors
+    "ProtocolError",
+    "RemoteProtocolError",
+    "LocalProtocolError",
+    "InvalidMessage",
+    "TrajectoryTooLong",
+    "MalformedFrame",
+    "BadCrc",
+    "UnknownMessage",
+    "Unsigned",
+    "BadSignature",
+    "Replayed",
+    "Mavlink1Frame",
+    "IncompatFlags",
+    "InvalidContent",
+]

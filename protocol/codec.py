@@ -1,0 +1,362 @@
+"""The sans-IO codec: messages in, MAVLink 2 frames out, and back.
+
+No networking, no threads and no clock of its own: the caller passes bytes in and out and
+injects the wall clock (``clock=time.time``), which is read only to stamp signatures and to
+judge the age of a new signature stream.
+
+Signing rules (docs/protocol.md compares them with pymavlink 2.4.50):
+
+* Send: every frame is signed when a key is set. Its timestamp (10 us units since 2015-01-01) is
+  ``max(last + 1, now)``: strictly increasing and never behind the injected clock, so a busy
+  sender does not drift behind real time.
+* Receive, in this order: CRC, then the signature (constant-time compare), then the timestamp.
+  Per stream ``(system_id, component_id, link_id)`` the last timestamp is recorded only after the
+  signature verified, so a forged frame cannot move it; a timestamp not greater than the last is
+  a replay. A stream not seen before is refused if its first timestamp is more than
+  :data:`NEW_STREAM_MAX_AGE_S` behind the receiver's clock (a frame recorded earlier and
+  replayed to a freshly started receiver). Timestamps ahead of the clock are accepted.
+* No callback can accept a frame: an unsigned frame is accepted only when ``require_signed`` is
+  False, and a badly signed frame never.
+* Without a key (``key=None``, which needs ``require_signed=False``) nothing is authenticated:
+  unsigned and signed frames are accepted alike. This is for reading recordings offline.
+
+Framing: :meth:`Codec.decode` takes exactly one frame and names every refusal. :meth:`Codec.feed`
+takes a byte stream; there a frame is recognised only when its CRC checks, so bytes that do not
+start a CRC-valid frame of an stmpc message (line noise, MAVLink 1, other dialects) are skipped
+and counted in :attr:`Codec.skipped_bytes`, and decoding resumes at the next 0xFD.
+"""
+
+from __future__ import annotations
+
+import hmac
+import math
+import struct
+from collections import Counter
+from collections.abc import Callable
+
+from .errors import (
+    BadCrc,
+    BadSignature,
+    IncompatFlags,
+    LocalProtocolError,
+    MalformedFrame,
+    Mavlink1Frame,
+    RemoteProtocolError,
+    Replayed,
+    UnknownMessage,
+    Unsigned,
+)
+from .messages import Message
+from .validation import ContentLimits, check_content
+from .wire import (
+    CRC_LEN,
+    HEADER,
+    HEADER_LEN,
+    IFLAG_SIGNED,
+    LAYOUTS,
+    MAGIC_V1,
+    MAGIC_V2,
+    SIGNATURE_LEN,
+    SIGNING_EPOCH_S,
+    Layout,
+    crc16,
+    pack_payload,
+    signature,
+    unpack_payload,
+)
+
+__all__ = ["Codec", "KEY_LEN", "NEW_STREAM_MAX_AGE_S", "signing_timestamp"]
+
+KEY_LEN = 32
+NEW_STREAM_MAX_AGE_S = 60.0
+_TICKS_PER_S = 100_000  # signing timestamps count 10 us
+_TIMESTAMP_MAX = (1 << 48) - 1
+_MAGIC_V2_BYTE = bytes((MAGIC_V2,))
+
+StreamId = tuple[int, int, int]  # (system_id, component_id, link_id)
+
+
+def signing_timestamp(wall_s: float) -> int:
+    """The MAVLink signing timestamp of a wall-clock time (s since the Unix epoch)."""
+    return math.floor((wall_s - SIGNING_EPOCH_S) * _TICKS_PER_S)
+
+
+def _byte(name: str, value: int, minimum: int = 0) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or not minimum <= value <= 255:
+        raise LocalProtocolError(f"{name} must be an int in [{minimum}, 255], got {value!r}")
+    return value
+
+
+class Codec:
+    """One endpoint's MAVLink 2 codec for the stmpc dialect.
+
+    Parameters
+    ----------
+    system_id, component_id : int
+        Written into every frame this codec encodes (system_id 1..255).
+    key : bytes of length 32, or None
+        Signing key (see :func:`protocol.load_key`). None: no signing, no verification.
+    link_id : int
+        Written into the signature block of frames this codec signs.
+    clock : callable returning float
+        Wall clock, seconds since the Unix epoch (pass ``time.time``).
+    require_signed : bool
+        Refuse unsigned frames. Needs a key.
+    limits : ContentLimits or None
+        Input box, norm and length limits that received trajectories must respect.
+
+    Attributes
+    ----------
+    refused : Counter[str]
+        Refused frames by reason (``RemoteProtocolError.reason``: "bad_crc", "unsigned", ...).
+    accepted : int
+        Frames decoded into messages.
+    skipped_bytes : int
+        Bytes :meth:`feed` skipped because they did not start a frame.
+    last_error : RemoteProtocolError or None
+        The most recent refusal, for logs.
+    """
+
+    def __init__(
+        self,
+        *,
+        system_id: int,
+        component_id: int = 1,
+        key: bytes | None,
+        link_id: int = 0,
+        clock: Callable[[], float],
+        require_signed: bool = True,
+        limits: ContentLimits | None = None,
+    ) -> None:
+        self.system_id = _byte("system_id", system_id, minimum=1)
+        self.component_id = _byte("component_id", component_id)
+        self.link_id = _byte("link_id", link_id)
+        if key is not None and (not isinstance(key, bytes) or len(key) != KEY_LEN):
+            raise LocalProtocolError(f"key must be {KEY_LEN} bytes")
+        if key is None and require_signed:
+            raise LocalProtocolError("require_signed=True needs a key")
+        if not callable(clock):
+            raise LocalProtocolError("clock must be a callable returning seconds since the epoch")
+        if limits is not None and not isinstance(limits, ContentLimits):
+            raise LocalProtocolError("limits must be a ContentLimits")
+        self._key = key
+        self._clock = clock
+        self.require_signed = require_signed
+        self.limits = limits
+        self._seq = 0
+        self._last_sent_ts = -1
+        self._streams: dict[StreamId, int] = {}
+        self._buffer = bytearray()
+        self.refused: Counter[str] = Counter()
+        self.accepted = 0
+        self.skipped_bytes = 0
+        self.last_error: RemoteProtocolError | None = None
+
+    # -- sending ---------------------------------------------------------------------------
+
+    @property
+    def signing(self) -> bool:
+        """True if this codec signs what it encodes (it has a key)."""
+        return self._key is not None
+
+    @property
+    def next_seq(self) -> int:
+        """The sequence number the next encoded frame will carry."""
+        return self._seq
+
+    @property
+    def last_signing_timestamp(self) -> int | None:
+        """Timestamp of the last frame this codec signed (10 us since 2015), None if none yet."""
+        return self._last_sent_ts if self._last_sent_ts >= 0 else None
+
+    def encode(self, message: Message) -> bytes:
+        """One MAVLink 2 frame carrying ``message``; signed if the codec has a key.
+
+        Every call advances the sequence number (mod 256). Raises LocalProtocolError for an
+        object that is not an stmpc message or a clock that cannot stamp a signature.
+        """
+        try:
+            lay, payload = pack_payload(message)
+        except (TypeError, struct.error) as exc:
+            raise LocalProtocolError(f"cannot encode {message!r}: {exc}") from None
+        key = self._key
+        header = HEADER.pack(
+            MAGIC_V2,
+            len(payload),
+            IFLAG_SIGNED if key is not None else 0,
+            0,
+            self._seq,
+            self.system_id,
+            self.component_id,
+            lay.msgid & 0xFFFF,
+            lay.msgid >> 16,
+        )
+        frame = header + payload
+        frame += crc16(frame[1:], lay.crc_extra).to_bytes(CRC_LEN, "little")
+        if key is not None:
+            frame += bytes((self.link_id,)) + self._next_timestamp().to_bytes(6, "little")
+            frame += signature(key, frame)
+        self._seq = (self._seq + 1) & 0xFF
+        return frame
+
+    def _now_ticks(self) -> int:
+        now = self._clock()
+        if isinstance(now, bool) or not isinstance(now, (int, float)) or not math.isfinite(now):
+            raise LocalProtocolError(f"clock returned {now!r}, not seconds since the epoch")
+        return signing_timestamp(now)
+
+    def _next_timestamp(self) -> int:
+        ts = max(self._last_sent_ts + 1, self._now_ticks(), 0)
+        if ts > _TIMESTAMP_MAX:
+            raise LocalProtocolError(f"signing timestamp {ts} overflows 48 bits")
+        self._last_sent_ts = ts
+        return ts
+
+    # -- receiving -------------------------------------------------------------------------
+
+    def decode(self, frame: bytes) -> Message:
+        """The message in ``frame``, which must be exactly one MAVLink 2 frame.
+
+        Raises a RemoteProtocolError subclass (and counts it in :attr:`refused`) otherwise.
+        """
+        try:
+            message = self._decode_exact(bytes(frame))
+        except RemoteProtocolError as exc:
+            self._refuse(exc)
+            raise
+        self.accepted += 1
+        return message
+
+    def feed(self, data: bytes) -> list[Message]:
+        """Messages completed by ``data``, a chunk of a byte stream (any split is fine).
+
+        Refused frames are counted, not raised; an incomplete frame waits for the next call.
+        """
+        buf = self._buffer
+        buf += data
+        out: list[Message] = []
+        pos, end_of_data = 0, len(buf)
+        while pos < end_of_data:
+            if buf[pos] != MAGIC_V2:
+                nxt = buf.find(_MAGIC_V2_BYTE, pos)
+                nxt = end_of_data if nxt < 0 else nxt
+                self.skipped_bytes += nxt - pos
+                pos = nxt
+                continue
+            end, outcome = self._examine(buf, pos)
+            if end < 0:
+                break  # a frame may start here: wait for more bytes
+            if outcome is None:
+                self.skipped_bytes += end - pos
+            elif isinstance(outcome, RemoteProtocolError):
+                self._refuse(outcome)
+            else:
+                self.accepted += 1
+                out.append(outcome)
+            pos = end
+        del buf[:pos]
+        return out
+
+    @property
+    def pending_bytes(self) -> int:
+        """Bytes :meth:`feed` holds while it waits for the rest of a frame."""
+        return len(self._buffer)
+
+    def _refuse(self, exc: RemoteProtocolError) -> None:
+        self.refused[exc.reason] += 1
+        self.last_error = exc
+
+    def _decode_exact(self, frame: bytes) -> Message:
+        if not frame:
+            raise MalformedFrame("empty frame")
+        if frame[0] == MAGIC_V1:
+            raise Mavlink1Frame("MAVLink 1 frames cannot be signed and are not accepted")
+        if frame[0] != MAGIC_V2:
+            raise MalformedFrame(f"starts with 0x{frame[0]:02x}, not the MAVLink 2 magic 0xfd")
+        if len(frame) < HEADER_LEN + CRC_LEN:
+            raise MalformedFrame(f"{len(frame)} bytes is shorter than a header and CRC")
+        _, length, incompat, _, _, _, _, id_lo, id_hi = HEADER.unpack_from(frame)
+        if incompat & ~IFLAG_SIGNED:
+            raise IncompatFlags(incompat)
+        msgid = id_lo | id_hi << 16
+        lay = LAYOUTS.get(msgid)
+        if lay is None:
+            raise UnknownMessage(msgid)
+        if not 1 <= length <= lay.max_len:
+            raise MalformedFrame(f"payload length {length} outside 1..{lay.max_len} for id {msgid}")
+        total = _frame_len(length, incompat)
+        if len(frame) != total:
+            raise MalformedFrame(f"{len(frame)} bytes, but the header announces {total}")
+        if not _crc_ok(frame, length, lay):
+            raise BadCrc(f"CRC mismatch on message id {msgid}")
+        return self._accept(frame, lay)
+
+    def _examine(self, buf: bytearray, pos: int) -> tuple[int, Message | RemoteProtocolError | None]:
+        """Look at a candidate frame at ``buf[pos]`` (a 0xFD byte).
+
+        Returns (end, outcome): end = -1 means wait for more bytes; outcome None means not a
+        frame (skip to ``end``); a RemoteProtocolError means a refused frame; else the message.
+        Rule: before the CRC checks, a refusal consumes only the magic byte, so a real frame
+        that starts inside rejected bytes is still found.
+        """
+        if len(buf) - pos < HEADER_LEN:
+            return -1, None
+        _, length, incompat, _, _, _, _, id_lo, id_hi = HEADER.unpack_from(buf, pos)
+        lay = LAYOUTS.get(id_lo | id_hi << 16)
+        if lay is None or not 1 <= length <= lay.max_len:
+            return pos + 1, None
+        total = _frame_len(length, incompat)
+        if len(buf) - pos < total:
+            return -1, None
+        frame = bytes(buf[pos : pos + total])
+        if not _crc_ok(frame, length, lay):
+            return pos + 1, BadCrc(f"CRC mismatch on message id {lay.msgid}")
+        if incompat & ~IFLAG_SIGNED:
+            return pos + total, IncompatFlags(incompat)
+        try:
+            return pos + total, self._accept(frame, lay)
+        except RemoteProtocolError as exc:
+            return pos + total, exc
+
+    def _accept(self, frame: bytes, lay: Layout) -> Message:
+        """Authenticate a CRC-valid frame, then unpack and check its content."""
+        signed = frame[2] & IFLAG_SIGNED
+        if signed:
+            if self._key is not None:
+                self._verify(frame)
+        elif self.require_signed:
+            raise Unsigned("unsigned frame; this codec requires signatures")
+        end = HEADER_LEN + frame[1]
+        message = unpack_payload(lay, frame[HEADER_LEN:end])
+        check_content(message, self.limits)
+        return message
+
+    def _verify(self, frame: bytes) -> None:
+        assert self._key is not None
+        expected = signature(self._key, frame[:-6])
+        if not hmac.compare_digest(expected, frame[-6:]):
+            raise BadSignature("signature does not verify with this key")
+        stream = (frame[5], frame[6], frame[-13])
+        ts = int.from_bytes(frame[-12:-6], "little")
+        last = self._streams.get(stream)
+        if last is not None:
+            if ts <= last:
+                raise Replayed(f"timestamp {ts} is not after {last} on stream {stream}")
+        else:
+            oldest = self._now_ticks() - round(NEW_STREAM_MAX_AGE_S * _TICKS_PER_S)
+            if ts < oldest:
+                raise Replayed(
+                    f"new stream {stream} starts {NEW_STREAM_MAX_AGE_S:g}+ s in the past"
+                )
+        # Rule: the stream's timestamp moves only here, after the signature verified.
+        self._streams[stream] = ts
+
+
+def _frame_len(payload_len: int, incompat: int) -> int:
+    signed = SIGNATURE_LEN if incompat & IFLAG_SIGNED else 0
+    return HEADER_LEN + payload_len + CRC_LEN + signed
+
+
+def _crc_ok(frame: bytes, payload_len: int, lay: Layout) -> bool:
+    end = HEADER_LEN + payload_len
+    return crc16(frame[1:end], lay.crc_extra) == int.from_bytes(frame[end : end + CRC_LEN], "little")

@@ -1,0 +1,120 @@
+"""Quantization of input trajectories to int8 codes against the vehicle's known bounds.
+
+Scale: ``code_i = round(u_i / box_i * 127)``, clipped to [-127, 127]; ``value_i = code_i *
+box_i / 127``. The box is [mu_bar, nu_bar, omega_bar] (m/s, m/s, rad/s, body frame), and the
+vehicle and the controller load it from the same scenario, so it is never sent.
+
+Guarantees of :func:`quantize` (tested in tests/test_protocol_packing.py):
+
+1. Every dequantized sample lies in the box and has ``||value|| <= norm_max`` (2-norm over the
+   three components, as the paper's ||u|| <= u_bar), computed exactly as :func:`dequantize`
+   computes it.
+2. For an input inside the box and the norm ball, ``|u_i - value_i| <= box_i / 254`` for every
+   component that plain rounding left alone. When rounding pushes a sample's norm over
+   ``norm_max``, its codes are stepped one code toward zero until it is inside: first the
+   components that were rounded *away from zero* (largest value first; one step leaves such a
+   value no farther from zero than the input's, so after at most 3 steps the norm is at most the
+   input's), then, only if float rounding still leaves it a hair outside, a component not yet
+   stepped. So each component is stepped at most once and a stepped component's error is at
+   most ``box_i / 127``.
+3. An input outside the box is clipped to it; an input outside the norm ball (a solver's
+   tolerance) is then pulled in by further one-code steps of the largest component. The bounds
+   in 2 do not apply to such inputs, but guarantee 1 still does.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .errors import LocalProtocolError
+from .messages import CODE_MAX
+
+__all__ = ["quantize", "dequantize", "code_scale", "sample_norms"]
+
+
+def _check_box(box: np.ndarray) -> np.ndarray:
+    b = np.asarray(box, dtype=np.float64)
+    if b.shape != (3,) or not np.all(np.isfinite(b)) or not np.all(b > 0):
+        raise LocalProtocolError(f"box must be 3 positive finite bounds, got {box!r}")
+    return b
+
+
+def code_scale(box: np.ndarray) -> np.ndarray:
+    """ndarray, shape (3,): the value of one code step per component, box / 127."""
+    return _check_box(box) / CODE_MAX
+
+
+def sample_norms(values: np.ndarray) -> np.ndarray:
+    """ndarray, shape (n,): the 2-norm of each row. One function, so that quantize's check,
+    the decoder's check and the tests all round the same way."""
+    v = np.asarray(values, dtype=np.float64)
+    return np.sqrt(np.sum(v * v, axis=1))
+
+
+def quantize(inputs: np.ndarray, box: np.ndarray, norm_max: float) -> tuple[int, ...]:
+    """Quantize an input trajectory to int8 codes.
+
+    Parameters
+    ----------
+    inputs : ndarray, shape (n, 3)
+        Body-frame inputs [mu_mps, nu_mps, omega_radps] per sample.
+    box : ndarray, shape (3,)
+        Per-component bounds [mu_bar, nu_bar, omega_bar], all > 0.
+    norm_max : float
+        Bound on each sample's 2-norm, > 0.
+
+    Returns
+    -------
+    tuple of int, length 3n, sample-major [mu0, nu0, om0, mu1, ...], each in [-127, 127].
+
+    Raises
+    ------
+    LocalProtocolError
+        Non-finite inputs, a wrong shape, or bad bounds.
+    """
+    u = np.asarray(inputs, dtype=np.float64)
+    if u.ndim != 2 or u.shape[1] != 3:
+        raise LocalProtocolError(f"inputs must have shape (n, 3), got {u.shape}")
+    if not np.all(np.isfinite(u)):
+        raise LocalProtocolError("inputs contain a non-finite value")
+    if not (np.isfinite(norm_max) and norm_max > 0):
+        raise LocalProtocolError(f"norm_max must be positive and finite, got {norm_max!r}")
+    scale = code_scale(box)
+    exact = u / scale
+    codes = np.clip(np.rint(exact), -CODE_MAX, CODE_MAX).astype(np.int64)
+    for k in np.flatnonzero(sample_norms(codes * scale) > norm_max):
+        codes[k] = _pull_inside(codes[k], exact[k], scale, norm_max)
+    return tuple(int(c) for c in codes.ravel())
+
+
+def _pull_inside(
+    codes: np.ndarray, exact: np.ndarray, scale: np.ndarray, norm_max: float
+) -> np.ndarray:
+    """Step codes of one sample toward zero until its norm is <= norm_max (guarantees 2, 3)."""
+    c = codes.copy()
+    outward = np.abs(c) > np.abs(exact)  # rounded away from zero
+    stepped = np.zeros(3, dtype=bool)
+    while float(sample_norms((c * scale)[None, :])[0]) > norm_max:
+        nonzero = c != 0
+        for candidates in (outward & ~stepped, nonzero & ~stepped, nonzero):
+            if candidates.any():
+                break
+        magnitude = np.where(candidates, np.abs(c * scale), -1.0)
+        i = int(np.argmax(magnitude))  # ties go to the first component
+        c[i] -= np.sign(c[i])
+        stepped[i] = True
+    return c
+
+
+def dequantize(codes: tuple[int, ...], box: np.ndarray) -> np.ndarray:
+    """Values of int8 codes: ndarray, shape (len(codes) // 3, 3), ``code * box / 127``.
+
+    Raises LocalProtocolError if the length is not a multiple of 3 or a code is outside
+    [-127, 127].
+    """
+    c = np.asarray(codes, dtype=np.int64)
+    if c.ndim != 1 or c.size % 3:
+        raise LocalProtocolError(f"codes must be a flat sequence of 3n ints, got {c.shape}")
+    if c.size and np.max(np.abs(c)) > CODE_MAX:
+        raise LocalProtocolError("codes must be in [-127, 127]")
+    return c.reshape(-1, 3) * code_scale(box)

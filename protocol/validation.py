@@ -1,0 +1,76 @@
+"""Content checks on decoded messages that need the receiver's configuration.
+
+Range, type and time-order checks live in the message dataclasses themselves (they hold for
+every message, sent or received). What depends on the scenario is here: the input box and norm
+bound that the inputs must respect, and the longest trajectory the receiver accepts.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from .errors import InvalidContent, LocalProtocolError
+from .messages import MAX_SAMPLES_PER_FRAME, InputTrajectory, Message
+from .packing import code_scale, sample_norms
+
+__all__ = ["ContentLimits", "check_content", "NORM_TOLERANCE"]
+
+# Relative slack on the norm check of received inputs. quantize() guarantees the norm with the
+# very same arithmetic, so our own frames pass with zero slack; the slack only forgives a peer
+# whose float rounding differs from ours in the last bits.
+NORM_TOLERANCE = 1e-9
+
+
+@dataclass(frozen=True)
+class ContentLimits:
+    """What a received trajectory must respect.
+
+    box : (3,) floats, [mu_bar_mps, nu_bar_mps, omega_bar_radps], the quantization scale.
+    norm_max : float, bound on each sample's 2-norm (m/s and rad/s together, as the paper).
+    max_count : int, the longest trajectory accepted, 1..MAX_SAMPLES_PER_FRAME.
+    """
+
+    box: tuple[float, float, float]
+    norm_max: float
+    max_count: int = MAX_SAMPLES_PER_FRAME
+
+    def __post_init__(self) -> None:
+        box = tuple(float(b) for b in np.asarray(self.box, dtype=np.float64).ravel())
+        if len(box) != 3 or not all(math.isfinite(b) and b > 0 for b in box):
+            raise LocalProtocolError(f"ContentLimits.box: expected 3 positive bounds, got {self.box!r}")
+        if not (math.isfinite(self.norm_max) and self.norm_max > 0):
+            raise LocalProtocolError(f"ContentLimits.norm_max: expected > 0, got {self.norm_max!r}")
+        if not 1 <= self.max_count <= MAX_SAMPLES_PER_FRAME:
+            raise LocalProtocolError(
+                f"ContentLimits.max_count: expected 1..{MAX_SAMPLES_PER_FRAME}, got {self.max_count!r}"
+            )
+        object.__setattr__(self, "box", box)
+        object.__setattr__(self, "norm_max", float(self.norm_max))
+
+    @classmethod
+    def from_limits(cls, limits: Any, max_count: int = MAX_SAMPLES_PER_FRAME) -> ContentLimits:
+        """From a scenario's ``Limits`` (anything with ``.box`` and ``.input_norm_max``)."""
+        return cls(tuple(limits.box), float(limits.input_norm_max), max_count)
+
+
+def check_content(message: Message, limits: ContentLimits | None) -> None:
+    """Raise InvalidContent if a received message breaks the limits (no limits: nothing to do)."""
+    if limits is None or not isinstance(message, InputTrajectory):
+        return
+    if message.count > limits.max_count:
+        raise InvalidContent("count", f"{message.count} samples, at most {limits.max_count} accepted")
+    if message.count:
+        values = np.asarray(message.codes, dtype=np.int64).reshape(-1, 3) * code_scale(
+            np.asarray(limits.box)
+        )
+        norms = sample_norms(values)
+        worst = int(np.argmax(norms))
+        if norms[worst] > limits.norm_max * (1 + NORM_TOLERANCE):
+            raise InvalidContent(
+                f"codes[{3 * worst}:{3 * worst + 3}]",
+                f"sample {worst} has norm {norms[worst]:.6g} > norm_max {limits.norm_max:g}",
+            )
