@@ -285,6 +285,8 @@ class Ocp:
             Entry 0 belongs to the measured state, which is not a decision, and is unused.
         """
         x0 = np.asarray(x0, dtype=float).reshape(3)
+        if not np.all(np.isfinite(x0)):
+            return self._failed("non-finite initial state", None, None)
         guess = self.initial_guess(x0) if warm is None else warm
         states0 = np.array(guess[0], dtype=float)
         states0[0] = x0
@@ -293,7 +295,7 @@ class Ocp:
         lbx[:3] = ubx[:3] = x0
         bounds = self._position_bounds(margin_m)
         if bounds is not None:
-            if np.any(bounds[1:] < 0):
+            if np.any(bounds[:, 1:] < 0):
                 return self._failed("state box empty after tightening", states0, guess[1])
             idx = 6 * np.arange(1, self.N + 1)
             for off, b in ((0, bounds[0][1:]), (1, bounds[1][1:])):
@@ -377,8 +379,7 @@ class Ocp:
         u = np.asarray(inputs, dtype=float)
         xs = np.asarray(states, dtype=float)
         e_n = xs[-1] - self.target
-        # one-step predictions from the solver's own states: the gaps it closed
-        pred = np.array([step_exact(xs[k], u[k], self.dt) for k in range(self.N)])
+        pred = _steps(xs[:-1], u, self.dt)  # one exact step from each of the solver's states
         out = {
             "initial": float(np.max(np.abs(xs[0] - x0))),
             "model": float(np.max(np.abs(pred - xs[1:]))),
@@ -399,6 +400,25 @@ class Ocp:
         states = np.full((n + 1, 3), np.nan) if states is None else np.asarray(states, float)
         inputs = np.full((n, 3), np.nan) if inputs is None else np.asarray(inputs, float)
         return OcpSolution(False, status, states, inputs, math.inf, 0.0, iterations)
+
+
+def _steps(states: np.ndarray, inputs: np.ndarray, dt: float) -> np.ndarray:
+    """step_exact (alpha = 0) from every row of states (M, 3) with inputs (M, 3), vectorized.
+
+    The same closed form as stmpc.kinematics (np.sinc, not the OCP's polynomial), so the check
+    is independent of the transcription; a test holds the two to 1e-12.
+    """
+    mu, nu, om = inputs[:, 0], inputs[:, 1], inputs[:, 2]
+    z = om * dt
+    big_s = dt * np.sinc(z / np.pi)
+    half = np.sinc(z / (2 * np.pi))
+    big_c = dt * 0.5 * z * half * half
+    bx = big_s * mu - big_c * nu
+    by = big_c * mu + big_s * nu
+    c, s = np.cos(states[:, 2]), np.sin(states[:, 2])
+    return np.column_stack(
+        [states[:, 0] + c * bx - s * by, states[:, 1] + s * bx + c * by, states[:, 2] + z]
+    )
 
 
 def _replace(sol: OcpSolution, **changes: object) -> OcpSolution:
