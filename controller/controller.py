@@ -37,15 +37,21 @@ class TriggerRecord:
 
 
 class Controller:
-    def __init__(self, scenario: Scenario, policy: TriggerPolicy, solver: str | None = None):
+    def __init__(self, scenario: Scenario, policy: TriggerPolicy, solver: str | None = None,
+                 lead_samples: int = 0):
         self.scenario = scenario
+        # Delay compensation (real time): plan from the state predicted lead_samples ahead
+        # under the inputs the vehicle is applying meanwhile, and start the trajectory there.
+        self.lead_samples = lead_samples
         self.policy = policy
         self.ocp = Ocp(scenario, solver)
         self.records: list[TriggerRecord] = []
         self.lyapunov_violations = 0
         self.lyapunov_checks = 0
         self.wakeups = 0
-        self._prev: OcpSolution | None = None
+        self._prev: OcpSolution | None = None  # the committed (quantized) plan
+        self._warm: OcpSolution | None = None
+        self._warm_time_ms = 0
         self._prev_time_ms = 0
         self._prev_decision: TriggerDecision | None = None
         self._prev_cost = 0.0
@@ -78,23 +84,27 @@ class Controller:
             self._prev_decision = None  # xi_f reached: the local law takes over, nothing owed
             return None
         s = self.scenario
-        x = np.array([state.x_m, state.y_m, state.heading_rad], dtype=float)
         period = s.run.period_ms
+        measured = np.array([state.x_m, state.y_m, state.heading_rad], dtype=float)
+        start_ms = state.time_ms + self.lead_samples * period
+        x = rollout(measured, self._lead_inputs(state), s.dt)[-1]
         if self.policy.dual_mode and s.in_terminal_set(x):
             self._prev_decision = None
             d = TriggerDecision(1, 0, None, TrajectoryFlags.DUAL_MODE)
-            return self._trajectory(state.time_ms, (), d, state.time_ms)
+            return self._trajectory(start_ms, (), d, start_ms)
         warm = None
-        if self._prev is not None:
-            shift = (state.time_ms - self._prev_time_ms) // period
+        if self._warm is not None:
+            shift = (start_ms - self._warm_time_ms) // period
             if 0 < shift < s.ocp.horizon_samples:
-                warm = self.ocp.warm_start(self._prev, shift)
+                warm = self.ocp.warm_start(self._warm, shift)
         t0 = time.perf_counter()
         sol = self.ocp.solve(x, warm)
         solve_ms = (time.perf_counter() - t0) * 1e3
         fallback = not sol.success
+        if not fallback:  # warm-start from the solver's own solution (primal and dual)
+            self._warm, self._warm_time_ms = sol, start_ms
         if fallback:
-            inputs = self._fallback_inputs(state.time_ms)
+            inputs = self._fallback_inputs(start_ms)
         else:
             inputs = sol.inputs
         codes = quantize(inputs, s.limits.box, s.limits.input_norm_max)
@@ -104,27 +114,46 @@ class Controller:
         ctx = TriggerContext(s, states, applied, cost)
         decision = self.policy.decide(ctx)
         if fallback:  # retry at the next sample; claim nothing
-            decision = TriggerDecision(1, min(1 + s.trigger.reserve_samples, len(applied)), None,
-                                       decision.flags, decision.event_threshold_m)
-        self._check_promise(cost)
+            decision = TriggerDecision(1, 1, None, decision.flags, decision.event_threshold_m)
+        self._check_promise(cost, start_ms)
         self.records.append(
-            TriggerRecord(state.time_ms, not fallback, solve_ms, decision.interval_samples, cost,
+            TriggerRecord(start_ms, not fallback, solve_ms, decision.interval_samples, cost,
                           decision.promise, lq(ctx, decision.interval_samples), fallback)
         )
         self._prev = OcpSolution(True, "committed", states, applied, cost, solve_ms, 0)
-        self._prev_time_ms = state.time_ms
+        self._prev_time_ms = start_ms
         self._prev_decision = decision
         self._prev_cost = cost
-        self.plans[state.time_ms] = applied
-        self.bounds[state.time_ms] = decision.bound_m
-        next_ms = state.time_ms + decision.interval_samples * period
-        return self._trajectory(state.time_ms, codes[: 3 * decision.send_samples], decision, next_ms)
+        self.plans[start_ms] = applied
+        self.bounds[start_ms] = decision.bound_m
+        next_ms = start_ms + decision.interval_samples * period
+        # Rule: the vehicle must be able to run lead_samples past t_{n+1} while it waits.
+        send = min(max(decision.send_samples,
+                       decision.interval_samples + self.lead_samples), len(applied))
+        return self._trajectory(start_ms, codes[: 3 * send], decision, next_ms)
 
-    def _check_promise(self, cost: float) -> None:
-        """Eq. 24 at t_{n+1}: J(t_{n+1}) - J(t_n) <= -(promise), promise from t_n's decision."""
+    def _lead_inputs(self, state: VehicleState) -> np.ndarray:
+        """What the vehicle applies over [t, t + lead): its current plan, or zero velocity."""
+        lead = self.lead_samples
+        if lead == 0:
+            return np.zeros((0, 3))
+        period = self.scenario.run.period_ms
+        plan = self.plans.get(self._prev_time_ms)
+        if state.mode != Mode.MPC or plan is None:
+            return np.zeros((lead, 3))
+        first = (state.time_ms - self._prev_time_ms) // period
+        rows = [plan[first + i] if 0 <= first + i < len(plan) else np.zeros(3)
+                for i in range(lead)]
+        return np.array(rows)
+
+    def _check_promise(self, cost: float, start_ms: int) -> None:
+        """Eq. 24 at t_{n+1}: J(t_{n+1}) - J(t_n) <= -(promise), promise from t_n's decision,
+        checked when this trigger is the one that decision scheduled."""
         d = self._prev_decision
         if d is None or self._prev is None:
             return
+        if start_ms != self._prev_time_ms + d.interval_samples * self.scenario.run.period_ms:
+            return  # an early (event, retry) or late trigger: not the promised instant
         promise = d.promise
         if promise is None:
             return

@@ -84,8 +84,11 @@ class Vehicle:
     waiting); in real time it calls ``tick()`` once per sample period whatever has arrived.
     """
 
-    def __init__(self, scenario: Scenario, seed: int) -> None:
+    def __init__(self, scenario: Scenario, seed: int, lead_samples: int = 0) -> None:
         self.scenario = scenario
+        # Real time: ask lead_samples before t_{n+1}, so the answer (planned from a state
+        # predicted forward over the lead) is in the buffer when t_{n+1} comes. Lockstep: 0.
+        self.lead_samples = lead_samples
         self.period_ms = scenario.run.period_ms
         self.plant = Plant(scenario, seed)
         self.mode = Mode.WAITING
@@ -183,7 +186,8 @@ class Vehicle:
             or (self.awaiting_ms is not None and traj.start_ms < self.awaiting_ms)
             or traj.start_ms > self.time_ms + self.period_ms * 1000  # absurdly far ahead
         )
-        if traj.start_ms not in self._sent:
+        anchor = self._anchor(traj.start_ms)
+        if anchor is None:
             stale = True  # not an answer to any state we published
         count = len(traj.codes) // 3
         if not stale and count and traj.start_ms + count * self.period_ms <= self.time_ms:
@@ -206,11 +210,29 @@ class Vehicle:
                 self._event("go_local")
             return True
         inputs = dequantize(traj.codes, self.scenario.limits.box)
+        assert anchor is not None
+        anchor_ms, prefix = anchor
         self.buffer.load(traj.start_ms, inputs)
-        self._plan = rollout(self._sent[traj.start_ms], inputs, self.scenario.dt)
-        self._plan_start_k = traj.start_ms // self.period_ms
+        self._plan = rollout(self._sent[anchor_ms], np.vstack([prefix, inputs]), self.scenario.dt)
+        self._plan_start_k = anchor_ms // self.period_ms
         self._event("trajectory")
         return True
+
+    def _anchor(self, start_ms: int) -> tuple[int, np.ndarray] | None:
+        """The published state a trajectory was planned from, and the inputs the vehicle
+        applies between that state and the trajectory's start (the lead), or None."""
+        if start_ms in self._sent:
+            return start_ms, np.zeros((0, 3))
+        for lead in range(1, self.lead_samples + 1):
+            t = start_ms - lead * self.period_ms
+            if t in self._sent:
+                prefix = [self.buffer.input_at(t + i * self.period_ms) for i in range(lead)]
+                if self.mode in (Mode.WAITING, Mode.FAILSAFE):
+                    prefix = [np.zeros(3)] * lead
+                if any(u is None for u in prefix):
+                    return None
+                return t, np.array(prefix)
+        return None
 
     def controller_lost(self) -> list[VehicleState]:
         return self._to_failsafe("controller_lost")
@@ -267,7 +289,7 @@ class Vehicle:
         out.extend(self._checks())
         return out
 
-    def _checks(self) -> list[VehicleState]:
+    def _checks(self) -> list[VehicleState | VehicleStatus]:
         """At t_k: dual-mode switch, trigger time, event threshold (eqs. 10, 23-25, Alg. 1)."""
         s = self.scenario
         x = self.plant.x
@@ -276,18 +298,20 @@ class Vehicle:
             self._event("terminal_set")
             self.buffer.clear()
             self._plan = None
-            return [self._state(Reason.LOCAL_ENTERED)]
+            return [self.status(Reason.LOCAL_ENTERED)]  # on the status key: wakes no one
         if self.mode == Mode.LOCAL and not s.in_terminal_set(x):
             self._event("terminal_left")
             return [self._request(Reason.TERMINAL_LEFT)]
         if self.mode != Mode.MPC:
             return []
-        if self.next_trigger_ms is not None and self.time_ms >= self.next_trigger_ms:
+        lead_ms = self.lead_samples * self.period_ms
+        if self.awaiting_ms is None and self.next_trigger_ms is not None and (
+                self.time_ms + lead_ms >= self.next_trigger_ms):
             return [self._request(Reason.TRIGGER)]
         if self.flags & TrajectoryFlags.EVENT_CHECK and self._plan is not None:
             j = self.k - self._plan_start_k
             if 0 <= j < len(self._plan):
                 err = float(np.linalg.norm(x - self._plan[j]))
-                if err > self.event_threshold_m:
+                if err > self.event_threshold_m and self.awaiting_ms is None:
                     return [self._request(Reason.EVENT)]
         return []

@@ -1,0 +1,242 @@
+"""`stmpc demo`: the vehicle, the controller and the recorder as three real processes over
+Zenoh on loopback, the seed scenario in simulated time, and a summary of what was saved.
+
+Rule: a child that fails makes the demo fail with that child's exit status, its stderr shown;
+Ctrl-C (or SIGTERM) stops all of them, and no process is left behind.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+__all__ = ["add_demo_parser", "run_demo", "DemoFailed", "free_port", "spawn_node"]
+
+
+class DemoFailed(RuntimeError):
+    def __init__(self, name: str, code: int, stderr: str) -> None:
+        super().__init__(f"{name} exited with status {code}\n--- {name} stderr ---\n{stderr}")
+        self.name = name
+        self.code = code
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@dataclass
+class Child:
+    name: str
+    proc: subprocess.Popen
+    stderr_path: Path
+    stdout: str = ""
+
+    def stderr(self) -> str:
+        try:
+            return self.stderr_path.read_text()[-4000:]
+        except OSError:
+            return ""
+
+
+def spawn_node(name: str, args: list[str], workdir: Path) -> Child:
+    """Start ``python -m stmpc.cli ARGS`` with stderr to a file (read on failure)."""
+    err = workdir / f"{name}.stderr"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "stmpc.cli", *args],
+        stdout=subprocess.PIPE,
+        stderr=err.open("w"),
+        text=True,
+        start_new_session=True,  # our own signal handling; the demo forwards Ctrl-C
+    )
+    return Child(name, proc, err)
+
+
+def _stop(children: list[Child], timeout_s: float = 5.0) -> None:
+    for c in children:
+        if c.proc.poll() is None:
+            c.proc.send_signal(signal.SIGINT)
+    deadline = time.monotonic() + timeout_s
+    for c in children:
+        try:
+            c.proc.wait(max(0.1, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            c.proc.kill()
+            c.proc.wait()
+
+
+def _finish(child: Child, timeout_s: float) -> dict[str, Any]:
+    try:
+        out, _ = child.proc.communicate(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        child.proc.kill()
+        child.proc.communicate()
+        raise DemoFailed(child.name, -9, f"(did not finish within {timeout_s} s)\n"
+                         + child.stderr()) from None
+    if child.proc.returncode != 0:
+        raise DemoFailed(child.name, child.proc.returncode, child.stderr())
+    lines = [ln for ln in out.splitlines() if ln.strip()]
+    return json.loads(lines[-1]) if lines else {}
+
+
+@dataclass
+class DemoConfig:
+    scenario: str = "seed"
+    policy: str = "structured"
+    seed: int = 0
+    realtime: bool = False
+    time_scale: float = 1.0
+    record: bool = True
+    out_dir: str = "runs"
+    key: str | None = None
+    port: int | None = None
+    link: str | None = None
+    loss: float = 0.0
+    extra_vehicle: list[str] = field(default_factory=list)
+    extra_controller: list[str] = field(default_factory=list)
+    timeout_s: float = 300.0
+
+
+def run_demo(cfg: DemoConfig) -> dict[str, Any]:
+    from protocol import generate_key
+
+    out_dir = Path(cfg.out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    work = Path(tempfile.mkdtemp(prefix="stmpc-demo-"))
+    key = Path(cfg.key) if cfg.key else work / "signing.key"
+    if not key.exists():
+        generate_key(str(key))
+    endpoint = f"tcp/127.0.0.1:{cfg.port or free_port()}"
+    common = ["--scenario", cfg.scenario, "--key", str(key)]
+    link = (["--link", cfg.link] if cfg.link else []) + (["--loss", str(cfg.loss)] if cfg.loss else [])
+    mcap_path: Path | None = None
+    children: list[Child] = []
+    try:
+        vehicle_args = ["vehicle", *common, *link, "--seed", str(cfg.seed), "--listen", endpoint]
+        if cfg.realtime:
+            vehicle_args += ["--realtime", "--time-scale", str(cfg.time_scale)]
+        children.append(spawn_node("vehicle", vehicle_args + cfg.extra_vehicle, work))
+        if cfg.record:
+            try:
+                import logs.recorder  # noqa: F401
+            except ImportError:
+                pass
+            else:
+                mcap_path = out_dir / f"{cfg.scenario}-{cfg.policy}-seed{cfg.seed}.mcap"
+                children.append(spawn_node("recorder", [
+                    "record", "--connect", endpoint, "--out", str(mcap_path),
+                    "--scenario", cfg.scenario, "--policy", cfg.policy, "--seed", str(cfg.seed),
+                    "--until-vehicle-leaves"], work))
+        ctrl_args = ["controller", *common, *link, "--policy", cfg.policy, "--connect", endpoint]
+        if cfg.realtime:
+            ctrl_args += ["--lead-samples", "1"]
+        children.append(spawn_node("controller", ctrl_args + cfg.extra_controller, work))
+        v = _finish(children[0], cfg.timeout_s)
+        c = _finish(children[-1], 30.0)
+        rec = _finish(children[1], 30.0) if mcap_path is not None else {}
+    except KeyboardInterrupt:
+        _stop(children)
+        raise
+    except BaseException:
+        _stop(children)
+        raise
+    from stmpc.scenario import load_scenario
+    from stmpc.simulate import closed_loop_cost
+
+    import numpy as np
+
+    scenario = load_scenario(cfg.scenario)
+    cost = closed_loop_cost(scenario, np.array(v["states"]), np.array(v["inputs"])) if (
+        len(v["states"]) == scenario.run.samples + 1) else float("nan")
+    if mcap_path is not None and rec:
+        to_vehicle = rec.get("bytes_to_vehicle", 0)
+        to_controller = rec.get("bytes_to_controller", 0)
+    else:
+        to_vehicle, to_controller = c.get("bytes_sent", 0), v.get("bytes_sent", 0)
+    return {
+        "samples": v["samples"],
+        "solves": c["solves"],
+        "controller_wakeups": c["wakeups"],
+        "bytes_to_vehicle": to_vehicle,
+        "bytes_to_controller": to_controller,
+        "wall_s": round(v["wall_s"], 4),
+        "trigger_times_s": c["trigger_times_s"],
+        "mcap": str(mcap_path) if mcap_path is not None else None,
+        "policy": c["policy"],
+        "in_terminal_set": v["in_terminal_set"],
+        "final_state": v["final_state"],
+        "dry_samples": v["dry_samples"],
+        "realtime": cfg.realtime,
+        "cost": cost,
+        "lyapunov_violations": c["lyapunov_violations"],
+        "published_to_vehicle": c["trajectories_sent"] - c.get("link_dropped", 0),
+        "published_to_controller": v["frames_sent"] - v["link_dropped"],
+        "recorded": rec,
+        "vehicle": {k: v[k] for k in ("refused", "accepted", "ignored", "retries",
+                                      "failsafe_entries", "transitions")},
+        "controller_refused": c["refused"],
+    }
+
+
+def _print_summary(s: dict[str, Any]) -> None:
+    total = s["bytes_to_vehicle"] + s["bytes_to_controller"]
+    print(f"stmpc demo: seed scenario, policy {s['policy']}, "
+          f"{'real time' if s['realtime'] else 'simulated time (lockstep)'}")
+    print(f"  samples              {s['samples']}")
+    print(f"  OCP solves           {s['solves']}  (periodic MPC would solve {s['samples']})")
+    print(f"  controller wake-ups  {s['controller_wakeups']}")
+    print(f"  bytes to vehicle     {s['bytes_to_vehicle']}")
+    print(f"  bytes to controller  {s['bytes_to_controller']}")
+    print(f"  bytes in all         {total}  ({total / s['samples']:.1f} B per sample)")
+    print(f"  wall time            {s['wall_s']:.3f} s (after both sessions were up)")
+    print(f"  trigger times (s)    {s['trigger_times_s']}")
+    print(f"  final state          {[round(v, 3) for v in s['final_state']]}, "
+          f"in terminal set: {s['in_terminal_set']}")
+    print(f"  recording            {s['mcap']}")
+
+
+def cmd_demo(a: argparse.Namespace) -> int:
+    cfg = DemoConfig(scenario=a.scenario, policy=a.policy, seed=a.seed, realtime=a.realtime,
+                     time_scale=a.time_scale, record=not a.no_record, out_dir=a.out,
+                     key=a.key, port=a.port, link=a.link, loss=a.loss)
+    try:
+        summary = run_demo(cfg)
+    except DemoFailed as exc:
+        print(f"stmpc demo: {exc}", file=sys.stderr)
+        return exc.code if exc.code > 0 else 1
+    except KeyboardInterrupt:
+        print("stmpc demo: interrupted; all processes stopped", file=sys.stderr)
+        return 130
+    if a.json:
+        sys.stdout.write(json.dumps(summary) + "\n")
+    else:
+        _print_summary(summary)
+    return 0
+
+
+def add_demo_parser(sub: Any) -> None:
+    d = sub.add_parser("demo", help="vehicle + controller + recorder over Zenoh on loopback")
+    d.add_argument("--scenario", default="seed")
+    d.add_argument("--policy", default="structured")
+    d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--realtime", action="store_true")
+    d.add_argument("--time-scale", type=float, default=1.0)
+    d.add_argument("--no-record", action="store_true")
+    d.add_argument("--out", default="runs")
+    d.add_argument("--key", default=None)
+    d.add_argument("--port", type=int, default=None)
+    d.add_argument("--link", default=None)
+    d.add_argument("--loss", type=float, default=0.0)
+    d.add_argument("--json", action="store_true")
+    d.set_defaults(func=cmd_demo)
+

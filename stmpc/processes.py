@@ -1,0 +1,119 @@
+"""CLI entry points of the processes: `stmpc vehicle`, `stmpc controller`, `stmpc demo`,
+and the logs commands (`record`, `replay`, `report`)."""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+from typing import Any
+
+from stmpc.link import parse_link
+from stmpc.transport import Keys, add_transport_flags, options_from_args
+
+__all__ = ["register", "vehicle_main", "controller_main"]
+
+
+def _sigterm_as_interrupt() -> threading.Event:
+    """SIGTERM and SIGINT both end a node cleanly (sessions closed, files finished)."""
+    stop = threading.Event()
+
+    def handler(signum: int, frame: Any) -> None:
+        stop.set()
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, handler)
+    return stop
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scenario", default="seed")
+    p.add_argument("--key", default=None, metavar="FILE", help="32-byte signing key file")
+    p.add_argument("--unsigned", action="store_true", help="no signing (tests of refusal only)")
+    p.add_argument("--link", default=None, help="link preset for frames this node sends")
+    p.add_argument("--loss", type=float, default=0.0, help="loss rate for frames it sends")
+
+
+def _add_vehicle(sub: Any) -> None:
+    v = sub.add_parser("vehicle", help="the vehicle simulator process")
+    _common(v)
+    v.add_argument("--seed", type=int, default=0, help="disturbance seed")
+    v.add_argument("--realtime", action="store_true", help="wall clock instead of lockstep")
+    v.add_argument("--lead-samples", type=int, default=None,
+                   help="ask this many samples early (default 0 lockstep, 1 real time)")
+    v.add_argument("--time-scale", type=float, default=1.0,
+                   help="real time: wall seconds per simulated second")
+    v.add_argument("--wait-controller-s", type=float, default=30.0)
+    v.add_argument("--answer-timeout-s", type=float, default=2.0)
+    add_transport_flags(v, listens=True)
+    v.set_defaults(func=vehicle_main)
+
+
+def _add_controller(sub: Any) -> None:
+    c = sub.add_parser("controller", help="the remote controller process")
+    _common(c)
+    c.add_argument("--policy", default="structured")
+    c.add_argument("--solver", choices=["fast", "ipopt"], default=None)
+    c.add_argument("--fixed-interval", type=int, default=None)
+    c.add_argument("--lead-samples", type=int, default=0)
+    c.add_argument("--stay", action="store_true", help="keep serving after the vehicle leaves")
+    add_transport_flags(c, listens=False)
+    c.set_defaults(func=controller_main)
+
+
+def vehicle_main(a: argparse.Namespace) -> int:
+    from stmpc.cli import _scenario
+    from vehicle_sim.node import VehicleOptions, main_vehicle
+
+    _sigterm_as_interrupt()
+    lead = a.lead_samples if a.lead_samples is not None else (1 if a.realtime else 0)
+    opts = VehicleOptions(seed=a.seed, realtime=a.realtime, lead_samples=lead, key_path=a.key,
+                          unsigned=a.unsigned, wait_controller_s=a.wait_controller_s,
+                          answer_timeout_s=a.answer_timeout_s,
+                          link=parse_link(a.link, a.loss), time_scale=a.time_scale)
+    return main_vehicle(_scenario(a.scenario), options_from_args(a), Keys(a.vehicle_id), opts)
+
+
+def controller_main(a: argparse.Namespace) -> int:
+    from controller.node import ControllerOptions, run_controller
+    from stmpc.cli import _scenario
+
+    stop = _sigterm_as_interrupt()
+    opts = ControllerOptions(policy=a.policy, solver=a.solver, fixed_interval=a.fixed_interval,
+                             lead_samples=a.lead_samples, key_path=a.key, unsigned=a.unsigned,
+                             exit_on_end=not a.stay, link=parse_link(a.link, a.loss))
+    try:
+        report = run_controller(_scenario(a.scenario), options_from_args(a), Keys(a.vehicle_id),
+                                opts, stop)
+    except KeyboardInterrupt:
+        return 130
+    sys.stdout.write(report.to_json() + "\n")
+    return 0
+
+
+def register(sub: Any) -> None:
+    _add_vehicle(sub)
+    _add_controller(sub)
+    from stmpc.demo import add_demo_parser
+
+    add_demo_parser(sub)
+    try:
+        from logs.cli import add_logs_parsers
+    except ImportError:
+        return
+    add_logs_parsers(sub)
+
+
+def _module_main(command: str) -> int:
+    from stmpc.cli import main
+
+    return main([command, *sys.argv[1:]])
+
+
+def vehicle_module_main() -> int:
+    return _module_main("vehicle")
+
+
+def controller_module_main() -> int:
+    return _module_main("controller")

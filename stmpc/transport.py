@@ -1,0 +1,96 @@
+"""Zenoh at the edge: session configuration, key names, and the flags every node shares.
+
+Defaults (what `make demo` needs, no router, no config file): peer mode, the vehicle listens
+on an explicit loopback endpoint and the others connect to it, multicast scouting off.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+__all__ = [
+    "DEFAULT_ENDPOINT",
+    "Keys",
+    "TransportOptions",
+    "add_transport_flags",
+    "options_from_args",
+    "zenoh_config",
+]
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+
+
+@dataclass(frozen=True)
+class Keys:
+    """Every key carries the vehicle id: a fleet is more vehicles on the same bus."""
+
+    vehicle_id: str = "auv1"
+
+    @property
+    def state(self) -> str:
+        return f"stmpc/{self.vehicle_id}/state"
+
+    @property
+    def status(self) -> str:
+        return f"stmpc/{self.vehicle_id}/status"
+
+    @property
+    def trajectory(self) -> str:
+        return f"stmpc/{self.vehicle_id}/trajectory"
+
+    @property
+    def vehicle_alive(self) -> str:
+        return f"stmpc/{self.vehicle_id}/alive/vehicle"
+
+    @property
+    def controller_alive(self) -> str:
+        return f"stmpc/{self.vehicle_id}/alive/controller"
+
+
+@dataclass(frozen=True)
+class TransportOptions:
+    mode: str = "peer"
+    connect: tuple[str, ...] = ()
+    listen: tuple[str, ...] = ()
+    config_file: str | None = None
+
+
+def zenoh_config(opts: TransportOptions):  # noqa: ANN201 - zenoh.Config
+    """A zenoh.Config: the JSON5 file if given, then the flags on top of it."""
+    import zenoh
+
+    if opts.config_file:
+        conf = zenoh.Config.from_file(str(Path(opts.config_file)))
+    else:
+        conf = zenoh.Config()
+        conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("mode", json.dumps(opts.mode))
+    if opts.connect:
+        conf.insert_json5("connect/endpoints", json.dumps(list(opts.connect)))
+    if opts.listen:
+        conf.insert_json5("listen/endpoints", json.dumps(list(opts.listen)))
+    return conf
+
+
+def add_transport_flags(p: argparse.ArgumentParser, *, listens: bool) -> None:
+    """The Zenoh examples' flags. ``listens``: the default role (vehicle listens)."""
+    p.add_argument("--mode", choices=["peer", "client", "router"], default="peer")
+    p.add_argument("--connect", action="append", default=None, metavar="ENDPOINT")
+    p.add_argument("--listen", action="append", default=None, metavar="ENDPOINT")
+    p.add_argument("--zenoh-config", default=None, metavar="FILE", help="Zenoh JSON5 config")
+    p.add_argument("--vehicle-id", default="auv1")
+    p.set_defaults(_listens=listens)
+
+
+def options_from_args(a: argparse.Namespace) -> TransportOptions:
+    connect = tuple(a.connect or ())
+    listen = tuple(a.listen or ())
+    if not connect and not listen and not a.zenoh_config:
+        if a._listens:
+            listen = (DEFAULT_ENDPOINT,)
+        else:
+            connect = (DEFAULT_ENDPOINT,)
+    return TransportOptions(a.mode, connect, listen, a.zenoh_config)
