@@ -28,6 +28,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field, replace
+from typing import Any, Self
 
 import casadi as ca
 import numpy as np
@@ -35,13 +36,13 @@ import numpy as np
 from stmpc.kinematics import local_law, step_exact
 from stmpc.scenario import Scenario
 
-__all__ = ["Ocp", "OcpSolution", "WarmStart", "sinc_coefficients", "CHECK_TOL"]
+__all__ = ["CHECK_TOL", "Ocp", "OcpSolution", "WarmStart", "sinc_coefficients"]
 
 CHECK_TOL = 1e-6  # absolute slack of the independent check of a returned solution
 _SINC_TOL = 1e-13  # truncation error bound of the sinc polynomial on its design interval
 
-_IPOPT_PLAIN = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes"}
-_SQP = {
+_IPOPT_PLAIN: dict[str, Any] = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes"}
+_SQP: dict[str, Any] = {
     "qpsol": "qrqp",
     "qpsol_options": {
         "print_iter": False,
@@ -80,7 +81,7 @@ def sinc_coefficients(z_max: float, tol: float = _SINC_TOL) -> tuple[float, ...]
 
 def _sinc(z: ca.SX, coeffs: tuple[float, ...]) -> ca.SX:
     z2 = z * z
-    out = coeffs[-1]
+    out = ca.SX(coeffs[-1])
     for c in reversed(coeffs[:-1]):  # Horner in z^2
         out = out * z2 + c
     return out
@@ -134,7 +135,7 @@ class WarmStart(tuple):  # type: ignore[type-arg]
         states: np.ndarray,
         inputs: np.ndarray,
         multipliers: tuple[np.ndarray, np.ndarray] | None = None,
-    ) -> WarmStart:
+    ) -> Self:
         obj = super().__new__(cls, (states, inputs))
         obj.multipliers = multipliers
         return obj
@@ -168,9 +169,11 @@ class Ocp:
         step = ca.Function("step", [x, u], [_step_sx(x, u, dt, self._coeffs)])
         xs = [ca.SX.sym(f"x{k}", 3) for k in range(n + 1)]
         us = [ca.SX.sym(f"u{k}", 3) for k in range(n)]
-        Q, R, P = ca.DM(scenario.Q), ca.DM(scenario.R), ca.DM(self._P)  # noqa: N806
+        Q, R, P = ca.DM(scenario.Q), ca.DM(scenario.R), ca.DM(self._P)
         xd = ca.DM(self.target)
-        w, g, cost = [], [], 0
+        w: list[ca.SX] = []
+        g: list[ca.SX] = []
+        cost = ca.SX(0)
         for k in range(n):
             w += [xs[k], us[k]]
             e = xs[k] - xd
@@ -271,6 +274,45 @@ class Ocp:
         moved = np.vstack([blocks[shift:], np.repeat(blocks[-1:], shift, axis=0)])
         return np.r_[moved.ravel(), v[width * n :]]
 
+    # -- the NLP, for solve and for benchmarks ------------------------------------------------
+    @property
+    def nlp(self) -> dict[str, ca.SX]:
+        """The NLP {"x", "f", "g"} in the layout of the class docstring."""
+        return dict(self._nlp)
+
+    def nlp_arguments(
+        self,
+        x0: np.ndarray,
+        warm: tuple[np.ndarray, np.ndarray] | None = None,
+        margin_m: np.ndarray | None = None,
+    ) -> dict[str, np.ndarray] | None:
+        """nlpsol inputs (x0, lbx, ubx, lbg, ubg, and lam_x0/lam_g0 if ``warm`` carries
+        multipliers) for the measured state x0; None if the tightened state box is empty."""
+        guess = self.initial_guess(x0) if warm is None else warm
+        states0 = np.array(guess[0], dtype=float)
+        states0[0] = x0
+        lbx, ubx = self._lbx.copy(), self._ubx.copy()
+        lbx[:3] = ubx[:3] = x0
+        bounds = self._position_bounds(margin_m)
+        if bounds is not None:
+            if np.any(bounds[:, 1:] < 0):
+                return None
+            idx = 6 * np.arange(1, self.N + 1)
+            for off, b in ((0, bounds[0][1:]), (1, bounds[1][1:])):
+                lbx[idx + off] = -b
+                ubx[idx + off] = b
+        args = {
+            "x0": self._pack(states0, np.asarray(guess[1], dtype=float)),
+            "lbx": lbx,
+            "ubx": ubx,
+            "lbg": self._lbg,
+            "ubg": self._ubg,
+        }
+        mult = getattr(guess, "multipliers", None)
+        if mult is not None:
+            args["lam_x0"], args["lam_g0"] = mult
+        return args
+
     # -- solve --------------------------------------------------------------------------------
     def solve(
         self,
@@ -287,36 +329,20 @@ class Ocp:
         x0 = np.asarray(x0, dtype=float).reshape(3)
         if not np.all(np.isfinite(x0)):
             return self._failed("non-finite initial state", None, None)
-        guess = self.initial_guess(x0) if warm is None else warm
-        states0 = np.array(guess[0], dtype=float)
-        states0[0] = x0
-        w0 = self._pack(states0, np.asarray(guess[1], dtype=float))
-        lbx, ubx = self._lbx.copy(), self._ubx.copy()
-        lbx[:3] = ubx[:3] = x0
-        bounds = self._position_bounds(margin_m)
-        if bounds is not None:
-            if np.any(bounds[:, 1:] < 0):
-                return self._failed("state box empty after tightening", states0, guess[1])
-            idx = 6 * np.arange(1, self.N + 1)
-            for off, b in ((0, bounds[0][1:]), (1, bounds[1][1:])):
-                lbx[idx + off] = -b
-                ubx[idx + off] = b
-        args = {"x0": w0, "lbx": lbx, "ubx": ubx, "lbg": self._lbg, "ubg": self._ubg}
-        mult = getattr(guess, "multipliers", None)
-
+        args = self.nlp_arguments(x0, warm, margin_m)
+        if args is None:
+            guess = self.initial_guess(x0) if warm is None else warm
+            return self._failed("state box empty after tightening", guess[0], guess[1])
+        primal = {k: v for k, v in args.items() if not k.startswith("lam_")}
         if self.solver == "fast":
-            if mult is not None:
-                args.update(lam_x0=mult[0], lam_g0=mult[1])
             sol, elapsed = self._call("sqpmethod", args, x0, margin_m)
             if not sol.success:  # one retry by the reference before giving up
-                args.pop("lam_x0", None)
-                args.pop("lam_g0", None)
-                retry, more = self._call("ipopt", args, x0, margin_m)
+                retry, more = self._call("ipopt", primal, x0, margin_m)
                 elapsed += more
                 status = f"{retry.status} (ipopt after sqpmethod: {sol.status})"
                 sol = _replace(retry, status=status, iterations=sol.iterations + retry.iterations)
-        else:
-            sol, elapsed = self._call("ipopt", args, x0, margin_m)
+        else:  # the reference, as plain as it comes: primal warm start only
+            sol, elapsed = self._call("ipopt", primal, x0, margin_m)
         sol = _replace(sol, solve_ms=elapsed)
         if sol.success:
             self._last_multipliers = sol.multipliers
@@ -372,7 +398,10 @@ class Ocp:
         return ", ".join(bad)
 
     def violation(
-        self, x0: np.ndarray, states: np.ndarray, inputs: np.ndarray,
+        self,
+        x0: np.ndarray,
+        states: np.ndarray,
+        inputs: np.ndarray,
         margin_m: np.ndarray | None = None,
     ) -> dict[str, float]:
         """Largest violation per constraint group (<= 0, or ~1e-9, means satisfied)."""
@@ -393,7 +422,10 @@ class Ocp:
         return out
 
     def _failed(
-        self, status: str, states: np.ndarray | None, inputs: np.ndarray | None,
+        self,
+        status: str,
+        states: np.ndarray | None,
+        inputs: np.ndarray | None,
         iterations: int = 0,
     ) -> OcpSolution:
         n = self.N
