@@ -231,9 +231,21 @@ class Codec:
         """Messages completed by ``data``, a chunk of a byte stream (any split is fine).
 
         Refused frames are counted, not raised; an incomplete frame waits for the next call.
+        Rule: the result depends only on the concatenated bytes, never on how they were split.
         """
+        self._buffer += data
+        return self._drain(final=False)
+
+    def flush(self) -> list[Message]:
+        """End of stream: decide on the bytes :meth:`feed` still holds, without waiting.
+
+        A header that announces more bytes than arrived is skipped as garbage (one byte), and
+        scanning goes on, so a frame hidden behind a truncated one is still found.
+        """
+        return self._drain(final=True)
+
+    def _drain(self, final: bool) -> list[Message]:
         buf = self._buffer
-        buf += data
         out: list[Message] = []
         pos, end_of_data = 0, len(buf)
         while pos < end_of_data:
@@ -245,7 +257,9 @@ class Codec:
                 continue
             end, outcome = self._examine(buf, pos)
             if end < 0:
-                break  # a frame may start here: wait for more bytes
+                if not final:
+                    break  # a frame may start here: wait for more bytes
+                end = pos + 1
             if outcome is None:
                 self.skipped_bytes += end - pos
             elif isinstance(outcome, RemoteProtocolError):

@@ -205,14 +205,15 @@ class InputTrajectory:
             raise InvalidMessage("codes", f"length {len(codes)} is not a multiple of 3")
         if len(codes) // 3 > MAX_SAMPLES_PER_FRAME:
             raise TrajectoryTooLong(len(codes) // 3, MAX_SAMPLES_PER_FRAME)
-        clean = []
-        for i, code in enumerate(codes):
-            if isinstance(code, bool) or not isinstance(code, numbers.Integral):
-                raise InvalidMessage(f"codes[{i}]", f"expected an integer, got {code!r}")
-            if not -CODE_MAX <= code <= CODE_MAX:
-                raise InvalidMessage(f"codes[{i}]", f"{code} is outside [-127, 127]")
-            clean.append(int(code))
-        _set(self, "codes", tuple(clean))
+        if codes and not all(type(c) is int for c in codes):  # numpy ints and such
+            for i, code in enumerate(codes):
+                if isinstance(code, bool) or not isinstance(code, numbers.Integral):
+                    raise InvalidMessage(f"codes[{i}]", f"expected an integer, got {code!r}")
+            codes = tuple(int(c) for c in codes)
+        if codes and not -CODE_MAX <= min(codes) <= max(codes) <= CODE_MAX:
+            i = next(i for i, c in enumerate(codes) if not -CODE_MAX <= c <= CODE_MAX)
+            raise InvalidMessage(f"codes[{i}]", f"{codes[i]} is outside [-127, 127]")
+        _set(self, "codes", codes)
 
     def _check_times(self) -> None:
         end_ms = self.start_ms + self.count * self.period_ms

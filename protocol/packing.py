@@ -29,7 +29,7 @@ import numpy as np
 from .errors import LocalProtocolError
 from .messages import CODE_MAX
 
-__all__ = ["quantize", "dequantize", "code_scale", "sample_norms"]
+__all__ = ["quantize", "dequantize", "code_values", "sample_norms"]
 
 
 def _check_box(box: np.ndarray) -> np.ndarray:
@@ -39,9 +39,15 @@ def _check_box(box: np.ndarray) -> np.ndarray:
     return b
 
 
-def code_scale(box: np.ndarray) -> np.ndarray:
-    """ndarray, shape (3,): the value of one code step per component, box / 127."""
-    return _check_box(box) / CODE_MAX
+def code_values(codes: np.ndarray, box: np.ndarray) -> np.ndarray:
+    """ndarray, same shape as ``codes`` (..., 3): ``code * box / 127``.
+
+    The one definition of a code's value, used by quantize's norm check, by dequantize and by
+    the decoder's checks. Rule: the result is clipped to the box, because ``127 * (box / 127)``
+    can exceed ``box`` by one ulp; the clip moves nothing else.
+    """
+    b = _check_box(box)
+    return np.clip(np.asarray(codes, dtype=np.float64) * (b / CODE_MAX), -b, b)
 
 
 def sample_norms(values: np.ndarray) -> np.ndarray:
@@ -79,27 +85,26 @@ def quantize(inputs: np.ndarray, box: np.ndarray, norm_max: float) -> tuple[int,
         raise LocalProtocolError("inputs contain a non-finite value")
     if not (np.isfinite(norm_max) and norm_max > 0):
         raise LocalProtocolError(f"norm_max must be positive and finite, got {norm_max!r}")
-    scale = code_scale(box)
-    exact = u / scale
+    b = _check_box(box)
+    exact = u / (b / CODE_MAX)
     codes = np.clip(np.rint(exact), -CODE_MAX, CODE_MAX).astype(np.int64)
-    for k in np.flatnonzero(sample_norms(codes * scale) > norm_max):
-        codes[k] = _pull_inside(codes[k], exact[k], scale, norm_max)
+    for k in np.flatnonzero(sample_norms(code_values(codes, b)) > norm_max):
+        codes[k] = _pull_inside(codes[k], exact[k], b, norm_max)
     return tuple(int(c) for c in codes.ravel())
 
 
-def _pull_inside(
-    codes: np.ndarray, exact: np.ndarray, scale: np.ndarray, norm_max: float
-) -> np.ndarray:
+def _pull_inside(codes: np.ndarray, exact: np.ndarray, box: np.ndarray, norm_max: float
+                 ) -> np.ndarray:
     """Step codes of one sample toward zero until its norm is <= norm_max (guarantees 2, 3)."""
     c = codes.copy()
     outward = np.abs(c) > np.abs(exact)  # rounded away from zero
     stepped = np.zeros(3, dtype=bool)
-    while float(sample_norms((c * scale)[None, :])[0]) > norm_max:
+    while float(sample_norms(code_values(c[None, :], box))[0]) > norm_max:
         nonzero = c != 0
         for candidates in (outward & ~stepped, nonzero & ~stepped, nonzero):
             if candidates.any():
                 break
-        magnitude = np.where(candidates, np.abs(c * scale), -1.0)
+        magnitude = np.where(candidates, np.abs(code_values(c, box)), -1.0)
         i = int(np.argmax(magnitude))  # ties go to the first component
         c[i] -= np.sign(c[i])
         stepped[i] = True
@@ -117,4 +122,4 @@ def dequantize(codes: tuple[int, ...], box: np.ndarray) -> np.ndarray:
         raise LocalProtocolError(f"codes must be a flat sequence of 3n ints, got {c.shape}")
     if c.size and np.max(np.abs(c)) > CODE_MAX:
         raise LocalProtocolError("codes must be in [-127, 127]")
-    return c.reshape(-1, 3) * code_scale(box)
+    return code_values(c.reshape(-1, 3), box)

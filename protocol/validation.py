@@ -15,7 +15,7 @@ import numpy as np
 
 from .errors import InvalidContent, LocalProtocolError
 from .messages import MAX_SAMPLES_PER_FRAME, InputTrajectory, Message
-from .packing import code_scale, sample_norms
+from .packing import code_values, sample_norms
 
 __all__ = ["ContentLimits", "check_content", "NORM_TOLERANCE"]
 
@@ -64,9 +64,7 @@ def check_content(message: Message, limits: ContentLimits | None) -> None:
     if message.count > limits.max_count:
         raise InvalidContent("count", f"{message.count} samples, at most {limits.max_count} accepted")
     if message.count:
-        values = np.asarray(message.codes, dtype=np.int64).reshape(-1, 3) * code_scale(
-            np.asarray(limits.box)
-        )
+        values = code_values(np.reshape(message.codes, (-1, 3)), np.asarray(limits.box))
         norms = sample_norms(values)
         worst = int(np.argmax(norms))
         if norms[worst] > limits.norm_max * (1 + NORM_TOLERANCE):
