@@ -8,6 +8,7 @@ solution (eq. 14), ``repeats`` times. The first state of each pass has no previo
 it is solved cold and left out of the timing.
 
     python -m controller.bench_solver --json      (stmpc bench solver --json calls run_bench)
+    python -m controller.bench_solver --candidates   (the table in docs/solver.md)
 """
 
 from __future__ import annotations
@@ -15,14 +16,16 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from typing import Any
 
+import casadi as ca
 import numpy as np
 
 from controller.ocp import Ocp, OcpSolution
 from stmpc.kinematics import step_exact
 from stmpc.scenario import Scenario, load_scenario
 
-__all__ = ["run_bench", "closed_loop_states", "main"]
+__all__ = ["closed_loop_states", "compare_candidates", "main", "run_bench"]
 
 
 def _ball(rng: np.random.Generator, radius: float) -> np.ndarray:
@@ -109,13 +112,171 @@ def run_bench(scenario: Scenario, repeats: int = 3) -> dict:
     }
 
 
+_QUIET_QRQP = {
+    "print_iter": False,
+    "print_header": False,
+    "print_info": False,
+    "error_on_fail": False,
+}
+_QUIET_SQP = {
+    "print_header": False,
+    "print_iteration": False,
+    "print_status": False,
+    "print_time": False,
+    "tol_pr": 1e-9,
+    "tol_du": 1e-9,
+    "max_iter": 50,
+}
+
+
+def _candidates(n: int) -> dict[str, tuple[str, dict[str, Any], bool]]:
+    """name -> (nlpsol plugin, options, warm-start the multipliers too)."""
+    plain = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes"}
+    tuned = dict(
+        plain,
+        **{
+            "ipopt.warm_start_init_point": "yes",
+            "ipopt.mu_init": 1e-4,
+            "ipopt.warm_start_bound_push": 1e-6,
+            "ipopt.warm_start_mult_bound_push": 1e-6,
+            "ipopt.mu_strategy": "adaptive",
+        },
+    )
+    hpipm = {
+        "N": n,
+        "nx": [3] * (n + 1),
+        "nu": [3] * n + [0],
+        "ng": [1] * (n + 1),
+        "inf": 1e4,
+        "error_on_fail": False,
+        "hpipm": {
+            "mode": "balance",
+            "iter_max": 50,
+            "res_g_max": 1e-10,
+            "res_b_max": 1e-10,
+            "res_d_max": 1e-10,
+            "res_m_max": 1e-10,
+        },
+    }
+    qrqp = dict(
+        _QUIET_SQP, qpsol="qrqp", qpsol_options=_QUIET_QRQP, convexify_strategy="eigen-clip"
+    )
+    return {
+        "ipopt plain (reference)": ("ipopt", plain, False),
+        "ipopt tuned, primal-dual warm": ("ipopt", tuned, True),
+        "fatrop, structure_detection=auto": (
+            "fatrop",
+            {"print_time": False, "structure_detection": "auto", "fatrop.print_level": 0},
+            False,
+        ),
+        "sqpmethod+hpipm, eigen-clip, primal-dual warm": (
+            "sqpmethod",
+            dict(qrqp, qpsol="hpipm", qpsol_options=hpipm),
+            True,
+        ),
+        "sqpmethod+qrqp, eigen-clip, primal warm": ("sqpmethod", qrqp, False),
+        "sqpmethod+qrqp, eigen-clip, primal-dual warm (chosen)": ("sqpmethod", qrqp, True),
+        "same + JIT-compiled derivatives (gcc -O2)": (
+            "sqpmethod",
+            dict(qrqp, jit=True, compiler="shell", jit_options={"flags": ["-O2"]}),
+            True,
+        ),
+    }
+
+
+def compare_candidates(scenario: Scenario, repeats: int = 1) -> dict[str, dict[str, Any]]:
+    """Every candidate setup on the benchmark's problems, warm-started along its own chain.
+
+    Per candidate: median/p90 solve ms, failures (solver's own flag), the largest relative
+    cost difference to plain IPOPT, median iterations and the build (incl. compile) time.
+    """
+    ocp = Ocp(scenario, "fast")
+    states = closed_loop_states(scenario, ocp)
+    n = ocp.N
+    gap_rows = np.r_[np.tile([True, True, True, False], n), False]
+    results: dict[str, dict[str, Any]] = {}
+    reference: list[float] = []
+    for name, (plugin, opts, duals) in _candidates(n).items():
+        nlp = ocp.nlp
+        if plugin == "fatrop":  # its structure detection wants x_{k+1} - F(x_k, u_k)
+            nlp["g"] = nlp["g"] * ca.DM(np.where(gap_rows, -1.0, 1.0))
+            opts = dict(opts, equality=[bool(b) for b in gap_rows])
+        t0 = time.perf_counter()
+        solver = ca.nlpsol("candidate", plugin, nlp, opts)
+        build_ms = (time.perf_counter() - t0) * 1e3
+        times, iters, costs, fails = [], [], [], 0
+        for _ in range(repeats):
+            prev: OcpSolution | None = None
+            for i, x in enumerate(states):
+                args = ocp.nlp_arguments(x, None if prev is None else ocp.warm_start(prev, 1))
+                assert args is not None  # no state box in the benchmark
+                if not duals:
+                    args = {k: v for k, v in args.items() if not k.startswith("lam_")}
+                t = time.perf_counter()
+                try:
+                    res = solver(**args)
+                except RuntimeError:
+                    res = None
+                elapsed = (time.perf_counter() - t) * 1e3
+                stats = solver.stats()
+                ok = res is not None and bool(stats.get("success", False))
+                if res is not None:
+                    st, inp = ocp._unpack(np.asarray(res["x"]).ravel())
+                    mult = (np.asarray(res["lam_x"]).ravel(), np.asarray(res["lam_g"]).ravel())
+                    prev = OcpSolution(ok, "", st, inp, float(res["f"]), elapsed, 0, mult)
+                if not ok:
+                    prev = None
+                if i == 0:
+                    continue
+                times.append(elapsed)
+                iters.append(int(stats.get("iter_count", -1)))
+                fails += not ok
+                costs.append(float(res["f"]) if ok and res is not None else np.nan)
+        if not reference:
+            reference = costs
+        dev = np.abs(np.array(costs) - reference) / np.maximum(1.0, np.abs(reference))
+        results[name] = {
+            "median_ms": round(float(np.median(times)), 3),
+            "p90_ms": round(float(np.percentile(times, 90)), 3),
+            "failures": fails,
+            "solves": len(times),
+            "max_cost_rel_diff": float(f"{np.nanmax(dev):.2g}")
+            if np.any(np.isfinite(dev))
+            else None,
+            "iterations_median": float(np.median(iters)),
+            "build_ms": round(build_ms, 1),
+        }
+    return results
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scenario", default="seed")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.add_argument(
+        "--candidates",
+        action="store_true",
+        help="compare every candidate setup instead (slow: compiles one)",
+    )
     args = parser.parse_args(argv)
     t0 = time.perf_counter()
+    if args.candidates:
+        table = compare_candidates(load_scenario(args.scenario), args.repeats)
+        if args.json:
+            print(json.dumps(table))
+        else:
+            print(
+                f"{'candidate':56s} {'median':>7s} {'p90':>7s} {'fail':>4s} {'dJ/J':>8s}"
+                f" {'iter':>5s} {'build':>8s}"
+            )
+            for name, r in table.items():
+                print(
+                    f"{name:56s} {r['median_ms']:7.3f} {r['p90_ms']:7.3f} {r['failures']:4d}"
+                    f" {r['max_cost_rel_diff']!s:>8s} {r['iterations_median']:5.1f}"
+                    f" {r['build_ms']:8.1f}"
+                )
+        return 0
     result = run_bench(load_scenario(args.scenario), args.repeats)
     if args.json:
         print(json.dumps(result))
