@@ -51,6 +51,7 @@ class Controller:
         self.wakeups = 0
         self._prev: OcpSolution | None = None  # the committed (quantized) plan
         self._warm: OcpSolution | None = None
+        self._answered: tuple[tuple[object, ...], InputTrajectory] | None = None
         self._warm_time_ms = 0
         self._prev_time_ms = 0
         self._prev_decision: TriggerDecision | None = None
@@ -83,6 +84,14 @@ class Controller:
         if state.reason in (Reason.END, Reason.LOCAL_ENTERED) or state.mode == Mode.LOCAL:
             self._prev_decision = None  # xi_f reached: the local law takes over, nothing owed
             return None
+        same = (state.time_ms, state.x_m, state.y_m, state.heading_rad, state.trajectory_id)
+        if self._answered is not None and self._answered[0] == same:
+            return self._answered[1]  # a retry of a state already answered: same answer, no solve
+        reply = self._answer(state)
+        self._answered = (same, reply) if reply is not None else None
+        return reply
+
+    def _answer(self, state: VehicleState) -> InputTrajectory | None:
         s = self.scenario
         period = s.run.period_ms
         measured = np.array([state.x_m, state.y_m, state.heading_rad], dtype=float)

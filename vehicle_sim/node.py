@@ -134,15 +134,19 @@ def run_vehicle(scenario: Scenario, transport: TransportOptions, keys: Keys,
                 senders[type(msg)].send(frame)
 
         refused_in_row = 0
+        lost = False
 
         def handle(item: tuple[str, Any]) -> None:
-            nonlocal refused_in_row
+            nonlocal refused_in_row, lost
             kind, value = item
             if kind == "alive":
                 if not value:
+                    lost = True
                     publish(vehicle.controller_lost())
-                elif vehicle.awaiting_ms is not None or vehicle.mode.name == "FAILSAFE":
-                    publish(vehicle.retry())  # a (new) controller: ask it at once
+                elif lost:
+                    lost = False
+                    if vehicle.awaiting_ms is not None or vehicle.mode.name == "FAILSAFE":
+                        publish(vehicle.retry())  # a new controller: ask it at once
                 return
             report.frames_received += 1
             report.bytes_received += len(value)

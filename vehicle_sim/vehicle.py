@@ -185,6 +185,7 @@ class Vehicle:
             or traj.start_ms < self._last_start_ms
             or (self.awaiting_ms is not None and traj.start_ms < self.awaiting_ms)
             or traj.start_ms > self.time_ms + self.period_ms * 1000  # absurdly far ahead
+            or (self.mode == Mode.LOCAL and self.awaiting_ms is None)  # xi_f: nothing asked
         )
         anchor = self._anchor(traj.start_ms)
         if anchor is None:

@@ -1,0 +1,125 @@
+"""Trigger policies on the seed scenario, run in-process through the real codec."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from controller.policies import POLICY_NAMES, StructuredRule, make_policy, seed_constants
+from protocol import Mode
+from stmpc.simulate import RunResult, run_inprocess
+
+SEEDS = range(20)
+_cache: dict[tuple[str, int], RunResult] = {}
+
+
+def run(scenario, policy: str, seed: int) -> RunResult:
+    if (policy, seed) not in _cache:
+        _cache[(policy, seed)] = run_inprocess(scenario, policy, seed)
+    return _cache[(policy, seed)]
+
+
+@pytest.mark.parametrize("policy", POLICY_NAMES)
+@pytest.mark.parametrize("seed", [0, 7])
+def test_every_policy_reaches_the_terminal_set(seed_scenario, policy: str, seed: int) -> None:
+    r = run(seed_scenario, policy, seed)
+    assert r.in_terminal_set, r.final_state
+    assert r.solves == len(r.trigger_times_s) >= 1
+    assert np.all(np.isfinite(r.history.states))
+
+
+def test_periodic_solves_at_every_sample(seed_scenario) -> None:
+    r = run(seed_scenario, "periodic", 0)
+    assert r.solves == seed_scenario.run.samples
+    assert r.trigger_times_s == [float(k) for k in range(45)]
+    assert Mode.LOCAL not in set(r.history.modes.tolist())
+
+
+def test_dual_mode_switches_to_the_local_law_and_stays(seed_scenario) -> None:
+    r = run(seed_scenario, "periodic-dual", 0)
+    modes = r.history.modes.tolist()
+    first = modes.index(Mode.LOCAL)
+    assert all(m == Mode.LOCAL for m in modes[first:])
+    assert r.solves == first  # one solve per sample until xi_f, none after
+    assert seed_scenario.in_terminal_set(r.history.states[first])
+    assert not seed_scenario.in_terminal_set(r.history.states[first - 1])
+
+
+def test_fixed_solves_every_m_samples(seed_scenario) -> None:
+    r = run_inprocess(seed_scenario, "fixed", 0, fixed_interval=3)
+    t = r.trigger_times_s
+    assert t[0] == 0.0 and all(b - a == 3.0 for a, b in zip(t, t[1:], strict=False))
+
+
+@pytest.mark.parametrize("policy", ["structured", "seed"])
+def test_deviation_bound_holds_at_every_sample(seed_scenario, policy: str) -> None:
+    """||x(t) - x_hat(t; t_n)|| <= beta(t - t_n) at every sample of every run (seeds 0-19).
+
+    The tolerance covers the float32 state on the wire (x_hat starts from the sent state)."""
+    checked = 0
+    for seed in SEEDS:
+        r = run(seed_scenario, policy, seed)
+        h = r.history
+        period = seed_scenario.run.period_ms
+        for k in range(len(h.deviation_m)):
+            j = int(h.elapsed[k])
+            if j <= 0:
+                continue
+            bound = r.bounds[(k - j) * period]
+            assert j < len(bound), (seed, k, j)
+            assert h.deviation_m[k] <= bound[j] + 1e-5, (seed, k, j, h.deviation_m[k], bound[j])
+            checked += 1
+    assert checked > 100
+
+
+def test_structured_rule_keeps_its_promise(seed_scenario) -> None:
+    """Eq. 24 with the rule's own decrease, checked at every scheduled trigger."""
+    checks = 0
+    for seed in SEEDS:
+        r = run(seed_scenario, "structured", seed)
+        assert r.lyapunov_violations == 0, seed
+        checks += r.lyapunov_checks
+    assert checks >= 5 * len(SEEDS)
+
+
+def test_structured_rule_beats_the_seed_rule(seed_scenario) -> None:
+    solves = [run(seed_scenario, "structured", s).solves for s in SEEDS]
+    seed_rule = [run(seed_scenario, "seed", s).solves for s in SEEDS]
+    periodic = [run(seed_scenario, "periodic", s).cost for s in SEEDS]
+    cost = [run(seed_scenario, "structured", s).cost for s in SEEDS]
+    assert np.median(solves) <= 11  # the seed paper's figure
+    assert np.median(solves) < np.median(seed_rule)
+    assert np.median(cost) <= 1.05 * np.median(periodic)
+
+
+def test_seed_rule_finds_no_interval_in_the_seed_scenario(seed_scenario) -> None:
+    """Eq. 25 with the paper's constants has no root t > t_n here (docs/theory.md)."""
+    c = seed_constants(seed_scenario)
+    assert c.beta_rate > 8 and c.L_F > 90
+    r = run(seed_scenario, "seed", 0)
+    first_local = r.history.modes.tolist().index(Mode.LOCAL)
+    assert r.trigger_times_s == [float(k) for k in range(first_local)]
+
+
+def test_structured_deviation_bound_is_quadratic_not_exponential(seed_scenario) -> None:
+    rule = StructuredRule(seed_scenario)
+    inputs = np.tile([2.0, 0.0, 0.0], (30, 1))
+    bp, bh = rule.deviation_bounds(inputs, 10)
+    np.testing.assert_allclose(bh, 0.5 * np.arange(11))
+    # alpha_bar t <= b_pos <= alpha_bar (t + v t^2 / 2), and convex growth
+    t = np.arange(11)
+    assert np.all(bp >= 0.5 * t - 1e-12) and np.all(bp <= 0.5 * (t + t**2) + 1e-12)
+    assert np.all(np.diff(bp, 2) >= -1e-12)
+
+
+def test_event_policy_sends_the_horizon_and_the_vehicle_checks(seed_scenario) -> None:
+    r = run(seed_scenario, "event", 0)
+    assert r.frames_to_vehicle == r.solves
+    # every re-trigger before the buffer's end is the vehicle's event check
+    gaps = np.diff(r.trigger_times_s)
+    assert np.all(gaps < seed_scenario.ocp.horizon_samples)
+
+
+def test_unknown_policy() -> None:
+    with pytest.raises(ValueError, match="unknown policy"):
+        make_policy("sometimes", None)  # type: ignore[arg-type]
