@@ -57,7 +57,7 @@ def run_codec_bench(count: int = 5000, signed: bool = True) -> dict[str, Any]:
     encode_us and decode_us.
     """
     out: dict[str, Any] = {"signed": signed, "count": count}
-    cases = {"state": typical_state(), "trajectory_5": typical_trajectory(5),
+    cases: dict[str, Message] = {"state": typical_state(), "trajectory_5": typical_trajectory(5),
              "trajectory_30": typical_trajectory(30)}
     for name, message in cases.items():
         out[name] = _bench_one(message, count, signed)

@@ -305,7 +305,8 @@ class Codec:
             raise BadCrc(f"CRC mismatch on message id {msgid}")
         return self._accept(frame, lay)
 
-    def _examine(self, buf: bytearray, pos: int) -> tuple[int, Message | RemoteProtocolError | None]:
+    def _examine(self, buf: bytearray, pos: int
+                 ) -> tuple[int, Message | RemoteProtocolError | None]:
         """Look at a candidate frame at ``buf[pos]`` (a 0xFD byte).
 
         Returns (end, outcome): end = -1 means wait for more bytes; outcome None means not a
@@ -373,4 +374,5 @@ def _frame_len(payload_len: int, incompat: int) -> int:
 
 def _crc_ok(frame: bytes, payload_len: int, lay: Layout) -> bool:
     end = HEADER_LEN + payload_len
-    return crc16(frame[1:end], lay.crc_extra) == int.from_bytes(frame[end : end + CRC_LEN], "little")
+    received = int.from_bytes(frame[end : end + CRC_LEN], "little")
+    return crc16(frame[1:end], lay.crc_extra) == received

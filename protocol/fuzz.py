@@ -28,7 +28,6 @@ import random
 import struct
 import sys
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -44,7 +43,6 @@ from .wire import (
     IFLAG_SIGNED,
     LAYOUTS,
     MAGIC_V1,
-    SIGNATURE_LEN,
     crc16,
     signature,
 )
@@ -130,7 +128,9 @@ class _Fuzzer:
     # -- receivers: fresh for every input, so inputs do not interact -----------------------
 
     def receiver(self, kind: int) -> Codec:
-        fixed: Callable[[], float] = lambda: _T0 + 30.0  # noqa: E731
+        def fixed() -> float:
+            return _T0 + 30.0
+
         if kind == 0:  # the system's configuration: signatures required
             return Codec(system_id=9, key=self.key, clock=fixed, limits=_LIMITS)
         if kind == 1:  # verifies signatures, accepts unsigned: mutated unsigned frames reach

@@ -22,7 +22,10 @@ __all__ = ["XML_PATH", "DIALECT_DIR", "generate", "main"]
 XML_PATH = Path(__file__).with_name("stmpc.xml")
 DIALECT_DIR = Path(__file__).with_name("_dialect")
 
-_INIT_TEMPLATE = '''"""Generated MAVLink 2 dialect for stmpc: do not edit, run ``python -m protocol.generate``."""
+_INIT_TEMPLATE = '''"""Generated MAVLink 2 dialect for stmpc.
+
+Do not edit: change protocol/stmpc.xml and run ``python -m protocol.generate``.
+"""
 
 GENERATED_WITH = "{version}"  # pymavlink version whose mavgen wrote stmpc.py
 '''
@@ -61,7 +64,8 @@ def generate(out_dir: Path | str = DIALECT_DIR, xml_path: Path | str = XML_PATH)
         with contextlib.redirect_stdout(chatter), contextlib.redirect_stderr(chatter):
             ok = mavgen.mavgen(opts, [str(xml_path)])
     except SystemExit as exc:
-        raise LocalProtocolError(f"mavgen failed on {xml_path}: {exc}\n{chatter.getvalue()}") from None
+        log = chatter.getvalue()
+        raise LocalProtocolError(f"mavgen failed on {xml_path}: {exc}\n{log}") from None
     if not ok:
         raise LocalProtocolError(f"mavgen failed on {xml_path}:\n{chatter.getvalue()}")
     (out / "__init__.py").write_text(

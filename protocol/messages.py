@@ -200,7 +200,8 @@ class InputTrajectory:
         try:
             codes = tuple(self.codes)
         except TypeError:
-            raise InvalidMessage("codes", f"expected a sequence of ints, got {self.codes!r}") from None
+            raise InvalidMessage("codes", f"expected a sequence of ints, got {self.codes!r}"
+                                 ) from None
         if len(codes) % 3:
             raise InvalidMessage("codes", f"length {len(codes)} is not a multiple of 3")
         if len(codes) // 3 > MAX_SAMPLES_PER_FRAME:

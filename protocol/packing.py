@@ -54,7 +54,8 @@ def sample_norms(values: np.ndarray) -> np.ndarray:
     """ndarray, shape (n,): the 2-norm of each row. One function, so that quantize's check,
     the decoder's check and the tests all round the same way."""
     v = np.asarray(values, dtype=np.float64)
-    return np.sqrt(np.sum(v * v, axis=1))
+    norms: np.ndarray = np.sqrt(np.sum(v * v, axis=1))
+    return norms
 
 
 def quantize(inputs: np.ndarray, box: np.ndarray, norm_max: float) -> tuple[int, ...]:

@@ -41,12 +41,14 @@ class ContentLimits:
     def __post_init__(self) -> None:
         box = tuple(float(b) for b in np.asarray(self.box, dtype=np.float64).ravel())
         if len(box) != 3 or not all(math.isfinite(b) and b > 0 for b in box):
-            raise LocalProtocolError(f"ContentLimits.box: expected 3 positive bounds, got {self.box!r}")
+            raise LocalProtocolError(
+                f"ContentLimits.box: expected 3 positive bounds, got {self.box!r}")
         if not (math.isfinite(self.norm_max) and self.norm_max > 0):
             raise LocalProtocolError(f"ContentLimits.norm_max: expected > 0, got {self.norm_max!r}")
         if not 1 <= self.max_count <= MAX_SAMPLES_PER_FRAME:
             raise LocalProtocolError(
-                f"ContentLimits.max_count: expected 1..{MAX_SAMPLES_PER_FRAME}, got {self.max_count!r}"
+                f"ContentLimits.max_count: expected 1..{MAX_SAMPLES_PER_FRAME}, "
+                f"got {self.max_count!r}"
             )
         object.__setattr__(self, "box", box)
         object.__setattr__(self, "norm_max", float(self.norm_max))
@@ -62,7 +64,8 @@ def check_content(message: Message, limits: ContentLimits | None) -> None:
     if limits is None or not isinstance(message, InputTrajectory):
         return
     if message.count > limits.max_count:
-        raise InvalidContent("count", f"{message.count} samples, at most {limits.max_count} accepted")
+        raise InvalidContent(
+            "count", f"{message.count} samples, at most {limits.max_count} accepted")
     if message.count:
         values = code_values(np.reshape(message.codes, (-1, 3)), np.asarray(limits.box))
         norms = sample_norms(values)

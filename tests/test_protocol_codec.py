@@ -360,8 +360,8 @@ def test_new_stream_too_far_in_the_past_is_refused() -> None:
 def test_streams_are_per_system_component_and_link() -> None:
     rx = receiver()
     clock = FakeClock()
-    frames = [sender(clock=clock, system_id=s, link_id=l).encode(state())
-              for s in (1, 3) for l in (0, 1)]
+    frames = [sender(clock=clock, system_id=sysid, link_id=link).encode(state())
+              for sysid in (1, 3) for link in (0, 1)]
     assert [rx.decode(f) for f in frames] == [state()] * 4  # same timestamps, four streams
 
 
