@@ -23,11 +23,17 @@ class TrajectoryBuffer:
         self._inputs = np.zeros((0, 3))
 
     @property
+    def start_ms(self) -> int:
+        """First time covered; meaningless when empty (then end_ms == start_ms)."""
+        return self._start_ms if len(self._inputs) else self.end_ms
+
+    @property
     def end_ms(self) -> int:
         """First time not covered (exclusive end)."""
         return self._start_ms + len(self._inputs) * self.period_ms
 
     def clear(self) -> None:
+        self._start_ms = 0
         self._inputs = np.zeros((0, 3))
 
     def load(self, start_ms: int, inputs: np.ndarray) -> None:

@@ -265,6 +265,10 @@ class Vehicle:
             u = self.buffer.input_at(self.time_ms)
             if u is not None:
                 return u
+            if self.time_ms < self.buffer.start_ms:
+                # engaged from rest with delay compensation: the plan starts lead samples on,
+                # planned for zero velocity until then (see Controller._lead_inputs)
+                return np.zeros(3)
             self.dry_samples += 1
             self._event("dry")
         elif self.mode == Mode.FAILSAFE and self.awaiting_ms is not None:

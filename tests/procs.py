@@ -1,0 +1,89 @@
+"""Helpers for tests that start real processes and real Zenoh sessions on loopback."""
+
+from __future__ import annotations
+
+import json
+import queue
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+from protocol import Codec, generate_key
+from stmpc.demo import Child, free_port, spawn_node
+from stmpc.transport import Keys, TransportOptions, zenoh_config
+
+__all__ = ["Nodes", "Listener", "listen_bus", "free_port"]
+
+
+class Nodes:
+    """Start vehicle/controller processes on one loopback endpoint with one key."""
+
+    def __init__(self, tmp: Path) -> None:
+        self.tmp = tmp
+        self.key = tmp / "key"
+        generate_key(str(self.key))
+        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        self.children: list[Child] = []
+
+    def vehicle(self, *extra: str) -> Child:
+        c = spawn_node("vehicle", ["vehicle", "--key", str(self.key), "--listen", self.endpoint,
+                                   *extra], self.tmp)
+        self.children.append(c)
+        return c
+
+    def controller(self, *extra: str, name: str = "controller") -> Child:
+        c = spawn_node(name, ["controller", "--key", str(self.key), "--connect", self.endpoint,
+                              *extra], self.tmp)
+        self.children.append(c)
+        return c
+
+    @staticmethod
+    def report(child: Child, timeout_s: float = 120.0) -> dict[str, Any]:
+        out, _ = child.proc.communicate(timeout=timeout_s)
+        assert child.proc.returncode == 0, child.stderr()
+        return json.loads(out.strip().splitlines()[-1])
+
+    def close(self) -> None:
+        for c in self.children:
+            if c.proc.poll() is None:
+                c.proc.kill()
+            c.proc.wait(timeout=10)
+
+
+class Listener:
+    """A third session on the bus, decoding what it hears with the shared key."""
+
+    def __init__(self, key: bytes) -> None:
+        self.codec = Codec(system_id=200, key=key, clock=time.time, require_signed=True)
+        self.frames: queue.Queue[tuple[float, str, bytes]] = queue.Queue()
+
+    def expect(self, predicate: Any, timeout_s: float) -> tuple[float, Any]:
+        """Wait (on the queue, with a deadline) for a decoded message matching predicate."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise TimeoutError("no matching message")
+            t, _key, frame = self.frames.get(timeout=remaining)
+            try:
+                msg = self.codec.decode(frame)
+            except Exception:  # noqa: BLE001 - a listener ignores what it cannot read
+                continue
+            if predicate(msg):
+                return t, msg
+
+
+@contextmanager
+def listen_bus(endpoint: str, key_path: Path, keys: Keys = Keys()) -> Iterator[Listener]:
+    import zenoh
+
+    listener = Listener(key_path.read_bytes())
+    conf = zenoh_config(TransportOptions(connect=(endpoint,)))
+    with zenoh.open(conf) as session:
+        session.declare_subscriber(
+            f"stmpc/{keys.vehicle_id}/**",
+            lambda s: listener.frames.put((time.monotonic(), str(s.key_expr),
+                                           s.payload.to_bytes())))
+        yield listener

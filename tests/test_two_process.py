@@ -1,0 +1,106 @@
+"""The vehicle and the controller as two real processes over Zenoh on loopback."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from protocol import Mode, Reason, VehicleState
+from stmpc.simulate import run_inprocess
+from tests.procs import Nodes, listen_bus
+
+
+@pytest.fixture
+def nodes(tmp_path: Path):
+    n = Nodes(tmp_path)
+    yield n
+    n.close()
+
+
+@pytest.mark.parametrize(("policy", "seed"), [("structured", 0), ("periodic", 3), ("event", 5)])
+def test_lockstep_two_process_equals_in_process(seed_scenario, nodes, policy, seed) -> None:
+    v = nodes.vehicle("--seed", str(seed))
+    c = nodes.controller("--policy", policy)
+    vr, cr = nodes.report(v), nodes.report(c)
+    ref = run_inprocess(seed_scenario, policy, seed)
+    assert cr["trigger_times_s"] == ref.trigger_times_s
+    assert cr["solves"] == ref.solves
+    np.testing.assert_allclose(np.array(vr["states"]), ref.history.states, atol=1e-6, rtol=0)
+    assert vr["samples"] == seed_scenario.run.samples
+    # wake-ups: one per trigger, plus one for the shut-down (the vehicle's token goes away)
+    assert cr["wakeups"] == len(cr["intervals"]) + 1
+    assert cr["refused"] == {} and vr["refused"] == {}
+
+
+def test_controller_may_start_first(seed_scenario, nodes) -> None:
+    c = nodes.controller("--policy", "fixed")
+    v = nodes.vehicle("--seed", "1")
+    vr, cr = nodes.report(v), nodes.report(c)
+    assert vr["in_terminal_set"] and cr["solves"] == run_inprocess(seed_scenario, "fixed", 1).solves
+
+
+def test_realtime_runs_on_the_wall_clock(nodes) -> None:
+    v = nodes.vehicle("--realtime", "--time-scale", "0.05", "--seed", "2")
+    c = nodes.controller("--lead-samples", "1")
+    t0 = time.monotonic()
+    vr, cr = nodes.report(v), nodes.report(c)
+    assert vr["samples"] == 45 and vr["in_terminal_set"]
+    assert vr["wall_s"] >= 45 * 0.05 * 0.95 and time.monotonic() - t0 >= 45 * 0.05
+    assert vr["dry_samples"] == 0 and cr["solves"] >= 2
+
+
+def test_kill_controller_puts_vehicle_in_failsafe_within_1s(nodes) -> None:
+    # Real time, slow clock (the run would last 45 s), so the kill lands mid-run.
+    v = nodes.vehicle("--realtime", "--seed", "0")
+    c = nodes.controller("--lead-samples", "1")
+    with listen_bus(nodes.endpoint, nodes.key) as bus:
+        bus.expect(lambda m: isinstance(m, VehicleState) and m.reason == Reason.START, 30)
+        bus.expect(lambda m: isinstance(m, VehicleState) and m.reason == Reason.TRIGGER, 30)
+        killed = time.monotonic()
+        os.kill(c.proc.pid, signal.SIGKILL)
+        t, msg = bus.expect(lambda m: isinstance(m, VehicleState)
+                            and m.reason == Reason.FAILSAFE_ENTERED, 5)
+        assert msg.mode == Mode.FAILSAFE
+        assert t - killed <= 1.0, t - killed
+    v.proc.send_signal(signal.SIGINT)
+    v.proc.wait(timeout=10)
+
+
+def _pids_with(marker: str) -> list[int]:
+    pids = []
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            if marker in (d / "cmdline").read_bytes().decode(errors="ignore"):
+                pids.append(int(d.name))
+        except OSError:
+            continue
+    return pids
+
+
+def test_stopped_demo_leaves_no_process(tmp_path: Path) -> None:
+    key = tmp_path / "marker.key"  # on every child's command line: how we find them
+    demo = subprocess.Popen([sys.executable, "-m", "stmpc.cli", "demo", "--realtime",
+                             "--out", str(tmp_path / "runs"), "--key", str(key)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    marker = str(key)
+    deadline = time.monotonic() + 60
+    while len(_pids_with(marker)) < 3 and time.monotonic() < deadline:
+        try:  # wait on the demo itself, a bounded wait, not a sleep
+            demo.wait(timeout=0.2)
+            break
+        except subprocess.TimeoutExpired:
+            continue
+    assert demo.poll() is None, demo.stderr.read() if demo.stderr else ""
+    demo.send_signal(signal.SIGINT)
+    demo.wait(timeout=20)
+    assert demo.returncode != 0
+    assert _pids_with(marker) == []
