@@ -1,9 +1,10 @@
-"""Codec throughput: ``python -m protocol.bench [--count N] [--json]``.
+"""Codec throughput: ``python -m protocol.bench [--count N] [--unsigned] [--json]``.
 
 Encodes ``count`` frames of each typical message (a state, trajectories of 5 and 30 samples),
 signed as the system sends them, then decodes them on a receiver that verifies signatures,
-checks replay and content. Rates are messages per second on this machine, one core, pure
-Python (plus fastcrc when pymavlink brought it). A harness, so it reads time.perf_counter.
+checks replay and content; each figure is the best of 3 runs. Rates are messages per second on
+one core, pure Python (plus fastcrc when pymavlink brought it). A harness, so it reads
+time.perf_counter.
 """
 
 from __future__ import annotations
@@ -28,39 +29,48 @@ def _rate(count: int, seconds: float) -> float:
     return round(count / seconds, 1) if seconds > 0 else float("inf")
 
 
-def _bench_one(message: Message, count: int, signed: bool) -> dict[str, Any]:
+def _bench_one(message: Message, count: int, signed: bool, repeats: int) -> dict[str, Any]:
+    """Best of ``repeats`` runs (the least disturbed by whatever else the machine does)."""
     key = _KEY if signed else None
-    sender = Codec(system_id=1, key=key, clock=time.time, require_signed=signed)
-    receiver = Codec(system_id=2, key=key, clock=time.time, require_signed=signed,
-                     limits=ContentLimits(tuple(SEED_BOX), SEED_NORM_MAX))
-    t0 = time.perf_counter()
-    frames = [sender.encode(message) for _ in range(count)]
-    t1 = time.perf_counter()
-    for frame in frames:
-        receiver.decode(frame)
-    t2 = time.perf_counter()
-    assert receiver.accepted == count
+    limits = ContentLimits(tuple(SEED_BOX), SEED_NORM_MAX)
+    encode_s = decode_s = float("inf")
+    frames: list[bytes] = []
+    for _ in range(repeats):
+        sender = Codec(system_id=1, key=key, clock=time.time, require_signed=signed)
+        receiver = Codec(system_id=2, key=key, clock=time.time, require_signed=signed,
+                         limits=limits)
+        t0 = time.perf_counter()
+        frames = [sender.encode(message) for _ in range(count)]
+        t1 = time.perf_counter()
+        for frame in frames:
+            receiver.decode(frame)
+        t2 = time.perf_counter()
+        if receiver.accepted != count:
+            raise RuntimeError(f"bench: {count - receiver.accepted} frames refused")
+        encode_s, decode_s = min(encode_s, t1 - t0), min(decode_s, t2 - t1)
     return {
         "frame_bytes": len(frames[0]),
-        "encode_per_s": _rate(count, t1 - t0),
-        "decode_per_s": _rate(count, t2 - t1),
-        "encode_us": round((t1 - t0) / count * 1e6, 2),
-        "decode_us": round((t2 - t1) / count * 1e6, 2),
+        "encode_per_s": _rate(count, encode_s),
+        "decode_per_s": _rate(count, decode_s),
+        "encode_us": round(encode_s / count * 1e6, 2),
+        "decode_us": round(decode_s / count * 1e6, 2),
     }
 
 
-def run_codec_bench(count: int = 5000, signed: bool = True) -> dict[str, Any]:
+def run_codec_bench(count: int = 5000, signed: bool = True, repeats: int = 3) -> dict[str, Any]:
     """Encode and decode rates (messages per second) for typical messages.
 
-    Returns {"signed": bool, "count": int, "state": {...}, "trajectory_5": {...},
+    Each figure is the best of ``repeats`` runs. Returns {"signed": bool, "count": int,
+    "repeats": int, "state": {...}, "trajectory_5": {...},
     "trajectory_30": {...}}, each entry with frame_bytes, encode_per_s, decode_per_s,
     encode_us and decode_us.
     """
-    out: dict[str, Any] = {"signed": signed, "count": count}
-    cases: dict[str, Message] = {"state": typical_state(), "trajectory_5": typical_trajectory(5),
-             "trajectory_30": typical_trajectory(30)}
+    out: dict[str, Any] = {"signed": signed, "count": count, "repeats": repeats}
+    cases: dict[str, Message] = {"state": typical_state(),
+                                 "trajectory_5": typical_trajectory(5),
+                                 "trajectory_30": typical_trajectory(30)}
     for name, message in cases.items():
-        out[name] = _bench_one(message, count, signed)
+        out[name] = _bench_one(message, count, signed, repeats)
     return out
 
 
