@@ -228,16 +228,17 @@ class StructuredRule:
         dt = s.dt
         speed = np.linalg.norm(inputs[:m, :2], axis=1)
         b_heading = a * dt * np.arange(m + 1)
-        b_pos = np.zeros(m + 1)
         u = np.linspace(0.0, 1.0, self._QUAD + 1)
-        # distance still to run from the start of sample i to the end of sample j-1
         run_to = np.concatenate([[0.0], np.cumsum(speed * dt)])
-        for j in range(1, m + 1):
-            total = 0.0
-            for i in range(j):
-                d = (run_to[j] - run_to[i + 1]) + speed[i] * dt * (1.0 - u)
-                total += np.trapezoid(np.sqrt(1.0 + d * d), dx=dt / self._QUAD)
-            b_pos[j] = a * total
+        # d[j, i, :]: distance still to run, from a point inside sample i to the end of
+        # sample j-1 (j = 1..m, i < j); the integrand sqrt(1 + d^2) per sample, trapezoid.
+        j = np.arange(1, m + 1)[:, None, None]
+        i = np.arange(m)[None, :, None]
+        d = (run_to[j] - run_to[i + 1]) + speed[i] * dt * (1.0 - u[None, None, :])
+        per_sample = np.trapezoid(np.sqrt(1.0 + d * d), dx=dt / self._QUAD, axis=2)
+        per_sample = np.where(np.arange(m)[None, :] < np.arange(1, m + 1)[:, None],
+                              per_sample, 0.0)
+        b_pos = np.concatenate([[0.0], a * per_sample.sum(axis=1)])
         return b_pos, b_heading
 
     def _local_region(self, e: np.ndarray, bp: float, bh: float) -> np.ndarray:

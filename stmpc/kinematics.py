@@ -69,12 +69,30 @@ def step_exact(
 
 
 def rollout(x0: np.ndarray, inputs: np.ndarray, dt_s: float) -> np.ndarray:
-    """Nominal states at the sample instants, shape (len(inputs) + 1, 3)."""
+    """Nominal states at the sample instants, shape (len(inputs) + 1, 3).
+
+    Vectorised :func:`step_exact` with alpha = 0: the headings are a running sum, and each
+    sample's position increment depends only on its own start heading, so the sums are taken
+    in the same order as stepping one sample at a time.
+    """
     inputs = np.asarray(inputs, dtype=float).reshape(-1, 3)
-    out = np.empty((len(inputs) + 1, 3))
+    n = len(inputs)
+    out = np.empty((n + 1, 3))
     out[0] = x0
-    for k, u in enumerate(inputs):
-        out[k + 1] = step_exact(out[k], u, dt_s)
+    if n == 0:
+        return out
+    z = inputs[:, 2] * dt_s
+    out[1:, 2] = np.cumsum(np.concatenate([[x0[2]], z]))[1:]
+    sinc = np.sinc(z / np.pi)
+    half = np.sinc(z / (2 * np.pi))
+    big_s = dt_s * sinc
+    big_c = dt_s * 0.5 * z * half * half
+    bx = big_s * inputs[:, 0] - big_c * inputs[:, 1]
+    by = big_c * inputs[:, 0] + big_s * inputs[:, 1]
+    heading = out[:-1, 2]
+    c, s = np.cos(heading), np.sin(heading)
+    out[1:, 0] = np.cumsum(np.concatenate([[x0[0]], c * bx - s * by]))[1:]
+    out[1:, 1] = np.cumsum(np.concatenate([[x0[1]], s * bx + c * by]))[1:]
     return out
 
 

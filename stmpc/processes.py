@@ -12,18 +12,19 @@ from typing import Any
 from stmpc.link import parse_link
 from stmpc.transport import Keys, add_transport_flags, options_from_args
 
-__all__ = ["register", "vehicle_main", "controller_main"]
+__all__ = ["register", "vehicle_main", "controller_main", "stop_on_signals"]
 
 
-def _sigterm_as_interrupt() -> threading.Event:
-    """SIGTERM and SIGINT both end a node cleanly (sessions closed, files finished)."""
+def stop_on_signals() -> threading.Event:
+    """SIGINT and SIGTERM set the returned event; the node's loop then ends cleanly
+    (sessions closed, files finished, its report printed)."""
     stop = threading.Event()
 
     def handler(signum: int, frame: Any) -> None:
         stop.set()
-        raise KeyboardInterrupt
 
     signal.signal(signal.SIGTERM, handler)
+    signal.signal(signal.SIGINT, handler)
     return stop
 
 
@@ -66,28 +67,26 @@ def vehicle_main(a: argparse.Namespace) -> int:
     from stmpc.cli import _scenario
     from vehicle_sim.node import VehicleOptions, main_vehicle
 
-    _sigterm_as_interrupt()
+    stop = stop_on_signals()
     lead = a.lead_samples if a.lead_samples is not None else (1 if a.realtime else 0)
     opts = VehicleOptions(seed=a.seed, realtime=a.realtime, lead_samples=lead, key_path=a.key,
                           unsigned=a.unsigned, wait_controller_s=a.wait_controller_s,
                           answer_timeout_s=a.answer_timeout_s,
                           link=parse_link(a.link, a.loss), time_scale=a.time_scale)
-    return main_vehicle(_scenario(a.scenario), options_from_args(a), Keys(a.vehicle_id), opts)
+    return main_vehicle(_scenario(a.scenario), options_from_args(a), Keys(a.vehicle_id), opts,
+                        stop)
 
 
 def controller_main(a: argparse.Namespace) -> int:
     from controller.node import ControllerOptions, run_controller
     from stmpc.cli import _scenario
 
-    stop = _sigterm_as_interrupt()
+    stop = stop_on_signals()
     opts = ControllerOptions(policy=a.policy, solver=a.solver, fixed_interval=a.fixed_interval,
                              lead_samples=a.lead_samples, key_path=a.key, unsigned=a.unsigned,
                              exit_on_end=not a.stay, link=parse_link(a.link, a.loss))
-    try:
-        report = run_controller(_scenario(a.scenario), options_from_args(a), Keys(a.vehicle_id),
-                                opts, stop)
-    except KeyboardInterrupt:
-        return 130
+    report = run_controller(_scenario(a.scenario), options_from_args(a), Keys(a.vehicle_id),
+                            opts, stop)
     sys.stdout.write(report.to_json() + "\n")
     return 0
 
