@@ -90,6 +90,9 @@ def _byte(name: str, value: int, minimum: int = 0) -> int:
 class Codec:
     """One endpoint's MAVLink 2 codec for the stmpc dialect.
 
+    One codec per endpoint and link, used from one thread (it keeps the sequence number, the
+    signing timestamp, the per-stream replay state and the stream buffer; none of it is locked).
+
     Parameters
     ----------
     system_id, component_id : int
@@ -219,6 +222,8 @@ class Codec:
 
         Raises a RemoteProtocolError subclass (and counts it in :attr:`refused`) otherwise.
         """
+        if not isinstance(frame, (bytes, bytearray, memoryview)):
+            raise LocalProtocolError(f"decode takes bytes, got {type(frame).__name__}")
         try:
             message = self._decode_exact(bytes(frame))
         except RemoteProtocolError as exc:
@@ -233,6 +238,8 @@ class Codec:
         Refused frames are counted, not raised; an incomplete frame waits for the next call.
         Rule: the result depends only on the concatenated bytes, never on how they were split.
         """
+        if not isinstance(data, (bytes, bytearray, memoryview)):
+            raise LocalProtocolError(f"feed takes bytes, got {type(data).__name__}")
         self._buffer += data
         return self._drain(final=False)
 

@@ -558,3 +558,13 @@ def test_every_protocol_error_is_one_of_two_kinds() -> None:
     assert set(E.REFUSAL_REASONS) == {"malformed", "bad_crc", "unknown_id", "unsigned",
                                       "bad_signature", "replay", "mavlink1", "incompat_flags",
                                       "invalid_content"}
+
+
+def test_decode_and_feed_take_bytes_only() -> None:
+    rx = receiver()
+    with pytest.raises(LocalProtocolError, match="bytes"):
+        rx.decode("\xfd")  # type: ignore[arg-type]
+    with pytest.raises(LocalProtocolError, match="bytes"):
+        rx.feed([0xFD])  # type: ignore[arg-type]
+    frame = sender().encode(state())
+    assert rx.decode(memoryview(frame)) == state()
