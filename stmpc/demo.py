@@ -137,7 +137,8 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
                     "record", "--connect", endpoint, "--out", str(mcap_path),
                     "--scenario", cfg.scenario, "--policy", cfg.policy, "--seed", str(cfg.seed),
                     "--until-vehicle-leaves"], work))
-        ctrl_args = ["controller", *common, *link, "--policy", cfg.policy, "--connect", endpoint]
+        ctrl_args = ["controller", *common, *link, "--policy", cfg.policy, "--connect", endpoint,
+                     "--link-seed", str(1000 + cfg.seed)]
         if cfg.realtime:
             ctrl_args += ["--lead-samples", "1"]
         children.append(spawn_node("controller", ctrl_args + cfg.extra_controller, work))

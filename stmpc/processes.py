@@ -59,6 +59,7 @@ def _add_controller(sub: Any) -> None:
     c.add_argument("--fixed-interval", type=int, default=None)
     c.add_argument("--lead-samples", type=int, default=0)
     c.add_argument("--stay", action="store_true", help="keep serving after the vehicle leaves")
+    c.add_argument("--link-seed", type=int, default=1, help="seed of the link emulator's loss")
     add_transport_flags(c, listens=False)
     c.set_defaults(func=controller_main)
 
@@ -84,7 +85,8 @@ def controller_main(a: argparse.Namespace) -> int:
     stop = stop_on_signals()
     opts = ControllerOptions(policy=a.policy, solver=a.solver, fixed_interval=a.fixed_interval,
                              lead_samples=a.lead_samples, key_path=a.key, unsigned=a.unsigned,
-                             exit_on_end=not a.stay, link=parse_link(a.link, a.loss))
+                             exit_on_end=not a.stay, link=parse_link(a.link, a.loss),
+                             link_seed=a.link_seed)
     report = run_controller(_scenario(a.scenario), options_from_args(a), Keys(a.vehicle_id),
                             opts, stop)
     sys.stdout.write(report.to_json() + "\n")

@@ -161,13 +161,17 @@ def run_vehicle(scenario: Scenario, transport: TransportOptions, keys: Keys,
             if isinstance(msg, InputTrajectory):
                 vehicle.receive(msg)
 
-        if not controller_up.wait(opts.wait_controller_s):
+        deadline = time.monotonic() + opts.wait_controller_s
+        while not controller_up.wait(0.1) and not stop.is_set():  # bounded, stop-aware wait
+            if time.monotonic() > deadline:
+                break
+        if not controller_up.is_set() and not stop.is_set():
             raise SystemExit(f"vehicle: no controller on {keys.controller_alive} after "
                              f"{opts.wait_controller_s} s")
         t0 = time.perf_counter()
         publish(vehicle.begin())
         if opts.realtime:
-            _run_realtime(scenario, vehicle, opts, inbox, handle, publish, stop)
+            _run_realtime(scenario, vehicle, opts, inbox, handle, publish, stop, report)
         else:
             _run_lockstep(vehicle, opts, inbox, handle, publish, stop, report)
         report.wall_s = time.perf_counter() - t0
@@ -213,7 +217,8 @@ def _run_lockstep(vehicle: Vehicle, opts: VehicleOptions, inbox: queue.Queue, ha
 
 
 def _run_realtime(scenario: Scenario, vehicle: Vehicle, opts: VehicleOptions,
-                  inbox: queue.Queue, handle: Any, publish: Any, stop: threading.Event) -> None:
+                  inbox: queue.Queue, handle: Any, publish: Any, stop: threading.Event,
+                  report: VehicleReport) -> None:
     period = scenario.dt * opts.time_scale
     start = time.monotonic()
     while not vehicle.done and not stop.is_set():
@@ -227,13 +232,13 @@ def _run_realtime(scenario: Scenario, vehicle: Vehicle, opts: VehicleOptions,
             except queue.Empty:
                 break
         publish(vehicle.tick())
+        if vehicle.awaiting_ms is not None and vehicle.awaiting_ms < vehicle.time_ms:
+            report.retries += 1
+            publish(vehicle.retry())  # asked at an earlier sample, no answer yet: ask again
 
 
 def main_vehicle(scenario: Scenario, transport: TransportOptions, keys: Keys,
-                 opts: VehicleOptions) -> int:
-    try:
-        report = run_vehicle(scenario, transport, keys, opts)
-    except KeyboardInterrupt:
-        return 130
+                 opts: VehicleOptions, stop: threading.Event | None = None) -> int:
+    report = run_vehicle(scenario, transport, keys, opts, stop)
     sys.stdout.write(report.to_json() + "\n")
-    return 0
+    return 130 if stop is not None and stop.is_set() and report.samples < scenario.run.samples else 0
