@@ -78,6 +78,11 @@ def cmd_bench(a: argparse.Namespace) -> int:
         from controller.bench_solver import run_bench
 
         out = run_bench(_scenario(a.scenario), repeats=a.repeats)
+    elif a.what == "loss":
+        from stmpc.bench_loss import run_loss_bench
+
+        out = run_loss_bench(a.scenario, seeds=a.seeds, policy=a.policy or "structured",
+                             time_scale=a.time_scale)
     elif a.what == "latency":
         from stmpc.bench_latency import run_latency_bench
 
@@ -137,7 +142,9 @@ def build_parser() -> argparse.ArgumentParser:
     f.set_defaults(func=cmd_figures)
 
     b = sub.add_parser("bench", help="benchmarks (print figures, never assert)")
-    b.add_argument("what", choices=["solver", "latency", "bandwidth"])
+    b.add_argument("what", choices=["solver", "latency", "bandwidth", "loss"])
+    b.add_argument("--time-scale", type=float, default=0.05,
+                   help="loss bench: wall seconds per simulated second")
     b.add_argument("--scenario", default="seed")
     b.add_argument("--repeats", type=int, default=3)
     b.add_argument("--count", type=int, default=200)

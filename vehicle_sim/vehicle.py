@@ -236,6 +236,9 @@ class Vehicle:
         return None
 
     def controller_lost(self) -> list[VehicleState]:
+        # A new controller numbers its trajectories afresh; start times still rule out
+        # anything older than what was accepted.
+        self._seen_ids.clear()
         return self._to_failsafe("controller_lost")
 
     def link_untrusted(self) -> list[VehicleState]:
