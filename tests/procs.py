@@ -64,9 +64,10 @@ class Listener:
         deadline = time.monotonic() + timeout_s
         while True:
             remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                raise TimeoutError("no matching message")
-            t, _key, frame = self.frames.get(timeout=remaining)
+            try:
+                t, _key, frame = self.frames.get(timeout=max(remaining, 0.0))
+            except queue.Empty:
+                raise TimeoutError("no matching message") from None
             try:
                 msg = self.codec.decode(frame)
             except Exception:  # noqa: BLE001 - a listener ignores what it cannot read

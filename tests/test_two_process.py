@@ -61,7 +61,7 @@ def test_kill_controller_puts_vehicle_in_failsafe_within_1s(nodes) -> None:
     v = nodes.vehicle("--realtime", "--seed", "0")
     c = nodes.controller("--lead-samples", "1")
     with listen_bus(nodes.endpoint, nodes.key) as bus:
-        bus.expect(lambda m: isinstance(m, VehicleState) and m.reason == Reason.START, 30)
+        # (the listener may join after the first frames: wait for a trigger, they recur)
         bus.expect(lambda m: isinstance(m, VehicleState) and m.reason == Reason.TRIGGER, 30)
         killed = time.monotonic()
         os.kill(c.proc.pid, signal.SIGKILL)
@@ -99,8 +99,9 @@ def test_stopped_demo_leaves_no_process(tmp_path: Path) -> None:
             break
         except subprocess.TimeoutExpired:
             continue
-    assert demo.poll() is None, demo.stderr.read() if demo.stderr else ""
+    assert demo.poll() is None, demo.communicate()[1]
+    assert len(_pids_with(marker)) >= 3
     demo.send_signal(signal.SIGINT)
-    demo.wait(timeout=20)
-    assert demo.returncode != 0
-    assert _pids_with(marker) == []
+    _, err = demo.communicate(timeout=30)
+    assert demo.returncode == 130, err
+    assert _pids_with(marker) == [], err
