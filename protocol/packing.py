@@ -89,27 +89,39 @@ def quantize(inputs: np.ndarray, box: np.ndarray, norm_max: float) -> tuple[int,
     b = _check_box(box)
     exact = u / (b / CODE_MAX)
     codes = np.clip(np.rint(exact), -CODE_MAX, CODE_MAX).astype(np.int64)
-    for k in np.flatnonzero(sample_norms(code_values(codes, b)) > norm_max):
-        codes[k] = _pull_inside(codes[k], exact[k], b, norm_max)
+    over = np.flatnonzero(sample_norms(code_values(codes, b)) > norm_max)
+    if over.size:
+        codes[over] = _pull_inside(codes[over], exact[over], b, norm_max)
     return tuple(int(c) for c in codes.ravel())
 
 
 def _pull_inside(codes: np.ndarray, exact: np.ndarray, box: np.ndarray, norm_max: float
                  ) -> np.ndarray:
-    """Step codes of one sample toward zero until its norm is <= norm_max (guarantees 2, 3)."""
+    """Step codes toward zero until each sample's norm is <= norm_max (guarantees 2, 3).
+
+    Rows are the samples over the norm, stepped together: per step, each row still over the
+    norm moves one code of its largest-magnitude candidate one LSB toward zero, preferring a
+    component rounded away from zero and not yet stepped, then any nonzero one not yet
+    stepped, then any nonzero one (ties go to the first component).
+    """
     c = codes.copy()
     outward = np.abs(c) > np.abs(exact)  # rounded away from zero
-    stepped = np.zeros(3, dtype=bool)
-    while float(sample_norms(code_values(c[None, :], box))[0]) > norm_max:
+    stepped = np.zeros(c.shape, dtype=bool)
+    rows = np.arange(len(c))
+    while True:
+        active = sample_norms(code_values(c, box)) > norm_max
+        if not active.any():
+            return c
         nonzero = c != 0
-        for candidates in (outward & ~stepped, nonzero & ~stepped, nonzero):
-            if candidates.any():
-                break
+        candidates = outward & ~stepped
+        fallback = nonzero & ~stepped
+        candidates = np.where(candidates.any(axis=1, keepdims=True), candidates,
+                              np.where(fallback.any(axis=1, keepdims=True), fallback, nonzero))
         magnitude = np.where(candidates, np.abs(code_values(c, box)), -1.0)
-        i = int(np.argmax(magnitude))  # ties go to the first component
-        c[i] -= np.sign(c[i])
-        stepped[i] = True
-    return c
+        i = np.argmax(magnitude, axis=1)
+        r = rows[active]
+        c[r, i[active]] -= np.sign(c[r, i[active]])
+        stepped[r, i[active]] = True
 
 
 def dequantize(codes: tuple[int, ...], box: np.ndarray) -> np.ndarray:
