@@ -40,6 +40,7 @@ class ControllerOptions:
     log_triggers: bool = True
     link: LinkProfile = field(default_factory=LinkProfile)
     link_seed: int = 1
+    time_scale: float = 1.0  # of the link emulator, to match a time-scaled real-time vehicle
 
 
 @dataclass
@@ -90,7 +91,7 @@ def run_controller(scenario: Scenario, transport: TransportOptions, keys: Keys,
     with zenoh.open(zenoh_config(transport)) as session:
         pub = session.declare_publisher(keys.trajectory, express=True)
         sender = EmulatedSender(lambda b: pub.put(b, timestamp=session.new_timestamp()),
-                                opts.link, seed=opts.link_seed)
+                                opts.link, seed=opts.link_seed, time_scale=opts.time_scale)
         session.declare_subscriber(keys.state, on_frame)
         session.liveliness().declare_subscriber(keys.vehicle_alive, on_vehicle, history=True)
         # Declared after the subscribers: a vehicle that sees this token can be heard.
@@ -132,7 +133,7 @@ def run_controller(scenario: Scenario, transport: TransportOptions, keys: Keys,
                         "solve_ms": round(rec.solve_ms, 3), "interval_samples":
                         rec.interval_samples, "cost": round(rec.cost, 3)}
                 print(json.dumps(line), file=sys.stderr, flush=True)
-        sender.close(flush_s=opts.link.delay_s + opts.link.jitter_s + 0.5)
+        sender.close(flush_s=(opts.link.delay_s + opts.link.jitter_s) * opts.time_scale + 0.5)
         report.link_dropped = sender.dropped
         token.undeclare()
     report.solves = controller.solves

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import select
 import signal
 import socket
 import subprocess
@@ -89,6 +90,17 @@ def _finish(child: Child, timeout_s: float) -> dict[str, Any]:
     return json.loads(lines[-1]) if lines else {}
 
 
+def _await_ready(child: Child, timeout_s: float) -> None:
+    """Block until the child prints its first stdout line (the recorder's {"ready": true},
+    once it is subscribed), so it misses nothing; a child that exits first fails the demo."""
+    assert child.proc.stdout is not None
+    readable, _, _ = select.select([child.proc.stdout], [], [], timeout_s)
+    if not (readable and child.proc.stdout.readline()):
+        code = child.proc.poll()
+        raise DemoFailed(child.name, code if code is not None else -1,
+                         f"(not ready within {timeout_s} s)\n" + child.stderr())
+
+
 @dataclass
 class DemoConfig:
     scenario: str = "seed"
@@ -107,6 +119,16 @@ class DemoConfig:
     timeout_s: float = 300.0
 
 
+def _lead(cfg: DemoConfig) -> int:
+    """Real time: ask early enough that the answer arrives over the link in time."""
+    from stmpc.link import parse_link
+    from stmpc.scenario import load_scenario
+
+    s = load_scenario(cfg.scenario)
+    profile = parse_link(cfg.link or s.link.preset, cfg.loss or s.link.loss)
+    return profile.lead_samples(s.dt)
+
+
 def run_demo(cfg: DemoConfig) -> dict[str, Any]:
     from protocol import generate_key
 
@@ -123,8 +145,10 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
     children: list[Child] = []
     try:
         vehicle_args = ["vehicle", *common, *link, "--seed", str(cfg.seed), "--listen", endpoint]
+        lead = _lead(cfg)
         if cfg.realtime:
-            vehicle_args += ["--realtime", "--time-scale", str(cfg.time_scale)]
+            vehicle_args += ["--realtime", "--time-scale", str(cfg.time_scale),
+                             "--lead-samples", str(lead)]
         children.append(spawn_node("vehicle", vehicle_args + cfg.extra_vehicle, work))
         if cfg.record:
             try:
@@ -136,11 +160,12 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
                 children.append(spawn_node("recorder", [
                     "record", "--connect", endpoint, "--out", str(mcap_path),
                     "--scenario", cfg.scenario, "--policy", cfg.policy, "--seed", str(cfg.seed),
-                    "--until-vehicle-leaves"], work))
+                    "--until-vehicle-leaves", "--print-ready"], work))
+                _await_ready(children[-1], 30.0)  # subscribed before anyone publishes
         ctrl_args = ["controller", *common, *link, "--policy", cfg.policy, "--connect", endpoint,
                      "--link-seed", str(1000 + cfg.seed)]
         if cfg.realtime:
-            ctrl_args += ["--lead-samples", "1"]
+            ctrl_args += ["--lead-samples", str(lead), "--time-scale", str(cfg.time_scale)]
         children.append(spawn_node("controller", ctrl_args + cfg.extra_controller, work))
         v = _finish(children[0], cfg.timeout_s)
         c = _finish(children[-1], 30.0)
@@ -178,6 +203,7 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
         "final_state": v["final_state"],
         "dry_samples": v["dry_samples"],
         "realtime": cfg.realtime,
+        "lead_samples": lead if cfg.realtime else 0,
         "cost": cost,
         "lyapunov_violations": c["lyapunov_violations"],
         "published_to_vehicle": c["trajectories_sent"] - c.get("link_dropped", 0),

@@ -8,6 +8,7 @@ publisher, so a fault test runs every real part; frames it drops are counted, ne
 from __future__ import annotations
 
 import heapq
+import math
 import random
 import threading
 import time
@@ -35,6 +36,19 @@ class LinkProfile:
 
     def with_loss(self, loss: float) -> LinkProfile:
         return LinkProfile(self.name, self.delay_s, self.jitter_s, loss, self.bandwidth_bps)
+
+    @property
+    def ideal(self) -> bool:
+        return not (self.delay_s or self.jitter_s or self.bandwidth_bps)
+
+    def round_trip_s(self, up_bytes: int = 45, down_bytes: int = 60) -> float:
+        """Worst one-request round trip: both delays, both jitters, both transmissions."""
+        tx = (up_bytes + down_bytes) * 8 / self.bandwidth_bps if self.bandwidth_bps else 0.0
+        return 2 * (self.delay_s + self.jitter_s) + tx
+
+    def lead_samples(self, period_s: float, solve_s: float = 0.05) -> int:
+        """Samples the vehicle must ask ahead so the answer is in before it is needed."""
+        return max(1, math.ceil((self.round_trip_s() + solve_s) / period_s))
 
 
 PRESETS: dict[str, LinkProfile] = {
@@ -67,9 +81,12 @@ class EmulatedSender:
     """
 
     def __init__(self, deliver: Callable[[bytes], None], profile: LinkProfile, seed: int = 0,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] = time.monotonic, time_scale: float = 1.0) -> None:
+        """``time_scale``: wall seconds per link second (a time-scaled real-time run scales
+        its link with it, so delays and transmission times keep their share of a sample)."""
         self.deliver = deliver
         self.profile = profile
+        self.time_scale = time_scale
         self.sent = 0
         self.dropped = 0
         self._rng = random.Random(seed)
@@ -94,10 +111,11 @@ class EmulatedSender:
             return
         now = self._clock()
         start = max(now, self._busy_until)
-        tx = len(frame) * 8 / self.profile.bandwidth_bps if self.profile.bandwidth_bps else 0.0
+        bps = self.profile.bandwidth_bps
+        tx = len(frame) * 8 / bps * self.time_scale if bps else 0.0
         self._busy_until = start + tx
         jitter = self._rng.uniform(0, self.profile.jitter_s) if self.profile.jitter_s else 0.0
-        at = start + tx + self.profile.delay_s + jitter
+        at = start + tx + (self.profile.delay_s + jitter) * self.time_scale
         with self._cv:
             heapq.heappush(self._heap, (at, self._seq, frame))
             self._seq += 1

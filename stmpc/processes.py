@@ -36,6 +36,14 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--loss", type=float, default=0.0, help="loss rate for frames it sends")
 
 
+def _link(a: argparse.Namespace):  # noqa: ANN202 - LinkProfile
+    """--link/--loss, else the scenario file's [link] table."""
+    from stmpc.cli import _scenario
+
+    s = _scenario(a.scenario)
+    return parse_link(a.link or s.link.preset, a.loss or s.link.loss)
+
+
 def _add_vehicle(sub: Any) -> None:
     v = sub.add_parser("vehicle", help="the vehicle simulator process")
     _common(v)
@@ -60,6 +68,8 @@ def _add_controller(sub: Any) -> None:
     c.add_argument("--lead-samples", type=int, default=0)
     c.add_argument("--stay", action="store_true", help="keep serving after the vehicle leaves")
     c.add_argument("--link-seed", type=int, default=1, help="seed of the link emulator's loss")
+    c.add_argument("--time-scale", type=float, default=1.0,
+                   help="wall seconds per link second (match a time-scaled vehicle)")
     add_transport_flags(c, listens=False)
     c.set_defaults(func=controller_main)
 
@@ -73,7 +83,7 @@ def vehicle_main(a: argparse.Namespace) -> int:
     opts = VehicleOptions(seed=a.seed, realtime=a.realtime, lead_samples=lead, key_path=a.key,
                           unsigned=a.unsigned, wait_controller_s=a.wait_controller_s,
                           answer_timeout_s=a.answer_timeout_s,
-                          link=parse_link(a.link, a.loss), time_scale=a.time_scale)
+                          link=_link(a), time_scale=a.time_scale)
     return main_vehicle(_scenario(a.scenario), options_from_args(a), Keys(a.vehicle_id), opts,
                         stop)
 
@@ -85,8 +95,8 @@ def controller_main(a: argparse.Namespace) -> int:
     stop = stop_on_signals()
     opts = ControllerOptions(policy=a.policy, solver=a.solver, fixed_interval=a.fixed_interval,
                              lead_samples=a.lead_samples, key_path=a.key, unsigned=a.unsigned,
-                             exit_on_end=not a.stay, link=parse_link(a.link, a.loss),
-                             link_seed=a.link_seed)
+                             exit_on_end=not a.stay, link=_link(a), link_seed=a.link_seed,
+                             time_scale=a.time_scale)
     report = run_controller(_scenario(a.scenario), options_from_args(a), Keys(a.vehicle_id),
                             opts, stop)
     sys.stdout.write(report.to_json() + "\n")

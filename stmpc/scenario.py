@@ -27,6 +27,7 @@ __all__ = [
     "DisturbanceConfig",
     "OcpConfig",
     "TriggerConfig",
+    "LinkConfig",
     "load_scenario",
     "parse_scenario",
 ]
@@ -106,6 +107,14 @@ class OcpConfig:
 
 
 @dataclass(frozen=True)
+class LinkConfig:
+    """The link between the processes (stmpc.link presets); CLI flags override it."""
+
+    preset: str = "ideal"
+    loss: float = 0.0
+
+
+@dataclass(frozen=True)
 class TriggerConfig:
     psi: float = 0.9
     fixed_interval_samples: int = 4
@@ -125,6 +134,7 @@ class Scenario:
     disturbance: DisturbanceConfig
     ocp: OcpConfig
     trigger: TriggerConfig = field(default_factory=TriggerConfig)
+    link: LinkConfig = field(default_factory=LinkConfig)
 
     # -- derived, in one place -------------------------------------------------------------
     @property
@@ -183,6 +193,7 @@ _TABLES: dict[str, type] = {
     "disturbance": DisturbanceConfig,
     "ocp": OcpConfig,
     "trigger": TriggerConfig,
+    "link": LinkConfig,
 }
 _VECTORS = {
     "run.initial_state": 3,
@@ -270,6 +281,12 @@ def _check(s: Scenario) -> None:
     positive("trigger.event_threshold_m", s.trigger.event_threshold_m)
     if s.trigger.reserve_samples < 0:
         raise ScenarioError("trigger.reserve_samples", "must be >= 0")
+    from stmpc.link import PRESETS
+
+    if s.link.preset not in PRESETS:
+        raise ScenarioError("link.preset", f"must be one of {tuple(PRESETS)}")
+    if not 0 <= s.link.loss < 1:
+        raise ScenarioError("link.loss", "must lie in [0, 1)")
 
 
 def parse_scenario(data: dict[str, Any]) -> Scenario:
@@ -284,7 +301,7 @@ def parse_scenario(data: dict[str, Any]) -> Scenario:
     parts: dict[str, Any] = {}
     for table, cls in _TABLES.items():
         if table not in data:
-            if table == "trigger":
+            if table in ("trigger", "link"):
                 continue
             raise ScenarioError(table, "missing table")
         parts[table] = _build(table, cls, data[table])

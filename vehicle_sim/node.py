@@ -114,7 +114,7 @@ def run_vehicle(scenario: Scenario, transport: TransportOptions, keys: Keys,
         }
         senders = {
             kind: EmulatedSender(lambda b, p=pub: p.put(b, timestamp=session.new_timestamp()),
-                                 opts.link, seed=opts.seed * 2 + i)
+                                 opts.link, seed=opts.seed * 2 + i, time_scale=opts.time_scale)
             for i, (kind, pub) in enumerate(pubs.items())
         }
         session.declare_subscriber(keys.trajectory, on_frame)
@@ -176,7 +176,7 @@ def run_vehicle(scenario: Scenario, transport: TransportOptions, keys: Keys,
             _run_lockstep(vehicle, opts, inbox, handle, publish, stop, report)
         report.wall_s = time.perf_counter() - t0
         for s in senders.values():
-            s.close(flush_s=opts.link.delay_s + opts.link.jitter_s + 1.0)
+            s.close(flush_s=(opts.link.delay_s + opts.link.jitter_s) * opts.time_scale + 1.0)
             report.link_dropped += s.dropped
         token.undeclare()
     h = vehicle.history
@@ -232,9 +232,12 @@ def _run_realtime(scenario: Scenario, vehicle: Vehicle, opts: VehicleOptions,
             except queue.Empty:
                 break
         publish(vehicle.tick())
-        if vehicle.awaiting_ms is not None and vehicle.awaiting_ms < vehicle.time_ms:
+        # The answer is due within lead samples (the lead is sized to the link's round trip);
+        # past that, it or the request was lost: ask again.
+        patience_ms = max(1, opts.lead_samples) * vehicle.period_ms
+        if vehicle.awaiting_ms is not None and vehicle.time_ms - vehicle.awaiting_ms >= patience_ms:
             report.retries += 1
-            publish(vehicle.retry())  # asked at an earlier sample, no answer yet: ask again
+            publish(vehicle.retry())
 
 
 def main_vehicle(scenario: Scenario, transport: TransportOptions, keys: Keys,
