@@ -85,3 +85,13 @@ def test_not_toml(tmp_path: Path) -> None:
     bad.write_text("name = ")
     with pytest.raises(ScenarioError, match="not valid TOML"):
         load_scenario(bad)
+
+
+def test_link_table_is_checked() -> None:
+    data = _seed_dict()
+    data["link"] = {"preset": "acoustic-9000"}
+    with pytest.raises(ScenarioError, match="link.preset"):
+        parse_scenario(data)
+    data["link"] = {"preset": "acoustic-400", "los": 0.1}
+    with pytest.raises(ScenarioError, match="link.los"):
+        parse_scenario(data)

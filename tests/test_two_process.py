@@ -105,3 +105,13 @@ def test_stopped_demo_leaves_no_process(tmp_path: Path) -> None:
     _, err = demo.communicate(timeout=30)
     assert demo.returncode == 130, err
     assert _pids_with(marker) == [], err
+
+
+def test_demo_fails_with_the_childs_status_and_stderr(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text((Path(__file__).parents[1] / "stmpc/scenarios/seed.toml").read_text()
+                   .replace("samples = 45", "samples = 45\nsampels = 3"))
+    out = subprocess.run([sys.executable, "-m", "stmpc.cli", "demo", "--scenario", str(bad),
+                          "--out", str(tmp_path)], capture_output=True, text=True, timeout=120)
+    assert out.returncode != 0
+    assert "run.sampels" in out.stderr  # the child's own error, shown by the demo

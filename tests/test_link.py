@@ -1,0 +1,59 @@
+"""The link emulator: loss is counted, delay and the bandwidth cap order and space frames."""
+
+from __future__ import annotations
+
+import queue
+import time
+
+import pytest
+
+from stmpc.link import PRESETS, EmulatedSender, LinkProfile, parse_link
+
+
+def _collect(profile: LinkProfile, frames: list[bytes], seed: int = 0, scale: float = 1.0):
+    got: queue.Queue[tuple[float, bytes]] = queue.Queue()
+    s = EmulatedSender(lambda b: got.put((time.monotonic(), b)), profile, seed=seed,
+                       time_scale=scale)
+    t0 = time.monotonic()
+    for f in frames:
+        s.send(f)
+    out = []
+    for _ in range(len(frames) - s.dropped):
+        t, b = got.get(timeout=10)
+        out.append((t - t0, b))
+    s.close()
+    return s, out
+
+
+def test_loss_is_seeded_and_counted() -> None:
+    frames = [bytes([i]) for i in range(200)]
+    s1, out1 = _collect(LinkProfile(loss=0.3), frames, seed=4)
+    s2, out2 = _collect(LinkProfile(loss=0.3), frames, seed=4)
+    assert s1.dropped == s2.dropped and [b for _, b in out1] == [b for _, b in out2]
+    assert 30 < s1.dropped < 90 and s1.sent == 200
+    assert len(out1) + s1.dropped == 200
+
+
+def test_delay_and_bandwidth_cap() -> None:
+    # 10 frames of 50 bytes at 4000 bit/s: 0.1 s each on the link, plus 0.05 s delay
+    prof = LinkProfile(delay_s=0.05, bandwidth_bps=4000)
+    _, out = _collect(prof, [bytes(50)] * 10)
+    times = [t for t, _ in out]
+    assert times[0] >= 0.15 - 0.005
+    assert times[-1] >= 10 * 0.1 + 0.05 - 0.005
+    assert times == sorted(times)
+
+
+def test_time_scale_shrinks_the_link() -> None:
+    _, out = _collect(LinkProfile(delay_s=1.0), [b"x"], scale=0.05)
+    assert 0.045 <= out[0][0] < 0.5
+
+
+def test_presets_and_bad_values() -> None:
+    assert PRESETS["acoustic-400"].delay_s == pytest.approx(1000 / 1500)
+    assert PRESETS["acoustic-400"].lead_samples(1.0) == 4
+    assert parse_link(None, 0.3).loss == 0.3
+    with pytest.raises(ValueError, match="unknown link preset"):
+        parse_link("carrier-pigeon")
+    with pytest.raises(ValueError, match="loss"):
+        LinkProfile(loss=1.0)
