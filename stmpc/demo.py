@@ -236,6 +236,13 @@ def cmd_demo(a: argparse.Namespace) -> int:
     cfg = DemoConfig(scenario=a.scenario, policy=a.policy, seed=a.seed, realtime=a.realtime,
                      time_scale=a.time_scale, record=not a.no_record, out_dir=a.out,
                      key=a.key, port=a.port, link=a.link, loss=a.loss)
+    from stmpc.scenario import ScenarioError, load_scenario
+
+    try:
+        load_scenario(cfg.scenario)  # a bad file is named here, before any process starts
+    except ScenarioError as exc:
+        print(f"stmpc demo: scenario error: {exc}", file=sys.stderr)
+        return 2
     try:
         summary = run_demo(cfg)
     except DemoFailed as exc:

@@ -314,7 +314,10 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
     """Load a scenario by bundled name (``"seed"``) or by path to a TOML file."""
     path = Path(name_or_path)
     if path.suffix == ".toml" or path.exists():
-        text = path.read_text()
+        try:
+            text = path.read_text()
+        except OSError as exc:
+            raise ScenarioError("scenario", f"cannot read {path}: {exc.strerror}") from exc
     else:
         res = resources.files("stmpc.scenarios").joinpath(f"{name_or_path}.toml")
         if not res.is_file():

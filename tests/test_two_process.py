@@ -73,16 +73,18 @@ def test_kill_controller_puts_vehicle_in_failsafe_within_1s(nodes) -> None:
     v.proc.wait(timeout=10)
 
 
-def _pids_with(marker: str) -> list[int]:
+def _pids_with(*markers: str) -> list[int]:
+    """Live processes whose command line contains every marker."""
     pids = []
     for d in Path("/proc").iterdir():
         if not d.name.isdigit():
             continue
         try:
-            if marker in (d / "cmdline").read_bytes().decode(errors="ignore"):
-                pids.append(int(d.name))
+            cmdline = (d / "cmdline").read_bytes().decode(errors="ignore")
         except OSError:
             continue
+        if all(m in cmdline for m in markers):
+            pids.append(int(d.name))
     return pids
 
 
@@ -107,11 +109,32 @@ def test_stopped_demo_leaves_no_process(tmp_path: Path) -> None:
     assert _pids_with(marker) == [], err
 
 
-def test_demo_fails_with_the_childs_status_and_stderr(tmp_path: Path) -> None:
+def test_demo_names_a_bad_scenario_key(tmp_path: Path) -> None:
     bad = tmp_path / "bad.toml"
     bad.write_text((Path(__file__).parents[1] / "stmpc/scenarios/seed.toml").read_text()
                    .replace("samples = 45", "samples = 45\nsampels = 3"))
     out = subprocess.run([sys.executable, "-m", "stmpc.cli", "demo", "--scenario", str(bad),
                           "--out", str(tmp_path)], capture_output=True, text=True, timeout=120)
-    assert out.returncode != 0
-    assert "run.sampels" in out.stderr  # the child's own error, shown by the demo
+    assert out.returncode == 2 and "run.sampels: unknown key" in out.stderr
+
+
+def test_demo_fails_with_the_childs_status_and_stderr(tmp_path: Path) -> None:
+    key = tmp_path / "marker.key"
+    demo = subprocess.Popen([sys.executable, "-m", "stmpc.cli", "demo", "--realtime",
+                             "--no-record", "--out", str(tmp_path), "--key", str(key)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    vehicle: list[int] = []
+    while not vehicle and time.monotonic() < deadline:
+        vehicle = _pids_with(str(key), "vehicle")
+        try:
+            demo.wait(timeout=0.1)
+            break
+        except subprocess.TimeoutExpired:
+            continue
+    assert vehicle, demo.communicate(timeout=10)
+    os.kill(vehicle[0], signal.SIGKILL)
+    _, err = demo.communicate(timeout=60)
+    assert demo.returncode != 0
+    assert "vehicle exited with status -9" in err
+    assert _pids_with(str(key)) == []
