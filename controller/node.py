@@ -17,8 +17,7 @@ from typing import Any
 
 from controller.controller import Controller
 from controller.policies import make_policy
-from protocol import Codec, ContentLimits, ProtocolError, VehicleState
-from protocol import load_key
+from protocol import Codec, ContentLimits, ProtocolError, VehicleState, load_key
 from stmpc.link import EmulatedSender, LinkProfile
 from stmpc.scenario import Scenario
 from stmpc.transport import Keys, TransportOptions, zenoh_config
@@ -73,8 +72,7 @@ def run_controller(scenario: Scenario, transport: TransportOptions, keys: Keys,
     key = None if opts.unsigned else load_key(opts.key_path) if opts.key_path else None
     if key is None and not opts.unsigned:
         raise SystemExit("controller: a signing key is required (--key FILE, or --unsigned)")
-    limits = ContentLimits(box=scenario.limits.box, norm_max=scenario.limits.input_norm_max,
-                           max_count=scenario.ocp.horizon_samples)
+    limits = ContentLimits.from_limits(scenario.limits, scenario.ocp.horizon_samples)
     codec = Codec(system_id=CONTROLLER_SYSID, key=key, clock=time.time,
                   require_signed=key is not None, limits=limits)
     policy = make_policy(opts.policy, scenario, opts.fixed_interval)
@@ -96,8 +94,11 @@ def run_controller(scenario: Scenario, transport: TransportOptions, keys: Keys,
         session.liveliness().declare_subscriber(keys.vehicle_alive, on_vehicle, history=True)
         # Declared after the subscribers: a vehicle that sees this token can be heard.
         token = session.liveliness().declare_token(keys.controller_alive)
-        stopper = threading.Thread(target=lambda: (stop.wait(), inbox.put(("stop", None))),
-                                   daemon=True)
+        def wake_on_stop() -> None:
+            stop.wait()
+            inbox.put(("stop", None))
+
+        stopper = threading.Thread(target=wake_on_stop, daemon=True)
         stopper.start()
         if ready is not None:
             ready.set()

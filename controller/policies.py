@@ -214,7 +214,8 @@ class StructuredRule:
         # Local law contraction per sample: heading exactly |1 - k3 dt|; position
         # ||I - k M(omega)|| with |omega dt| <= omega_bar dt, maximised on a grid.
         k, k3 = s.ocp.local_gain[0], s.ocp.local_gain[2]
-        z = np.linspace(-s.limits.yaw_rate_max_radps * s.dt, s.limits.yaw_rate_max_radps * s.dt, 201)
+        z_max = s.limits.yaw_rate_max_radps * s.dt
+        z = np.linspace(-z_max, z_max, 201)
         sinc = np.sinc(z / np.pi)
         half = np.sinc(z / (2 * np.pi))
         c = 0.5 * z * half**2

@@ -18,8 +18,17 @@ from typing import Any
 
 import numpy as np
 
-from protocol import Codec, ContentLimits, InputTrajectory, Mode, Reason, VehicleState
-from protocol import dequantize, generate_key, load_key
+from protocol import (
+    Codec,
+    ContentLimits,
+    InputTrajectory,
+    Mode,
+    Reason,
+    VehicleState,
+    dequantize,
+    generate_key,
+    load_key,
+)
 from stmpc.demo import free_port, spawn_node
 from stmpc.scenario import Scenario
 from stmpc.simulate import run_inprocess
@@ -45,9 +54,7 @@ def run_latency_bench(scenario: Scenario, count: int = 200, policy: str = "perio
     states = run_inprocess(scenario, "periodic", 0).history.states[:-1]
     period = scenario.run.period_ms
     codec = Codec(system_id=1, key=load_key(str(key_path)), clock=time.time,
-                  limits=ContentLimits(box=scenario.limits.box,
-                                       norm_max=scenario.limits.input_norm_max,
-                                       max_count=scenario.ocp.horizon_samples))
+                  limits=ContentLimits.from_limits(scenario.limits, scenario.ocp.horizon_samples))
     answers: queue.Queue[tuple[float, bytes]] = queue.Queue()
     up: queue.Queue[bool] = queue.Queue()
     buffer = TrajectoryBuffer(period)

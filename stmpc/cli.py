@@ -53,7 +53,8 @@ def cmd_simulate(a: argparse.Namespace) -> int:
         _emit(out)
         return 0
     print(f"scenario {out['scenario']}, {out['samples']} samples, seeds {seeds[0]}..{seeds[-1]}")
-    print(f"{'policy':<15}{'solves':>8}{'cost':>12}{'in xi_f':>9}{'max dev m':>11}{'lyap viol':>11}")
+    print(f"{'policy':<15}{'solves':>8}{'cost':>12}{'in xi_f':>9}{'max dev m':>11}"
+          f"{'lyap viol':>11}")
     for name, p in out["policies"].items():
         viol = sum(r["lyapunov_violations"] for r in p["runs"])
         checks = sum(r["lyapunov_checks"] for r in p["runs"])

@@ -140,7 +140,8 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
         generate_key(str(key))
     endpoint = f"tcp/127.0.0.1:{cfg.port or free_port()}"
     common = ["--scenario", cfg.scenario, "--key", str(key)]
-    link = (["--link", cfg.link] if cfg.link else []) + (["--loss", str(cfg.loss)] if cfg.loss else [])
+    link = ["--link", cfg.link] if cfg.link else []
+    link += ["--loss", str(cfg.loss)] if cfg.loss else []
     mcap_path: Path | None = None
     children: list[Child] = []
     try:
@@ -176,10 +177,10 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
     except BaseException:
         _stop(children)
         raise
+    import numpy as np
+
     from stmpc.scenario import load_scenario
     from stmpc.simulate import closed_loop_cost
-
-    import numpy as np
 
     scenario = load_scenario(cfg.scenario)
     cost = closed_loop_cost(scenario, np.array(v["states"]), np.array(v["inputs"])) if (

@@ -267,7 +267,8 @@ def _check(s: Scenario) -> None:
         if not 0 < k * s.run.sample_period_s < 2:
             raise ScenarioError("ocp.local_gain", "each k must satisfy 0 < k * dt < 2")
     if s.ocp.local_gain[0] != s.ocp.local_gain[1]:
-        raise ScenarioError("ocp.local_gain", "k1 must equal k2 (the local law is rotation-invariant)")
+        raise ScenarioError("ocp.local_gain",
+                            "k1 must equal k2 (the local law is rotation-invariant)")
     if s.ocp.terminal_margin < 1:
         raise ScenarioError("ocp.terminal_margin", "must be >= 1")
     positive("ocp.terminal_set_radius", s.ocp.terminal_set_radius)

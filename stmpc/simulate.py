@@ -65,8 +65,7 @@ class CodecPair:
 
     def __init__(self, scenario: Scenario, key: bytes | None = None) -> None:
         key = os.urandom(32) if key is None else key
-        limits = ContentLimits(box=scenario.limits.box, norm_max=scenario.limits.input_norm_max,
-                               max_count=scenario.ocp.horizon_samples)
+        limits = ContentLimits.from_limits(scenario.limits, scenario.ocp.horizon_samples)
         self.vehicle = Codec(system_id=VEHICLE_SYSID, key=key, clock=time.time, limits=limits)
         self.controller = Codec(system_id=CONTROLLER_SYSID, key=key, clock=time.time,
                                 limits=limits)

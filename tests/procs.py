@@ -77,8 +77,10 @@ class Listener:
 
 
 @contextmanager
-def listen_bus(endpoint: str, key_path: Path, keys: Keys = Keys()) -> Iterator[Listener]:
+def listen_bus(endpoint: str, key_path: Path, keys: Keys | None = None) -> Iterator[Listener]:
     import zenoh
+
+    keys = keys or Keys()
 
     listener = Listener(key_path.read_bytes())
     conf = zenoh_config(TransportOptions(connect=(endpoint,)))

@@ -13,13 +13,21 @@ import queue
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
 
-from protocol import Codec, ContentLimits, InputTrajectory, ProtocolError, VehicleState
-from protocol import VehicleStatus, load_key
+from protocol import (
+    Codec,
+    ContentLimits,
+    InputTrajectory,
+    ProtocolError,
+    VehicleState,
+    VehicleStatus,
+    load_key,
+)
 from stmpc.link import EmulatedSender, LinkProfile
 from stmpc.scenario import Scenario
 from stmpc.transport import Keys, TransportOptions, zenoh_config
@@ -89,8 +97,7 @@ def run_vehicle(scenario: Scenario, transport: TransportOptions, keys: Keys,
 
     stop = stop or threading.Event()
     key = _key(opts)
-    limits = ContentLimits(box=scenario.limits.box, norm_max=scenario.limits.input_norm_max,
-                           max_count=scenario.ocp.horizon_samples)
+    limits = ContentLimits.from_limits(scenario.limits, scenario.ocp.horizon_samples)
     codec = Codec(system_id=VEHICLE_SYSID, key=key, clock=time.time,
                   require_signed=key is not None, limits=limits)
     vehicle = Vehicle(scenario, opts.seed, lead_samples=opts.lead_samples)
@@ -112,9 +119,13 @@ def run_vehicle(scenario: Scenario, transport: TransportOptions, keys: Keys,
             VehicleState: session.declare_publisher(keys.state, express=True),
             VehicleStatus: session.declare_publisher(keys.status, express=True),
         }
+
+        def putter(pub: Any) -> Callable[[bytes], None]:
+            return lambda frame: pub.put(frame, timestamp=session.new_timestamp())
+
         senders = {
-            kind: EmulatedSender(lambda b, p=pub: p.put(b, timestamp=session.new_timestamp()),
-                                 opts.link, seed=opts.seed * 2 + i, time_scale=opts.time_scale)
+            kind: EmulatedSender(putter(pub), opts.link, seed=opts.seed * 2 + i,
+                                 time_scale=opts.time_scale)
             for i, (kind, pub) in enumerate(pubs.items())
         }
         session.declare_subscriber(keys.trajectory, on_frame)
@@ -244,4 +255,5 @@ def main_vehicle(scenario: Scenario, transport: TransportOptions, keys: Keys,
                  opts: VehicleOptions, stop: threading.Event | None = None) -> int:
     report = run_vehicle(scenario, transport, keys, opts, stop)
     sys.stdout.write(report.to_json() + "\n")
-    return 130 if stop is not None and stop.is_set() and report.samples < scenario.run.samples else 0
+    interrupted = stop is not None and stop.is_set() and report.samples < scenario.run.samples
+    return 130 if interrupted else 0

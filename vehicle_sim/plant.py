@@ -46,7 +46,8 @@ class Plant:
         for j in range(self._substeps):
             i = base + j
             if i >= len(self._alpha):
-                raise RuntimeError(f"plant stepped past the run's {self.scenario.run.samples} samples")
+                samples = self.scenario.run.samples
+                raise RuntimeError(f"plant stepped past the run's {samples} samples")
             x = step_exact(x, u, h, self._alpha[i])
         self.x = x
         self.k += 1

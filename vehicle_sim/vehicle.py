@@ -263,7 +263,8 @@ class Vehicle:
 
     def _input(self) -> np.ndarray:
         if self.mode == Mode.LOCAL:
-            return local_law(self.plant.x, self.scenario.K, np.array(self.scenario.run.target_state))
+            target = np.array(self.scenario.run.target_state)
+            return local_law(self.plant.x, self.scenario.K, target)
         if self.mode == Mode.MPC:
             u = self.buffer.input_at(self.time_ms)
             if u is not None:
