@@ -1,1 +1,39 @@
-"""(in progress)"""
+"""logs: MCAP recording of the Zenoh bus, replay, reports, figures and the bandwidth bench.
+
+The project proves what the self-triggered controller saves from recordings, not from
+counters in the code: bandwidth is the sum of the recorded payloads (one MAVLink 2 frame per
+Zenoh sample), per key and direction. See docs/logs.md.
+
+Modules:
+
+* :mod:`logs.channels` — keys, directions, encodings, the JSON mirror.
+* :mod:`logs.writer` — :class:`McapLog`, the thread-safe writer that always finishes its file.
+* :mod:`logs.reader` — :func:`read_recording`, also for files whose writer was killed.
+* :mod:`logs.recorder` — the `stmpc record` process.
+* :mod:`logs.replay` — `stmpc replay` (onto the bus, or ``--verify`` the controller).
+* :mod:`logs.report` — `stmpc report` (imports matplotlib).
+* :mod:`logs.figures` — Figures 1-4 from the in-process simulation (imports matplotlib).
+* :mod:`logs.bandwidth` — `stmpc bench bandwidth`.
+"""
+
+from logs.channels import MESSAGE_ENCODING, SCHEMA_ENCODING, TO_CONTROLLER, TO_VEHICLE, direction
+from logs.reader import Frame, Recording, RecordingError, read_recording
+from logs.replay import Difference, VerifyResult, replay, verify_recording
+from logs.writer import McapLog
+
+__all__ = [
+    "MESSAGE_ENCODING",
+    "SCHEMA_ENCODING",
+    "TO_VEHICLE",
+    "TO_CONTROLLER",
+    "direction",
+    "McapLog",
+    "Frame",
+    "Recording",
+    "RecordingError",
+    "read_recording",
+    "replay",
+    "verify_recording",
+    "VerifyResult",
+    "Difference",
+]

@@ -1,0 +1,133 @@
+"""`stmpc record`, `stmpc replay` and `stmpc report` (registered by stmpc.processes)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import threading
+from datetime import datetime
+from typing import Any
+
+from stmpc.transport import Keys, add_transport_flags, options_from_args
+
+__all__ = ["add_logs_parsers"]
+
+
+def _interrupt_once() -> None:
+    """SIGINT and SIGTERM raise KeyboardInterrupt in the main thread, once: a second signal
+    must not interrupt the finishing of the file, so further ones are ignored."""
+
+    def handler(signum: int, frame: Any) -> None:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+
+
+def cmd_record(a: argparse.Namespace) -> int:
+    from logs.recorder import recording_metadata, run_recorder
+
+    keys = Keys(a.vehicle_id)
+    out = a.out or f"runs/record-{datetime.now().strftime('%Y%m%d-%H%M%S')}.mcap"
+    meta = recording_metadata(a.scenario, a.policy, a.seed, keys)
+    _interrupt_once()
+    print(f"record: {out} <- stmpc/** ({', '.join(options_from_args(a).connect or ())})",
+          file=sys.stderr, flush=True)
+    ready = threading.Event()
+    if a.print_ready:
+        def announce() -> None:
+            ready.wait()
+            try:
+                sys.stdout.write(json.dumps({"ready": True, "path": out}) + "\n")
+                sys.stdout.flush()
+            except OSError:  # nobody reads any more (the demo was stopped)
+                pass
+        threading.Thread(target=announce, daemon=True).start()
+    summary = run_recorder(out, options_from_args(a), keys, meta=meta,
+                           until_vehicle_leaves=a.until_vehicle_leaves, ready=ready,
+                           max_unflushed_s=a.max_unflushed_s)
+    sys.stdout.write(json.dumps(summary) + "\n")
+    sys.stdout.flush()
+    return 0
+
+
+def cmd_replay(a: argparse.Namespace) -> int:
+    from logs.reader import read_recording
+
+    rec = read_recording(a.path)
+    if a.verify:
+        from logs.replay import verify_recording
+
+        result = verify_recording(rec)
+        if a.json:
+            sys.stdout.write(json.dumps(result.to_dict()) + "\n")
+        else:
+            print(result.describe())
+        return 0 if result.ok else 1
+    from logs.replay import replay
+
+    _interrupt_once()
+    speed = None if a.fast else a.speed
+    try:
+        out = replay(rec, options_from_args(a), speed=speed, wait_subscribers_s=a.wait_s)
+    except KeyboardInterrupt:
+        print("replay: interrupted", file=sys.stderr)
+        return 130
+    if a.json:
+        sys.stdout.write(json.dumps(out) + "\n")
+    else:
+        print(f"replay: {out['published']} frames on {len(out['keys'])} keys "
+              f"in {out['wall_s']:.3f} s")
+    return 0
+
+
+def cmd_report(a: argparse.Namespace) -> int:
+    from logs.report import print_report, report_recording
+
+    out = report_recording(a.path, out_dir=a.out, figures=not a.no_figures)
+    if a.json:
+        sys.stdout.write(json.dumps(out) + "\n")
+    else:
+        print_report(out)
+    return 0
+
+
+def add_logs_parsers(sub: Any) -> None:
+    r = sub.add_parser("record", help="record every sample on stmpc/** to an MCAP file")
+    r.add_argument("--out", default=None, metavar="PATH", help="the .mcap file to write")
+    r.add_argument("--scenario", default=None, help="for the metadata (and replay --verify)")
+    r.add_argument("--policy", default=None, help="for the metadata")
+    r.add_argument("--seed", type=int, default=None, help="for the metadata")
+    r.add_argument("--until-vehicle-leaves", action="store_true",
+                   help="stop when the vehicle's liveliness token goes away")
+    r.add_argument("--print-ready", action="store_true",
+                   help='print {"ready": true} on stdout once subscribed (before the summary)')
+    r.add_argument("--max-unflushed-s", type=float, default=0.5,
+                   help="longest a message waits in memory before it is on disk")
+    add_transport_flags(r, listens=False)
+    r.set_defaults(func=cmd_record)
+
+    p = sub.add_parser("replay", help="re-publish a recording, or --verify the controller on it")
+    p.add_argument("path", metavar="RUN.mcap")
+    speed = p.add_mutually_exclusive_group()
+    speed.add_argument("--speed", type=float, default=1.0, help="time scale (2 = twice as fast)")
+    speed.add_argument("--fast", action="store_true", help="as fast as possible")
+    p.add_argument("--verify", action="store_true",
+                   help="no network: re-run the controller on the recorded states and compare")
+    p.add_argument("--wait-s", type=float, default=5.0,
+                   help="wait up to this long for a subscriber before publishing")
+    p.add_argument("--json", action="store_true")
+    add_transport_flags(p, listens=False)
+    p.set_defaults(func=cmd_replay)
+
+    q = sub.add_parser("report", help="messages, bytes and figures from a recording")
+    q.add_argument("path", metavar="RUN.mcap")
+    q.add_argument("--out", default=None, metavar="DIR", help="where the PNGs go "
+                   "(default: beside the recording, in RUN-report/)")
+    q.add_argument("--no-figures", action="store_true")
+    q.add_argument("--json", action="store_true")
+    q.set_defaults(func=cmd_report)

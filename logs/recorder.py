@@ -1,0 +1,195 @@
+"""The recorder process (`stmpc record`): every sample on ``stmpc/**`` into one MCAP file.
+
+One Zenoh session, one subscriber, one :class:`logs.writer.McapLog`. Each sample's payload is
+written byte for byte with ``log_time`` = receipt (wall clock, ns) and ``publish_time`` = the
+sample's Zenoh timestamp (the publishers attach one), else the receipt time.
+
+With ``until_vehicle_leaves`` it stops by itself: when the vehicle's liveliness token
+(``stmpc/<vehicle>/alive/vehicle``) goes away after having been seen, and then the controller's
+too (it leaves when the vehicle does, after its last trajectory), or ``linger_s`` later.
+Frames from the two nodes come over different links; waiting for the controller's token, which
+it drops after its last publication, means its last trajectory is not cut off.
+
+Rule: the recorder holds no signing key. It decodes frames for the JSON mirror without
+verifying them, so no key can reach a log.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import queue
+import threading
+import time
+from datetime import datetime, timezone
+from importlib import metadata as importlib_metadata
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from logs.writer import McapLog
+from stmpc.transport import Keys, TransportOptions, zenoh_config
+
+__all__ = ["run_recorder", "recording_metadata", "SUBSCRIBE_KEY", "recorder_alive_key"]
+
+SUBSCRIBE_KEY = "stmpc/**"
+
+
+def recorder_alive_key(keys: Keys) -> str:
+    """The recorder's liveliness token: seen by others once its subscriber is declared."""
+    return f"stmpc/{keys.vehicle_id}/alive/recorder"
+
+
+def _version(dist: str) -> str:
+    try:
+        return importlib_metadata.version(dist)
+    except importlib_metadata.PackageNotFoundError:
+        return "unknown"
+
+
+def _scenario_text(name_or_path: str) -> str | None:
+    """The TOML of a scenario, resolved as :func:`stmpc.scenario.load_scenario` does."""
+    path = Path(name_or_path)
+    if path.suffix == ".toml" or path.exists():
+        return path.read_text() if path.is_file() else None
+    res = resources.files("stmpc.scenarios").joinpath(f"{name_or_path}.toml")
+    return res.read_text() if res.is_file() else None
+
+
+def recording_metadata(scenario: str | None, policy: str | None, seed: int | None,
+                       keys: Keys) -> dict[str, str]:
+    """The ``stmpc`` metadata record: what was run, and with which versions.
+
+    The scenario's TOML is kept whole, so ``replay --verify`` needs nothing but the file.
+    """
+    meta = {
+        "scenario": scenario or "",
+        "policy": policy or "",
+        "seed": "" if seed is None else str(seed),
+        "vehicle_id": keys.vehicle_id,
+        "key_expr": SUBSCRIBE_KEY,
+        "started_utc": datetime.now(timezone.utc).isoformat(timespec="milliseconds"),
+        "signing": "frames are stored as sent (signed); no signing key is ever recorded",
+        "versions": json.dumps({
+            "stmpc": _version("stmpc"),
+            "eclipse-zenoh": _version("eclipse-zenoh"),
+            "pymavlink": _version("pymavlink"),
+            "mcap": _version("mcap"),
+            "python": platform.python_version(),
+        }),
+    }
+    text = _scenario_text(scenario) if scenario else None
+    if text is not None:
+        from stmpc.scenario import parse_scenario
+        import tomllib
+
+        s = parse_scenario(tomllib.loads(text))
+        meta["scenario_toml"] = text
+        meta["samples"] = str(s.run.samples)
+        meta["sample_period_s"] = repr(s.run.sample_period_s)
+    return meta
+
+
+def _box(meta: dict[str, str]) -> np.ndarray | None:
+    text = meta.get("scenario_toml")
+    if not text:
+        return None
+    import tomllib
+
+    from stmpc.scenario import parse_scenario
+
+    return parse_scenario(tomllib.loads(text)).limits.box
+
+
+def publish_time_ns(sample: Any) -> int | None:
+    """The sample's Zenoh timestamp in ns since the Unix epoch, or None if it has none."""
+    ts = sample.timestamp
+    if ts is None:
+        return None
+    as_ntp64 = getattr(ts, "get_time_as_ntp64", None)
+    if as_ntp64 is not None:
+        return int(as_ntp64().as_nanos())  # NTP64 here counts from the Unix epoch
+    return int(ts.get_time().timestamp() * 1_000_000_000)  # datetime: microseconds only
+
+
+def run_recorder(path: str | Path, transport: TransportOptions, keys: Keys, *,
+                 meta: dict[str, str], until_vehicle_leaves: bool = False,
+                 stop: threading.Event | None = None, ready: threading.Event | None = None,
+                 max_unflushed_s: float = 0.5, linger_s: float = 2.0) -> dict[str, Any]:
+    """Record until ``stop`` is set, KeyboardInterrupt (SIGINT, or SIGTERM made one), or the
+    vehicle leaves; the file is finished in every case.
+
+    Returns the recorder's summary: per-key messages and bytes, bytes per direction, path.
+    """
+    import zenoh
+
+    stop = stop or threading.Event()
+    inbox: queue.Queue[tuple[str, bool]] = queue.Queue()
+
+    with McapLog(path, metadata=meta, box=_box(meta), max_unflushed_s=max_unflushed_s) as log:
+
+        def on_sample(sample: Any) -> None:
+            log_time = time.time_ns()
+            if sample.kind != zenoh.SampleKind.PUT:
+                return
+            log.write(str(sample.key_expr), sample.payload.to_bytes(), log_time,
+                      publish_time_ns(sample))
+
+        def on_alive(who: str) -> Any:
+            def callback(sample: Any) -> None:
+                inbox.put((who, sample.kind == zenoh.SampleKind.PUT))
+            return callback
+
+        with zenoh.open(zenoh_config(transport)) as session:
+            session.declare_subscriber(SUBSCRIBE_KEY, on_sample)
+            if until_vehicle_leaves:
+                live = session.liveliness()
+                live.declare_subscriber(keys.vehicle_alive, on_alive("vehicle"), history=True)
+                live.declare_subscriber(keys.controller_alive, on_alive("controller"),
+                                        history=True)
+            token = session.liveliness().declare_token(recorder_alive_key(keys))
+            threading.Thread(target=lambda: (stop.wait(), inbox.put(("stop", True))),
+                             daemon=True, name="recorder-stop").start()
+            ready = ready or threading.Event()
+            if not until_vehicle_leaves:
+                ready.set()
+            interrupted = False
+            try:
+                _wait(inbox, linger_s, ready)
+            except KeyboardInterrupt:  # SIGINT / SIGTERM: close the session, finish the file
+                interrupted = True
+            token.undeclare()
+        log.finish()
+        return {**log.stats(), "interrupted": interrupted}
+
+
+def _wait(inbox: queue.Queue[tuple[str, bool]], linger_s: float, ready: threading.Event
+          ) -> None:
+    """Block until told to stop, or until the vehicle has come and gone (see module doc).
+
+    ``ready`` is set when the vehicle is first seen: then this session is connected to it, and
+    its subscriber is declared there, before the vehicle can publish anything.
+    """
+    vehicle_seen = False
+    controller_alive = False
+    left_at: float | None = None
+    while True:
+        timeout = None if left_at is None else max(0.0, left_at + linger_s - time.monotonic())
+        try:
+            who, alive = inbox.get(timeout=timeout)
+        except queue.Empty:
+            return  # the controller stayed: linger over
+        if who == "stop":
+            return
+        if who == "vehicle":
+            if alive:
+                vehicle_seen, left_at = True, None
+                ready.set()
+            elif vehicle_seen:
+                left_at = time.monotonic()
+        elif who == "controller":
+            controller_alive = alive
+        if left_at is not None and not controller_alive:
+            return

@@ -1,0 +1,247 @@
+"""Replay a recording onto the bus, or verify the controller against it.
+
+:func:`replay` re-publishes every raw frame on its key, byte for byte, in the order and with
+the spacing of the publishers' timestamps (``publish_time``), scaled by ``speed``, or as fast
+as possible. Zenoh timestamps come from hybrid logical clocks, so that order is causal even
+across hosts (log-time order at the recorder is not: two links, two latencies).
+
+:func:`verify_recording` needs no network. It re-runs a fresh :class:`controller.Controller`
+(scenario and policy from the metadata record) on the recorded states, in order, and compares
+each trajectory it makes with the recorded trajectory of the same rank: trigger times and
+flags equal, codes within ±1 (one quantization step: a solver on another machine may round the
+other way). Pairing by rank, not by log time, because the recorder hears the two directions on
+different links.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+import tomllib
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+from logs.reader import Recording
+from protocol import InputTrajectory, VehicleState
+from stmpc.transport import TransportOptions, zenoh_config
+
+__all__ = ["replay", "verify_recording", "VerifyResult", "Difference", "CODE_TOLERANCE"]
+
+CODE_TOLERANCE = 1  # codes: one quantization step
+
+
+# -- replay onto the bus -------------------------------------------------------------------
+
+def replay(rec: Recording, transport: TransportOptions, *, speed: float | None = 1.0,
+           wait_subscribers_s: float = 5.0, stop: threading.Event | None = None
+           ) -> dict[str, Any]:
+    """Publish the recording's raw frames on their keys; returns what was published.
+
+    speed : time scale (2.0 = twice as fast); None = as fast as possible.
+    wait_subscribers_s : wait up to this long for a subscriber to match one of the keys, so
+        the first frames are not published into the void.
+    """
+    import zenoh
+
+    if speed is not None and speed <= 0:
+        raise ValueError("speed must be > 0 (or None for as fast as possible)")
+    stop = stop or threading.Event()
+    frames = sorted(rec.frames, key=lambda f: (f.publish_time_ns, f.log_time_ns))
+    keys = sorted({f.key for f in frames})
+    published = 0
+    with zenoh.open(zenoh_config(transport)) as session:
+        matched = threading.Event()
+        pubs: dict[str, Any] = {}
+        listeners = []
+        for key in keys:
+            # BLOCK: under CPU load Zenoh's DROP gives up on a frame after 1 ms in the queue
+            pub = pubs[key] = session.declare_publisher(
+                key, express=True, congestion_control=zenoh.CongestionControl.BLOCK)
+            listeners.append(pub.declare_matching_listener(
+                lambda status: matched.set() if _matching(status) else None))
+            if _matching(pub.matching_status):
+                matched.set()
+        matched.wait(wait_subscribers_s)
+        t0 = time.monotonic()
+        base = frames[0].publish_time_ns if frames else 0
+        for f in frames:
+            if speed is not None:
+                due = t0 + (f.publish_time_ns - base) / 1e9 / speed
+                if stop.wait(max(0.0, due - time.monotonic())):
+                    break  # told to stop while waiting for this frame's time
+            elif stop.is_set():
+                break
+            pubs[f.key].put(f.data, timestamp=session.new_timestamp())
+            published += 1
+        wall_s = time.monotonic() - t0
+    return {"published": published, "frames": len(frames), "keys": keys,
+            "wall_s": wall_s, "subscriber_matched": matched.is_set(), "speed": speed}
+
+
+def _matching(status: Any) -> bool:
+    # zenoh 1.x returns a MatchingStatus (its stubs say bool, and it is always truthy)
+    return bool(getattr(status, "matching", status))
+
+
+# -- verify the controller on the recorded states ------------------------------------------
+
+@dataclass(frozen=True)
+class Difference:
+    """The first place the recomputed decisions leave the recording.
+
+    time_ms : the vehicle time (ms) of the state the controller answered.
+    index : rank of the trajectory (0 = the first one sent).
+    field : the field that differs ("next_trigger_ms", "codes[7]", "trajectory", ...).
+    """
+
+    time_ms: int
+    index: int
+    field: str
+    recorded: Any
+    recomputed: Any
+
+    def describe(self) -> str:
+        return (f"t = {self.time_ms / 1000:g} s (trajectory #{self.index}): {self.field} "
+                f"recorded {self.recorded!r}, recomputed {self.recomputed!r}")
+
+
+@dataclass
+class VerifyResult:
+    ok: bool
+    scenario: str
+    policy: str
+    lead_samples: int
+    states: int
+    trajectories_recorded: int
+    trajectories_recomputed: int
+    compared: int
+    max_code_diff: int
+    complete_recording: bool
+    difference: Difference | None = None
+    notes: list[str] = field(default_factory=list)
+
+    def to_dict(self) -> dict[str, Any]:
+        out = asdict(self)
+        out["difference"] = asdict(self.difference) if self.difference else None
+        return out
+
+    def describe(self) -> str:
+        head = (f"replay --verify: policy {self.policy}, scenario {self.scenario}, "
+                f"{self.states} states, {self.compared} trajectories compared "
+                f"(recorded {self.trajectories_recorded}, recomputed "
+                f"{self.trajectories_recomputed}), max code difference {self.max_code_diff}")
+        tail = "OK: same decisions" if self.ok else (
+            "DIFFERENT: " + (self.difference.describe() if self.difference else "?"))
+        return "\n".join([head, *self.notes, tail])
+
+
+def _scenario_of(rec: Recording) -> Any:
+    from stmpc.scenario import load_scenario, parse_scenario
+
+    text = rec.scenario_toml()
+    if text:
+        return parse_scenario(tomllib.loads(text))
+    name = rec.metadata.get("scenario")
+    if not name:
+        raise ValueError(f"{rec.path}: no scenario in the metadata record; cannot verify")
+    return load_scenario(name)
+
+
+def _fresh_states(rec: Recording) -> list[VehicleState]:
+    """Recorded states in order, less the frames the controller's codec would refuse as
+    replays (a signing timestamp not after the last on its stream)."""
+    from logs.channels import frame_info
+
+    last: dict[tuple[int, int, int], int] = {}
+    out: list[VehicleState] = []
+    for f in rec.frames_on("state"):
+        msg = f.decode()
+        if not isinstance(msg, VehicleState):
+            continue
+        info = frame_info(f.data)
+        if info is not None and info.signing_timestamp is not None:
+            prev = last.get(info.stream)
+            if prev is not None and info.signing_timestamp <= prev:
+                continue
+            last[info.stream] = info.signing_timestamp
+        out.append(msg)
+    return out
+
+
+def _compare(index: int, time_ms: int, rec: InputTrajectory, new: InputTrajectory
+             ) -> tuple[Difference | None, int]:
+    """(first difference or None, max code difference) of one pair of trajectories."""
+    for name in ("start_ms", "next_trigger_ms", "period_ms", "flags", "event_threshold_cm",
+                 "count"):
+        a, b = getattr(rec, name), getattr(new, name)
+        if a != b:
+            return Difference(time_ms, index, name, int(a), int(b)), 0
+    worst = 0
+    for i, (a, b) in enumerate(zip(rec.codes, new.codes, strict=True)):
+        d = abs(a - b)
+        if d > CODE_TOLERANCE:
+            return Difference(time_ms, index, f"codes[{i}]", a, b), d
+        worst = max(worst, d)
+    return None, worst
+
+
+def _summary(t: InputTrajectory) -> str:
+    return (f"trajectory id {t.trajectory_id} start_ms {t.start_ms} next_trigger_ms "
+            f"{t.next_trigger_ms} count {t.count}")
+
+
+def verify_recording(rec: Recording) -> VerifyResult:
+    """Re-run the controller on ``rec``'s states; see the module docstring."""
+    from controller.controller import Controller
+    from controller.policies import make_policy
+
+    scenario = _scenario_of(rec)
+    policy_name = rec.metadata.get("policy") or ""
+    if not policy_name:
+        raise ValueError(f"{rec.path}: no policy in the metadata record; cannot verify")
+    states = _fresh_states(rec)
+    recorded = [m for m in (f.decode() for f in rec.frames_on("trajectory"))
+                if isinstance(m, InputTrajectory)]
+    notes: list[str] = []
+    lead = _lead_samples(rec, states, recorded, scenario.run.period_ms, notes)
+    ctl = Controller(scenario, make_policy(policy_name, scenario), lead_samples=lead)
+    result = VerifyResult(True, scenario.name, policy_name, lead, len(states), len(recorded), 0,
+                          0, 0, rec.complete, notes=notes)
+    if not rec.complete:
+        notes.append("note: the recording was not finished (its recorder was killed)")
+    for state in states:
+        new = ctl.on_state(state)
+        if new is None:
+            continue
+        index = result.trajectories_recomputed
+        result.trajectories_recomputed += 1
+        if result.difference is not None:
+            continue  # keep counting, report the first difference only
+        if index >= len(recorded):
+            result.difference = Difference(state.time_ms, index, "trajectory", None,
+                                           _summary(new))
+            continue
+        diff, worst = _compare(index, state.time_ms, recorded[index], new)
+        result.compared += 1
+        result.max_code_diff = max(result.max_code_diff, worst)
+        result.difference = diff
+    if result.difference is None and len(recorded) > result.trajectories_recomputed:
+        extra = recorded[result.trajectories_recomputed]
+        result.difference = Difference(extra.start_ms, result.trajectories_recomputed,
+                                       "trajectory", _summary(extra), None)
+    result.ok = result.difference is None
+    return result
+
+
+def _lead_samples(rec: Recording, states: list[VehicleState], trajectories: list[InputTrajectory],
+                  period_ms: int, notes: list[str]) -> int:
+    """The controller's delay compensation: from the metadata, else from the first answer
+    (its start_ms is the first state's time plus lead samples)."""
+    if rec.metadata.get("lead_samples"):
+        return int(rec.metadata["lead_samples"])
+    if not states or not trajectories:
+        return 0
+    lead = max(0, (trajectories[0].start_ms - states[0].time_ms) // period_ms)
+    if lead:
+        notes.append(f"note: lead_samples = {lead}, inferred from the first trajectory")
+    return lead
