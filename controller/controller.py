@@ -8,14 +8,21 @@ t_{n+1} on that committed plan, and check the previous trigger's promise (eq. 24
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from controller.ocp import Ocp, OcpSolution
 from controller.policies import TriggerContext, TriggerDecision, TriggerPolicy, lq
-from protocol import InputTrajectory, Mode, Reason, TrajectoryFlags, VehicleState
-from protocol import dequantize, quantize
+from protocol import (
+    InputTrajectory,
+    Mode,
+    Reason,
+    TrajectoryFlags,
+    VehicleState,
+    dequantize,
+    quantize,
+)
 from stmpc.kinematics import rollout
 from stmpc.scenario import Scenario
 
@@ -96,7 +103,8 @@ class Controller:
         period = s.run.period_ms
         measured = np.array([state.x_m, state.y_m, state.heading_rad], dtype=float)
         start_ms = state.time_ms + self.lead_samples * period
-        x = rollout(measured, self._lead_inputs(state), s.dt)[-1]
+        lead_inputs = self._lead_inputs(state)
+        x = rollout(measured, lead_inputs, s.dt)[-1]
         if self.policy.dual_mode and s.in_terminal_set(x):
             self._prev_decision = None
             d = TriggerDecision(1, 0, None, TrajectoryFlags.DUAL_MODE)
@@ -120,8 +128,12 @@ class Controller:
         applied = dequantize(codes, s.limits.box)
         states = rollout(x, applied, s.dt)
         cost = self.ocp.cost_of(states, applied)
-        ctx = TriggerContext(s, states, applied, cost)
+        ctx = TriggerContext(s, states, applied, cost, lead_inputs)
         decision = self.policy.decide(ctx)
+        if decision.interval_samples < self.lead_samples:
+            # The next measurement cannot come before this plan starts: with one request in
+            # flight, the link's round trip bounds the trigger rate. Say so, do not pretend.
+            decision = replace(decision, interval_samples=self.lead_samples, promise=None)
         if fallback:  # retry at the next sample; claim nothing
             decision = TriggerDecision(1, 1, None, decision.flags, decision.event_threshold_m)
         self._check_promise(cost, start_ms)

@@ -10,7 +10,7 @@ can check the promise at the next trigger. Derivations: docs/theory.md.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
@@ -47,6 +47,13 @@ class TriggerContext:
     states: np.ndarray
     inputs: np.ndarray
     cost: float
+    lead_inputs: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+
+    @property
+    def lead(self) -> int:
+        """Delay compensation: samples between the measurement and the plan's start, applied
+        open loop with ``lead_inputs`` (0 in lockstep)."""
+        return len(self.lead_inputs)
 
 
 @dataclass(frozen=True)
@@ -254,21 +261,28 @@ class StructuredRule:
     def decide(self, ctx: TriggerContext) -> TriggerDecision:
         s = self.scenario
         n = len(ctx.inputs)
+        lead = ctx.lead
         q = np.array(s.ocp.state_weights)
         p = np.diag(s.P)
         e_hat = ctx.states - self._target
         costs = stage_costs(ctx)
         energy = np.sum(p * e_hat * e_hat, axis=1)  # E(x_hat_k)
         tail = np.concatenate([np.cumsum(costs[::-1])[::-1], [0.0]]) + energy[n]  # T_k
-        b_pos, b_head = self.deviation_bounds(ctx.inputs, n)
+        # Open loop since the measurement: the lead inputs, then the plan's.
+        b_pos, b_head = self.deviation_bounds(np.vstack([ctx.lead_inputs, ctx.inputs]), n + lead)
         speed = np.linalg.norm(ctx.inputs[:, :2], axis=1)
+        run = np.concatenate([[0.0], np.cumsum(speed * s.dt)])
         planar_max = min(s.limits.surge_max_mps, s.limits.sway_max_mps)
         weighted = s.dt * q * e_hat[:-1]
         prefix = np.vstack([np.zeros((1, 3)), np.cumsum(weighted, axis=0)])  # sum_{k<j}
         m_ok = 0
         promise = None
-        for m in range(1, n + 1):
-            bp, bh = float(b_pos[m]), float(b_head[m])
+        for m in range(max(1, lead), n + 1):
+            # The next measurement comes m samples after this one, lead samples before plan
+            # index m; from it the next plan is predicted over the lead with these same
+            # (unrotated) inputs, so a heading error turns into position error meanwhile.
+            bh = float(b_head[m])
+            bp = float(b_pos[m]) + bh * float(run[m] - run[m - lead])
             kf = np.arange(m, n + 1)
             worst = self._local_region(e_hat[kf], bp, bh)
             steps = n + m - kf
@@ -288,8 +302,9 @@ class StructuredRule:
                 break
             m_ok = m
             promise = gained - best
-        m = max(m_ok, 1)
+        m = max(m_ok, 1, lead)
         send = min(m + s.trigger.reserve_samples, n)
+        # beta(j dt) for j samples since the measurement (what the vehicle can observe)
         bound = tuple(float(math.hypot(b_pos[j], b_head[j])) for j in range(m + 1))
         return TriggerDecision(m, send, promise, _flags(True), bound_m=bound)
 
