@@ -72,8 +72,20 @@ class Recording:
     mirrors: Counter[str] = field(default_factory=Counter)
     metadata: dict[str, str] = field(default_factory=dict)
     channels: dict[str, dict[str, str]] = field(default_factory=dict)
+    topics: dict[int, str] = field(default_factory=dict)  # channel id -> topic
     statistics: Statistics | None = None
     complete: bool = True
+
+    def statistics_match(self) -> bool | None:
+        """Whether the summary's Statistics (message count, per channel) agree with the
+        messages read; None for a file without a summary."""
+        st = self.statistics
+        if st is None:
+            return None
+        counted = Counter(f.key for f in self.frames) + self.mirrors
+        per_channel = {cid: st.channel_message_counts.get(cid, 0) for cid in self.topics}
+        return (st.message_count == sum(counted.values())
+                and all(counted[self.topics[cid]] == n for cid, n in per_channel.items()))
 
     def keys(self) -> list[str]:
         return sorted({f.key for f in self.frames})
@@ -116,6 +128,7 @@ def read_recording(path: str | Path) -> Recording:
             rec = Recording(p, statistics=summary.statistics)
             for channel in summary.channels.values():
                 rec.channels[channel.topic] = _channel_info(channel)
+                rec.topics[channel.id] = channel.topic
             for _, channel, message in reader.iter_messages(log_time_order=True):
                 _add(rec, channel, message)
             for meta in reader.iter_metadata():
@@ -138,6 +151,7 @@ def _read_linear(path: Path, f: Any) -> Recording:
             if isinstance(record, Channel):
                 channels[record.id] = record
                 rec.channels[record.topic] = _channel_info(record)
+                rec.topics[record.id] = record.topic
             elif isinstance(record, Message) and record.channel_id in channels:
                 messages.append((channels[record.channel_id], record))
             elif isinstance(record, Metadata) and record.name == "stmpc":

@@ -1,0 +1,191 @@
+"""`stmpc report RUN.mcap`: what a recording says, from the recording alone.
+
+Per key and per direction: messages, bytes (the sum of the recorded payloads) and bytes per
+second; OCP solves (trajectories that carry inputs); the trigger times; and Figures 1-4.
+
+Bytes per second are over the run's duration on the vehicle's clock, ``samples x period``
+(samples from the vehicle's final VehicleStatus, else from the scenario in the metadata): a
+run in simulated time lasts milliseconds of wall clock, so the log-time span (also reported)
+would be meaningless there.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from logs.channels import OTHER, TO_CONTROLLER, TO_VEHICLE, direction
+from logs.reader import Recording, read_recording
+from protocol import InputTrajectory, Reason, VehicleState, VehicleStatus, dequantize
+
+__all__ = ["report_recording", "print_report", "recording_series"]
+
+
+def _scenario(rec: Recording) -> Any:
+    from stmpc.scenario import load_scenario, parse_scenario
+
+    text = rec.scenario_toml()
+    if text:
+        return parse_scenario(tomllib.loads(text))
+    name = rec.metadata.get("scenario")
+    return load_scenario(name) if name else None
+
+
+def _duration(rec: Recording, scenario: Any) -> tuple[float, str, int | None]:
+    """(duration s, how it was found, samples or None)."""
+    statuses = [m for m in (f.decode() for f in rec.frames_on("status"))
+                if isinstance(m, VehicleStatus)]
+    period_s = scenario.dt if scenario is not None else None
+    if period_s is None and rec.metadata.get("sample_period_s"):
+        period_s = float(rec.metadata["sample_period_s"])
+    if period_s is not None:
+        ends = [m for m in statuses if m.reason == Reason.END]
+        if ends:
+            return ends[-1].samples * period_s, "samples x period (vehicle's END status)", \
+                ends[-1].samples
+        samples = scenario.run.samples if scenario is not None else (
+            int(rec.metadata["samples"]) if rec.metadata.get("samples") else None)
+        if samples is not None:
+            return samples * period_s, "samples x period (scenario)", samples
+    span = _log_span_s(rec)
+    return span, "log_time span", None
+
+
+def _log_span_s(rec: Recording) -> float:
+    if len(rec.frames) < 2:
+        return 0.0
+    return (rec.frames[-1].log_time_ns - rec.frames[0].log_time_ns) / 1e9
+
+
+def _per_s(n: int, duration_s: float) -> float | None:
+    return round(n / duration_s, 3) if duration_s > 0 else None
+
+
+def report_recording(path: str | Path, *, out_dir: str | Path | None = None,
+                     figures: bool = True) -> dict[str, Any]:
+    """The report of one recording as a dict (what `stmpc report --json` prints)."""
+    rec = read_recording(path)
+    scenario = _scenario(rec)
+    duration_s, duration_source, samples = _duration(rec, scenario)
+    keys: dict[str, dict[str, Any]] = {}
+    dirs: dict[str, Counter[str]] = {d: Counter() for d in (TO_VEHICLE, TO_CONTROLLER, OTHER)}
+    for f in rec.frames:
+        k = keys.setdefault(f.key, {"messages": 0, "bytes": 0, "direction": direction(f.key)})
+        k["messages"] += 1
+        k["bytes"] += len(f.data)
+        dirs[f.direction]["messages"] += 1
+        dirs[f.direction]["bytes"] += len(f.data)
+    for k in keys.values():
+        k["bytes_per_s"] = _per_s(k["bytes"], duration_s)
+    trajectories = [m for m in (f.decode() for f in rec.frames_on("trajectory"))
+                    if isinstance(m, InputTrajectory)]
+    solves = [t for t in trajectories if t.count > 0]
+    total = rec.bytes()
+    out: dict[str, Any] = {
+        "path": str(rec.path),
+        "complete": rec.complete,
+        "metadata": {k: v for k, v in rec.metadata.items()
+                     if k not in ("scenario_toml", "versions")},
+        "versions": rec.versions(),
+        "duration_s": duration_s,
+        "duration_source": duration_source,
+        "samples": samples,
+        "log_span_s": _log_span_s(rec),
+        "keys": dict(sorted(keys.items())),
+        "directions": {
+            d: {"messages": c["messages"], "bytes": c["bytes"],
+                "bytes_per_s": _per_s(c["bytes"], duration_s)}
+            for d, c in dirs.items() if d != OTHER or c["messages"]
+        },
+        "total": {"messages": rec.count(TO_VEHICLE) + rec.count(TO_CONTROLLER), "bytes": total,
+                  "bytes_per_s": _per_s(total, duration_s)},
+        "solves": len(solves),
+        "trajectories": len(trajectories),
+        "states": len(rec.frames_on("state")),
+        "trigger_times_s": [t.start_ms / 1000 for t in solves],
+        "statistics_match": rec.statistics_match(),
+        "undecoded": sum(1 for f in rec.frames if f.decode() is None),
+        "figures": [],
+    }
+    if figures and scenario is not None and samples:
+        target = Path(out_dir) if out_dir is not None else rec.path.with_name(
+            rec.path.stem + "-report")
+        out["figures"] = _figures(rec, scenario, samples, target)
+    return out
+
+
+def recording_series(rec: Recording, scenario: Any) -> Any:
+    """The recording as a sparse :class:`logs.plots.Series`: the trigger states as points,
+    and each received plan rolled out open loop from the state it answered."""
+    from logs.plots import SELF_COLOR, TIME_COLOR, Series
+    from stmpc.kinematics import rollout
+
+    states = [m for m in (f.decode() for f in rec.frames_on("state"))
+              if isinstance(m, VehicleState)]
+    by_time = {s.time_ms: s for s in states}
+    plans = []
+    triggers = []
+    for t in (m for m in (f.decode() for f in rec.frames_on("trajectory"))
+              if isinstance(m, InputTrajectory)):
+        if not t.count:
+            continue
+        triggers.append(t.start_ms / 1000)
+        x0 = by_time.get(t.start_ms)
+        if x0 is None:
+            continue  # a delay-compensated plan starts after its state: nothing to anchor it
+        steps = max(1, (t.next_trigger_ms - t.start_ms) // t.period_ms)
+        inputs = dequantize(t.codes, scenario.limits.box)[:steps]
+        xs = rollout(np.array([x0.x_m, x0.y_m, x0.heading_rad]), inputs, t.period_ms / 1000)
+        plans.append((t.start_ms / 1000 + np.arange(len(xs)) * t.period_ms / 1000, xs))
+    policy = rec.metadata.get("policy") or "?"
+    periodic = policy == "periodic"
+    label = f"{'time' if periodic else 'self'}-triggered ({policy}, {len(triggers)} solves)"
+    xy = np.array([[s.x_m, s.y_m, s.heading_rad] for s in states]).reshape(-1, 3)
+    t_s = np.array([s.time_ms / 1000 for s in states])
+    local = [m.time_ms / 1000 for m in (f.decode() for f in rec.frames_on("status"))
+             if isinstance(m, VehicleStatus) and m.reason == Reason.LOCAL_ENTERED]
+    return Series(label, TIME_COLOR if periodic else SELF_COLOR, t_s, xy, triggers,
+                  sparse=True, plans=plans, local_from_s=local[0] if local else None)
+
+
+def _figures(rec: Recording, scenario: Any, samples: int, out_dir: Path) -> list[str]:
+    from logs.plots import draw_figures
+
+    series = recording_series(rec, scenario)
+    if not len(series.states):
+        return []
+    meta = rec.metadata
+    subtitle = (f"recording, scenario {meta.get('scenario', '?')}, seed {meta.get('seed', '?')}")
+    note = (f"From {rec.path.name} alone: points are the recorded trigger states (the vehicle "
+            "sends its state only at triggers); dashed lines the received plan, open loop, "
+            "without the disturbance.")
+    target = (scenario.run.target_state[0], scenario.run.target_state[1])
+    return draw_figures([series], out_dir, samples=samples, dt_s=scenario.dt, target=target,
+                        subtitle=subtitle, note=note)
+
+
+def print_report(r: dict[str, Any]) -> None:
+    meta = r["metadata"]
+    print(f"{r['path']}: scenario {meta.get('scenario', '?')}, policy {meta.get('policy', '?')},"
+          f" seed {meta.get('seed', '?')}{'' if r['complete'] else ' (NOT FINISHED: recovered)'}")
+    print(f"  duration {r['duration_s']:g} s ({r['duration_source']}); log span "
+          f"{r['log_span_s']:.3f} s wall")
+    print(f"  {'key':<28}{'direction':<15}{'messages':>9}{'bytes':>8}{'B/s':>9}")
+    for key, k in r["keys"].items():
+        bps = "" if k["bytes_per_s"] is None else f"{k['bytes_per_s']:.2f}"
+        print(f"  {key:<28}{k['direction']:<15}{k['messages']:>9}{k['bytes']:>8}{bps:>9}")
+    for d, c in r["directions"].items():
+        bps = "" if c["bytes_per_s"] is None else f"{c['bytes_per_s']:.2f}"
+        print(f"  {'(' + d + ')':<28}{'':<15}{c['messages']:>9}{c['bytes']:>8}{bps:>9}")
+    t = r["total"]
+    bps = "" if t["bytes_per_s"] is None else f"{t['bytes_per_s']:.2f}"
+    print(f"  {'(both directions)':<28}{'':<15}{t['messages']:>9}{t['bytes']:>8}{bps:>9}")
+    print(f"  OCP solves (trajectories with inputs) {r['solves']} of {r['trajectories']} "
+          f"trajectories; trigger times (s) {r['trigger_times_s']}")
+    print(f"  summary statistics match the messages: {r['statistics_match']}")
+    for p in r["figures"]:
+        print(f"  {p}")
