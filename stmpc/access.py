@@ -1,39 +1,32 @@
-"""Zenoh access control for stmpc: who may publish what, enforced by Zenoh itself.
+"""Zenoh access control for stmpc: only the controller's identity publishes into the vehicle.
 
-Two layers, both in the Zenoh 1.x session configuration (JSON5), written here for each role:
+Two layers, both in the Zenoh 1.x session configuration (JSON5), written here per role:
 
-* **Authentication** (``transport/auth/usrpwd``): every session presents a user and password;
-  the vehicle and the controller accept a transport only from a user in the dictionary file
-  (``user:password`` per line). A session without credentials, or with a wrong password, gets
-  no transport at all ("UsrPwd extension - Recv InitSyn. Expected extension." /
-  "... Invalid password." in the acceptor's log).
-* **Access control list** (``access_control``): ``default_permission: "deny"``; every
-  authenticated subject may use the vehicle's keys ``stmpc/<vehicle>/**`` (subscribe,
-  liveliness, queries), but a key that one identity owns may be written (``put``, ``delete``,
-  ``liveliness_token``, ingress) only by that identity:
-
-  =============================== ============ ==================
-  key                             owner        enforced by
-  =============================== ============ ==================
-  ``stmpc/<v>/trajectory``        controller   the vehicle
-  ``stmpc/<v>/alive/controller``  controller   the vehicle
-  ``stmpc/<v>/state``, ``status`` vehicle      the controller
-  ``stmpc/<v>/alive/vehicle``     vehicle      the controller
-  =============================== ============ ==================
+* **Authentication** (``transport/auth/usrpwd``): every session presents a user and password.
+  The vehicle and the controller carry the dictionary file (``user:password`` per line) and
+  accept a transport only from a user in it; a session without credentials, or with a wrong
+  password, gets no transport at all.
+* **Access control list** (``access_control``), on the vehicle's session: default deny; any
+  authenticated identity may subscribe under ``stmpc/**`` and receive what the vehicle
+  publishes; only the controller's username may publish into the vehicle, and only on
+  ``stmpc/<vehicle>/trajectory`` and its own liveliness token ``stmpc/<vehicle>/alive/controller``.
 
 Where it is enforced: an ACL acts in the Zenoh node that has it configured, on the messages
-crossing that node's own transports. There is no router here (the eclipse-zenoh Python package
-ships no ``zenohd``): peers talk directly, the vehicle listens and the others connect to it,
-so the rule that guards the vehicle lives in the vehicle's session (its ingress), and the rule
-that guards the controller in the controller's. Peers in ``peer_to_peer`` routing do not forward
-each other's samples, so a sample reaches the vehicle only over a transport the vehicle's own
-ACL filters.
+crossing that node's own transports. There is no router (the eclipse-zenoh Python package ships
+no ``zenohd``): peers talk directly, the vehicle listens and the others connect to it, and peers
+in ``peer_to_peer`` routing do not forward each other's samples, so a sample reaches the vehicle
+only over one of its own transports, and the vehicle's ACL filters that transport's ingress.
+
+Why only the vehicle has an ACL: ``usrpwd`` authenticates the side that opens a transport to
+the side that accepts it, not the other way round. The vehicle accepts, so it knows the
+controller's username; the controller opened its transport to the vehicle, so on the
+controller's side that transport has no username, and an ACL there cannot tell the vehicle
+from anyone else (the controller relies on MAVLink signing for what it receives).
 
 ACL semantics relied on (Zenoh 1.x, ``zenoh/src/net/routing/interceptor``): within one subject
 a matching ``deny`` beats ``allow``; across the subjects a transport matches, one ``allow``
-wins; a message no rule allows gets ``default_permission``. The wildcard subject ``anyone``
-(no properties) matches every transport, the owner's subject only its username, so the owner
-is allowed by its own policy while everyone else hits the deny of ``anyone``'s policy.
+wins; a message no rule allows gets ``default_permission``; a rule matches a message when the
+rule's key expression includes the message's.
 
 Run ``python -m stmpc.access DIR --endpoint tcp/127.0.0.1:7447`` to write the files; pass each
 to its node with ``--zenoh-config FILE`` (docs/access_control.md).
@@ -53,27 +46,24 @@ from typing import Any
 from stmpc.transport import DEFAULT_ENDPOINT, Keys
 
 __all__ = [
-    "ACL_MESSAGES",
     "ROLES",
     "Identity",
-    "owned_keys",
-    "acl_config",
     "session_config",
+    "vehicle_acl",
     "write_access_configs",
 ]
 
-# Every message kind the Zenoh 1.x ACL filters (zenoh-config ``AclMessage``).
-ACL_MESSAGES = (
-    "put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",
-    "liveliness_token", "liveliness_query", "declare_liveliness_subscriber",
-)
-# What writing a key means: a sample, its deletion, or a liveliness token on it.
-_WRITES = ("put", "delete", "liveliness_token")
+# Rule: least privilege, fail closed. default_permission is "deny" and every allow rule names
+# exact message kinds, flows and keys, so a message kind, key or wildcard nobody thought of is
+# refused rather than let through (an allow on "stmpc/**" would also admit a put on the
+# wildcard "stmpc/*/trajectory", which a deny on the exact key does not include).
+_OBSERVE = ("declare_subscriber", "declare_liveliness_subscriber", "liveliness_query")
+_PUBLISH = ("put", "liveliness_token")
 
-# vehicle and controller guard their inputs; recorder observes; intruder is an authenticated
-# identity that is not the controller (for tests and demonstrations of the ACL).
+# recorder: an observer. intruder: an authenticated identity that is not the controller (what
+# a stolen or misused account looks like; for tests and demonstrations of the ACL).
 ROLES = ("vehicle", "controller", "recorder", "intruder")
-_GUARDS = ("vehicle", "controller")  # the roles whose session carries a dictionary and an ACL
+_ACCEPTORS = ("vehicle", "controller")  # sessions that accept only users in the dictionary
 
 
 @dataclass(frozen=True)
@@ -87,46 +77,39 @@ class Identity:
         for name, value in (("user", self.user), ("password", self.password)):
             # The dictionary file is "user:password" per line, trimmed: keep both parseable.
             if not value or value != value.strip() or any(c in value for c in ":\n\r"):
-                raise ValueError(f"{name} must be non-empty, untrimmed, without ':' or newlines")
+                raise ValueError(f"{name} must be non-empty, unpadded, without ':' or newlines")
 
 
-def owned_keys(keys: Keys, guard: str) -> dict[str, list[str]]:
-    """The keys the ``guard`` role accepts writes on, by owner: {owner user: [key, ...]}."""
-    if guard == "vehicle":
-        return {"controller": [keys.trajectory, keys.controller_alive]}
-    if guard == "controller":
-        return {"vehicle": [keys.state, keys.status, keys.vehicle_alive]}
-    raise ValueError(f"no ACL for role {guard!r} (guards: {', '.join(_GUARDS)})")
+def vehicle_acl(keys: Keys, controller_user: str = "controller", *,
+                interfaces: Sequence[str] = ()) -> dict[str, Any]:
+    """The vehicle's ``access_control`` section.
 
-
-def acl_config(keys: Keys, owners: dict[str, list[str]], *,
-               interfaces: Sequence[str] = ()) -> dict[str, Any]:
-    """The ``access_control`` section: anyone may use ``stmpc/<vehicle>/**``; each owned key
-    is written (ingress) only by its owner. ``interfaces``: the owners must also arrive on one
-    of these network interfaces (e.g. the modem's); empty = any interface."""
-    bus = f"stmpc/{keys.vehicle_id}/**"
-    rules: list[dict[str, Any]] = [
-        {"id": "bus", "permission": "allow", "flows": ["ingress", "egress"],
-         "messages": list(ACL_MESSAGES), "key_exprs": [bus]},
-    ]
-    subjects: list[dict[str, Any]] = [{"id": "anyone"}]  # no property: matches every transport
-    policies: list[dict[str, Any]] = []
-    anyone_rules = ["bus"]
-    for owner, owned in owners.items():
-        rules.append({"id": f"only-{owner}-writes", "permission": "deny", "flows": ["ingress"],
-                      "messages": list(_WRITES), "key_exprs": list(owned)})
-        rules.append({"id": f"{owner}-writes", "permission": "allow", "flows": ["ingress"],
-                      "messages": list(_WRITES), "key_exprs": list(owned)})
-        subject: dict[str, Any] = {"id": owner, "usernames": [owner]}
-        if interfaces:
-            subject["interfaces"] = list(interfaces)
-        subjects.append(subject)
-        policies.append({"id": f"{owner}-policy", "rules": [f"{owner}-writes"],
-                         "subjects": [owner]})
-        anyone_rules.append(f"only-{owner}-writes")
-    policies.append({"id": "anyone-policy", "rules": anyone_rules, "subjects": ["anyone"]})
-    return {"enabled": True, "default_permission": "deny", "rules": rules,
-            "subjects": subjects, "policies": policies}
+    Anyone authenticated may subscribe under ``stmpc/**`` and receive what the vehicle
+    publishes; only ``controller_user`` may publish into the vehicle, and only on the
+    trajectory key and the controller's liveliness token. ``interfaces``: the controller must
+    also arrive on one of these network interfaces (e.g. the modem's); empty = any.
+    """
+    controller: dict[str, Any] = {"id": "controller", "usernames": [controller_user]}
+    if interfaces:
+        controller["interfaces"] = list(interfaces)
+    return {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": [
+            {"id": "observe", "permission": "allow", "flows": ["ingress", "egress"],
+             "messages": list(_OBSERVE), "key_exprs": ["stmpc/**"]},
+            {"id": "vehicle-publishes", "permission": "allow", "flows": ["egress"],
+             "messages": list(_PUBLISH), "key_exprs": [f"stmpc/{keys.vehicle_id}/**"]},
+            {"id": "controller-publishes", "permission": "allow", "flows": ["ingress"],
+             "messages": list(_PUBLISH), "key_exprs": [keys.trajectory, keys.controller_alive]},
+        ],
+        # A subject without properties matches every transport.
+        "subjects": [{"id": "anyone"}, controller],
+        "policies": [
+            {"id": "anyone", "rules": ["observe", "vehicle-publishes"], "subjects": ["anyone"]},
+            {"id": "controller", "rules": ["controller-publishes"], "subjects": ["controller"]},
+        ],
+    }
 
 
 def session_config(*, listen: Iterable[str] = (), connect: Iterable[str] = (),
@@ -191,13 +174,12 @@ def write_access_configs(directory: str | Path, endpoint: str = DEFAULT_ENDPOINT
     _write_private(dictionary, "".join(f"{i.user}:{i.password}\n" for i in ids.values()))
     paths: dict[str, Path] = {"dictionary": dictionary}
     for role in ROLES:
-        guard = role in _GUARDS
-        acl = (acl_config(keys, owned_keys(keys, role), interfaces=interfaces)
-               if guard and access_control else None)
+        acl = (vehicle_acl(keys, ids["controller"].user, interfaces=interfaces)
+               if role == "vehicle" and access_control else None)
         conf = session_config(
             listen=[endpoint] if role == "vehicle" else [_any_port(endpoint)],
             connect=[] if role == "vehicle" else [endpoint],
-            identity=ids[role], dictionary_file=dictionary.resolve() if guard else None,
+            identity=ids[role], dictionary_file=dictionary.resolve() if role in _ACCEPTORS else None,
             access_control=acl)
         path = out / f"{role}.json5"
         _write_private(path, f"// stmpc.access: Zenoh session config for the {role} "
