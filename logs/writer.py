@@ -104,6 +104,7 @@ class McapLog:
         self.messages: Counter[str] = Counter()
         self.bytes: Counter[str] = Counter()
         self.undecoded = 0
+        self.flushes = 0
         self.first_log_time_ns: int | None = None
         self.last_log_time_ns: int | None = None
         self._writer.start(profile=PROFILE, library=LIBRARY)
@@ -159,7 +160,7 @@ class McapLog:
                 self.undecoded += 1
             if self._deadline is None:
                 self._deadline = self._clock() + self._max_unflushed_s
-                self._lock.notify()
+                self._lock.notify_all()  # the flusher, among any wait_flushed callers
 
     def _mirror_channel(self, key: str, kind: type) -> int:
         """The mirror channel of ``key`` (one per key and message type; the first type seen
@@ -190,6 +191,14 @@ class McapLog:
             _FINALIZE_CHUNK(self._writer)
         self._file.flush()
         self._deadline = None
+        self.flushes += 1
+        self._lock.notify_all()
+
+    def wait_flushed(self, timeout_s: float) -> bool:
+        """Block until nothing written is waiting in memory (True), or ``timeout_s`` (False)."""
+        with self._lock:
+            return self._lock.wait_for(lambda: self._deadline is None or self._finished,
+                                       timeout_s)
 
     def _flush_loop(self) -> None:
         with self._lock:

@@ -1,0 +1,226 @@
+"""`stmpc bench bandwidth`: each policy through the real two-process system, recorded.
+
+Every run is :func:`stmpc.demo.run_demo` with recording on: the vehicle, the controller and the
+recorder as processes over Zenoh on loopback, in simulated time (lockstep), signed frames. The
+figures come from the recording, not from the nodes' counters:
+
+* bytes: the sum of the recorded payload lengths, both directions;
+* messages: recorded frames, both directions;
+* bytes_per_s: bytes / (samples x sample period), i.e. per second of the vehicle's run;
+* solves: the controller's OCP solves (computation happens whether or not the link delivers);
+* cost: the closed-loop cost of the run (eq. 8's integrand summed over the run);
+* dry_sample_share: vehicle samples at which its buffer ran dry / samples;
+* recorded_equals_published: in every run, the recorded frames per direction equal the frames
+  the nodes handed to Zenoh (after the link emulator's drops).
+
+Medians over the seeds 0..N-1; ``ratio_to_periodic`` divides by the periodic policy's medians.
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, TextIO
+
+from logs.channels import TO_CONTROLLER, TO_VEHICLE
+from logs.reader import read_recording
+from stmpc.scenario import Scenario, load_scenario
+
+__all__ = ["run_bandwidth_bench", "DEFAULT_POLICIES", "RunFigures", "bar_chart"]
+
+DEFAULT_POLICIES = ("periodic", "periodic-dual", "seed", "structured", "fixed", "event")
+BASELINE = "periodic"
+
+
+@dataclass(frozen=True)
+class RunFigures:
+    """One recorded run."""
+
+    policy: str
+    seed: int
+    samples: int
+    solves: int
+    messages: int
+    bytes: int
+    bytes_to_vehicle: int
+    bytes_to_controller: int
+    bytes_per_s: float
+    cost: float
+    in_terminal_set: bool
+    dry_samples: int
+    recorded_equals_published: bool
+    recorded_messages: dict[str, int]
+    published_messages: dict[str, int]
+    wall_s: float
+    mcap: str
+
+
+def _one_run(scenario: Scenario, policy: str, seed: int, link: str | None, loss: float,
+             rec_dir: Path) -> RunFigures:
+    from stmpc.demo import DemoConfig, run_demo
+
+    t0 = time.monotonic()
+    summary = run_demo(DemoConfig(scenario=scenario.name, policy=policy, seed=seed, record=True,
+                                  out_dir=str(rec_dir), link=link, loss=loss))
+    if not summary.get("mcap"):
+        raise RuntimeError("the demo made no recording (is logs.recorder importable?)")
+    rec = read_recording(summary["mcap"])
+    recorded = {TO_VEHICLE: rec.count(TO_VEHICLE), TO_CONTROLLER: rec.count(TO_CONTROLLER)}
+    published = {TO_VEHICLE: int(summary["published_to_vehicle"]),
+                 TO_CONTROLLER: int(summary["published_to_controller"])}
+    samples = int(summary["samples"])
+    total = rec.bytes()
+    return RunFigures(
+        policy=policy, seed=seed, samples=samples, solves=int(summary["solves"]),
+        messages=recorded[TO_VEHICLE] + recorded[TO_CONTROLLER], bytes=total,
+        bytes_to_vehicle=rec.bytes(TO_VEHICLE), bytes_to_controller=rec.bytes(TO_CONTROLLER),
+        bytes_per_s=total / (samples * scenario.dt) if samples else float("nan"),
+        cost=float(summary["cost"]), in_terminal_set=bool(summary["in_terminal_set"]),
+        dry_samples=int(summary["dry_samples"]),
+        recorded_equals_published=recorded == published and rec.complete,
+        recorded_messages=recorded, published_messages=published,
+        wall_s=time.monotonic() - t0, mcap=str(summary["mcap"]),
+    )
+
+
+class _Progress:
+    """``\\r[#####.....] 12/40 structured seed 3`` on stderr."""
+
+    def __init__(self, total: int, stream: TextIO, width: int = 30) -> None:
+        self.total, self.stream, self.width = total, stream, width
+        self.t0 = time.monotonic()
+
+    def show(self, done: int, what: str) -> None:
+        filled = round(self.width * done / self.total) if self.total else self.width
+        bar = "#" * filled + "." * (self.width - filled)
+        elapsed = time.monotonic() - self.t0
+        self.stream.write(f"\r[{bar}] {done}/{self.total} {what:<28} {elapsed:6.1f} s")
+        self.stream.flush()
+
+    def end(self) -> None:
+        self.stream.write("\n")
+        self.stream.flush()
+
+
+def _median(values: list[float]) -> float:
+    m = statistics.median(values)
+    return int(m) if float(m).is_integer() else round(float(m), 4)
+
+
+def _ratio(a: float, b: float | None) -> float | None:
+    return round(a / b, 4) if b else None
+
+
+def run_bandwidth_bench(scenario: Scenario | str, seeds: int, link: str | None = None,
+                        loss: float = 0.0, policies: list[str] | None = None,
+                        out_dir: str | Path = "runs/bench",
+                        progress: TextIO | None = sys.stderr,
+                        run: Callable[..., RunFigures] = _one_run) -> dict[str, Any]:
+    """Run every policy on seeds 0..seeds-1 and return the issue's JSON object.
+
+    Also writes ``bandwidth.json`` (the object plus every run) and ``bandwidth.png`` (bar
+    chart) to ``out_dir``; the recordings go to ``out_dir/recordings-<link>/``.
+    """
+    s = load_scenario(scenario) if isinstance(scenario, str) else scenario
+    if seeds < 1:
+        raise ValueError("seeds must be >= 1")
+    names = list(policies) if policies else list(DEFAULT_POLICIES)
+    out = Path(out_dir)
+    tag = (link or "ideal") + (f"-loss{loss:g}" if loss else "")
+    rec_dir = out / f"recordings-{tag}"
+    bar = _Progress(len(names) * seeds, progress) if progress is not None else None
+    t0 = time.monotonic()
+    runs: dict[str, list[RunFigures]] = {}
+    done = 0
+    for name in names:
+        for seed in range(seeds):
+            if bar is not None:
+                bar.show(done, f"{name} seed {seed}")
+            runs.setdefault(name, []).append(run(s, name, seed, link, loss, rec_dir))
+            done += 1
+    if bar is not None:
+        bar.show(done, "done")
+        bar.end()
+    result = _summarise(s.name, seeds, runs, link, loss)
+    result["wall_s"] = round(time.monotonic() - t0, 2)
+    out.mkdir(parents=True, exist_ok=True)
+    result["chart"] = bar_chart(result, out / "bandwidth.png")
+    details = {**result, "runs": {n: [asdict(r) for r in rs] for n, rs in runs.items()}}
+    (out / "bandwidth.json").write_text(json.dumps(details, indent=1) + "\n")
+    return result
+
+
+def _summarise(scenario: str, seeds: int, runs: dict[str, list[RunFigures]], link: str | None,
+               loss: float) -> dict[str, Any]:
+    medians = {
+        name: {
+            "solves": _median([r.solves for r in rs]),
+            "messages": _median([r.messages for r in rs]),
+            "bytes": _median([r.bytes for r in rs]),
+            "bytes_per_s": _median([r.bytes_per_s for r in rs]),
+            "cost": _median([r.cost for r in rs]),
+        }
+        for name, rs in runs.items()
+    }
+    base = medians.get(BASELINE)
+    policies: dict[str, Any] = {}
+    for name, rs in runs.items():
+        med = medians[name]
+        policies[name] = {
+            "median": med,
+            "in_terminal_set": sum(r.in_terminal_set for r in rs),
+            "ratio_to_periodic": {
+                "solves": _ratio(med["solves"], base["solves"] if base else None),
+                "bytes": _ratio(med["bytes"], base["bytes"] if base else None),
+            },
+            "recorded_equals_published": all(r.recorded_equals_published for r in rs),
+            "dry_sample_share": _median([r.dry_samples / r.samples if r.samples else 0.0
+                                         for r in rs]),
+        }
+    return {"scenario": scenario, "seeds": seeds, "link": link, "loss": loss,
+            "policies": policies}
+
+
+def bar_chart(result: dict[str, Any], path: str | Path) -> str:
+    """Median bytes (both directions) and OCP solves per policy, side by side."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(result["policies"])
+    med = [result["policies"][n]["median"] for n in names]
+    colors = ["tab:red" if n == BASELINE else "tab:green" for n in names]
+    fig, (ax_b, ax_s) = plt.subplots(1, 2, figsize=(10, 3.8), layout="constrained")
+    x = range(len(names))
+    bars = ax_b.bar(x, [m["bytes"] for m in med], color=colors)
+    for b, m in zip(bars, med, strict=True):
+        ax_b.annotate(f"{m['bytes']:g} B\n{m['bytes_per_s']:.1f} B/s",
+                      (b.get_x() + b.get_width() / 2, b.get_height()), ha="center",
+                      va="bottom", fontsize=7, xytext=(0, 2), textcoords="offset points")
+    ax_b.set_ylabel("bytes, both directions (median)")
+    ax_b.set_title("Recorded bytes per run")
+    bars = ax_s.bar(x, [m["solves"] for m in med], color=colors)
+    for b, m in zip(bars, med, strict=True):
+        ax_s.annotate(f"{m['solves']:g}", (b.get_x() + b.get_width() / 2, b.get_height()),
+                      ha="center", va="bottom", fontsize=8, xytext=(0, 2),
+                      textcoords="offset points")
+    ax_s.set_ylabel("OCP solves (median)")
+    ax_s.set_title("OCP solves per run")
+    for ax in (ax_b, ax_s):
+        ax.set_xticks(list(x), names, rotation=20, ha="right")
+        ax.margins(y=0.18)
+        ax.grid(True, axis="y", alpha=0.3)
+        ax.spines[["top", "right"]].set_visible(False)
+    link = result.get("link") or "ideal link"
+    loss = f", loss {result['loss']:g}" if result.get("loss") else ""
+    fig.suptitle(f"stmpc bench bandwidth: scenario {result['scenario']}, seeds 0..{result['seeds'] - 1}"
+                 f", {link}{loss}, signed MAVLink 2 frames", fontsize=10)
+    fig.savefig(path, dpi=150)
+    plt.close(fig)
+    return str(path)
