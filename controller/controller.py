@@ -23,7 +23,7 @@ from protocol import (
     dequantize,
     quantize,
 )
-from stmpc.kinematics import rollout
+from stmpc.kinematics import rollout, rollout_pieces
 from stmpc.scenario import Scenario
 
 __all__ = ["Controller", "TriggerRecord"]
@@ -45,11 +45,14 @@ class TriggerRecord:
 
 class Controller:
     def __init__(self, scenario: Scenario, policy: TriggerPolicy, solver: str | None = None,
-                 lead_samples: int = 0):
+                 lead_ms: int = 0):
         self.scenario = scenario
-        # Delay compensation (real time): plan from the state predicted lead_samples ahead
-        # under the inputs the vehicle is applying meanwhile, and start the trajectory there.
-        self.lead_samples = lead_samples
+        # Delay compensation (real time): the vehicle measures lead_ms before t_{n+1}; plan
+        # from the state predicted to t_{n+1} under the inputs the vehicle applies meanwhile.
+        self.lead_ms = lead_ms
+        period = scenario.run.period_ms
+        # with one request in flight, the next cannot leave before this plan has started
+        self.min_interval = max(1, -(-lead_ms // period))
         self.policy = policy
         self.ocp = Ocp(scenario, solver)
         self.records: list[TriggerRecord] = []
@@ -102,9 +105,9 @@ class Controller:
         s = self.scenario
         period = s.run.period_ms
         measured = np.array([state.x_m, state.y_m, state.heading_rad], dtype=float)
-        start_ms = state.time_ms + self.lead_samples * period
-        lead_inputs = self._lead_inputs(state)
-        x = rollout(measured, lead_inputs, s.dt)[-1]
+        start_ms = -(-(state.time_ms + self.lead_ms) // period) * period  # onto the grid
+        lead = self._lead_pieces(state, start_ms)
+        x = rollout_pieces(measured, *lead)[-1]
         if self.policy.dual_mode and s.in_terminal_set(x):
             self._prev_decision = None
             d = TriggerDecision(1, 0, None, TrajectoryFlags.DUAL_MODE)
@@ -128,12 +131,12 @@ class Controller:
         applied = dequantize(codes, s.limits.box)
         states = rollout(x, applied, s.dt)
         cost = self.ocp.cost_of(states, applied)
-        ctx = TriggerContext(s, states, applied, cost, lead_inputs)
+        ctx = TriggerContext(s, states, applied, cost, *lead)
         decision = self.policy.decide(ctx)
-        if decision.interval_samples < self.lead_samples:
+        if decision.interval_samples < self.min_interval:
             # The next measurement cannot come before this plan starts: with one request in
             # flight, the link's round trip bounds the trigger rate. Say so, do not pretend.
-            decision = replace(decision, interval_samples=self.lead_samples, promise=None)
+            decision = replace(decision, interval_samples=self.min_interval, promise=None)
         if fallback:  # retry at the next sample; claim nothing
             decision = TriggerDecision(1, 1, None, decision.flags, decision.event_threshold_m)
         self._check_promise(cost, start_ms)
@@ -148,24 +151,26 @@ class Controller:
         self.plans[start_ms] = applied
         self.bounds[start_ms] = decision.bound_m
         next_ms = start_ms + decision.interval_samples * period
-        # Rule: the vehicle must be able to run lead_samples past t_{n+1} while it waits.
+        # Rule: the vehicle must be able to run a lead past t_{n+1} while it waits.
         send = min(max(decision.send_samples,
-                       decision.interval_samples + self.lead_samples), len(applied))
+                       decision.interval_samples + self.min_interval), len(applied))
         return self._trajectory(start_ms, codes[: 3 * send], decision, next_ms)
 
-    def _lead_inputs(self, state: VehicleState) -> np.ndarray:
-        """What the vehicle applies over [t, t + lead): its current plan, or zero velocity."""
-        lead = self.lead_samples
-        if lead == 0:
-            return np.zeros((0, 3))
+    def _lead_pieces(self, state: VehicleState, start_ms: int) -> tuple[np.ndarray, np.ndarray]:
+        """What the vehicle applies from the measurement to the plan's start: durations (s)
+        and inputs of each piece, cut at the sample boundaries — its current plan, or zero."""
         period = self.scenario.run.period_ms
-        plan = self.plans.get(self._prev_time_ms)
-        if state.mode != Mode.MPC or plan is None:
-            return np.zeros((lead, 3))
-        first = (state.time_ms - self._prev_time_ms) // period
-        rows = [plan[first + i] if 0 <= first + i < len(plan) else np.zeros(3)
-                for i in range(lead)]
-        return np.array(rows)
+        plan = self.plans.get(self._prev_time_ms) if state.mode == Mode.MPC else None
+        durations, inputs = [], []
+        now = state.time_ms
+        while now < start_ms:
+            end = min(start_ms, (now // period + 1) * period)
+            i = (now - self._prev_time_ms) // period
+            u = plan[i] if plan is not None and 0 <= i < len(plan) else np.zeros(3)
+            durations.append((end - now) / 1000.0)
+            inputs.append(u)
+            now = end
+        return np.array(durations), np.array(inputs).reshape(-1, 3)
 
     def _check_promise(self, cost: float, start_ms: int) -> None:
         """Eq. 24 at t_{n+1}: J(t_{n+1}) - J(t_n) <= -(promise), promise from t_n's decision,

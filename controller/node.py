@@ -32,7 +32,7 @@ class ControllerOptions:
     policy: str = "structured"
     solver: str | None = None
     fixed_interval: int | None = None
-    lead_samples: int = 0
+    lead_ms: int = 0
     key_path: str | None = None
     unsigned: bool = False
     exit_on_end: bool = True
@@ -76,7 +76,7 @@ def run_controller(scenario: Scenario, transport: TransportOptions, keys: Keys,
     codec = Codec(system_id=CONTROLLER_SYSID, key=key, clock=time.time,
                   require_signed=key is not None, limits=limits)
     policy = make_policy(opts.policy, scenario, opts.fixed_interval)
-    controller = Controller(scenario, policy, opts.solver, lead_samples=opts.lead_samples)
+    controller = Controller(scenario, policy, opts.solver, lead_ms=opts.lead_ms)
     report = ControllerReport(policy=policy.name)
     inbox: queue.Queue[tuple[str, Any]] = queue.Queue()
 

@@ -47,13 +47,14 @@ class TriggerContext:
     states: np.ndarray
     inputs: np.ndarray
     cost: float
+    lead_durations_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
     lead_inputs: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
 
     @property
-    def lead(self) -> int:
-        """Delay compensation: samples between the measurement and the plan's start, applied
-        open loop with ``lead_inputs`` (0 in lockstep)."""
-        return len(self.lead_inputs)
+    def lead_s(self) -> float:
+        """Delay compensation: time from the measurement to the plan's start, applied open
+        loop in pieces ``lead_durations_s`` x ``lead_inputs`` (0 in lockstep)."""
+        return float(np.sum(self.lead_durations_s))
 
 
 @dataclass(frozen=True)
@@ -229,25 +230,45 @@ class StructuredRule:
         sigma_p = np.sqrt((1 - k * s.dt * sinc) ** 2 + (k * s.dt * c) ** 2)
         self.contraction = float(max(np.max(sigma_p), abs(1 - k3 * s.dt)))
 
-    def deviation_bounds(self, inputs: np.ndarray, m: int) -> tuple[np.ndarray, np.ndarray]:
-        """(b_pos, b_heading) for j = 0..m samples after t_n, shape (m + 1,) each."""
+    def deviation_bounds(self, inputs: np.ndarray, m: int, h_s: float | None = None
+                         ) -> tuple[np.ndarray, np.ndarray]:
+        """(b_pos, b_heading) at j = 0..m pieces of h_s seconds (default one sample) after
+        the measurement, inputs piecewise constant per piece; shape (m + 1,) each."""
         s = self.scenario
         a = s.disturbance.bound
-        dt = s.dt
+        dt = s.dt if h_s is None else h_s
         speed = np.linalg.norm(inputs[:m, :2], axis=1)
         b_heading = a * dt * np.arange(m + 1)
         u = np.linspace(0.0, 1.0, self._QUAD + 1)
         run_to = np.concatenate([[0.0], np.cumsum(speed * dt)])
-        # d[j, i, :]: distance still to run, from a point inside sample i to the end of
-        # sample j-1 (j = 1..m, i < j); the integrand sqrt(1 + d^2) per sample, trapezoid.
+        # d[j, i, :]: distance still to run, from a point inside piece i to the end of
+        # piece j-1 (j = 1..m, i < j); the integrand sqrt(1 + d^2) per piece, trapezoid.
         j = np.arange(1, m + 1)[:, None, None]
         i = np.arange(m)[None, :, None]
         d = (run_to[j] - run_to[i + 1]) + speed[i] * dt * (1.0 - u[None, None, :])
-        per_sample = np.trapezoid(np.sqrt(1.0 + d * d), dx=dt / self._QUAD, axis=2)
-        per_sample = np.where(np.arange(m)[None, :] < np.arange(1, m + 1)[:, None],
-                              per_sample, 0.0)
-        b_pos = np.concatenate([[0.0], a * per_sample.sum(axis=1)])
+        per_piece = np.trapezoid(np.sqrt(1.0 + d * d), dx=dt / self._QUAD, axis=2)
+        per_piece = np.where(np.arange(m)[None, :] < np.arange(1, m + 1)[:, None],
+                             per_piece, 0.0)
+        b_pos = np.concatenate([[0.0], a * per_piece.sum(axis=1)])
         return b_pos, b_heading
+
+    def _bounds_since_measurement(self, ctx: TriggerContext) -> tuple[np.ndarray, np.ndarray]:
+        """b_pos, b_heading m samples after the measurement (m = 0..N), over the lead's
+        inputs and then the plan's, on a substep grid when there is a lead."""
+        s = self.scenario
+        n = len(ctx.inputs)
+        if ctx.lead_s == 0.0:
+            return self.deviation_bounds(ctx.inputs, n)
+        h = s.dt / s.disturbance.substeps
+        per = s.disturbance.substeps
+        lead_pieces = [np.repeat(u[None, :], round(d / h), axis=0)
+                       for d, u in zip(ctx.lead_durations_s, ctx.lead_inputs, strict=True)]
+        fine = np.vstack([*lead_pieces, np.repeat(ctx.inputs, per, axis=0)])
+        bp, bh = self.deviation_bounds(fine, n * per, h)
+        # index m: m samples after this measurement, i.e. at the next measurement (which
+        # comes lead_s before plan time m dt)
+        idx = np.arange(n + 1) * per
+        return bp[idx], bh[idx]
 
     def _local_region(self, e: np.ndarray, bp: float, bh: float) -> np.ndarray:
         """Worst ||x_hat_k + e - x_d|| over admissible e, NaN where outside the local region."""
@@ -261,28 +282,31 @@ class StructuredRule:
     def decide(self, ctx: TriggerContext) -> TriggerDecision:
         s = self.scenario
         n = len(ctx.inputs)
-        lead = ctx.lead
+        lead_s = ctx.lead_s
+        min_m = max(1, math.ceil(lead_s / s.dt - 1e-9))
         q = np.array(s.ocp.state_weights)
         p = np.diag(s.P)
         e_hat = ctx.states - self._target
         costs = stage_costs(ctx)
         energy = np.sum(p * e_hat * e_hat, axis=1)  # E(x_hat_k)
         tail = np.concatenate([np.cumsum(costs[::-1])[::-1], [0.0]]) + energy[n]  # T_k
-        # Open loop since the measurement: the lead inputs, then the plan's.
-        b_pos, b_head = self.deviation_bounds(np.vstack([ctx.lead_inputs, ctx.inputs]), n + lead)
+        # Open loop since the measurement: the lead's inputs, then the plan's.
+        b_pos, b_head = self._bounds_since_measurement(ctx)
         speed = np.linalg.norm(ctx.inputs[:, :2], axis=1)
         run = np.concatenate([[0.0], np.cumsum(speed * s.dt)])
+        plan_t = np.arange(n + 1) * s.dt
         planar_max = min(s.limits.surge_max_mps, s.limits.sway_max_mps)
         weighted = s.dt * q * e_hat[:-1]
         prefix = np.vstack([np.zeros((1, 3)), np.cumsum(weighted, axis=0)])  # sum_{k<j}
         m_ok = 0
         promise = None
-        for m in range(max(1, lead), n + 1):
-            # The next measurement comes m samples after this one, lead samples before plan
-            # index m; from it the next plan is predicted over the lead with these same
+        for m in range(min_m, n + 1):
+            # The next measurement comes m samples after this one, lead_s before plan time
+            # m dt; from it the next plan is predicted over the lead with these same
             # (unrotated) inputs, so a heading error turns into position error meanwhile.
             bh = float(b_head[m])
-            bp = float(b_pos[m]) + bh * float(run[m] - run[m - lead])
+            lead_run = float(run[m] - np.interp(m * s.dt - lead_s, plan_t, run))
+            bp = float(b_pos[m]) + bh * lead_run
             kf = np.arange(m, n + 1)
             worst = self._local_region(e_hat[kf], bp, bh)
             steps = n + m - kf
@@ -302,7 +326,7 @@ class StructuredRule:
                 break
             m_ok = m
             promise = gained - best
-        m = max(m_ok, 1, lead)
+        m = max(m_ok, min_m)
         send = min(m + s.trigger.reserve_samples, n)
         # beta(j dt) for j samples since the measurement (what the vehicle can observe)
         bound = tuple(float(math.hypot(b_pos[j], b_head[j])) for j in range(m + 1))

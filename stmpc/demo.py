@@ -126,7 +126,7 @@ def _lead(cfg: DemoConfig) -> int:
 
     s = load_scenario(cfg.scenario)
     profile = parse_link(cfg.link or s.link.preset, cfg.loss or s.link.loss)
-    return profile.lead_samples(s.dt)
+    return profile.lead_ms(s.run.period_ms // s.disturbance.substeps)
 
 
 def run_demo(cfg: DemoConfig) -> dict[str, Any]:
@@ -149,7 +149,7 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
         lead = _lead(cfg)
         if cfg.realtime:
             vehicle_args += ["--realtime", "--time-scale", str(cfg.time_scale),
-                             "--lead-samples", str(lead)]
+                             "--lead-ms", str(lead)]
         children.append(spawn_node("vehicle", vehicle_args + cfg.extra_vehicle, work))
         if cfg.record:
             try:
@@ -166,7 +166,7 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
         ctrl_args = ["controller", *common, *link, "--policy", cfg.policy, "--connect", endpoint,
                      "--link-seed", str(1000 + cfg.seed)]
         if cfg.realtime:
-            ctrl_args += ["--lead-samples", str(lead), "--time-scale", str(cfg.time_scale)]
+            ctrl_args += ["--lead-ms", str(lead), "--time-scale", str(cfg.time_scale)]
         children.append(spawn_node("controller", ctrl_args + cfg.extra_controller, work))
         v = _finish(children[0], cfg.timeout_s)
         c = _finish(children[-1], 30.0)
@@ -204,7 +204,7 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
         "final_state": v["final_state"],
         "dry_samples": v["dry_samples"],
         "realtime": cfg.realtime,
-        "lead_samples": lead if cfg.realtime else 0,
+        "lead_ms": lead if cfg.realtime else 0,
         "cost": cost,
         "lyapunov_violations": c["lyapunov_violations"],
         "published_to_vehicle": c["trajectories_sent"] - c.get("link_dropped", 0),

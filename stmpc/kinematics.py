@@ -16,6 +16,7 @@ __all__ = [
     "f",
     "step_exact",
     "rollout",
+    "rollout_pieces",
     "local_law",
     "planar_turn_integrals",
 ]
@@ -93,6 +94,15 @@ def rollout(x0: np.ndarray, inputs: np.ndarray, dt_s: float) -> np.ndarray:
     c, s = np.cos(heading), np.sin(heading)
     out[1:, 0] = np.cumsum(np.concatenate([[x0[0]], c * bx - s * by]))[1:]
     out[1:, 1] = np.cumsum(np.concatenate([[x0[1]], s * bx + c * by]))[1:]
+    return out
+
+
+def rollout_pieces(x0: np.ndarray, durations_s: np.ndarray, inputs: np.ndarray) -> np.ndarray:
+    """Nominal states after each piece of a piecewise-constant input, shape (P + 1, 3)."""
+    out = np.empty((len(inputs) + 1, 3))
+    out[0] = x0
+    for i, (h, u) in enumerate(zip(durations_s, inputs, strict=True)):
+        out[i + 1] = step_exact(out[i], u, float(h))
     return out
 
 

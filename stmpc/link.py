@@ -46,9 +46,11 @@ class LinkProfile:
         tx = (up_bytes + down_bytes) * 8 / self.bandwidth_bps if self.bandwidth_bps else 0.0
         return 2 * (self.delay_s + self.jitter_s) + tx
 
-    def lead_samples(self, period_s: float, solve_s: float = 0.05) -> int:
-        """Samples the vehicle must ask ahead so the answer is in before it is needed."""
-        return max(1, math.ceil((self.round_trip_s() + solve_s) / period_s))
+    def lead_ms(self, step_ms: int, solve_s: float = 0.05) -> int:
+        """How long before it is needed the vehicle must ask, in whole steps of step_ms (the
+        plant's substep), so that the answer is in the buffer in time."""
+        steps = max(1, math.ceil((self.round_trip_s() + solve_s) * 1000 / step_ms - 1e-9))
+        return steps * step_ms
 
 
 PRESETS: dict[str, LinkProfile] = {

@@ -49,8 +49,9 @@ def _add_vehicle(sub: Any) -> None:
     _common(v)
     v.add_argument("--seed", type=int, default=0, help="disturbance seed")
     v.add_argument("--realtime", action="store_true", help="wall clock instead of lockstep")
-    v.add_argument("--lead-samples", type=int, default=None,
-                   help="ask this many samples early (default 0 lockstep, 1 real time)")
+    v.add_argument("--lead-ms", type=int, default=None,
+                   help="ask this long before t_{n+1}, whole substeps (default: 0 in lockstep, "
+                        "one substep in real time)")
     v.add_argument("--time-scale", type=float, default=1.0,
                    help="real time: wall seconds per simulated second")
     v.add_argument("--wait-controller-s", type=float, default=30.0)
@@ -65,7 +66,8 @@ def _add_controller(sub: Any) -> None:
     c.add_argument("--policy", default="structured")
     c.add_argument("--solver", choices=["fast", "ipopt"], default=None)
     c.add_argument("--fixed-interval", type=int, default=None)
-    c.add_argument("--lead-samples", type=int, default=0)
+    c.add_argument("--lead-ms", type=int, default=0,
+                   help="plan from the state predicted this far ahead (= the vehicle's lead)")
     c.add_argument("--stay", action="store_true", help="keep serving after the vehicle leaves")
     c.add_argument("--link-seed", type=int, default=1, help="seed of the link emulator's loss")
     c.add_argument("--time-scale", type=float, default=1.0,
@@ -79,13 +81,14 @@ def vehicle_main(a: argparse.Namespace) -> int:
     from vehicle_sim.node import VehicleOptions, main_vehicle
 
     stop = stop_on_signals()
-    lead = a.lead_samples if a.lead_samples is not None else (1 if a.realtime else 0)
-    opts = VehicleOptions(seed=a.seed, realtime=a.realtime, lead_samples=lead, key_path=a.key,
+    scenario = _scenario(a.scenario)
+    substep_ms = scenario.run.period_ms // scenario.disturbance.substeps
+    lead = a.lead_ms if a.lead_ms is not None else (substep_ms if a.realtime else 0)
+    opts = VehicleOptions(seed=a.seed, realtime=a.realtime, lead_ms=lead, key_path=a.key,
                           unsigned=a.unsigned, wait_controller_s=a.wait_controller_s,
                           answer_timeout_s=a.answer_timeout_s,
                           link=_link(a), time_scale=a.time_scale)
-    return main_vehicle(_scenario(a.scenario), options_from_args(a), Keys(a.vehicle_id), opts,
-                        stop)
+    return main_vehicle(scenario, options_from_args(a), Keys(a.vehicle_id), opts, stop)
 
 
 def controller_main(a: argparse.Namespace) -> int:
@@ -94,7 +97,7 @@ def controller_main(a: argparse.Namespace) -> int:
 
     stop = stop_on_signals()
     opts = ControllerOptions(policy=a.policy, solver=a.solver, fixed_interval=a.fixed_interval,
-                             lead_samples=a.lead_samples, key_path=a.key, unsigned=a.unsigned,
+                             lead_ms=a.lead_ms, key_path=a.key, unsigned=a.unsigned,
                              exit_on_end=not a.stay, link=_link(a), link_seed=a.link_seed,
                              time_scale=a.time_scale)
     report = run_controller(_scenario(a.scenario), options_from_args(a), Keys(a.vehicle_id),

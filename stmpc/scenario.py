@@ -256,6 +256,8 @@ def _check(s: Scenario) -> None:
     if s.disturbance.bound < 0:
         raise ScenarioError("disturbance.bound", "must be >= 0")
     positive("disturbance.substeps", s.disturbance.substeps)
+    if s.run.period_ms % s.disturbance.substeps:
+        raise ScenarioError("disturbance.substeps", "must divide the sample period in ms")
     positive("ocp.horizon_samples", s.ocp.horizon_samples)
     if s.ocp.horizon_samples > 80:
         raise ScenarioError("ocp.horizon_samples", "at most 80 (one trajectory frame)")

@@ -44,7 +44,7 @@ def test_cut_link_failsafe_when_the_buffer_runs_dry_never_extrapolating(nodes) -
     # (SIGSTOP): no answer comes, the vehicle runs its buffer out and must stop at once.
     scale = 0.2
     v = nodes.vehicle("--realtime", "--time-scale", str(scale), "--seed", "0")
-    c = nodes.controller("--lead-samples", "1")
+    c = nodes.controller("--lead-ms", "200")
     with listen_bus(nodes.endpoint, nodes.key) as bus:
         _, traj = bus.expect(lambda m: isinstance(m, InputTrajectory), 30)
         os.kill(c.proc.pid, signal.SIGSTOP)
@@ -69,7 +69,7 @@ def test_cut_link_failsafe_when_the_buffer_runs_dry_never_extrapolating(nodes) -
 
 def test_controller_killed_and_restarted_reengages(nodes) -> None:
     v = nodes.vehicle("--realtime", "--time-scale", "0.2", "--seed", "1")
-    c1 = nodes.controller("--lead-samples", "1")
+    c1 = nodes.controller("--lead-ms", "200")
     with listen_bus(nodes.endpoint, nodes.key) as bus:
         bus.expect(lambda m: isinstance(m, InputTrajectory), 30)
         killed = time.monotonic()
@@ -77,7 +77,7 @@ def test_controller_killed_and_restarted_reengages(nodes) -> None:
         t, _ = bus.expect(lambda m: isinstance(m, VehicleState)
                           and m.reason == Reason.FAILSAFE_ENTERED, 5)
         assert t - killed <= 1.0
-        nodes.controller("--lead-samples", "1", name="controller2")
+        nodes.controller("--lead-ms", "200", name="controller2")
         _, again = bus.expect(lambda m: isinstance(m, InputTrajectory), 30)
         _, state = bus.expect(lambda m: isinstance(m, VehicleState) and m.mode == Mode.MPC
                               and m.time_ms > again.start_ms, 30)

@@ -48,7 +48,7 @@ def test_controller_may_start_first(seed_scenario, nodes) -> None:
 
 def test_realtime_runs_on_the_wall_clock(nodes) -> None:
     v = nodes.vehicle("--realtime", "--time-scale", "0.05", "--seed", "2")
-    c = nodes.controller("--lead-samples", "1")
+    c = nodes.controller("--lead-ms", "200")
     t0 = time.monotonic()
     vr, cr = nodes.report(v), nodes.report(c)
     assert vr["samples"] == 45 and vr["in_terminal_set"]
@@ -59,7 +59,7 @@ def test_realtime_runs_on_the_wall_clock(nodes) -> None:
 def test_kill_controller_puts_vehicle_in_failsafe_within_1s(nodes) -> None:
     # Real time, slow clock (the run would last 45 s), so the kill lands mid-run.
     v = nodes.vehicle("--realtime", "--seed", "0")
-    c = nodes.controller("--lead-samples", "1")
+    c = nodes.controller("--lead-ms", "200")
     with listen_bus(nodes.endpoint, nodes.key) as bus:
         # (the listener may join after the first frames: wait for a trigger, they recur)
         bus.expect(lambda m: isinstance(m, VehicleState) and m.reason == Reason.TRIGGER, 30)

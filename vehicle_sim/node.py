@@ -46,7 +46,7 @@ UNTRUSTED_AFTER = 3
 class VehicleOptions:
     seed: int = 0
     realtime: bool = False
-    lead_samples: int = 0
+    lead_ms: int = 0
     key_path: str | None = None
     unsigned: bool = False
     wait_controller_s: float = 30.0
@@ -100,7 +100,7 @@ def run_vehicle(scenario: Scenario, transport: TransportOptions, keys: Keys,
     limits = ContentLimits.from_limits(scenario.limits, scenario.ocp.horizon_samples)
     codec = Codec(system_id=VEHICLE_SYSID, key=key, clock=time.time,
                   require_signed=key is not None, limits=limits)
-    vehicle = Vehicle(scenario, opts.seed, lead_samples=opts.lead_samples)
+    vehicle = Vehicle(scenario, opts.seed, lead_ms=opts.lead_ms)
     report = VehicleReport()
     inbox: queue.Queue[tuple[str, Any]] = queue.Queue()
     controller_up = threading.Event()
@@ -230,10 +230,16 @@ def _run_lockstep(vehicle: Vehicle, opts: VehicleOptions, inbox: queue.Queue, ha
 def _run_realtime(scenario: Scenario, vehicle: Vehicle, opts: VehicleOptions,
                   inbox: queue.Queue, handle: Any, publish: Any, stop: threading.Event,
                   report: VehicleReport) -> None:
-    period = scenario.dt * opts.time_scale
+    """One substep per substep of wall clock (times time_scale); frames are handled as they
+    come in between. Requests leave at the substep boundary lead_ms before t_{n+1}."""
+    substeps = scenario.disturbance.substeps
+    h = scenario.dt / substeps * opts.time_scale
+    # The answer is due within the lead (sized to the link's round trip); half a sample
+    # past that, it or the request was lost: ask again.
+    patience_ms = opts.lead_ms + vehicle.period_ms // 2
     start = time.monotonic()
     while not vehicle.done and not stop.is_set():
-        due = start + (vehicle.k + 1) * period
+        due = start + (vehicle.k * substeps + vehicle.plant.j + 1) * h
         while True:
             remaining = due - time.monotonic()
             if remaining <= 0:
@@ -242,10 +248,7 @@ def _run_realtime(scenario: Scenario, vehicle: Vehicle, opts: VehicleOptions,
                 handle(inbox.get(timeout=remaining))
             except queue.Empty:
                 break
-        publish(vehicle.tick())
-        # The answer is due within lead samples (the lead is sized to the link's round trip);
-        # past that, it or the request was lost: ask again.
-        patience_ms = max(1, opts.lead_samples) * vehicle.period_ms
+        publish(vehicle.substep())
         if vehicle.awaiting_ms is not None and vehicle.time_ms - vehicle.awaiting_ms >= patience_ms:
             report.retries += 1
             publish(vehicle.retry())

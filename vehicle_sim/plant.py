@@ -28,27 +28,34 @@ def enforce_limits(u: np.ndarray, limits: Limits) -> np.ndarray:
 class Plant:
     """x_dot = R(heading) u + alpha, integrated exactly substep by substep.
 
-    The clock here is the sample index ``k``; ``step(u)`` applies u over [t_k, t_k+1).
+    The clock is (k, j): sample k, substep j of ``disturbance.substeps``; ``substep(u)``
+    applies u over one substep, ``step(u)`` over the rest of the sample.
     """
 
     def __init__(self, scenario: Scenario, seed: int) -> None:
         self.scenario = scenario
         self.x = np.array(scenario.run.initial_state, dtype=float)
         self.k = 0
+        self.j = 0
         self._alpha = disturbance_sequence(scenario, seed)
-        self._substeps = scenario.disturbance.substeps
+        self.substeps = scenario.disturbance.substeps
+        self.h_s = scenario.dt / self.substeps
+
+    def substep(self, u: np.ndarray) -> np.ndarray:
+        i = self.k * self.substeps + self.j
+        if i >= len(self._alpha):
+            samples = self.scenario.run.samples
+            raise RuntimeError(f"plant stepped past the run's {samples} samples")
+        self.x = step_exact(self.x, enforce_limits(u, self.scenario.limits), self.h_s,
+                            self._alpha[i])
+        self.j += 1
+        if self.j == self.substeps:
+            self.j = 0
+            self.k += 1
+        return self.x.copy()
 
     def step(self, u: np.ndarray) -> np.ndarray:
-        u = enforce_limits(u, self.scenario.limits)
-        h = self.scenario.dt / self._substeps
-        x = self.x
-        base = self.k * self._substeps
-        for j in range(self._substeps):
-            i = base + j
-            if i >= len(self._alpha):
-                samples = self.scenario.run.samples
-                raise RuntimeError(f"plant stepped past the run's {samples} samples")
-            x = step_exact(x, u, h, self._alpha[i])
-        self.x = x
-        self.k += 1
-        return x.copy()
+        self.substep(u)
+        while self.j:
+            self.substep(u)
+        return self.x.copy()

@@ -23,7 +23,7 @@ from protocol import (
     VehicleStatus,
     dequantize,
 )
-from stmpc.kinematics import local_law, rollout
+from stmpc.kinematics import local_law, rollout, rollout_pieces
 from stmpc.scenario import Scenario
 from vehicle_sim.buffer import TrajectoryBuffer
 from vehicle_sim.plant import Plant
@@ -84,12 +84,16 @@ class Vehicle:
     waiting); in real time it calls ``tick()`` once per sample period whatever has arrived.
     """
 
-    def __init__(self, scenario: Scenario, seed: int, lead_samples: int = 0) -> None:
+    def __init__(self, scenario: Scenario, seed: int, lead_ms: int = 0) -> None:
         self.scenario = scenario
-        # Real time: ask lead_samples before t_{n+1}, so the answer (planned from a state
-        # predicted forward over the lead) is in the buffer when t_{n+1} comes. Lockstep: 0.
-        self.lead_samples = lead_samples
         self.period_ms = scenario.run.period_ms
+        self.substep_ms = self.period_ms // scenario.disturbance.substeps
+        # Real time: ask lead_ms before t_{n+1} (a whole number of substeps), so the answer,
+        # planned from the state predicted over the lead, is in the buffer when t_{n+1} comes.
+        # Lockstep: 0.
+        if lead_ms % self.substep_ms:
+            raise ValueError(f"lead_ms must be a multiple of the substep, {self.substep_ms} ms")
+        self.lead_ms = lead_ms
         self.plant = Plant(scenario, seed)
         self.mode = Mode.WAITING
         self.buffer = TrajectoryBuffer(self.period_ms)
@@ -110,6 +114,7 @@ class Vehicle:
         self.ignored = 0
         self.refused_frames = 0  # set by the node from its codec's counters
         self.transitions: list[tuple[int, Mode, Mode, str]] = []
+        self._u = np.zeros(3)  # input held over the current sample
 
     # -- clock -----------------------------------------------------------------------------
     @property
@@ -118,7 +123,7 @@ class Vehicle:
 
     @property
     def time_ms(self) -> int:
-        return self.k * self.period_ms
+        return self.k * self.period_ms + self.plant.j * self.substep_ms
 
     @property
     def done(self) -> bool:
@@ -212,28 +217,34 @@ class Vehicle:
             return True
         inputs = dequantize(traj.codes, self.scenario.limits.box)
         assert anchor is not None
-        anchor_ms, prefix = anchor
+        anchor_ms, durations, prefix = anchor
         self.buffer.load(traj.start_ms, inputs)
-        self._plan = rollout(self._sent[anchor_ms], np.vstack([prefix, inputs]), self.scenario.dt)
-        self._plan_start_k = anchor_ms // self.period_ms
+        start_x = rollout_pieces(self._sent[anchor_ms], durations, prefix)[-1]
+        self._plan = rollout(start_x, inputs, self.scenario.dt)
+        self._plan_start_k = traj.start_ms // self.period_ms
         self._event("trajectory")
         return True
 
-    def _anchor(self, start_ms: int) -> tuple[int, np.ndarray] | None:
-        """The published state a trajectory was planned from, and the inputs the vehicle
-        applies between that state and the trajectory's start (the lead), or None."""
+    def _anchor(self, start_ms: int) -> tuple[int, np.ndarray, np.ndarray] | None:
+        """The published state a trajectory was planned from, and the pieces of input the
+        vehicle applies between that state and the trajectory's start (the lead), or None."""
         if start_ms in self._sent:
-            return start_ms, np.zeros((0, 3))
-        for lead in range(1, self.lead_samples + 1):
-            t = start_ms - lead * self.period_ms
-            if t in self._sent:
-                prefix = [self.buffer.input_at(t + i * self.period_ms) for i in range(lead)]
-                if self.mode in (Mode.WAITING, Mode.FAILSAFE):
-                    prefix = [np.zeros(3)] * lead
-                if any(u is None for u in prefix):
-                    return None
-                return t, np.array(prefix)
-        return None
+            return start_ms, np.zeros(0), np.zeros((0, 3))
+        # the controller starts the plan at the first sample boundary >= t + lead_ms
+        earlier = [t for t in self._sent
+                   if start_ms - self.lead_ms - self.period_ms < t <= start_ms - self.lead_ms]
+        if not self.lead_ms or not earlier:
+            return None
+        t = max(earlier)
+        durations, prefix = [], []
+        now = t
+        while now < start_ms:
+            end = min(start_ms, (now // self.period_ms + 1) * self.period_ms)
+            u = self.buffer.input_at(now) if self.mode == Mode.MPC else None
+            durations.append((end - now) / 1000.0)
+            prefix.append(np.zeros(3) if u is None else u)
+            now = end
+        return t, np.array(durations), np.array(prefix)
 
     def controller_lost(self) -> list[VehicleState]:
         # A new controller numbers its trajectories afresh; start times still rule out
@@ -280,16 +291,27 @@ class Vehicle:
         return np.zeros(3)
 
     def tick(self) -> list[VehicleState | VehicleStatus]:
-        """Apply the input for [t_k, t_k+1), step the plant, then run the checks at t_k+1."""
+        """Advance one whole sample: apply the input for [t_k, t_k+1), then the checks."""
+        out = self.substep()
+        while self.plant.j and not self.done:
+            out.extend(self.substep())
+        return out
+
+    def substep(self) -> list[VehicleState | VehicleStatus]:
+        """Advance one substep. The input is chosen at the start of a sample and held over
+        it; requests may leave at any substep boundary (lead), the other checks at t_k."""
         out: list[VehicleState | VehicleStatus] = []
-        before = self.mode
-        u = self._input()
-        if self.mode == Mode.FAILSAFE and before != Mode.FAILSAFE:
-            out.append(self._state(Reason.FAILSAFE_ENTERED))
-        k = self.k
-        self.history.modes[k] = self.mode
-        self.history.inputs[k] = u
-        self.plant.step(u)
+        if self.plant.j == 0:
+            before = self.mode
+            self._u = self._input()
+            if self.mode == Mode.FAILSAFE and before != Mode.FAILSAFE:
+                out.append(self._state(Reason.FAILSAFE_ENTERED))
+            self.history.modes[self.k] = self.mode
+            self.history.inputs[self.k] = self._u
+        self.plant.substep(self._u)
+        if self.plant.j:
+            out.extend(self._request_check())
+            return out
         self.history.states[self.k] = self.plant.x
         self._deviation()
         if self.done:
@@ -297,6 +319,14 @@ class Vehicle:
             return out
         out.extend(self._checks())
         return out
+
+    def _request_check(self) -> list[VehicleState | VehicleStatus]:
+        """Ask for the next plan lead_ms before the trigger time t_{n+1} (eq. 10)."""
+        if self.mode == Mode.MPC and self.awaiting_ms is None and (
+                self.next_trigger_ms is not None
+                and self.time_ms + self.lead_ms >= self.next_trigger_ms):
+            return [self._request(Reason.TRIGGER)]
+        return []
 
     def _checks(self) -> list[VehicleState | VehicleStatus]:
         """At t_k: dual-mode switch, trigger time, event threshold (eqs. 10, 23-25, Alg. 1)."""
@@ -313,10 +343,9 @@ class Vehicle:
             return [self._request(Reason.TERMINAL_LEFT)]
         if self.mode != Mode.MPC:
             return []
-        lead_ms = self.lead_samples * self.period_ms
-        if self.awaiting_ms is None and self.next_trigger_ms is not None and (
-                self.time_ms + lead_ms >= self.next_trigger_ms):
-            return [self._request(Reason.TRIGGER)]
+        request = self._request_check()
+        if request:
+            return request
         if self.flags & TrajectoryFlags.EVENT_CHECK and self._plan is not None:
             j = self.k - self._plan_start_k
             if 0 <= j < len(self._plan):
