@@ -48,7 +48,7 @@ def test_vectorized_check_model_equals_step_exact(scenario):
     xs = rng.uniform(-50, 50, (40, 3))
     us = rng.uniform(-1, 1, (40, 3)) * scenario.limits.box
     us[0, 2] = 0.0
-    want = np.array([step_exact(x, u, scenario.dt) for x, u in zip(xs, us)])
+    want = np.array([step_exact(x, u, scenario.dt) for x, u in zip(xs, us, strict=True)])
     assert np.max(np.abs(_steps(xs, us, scenario.dt) - want)) < 1e-12
 
 
