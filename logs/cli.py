@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import sys
 import threading
@@ -15,17 +16,29 @@ from stmpc.transport import Keys, add_transport_flags, options_from_args
 __all__ = ["add_logs_parsers"]
 
 
-def _interrupt_once() -> None:
-    """SIGINT and SIGTERM raise KeyboardInterrupt in the main thread, once: a second signal
-    must not interrupt the finishing of the file, so further ones are ignored."""
+def _stop_on_signals() -> threading.Event:
+    """SIGINT and SIGTERM set the returned event, and the command ends cleanly (the session
+    closed, the file finished).
+
+    Rule: the handler raises nothing and takes no lock: it writes one byte to a pipe, and a
+    thread turns that into the event. An exception raised wherever the main thread happens to
+    be (say, inside the writer's finish) could tear the file; a lock could deadlock against
+    the very code it interrupted.
+    """
+    stop = threading.Event()
+    read_fd, write_fd = os.pipe()
 
     def handler(signum: int, frame: Any) -> None:
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
-        signal.signal(signal.SIGTERM, signal.SIG_IGN)
-        raise KeyboardInterrupt
+        os.write(write_fd, b"\0")
 
+    def relay() -> None:
+        os.read(read_fd, 1)
+        stop.set()
+
+    threading.Thread(target=relay, name="signals", daemon=True).start()
     signal.signal(signal.SIGINT, handler)
     signal.signal(signal.SIGTERM, handler)
+    return stop
 
 
 def cmd_record(a: argparse.Namespace) -> int:
@@ -34,7 +47,7 @@ def cmd_record(a: argparse.Namespace) -> int:
     keys = Keys(a.vehicle_id)
     out = a.out or f"runs/record-{datetime.now().strftime('%Y%m%d-%H%M%S')}.mcap"
     meta = recording_metadata(a.scenario, a.policy, a.seed, keys)
-    _interrupt_once()
+    stop = _stop_on_signals()
     print(f"record: {out} <- stmpc/** ({', '.join(options_from_args(a).connect or ())})",
           file=sys.stderr, flush=True)
     ready = threading.Event()
@@ -48,7 +61,7 @@ def cmd_record(a: argparse.Namespace) -> int:
                 pass
         threading.Thread(target=announce, daemon=True).start()
     summary = run_recorder(out, options_from_args(a), keys, meta=meta,
-                           until_vehicle_leaves=a.until_vehicle_leaves, ready=ready,
+                           until_vehicle_leaves=a.until_vehicle_leaves, stop=stop, ready=ready,
                            max_unflushed_s=a.max_unflushed_s)
     sys.stdout.write(json.dumps(summary) + "\n")
     sys.stdout.flush()
@@ -70,13 +83,9 @@ def cmd_replay(a: argparse.Namespace) -> int:
         return 0 if result.ok else 1
     from logs.replay import replay
 
-    _interrupt_once()
+    stop = _stop_on_signals()
     speed = None if a.fast else a.speed
-    try:
-        out = replay(rec, options_from_args(a), speed=speed, wait_subscribers_s=a.wait_s)
-    except KeyboardInterrupt:
-        print("replay: interrupted", file=sys.stderr)
-        return 130
+    out = replay(rec, options_from_args(a), speed=speed, wait_subscribers_s=a.wait_s, stop=stop)
     if a.json:
         sys.stdout.write(json.dumps(out) + "\n")
     else:

@@ -6,9 +6,9 @@ sample's Zenoh timestamp (the publishers attach one), else the receipt time.
 
 With ``until_vehicle_leaves`` it stops by itself: when the vehicle's liveliness token
 (``stmpc/<vehicle>/alive/vehicle``) goes away after having been seen, and then the controller's
-too (it leaves when the vehicle does, after its last trajectory), or ``linger_s`` later.
-Frames from the two nodes come over different links; waiting for the controller's token, which
-it drops after its last publication, means its last trajectory is not cut off.
+too (it leaves when the vehicle does, after its last trajectory), or ``linger_s`` later;
+then, once no sample has come for ``quiet_s``. Frames from the two nodes come over different
+links, and a token's removal may overtake data on its own link (see :func:`_wait`).
 
 Rule: the recorder holds no signing key. It decodes frames for the JSON mirror without
 verifying them, so no key can reach a log.
@@ -24,6 +24,7 @@ import time
 from datetime import datetime, timezone
 from importlib import metadata as importlib_metadata
 from importlib import resources
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -117,9 +118,10 @@ def publish_time_ns(sample: Any) -> int | None:
 def run_recorder(path: str | Path, transport: TransportOptions, keys: Keys, *,
                  meta: dict[str, str], until_vehicle_leaves: bool = False,
                  stop: threading.Event | None = None, ready: threading.Event | None = None,
-                 max_unflushed_s: float = 0.5, linger_s: float = 2.0) -> dict[str, Any]:
-    """Record until ``stop`` is set, KeyboardInterrupt (SIGINT, or SIGTERM made one), or the
-    vehicle leaves; the file is finished in every case.
+                 max_unflushed_s: float = 0.5, linger_s: float = 2.0, quiet_s: float = 0.2
+                 ) -> dict[str, Any]:
+    """Record until ``stop`` is set (`stmpc record` sets it on SIGINT and SIGTERM), or the
+    vehicle leaves, or KeyboardInterrupt; the file is finished in every case.
 
     Returns the recorder's summary: per-key messages and bytes, bytes per direction, path.
     """
@@ -127,6 +129,7 @@ def run_recorder(path: str | Path, transport: TransportOptions, keys: Keys, *,
 
     stop = stop or threading.Event()
     inbox: queue.Queue[tuple[str, bool]] = queue.Queue()
+    last_sample = [time.monotonic()]
 
     with McapLog(path, metadata=meta, box=_box(meta), max_unflushed_s=max_unflushed_s) as log:
 
@@ -136,6 +139,7 @@ def run_recorder(path: str | Path, transport: TransportOptions, keys: Keys, *,
                 return
             log.write(str(sample.key_expr), sample.payload.to_bytes(), log_time,
                       publish_time_ns(sample))
+            last_sample[0] = time.monotonic()
 
         def on_alive(who: str) -> Any:
             def callback(sample: Any) -> None:
@@ -155,34 +159,47 @@ def run_recorder(path: str | Path, transport: TransportOptions, keys: Keys, *,
             ready = ready or threading.Event()
             if not until_vehicle_leaves:
                 ready.set()
-            interrupted = False
             try:
-                _wait(inbox, linger_s, ready)
-            except KeyboardInterrupt:  # SIGINT / SIGTERM: close the session, finish the file
+                interrupted = _wait(inbox, linger_s, ready, lambda: last_sample[0], quiet_s)
+            except KeyboardInterrupt:  # SIGINT in a caller that keeps Python's default
                 interrupted = True
             token.undeclare()
         log.finish()
         return {**log.stats(), "interrupted": interrupted}
 
 
-def _wait(inbox: queue.Queue[tuple[str, bool]], linger_s: float, ready: threading.Event
-          ) -> None:
-    """Block until told to stop, or until the vehicle has come and gone (see module doc).
+def _wait(inbox: queue.Queue[tuple[str, bool]], linger_s: float, ready: threading.Event,
+          last_sample_at: Callable[[], float], quiet_s: float) -> bool:
+    """Block until told to stop (returns True), or until the vehicle has come and gone
+    (see module doc; returns False).
 
     ``ready`` is set when the vehicle is first seen: then this session is connected to it, and
     its subscriber is declared there, before the vehicle can publish anything.
+
+    Rule: once both nodes are gone, wait until no sample has arrived for ``quiet_s``. Zenoh
+    sends declarations (a token going away) at a higher priority than data, so the news that
+    a node left may overtake its last frames.
     """
     vehicle_seen = False
     controller_alive = False
     left_at: float | None = None
+    done = False
     while True:
-        timeout = None if left_at is None else max(0.0, left_at + linger_s - time.monotonic())
+        if done:
+            timeout: float | None = quiet_s - (time.monotonic() - last_sample_at())
+            if timeout <= 0:
+                return False
+        elif left_at is not None:
+            timeout = max(0.0, left_at + linger_s - time.monotonic())
+        else:
+            timeout = None
         try:
             who, alive = inbox.get(timeout=timeout)
         except queue.Empty:
-            return  # the controller stayed: linger over
+            done = True  # the controller stayed (linger over), or the quiet check again
+            continue
         if who == "stop":
-            return
+            return True
         if who == "vehicle":
             if alive:
                 vehicle_seen, left_at = True, None
@@ -192,4 +209,4 @@ def _wait(inbox: queue.Queue[tuple[str, bool]], linger_s: float, ready: threadin
         elif who == "controller":
             controller_alive = alive
         if left_at is not None and not controller_alive:
-            return
+            done = True

@@ -75,7 +75,8 @@ def replay(rec: Recording, transport: TransportOptions, *, speed: float | None =
             published += 1
         wall_s = time.monotonic() - t0
     return {"published": published, "frames": len(frames), "keys": keys,
-            "wall_s": wall_s, "subscriber_matched": matched.is_set(), "speed": speed}
+            "wall_s": wall_s, "subscriber_matched": matched.is_set(), "speed": speed,
+            "interrupted": stop.is_set()}
 
 
 def _matching(status: Any) -> bool:
