@@ -3,7 +3,7 @@
 Two layers, both in the Zenoh 1.x session configuration (JSON5), written here per role:
 
 * **Authentication** (``transport/auth/usrpwd``): every session presents a user and password.
-  The vehicle and the controller carry the dictionary file (``user:password`` per line) and
+  The vehicle, controller and recorder carry the dictionary file (``user:password`` per line) and
   accept a transport only from a user in it; a session without credentials, or with a wrong
   password, gets no transport at all.
 * **Access control list** (``access_control``), on the vehicle's session: default deny; any
@@ -63,7 +63,7 @@ _PUBLISH = ("put", "liveliness_token")
 # recorder: an observer. intruder: an authenticated identity that is not the controller (what
 # a stolen or misused account looks like; for tests and demonstrations of the ACL).
 ROLES = ("vehicle", "controller", "recorder", "intruder")
-_ACCEPTORS = ("vehicle", "controller")  # sessions that accept only users in the dictionary
+_ACCEPTORS = ("vehicle", "controller", "recorder")  # accept only users in the dictionary
 
 
 @dataclass(frozen=True)
@@ -179,7 +179,8 @@ def write_access_configs(directory: str | Path, endpoint: str = DEFAULT_ENDPOINT
         conf = session_config(
             listen=[endpoint] if role == "vehicle" else [_any_port(endpoint)],
             connect=[] if role == "vehicle" else [endpoint],
-            identity=ids[role], dictionary_file=dictionary.resolve() if role in _ACCEPTORS else None,
+            identity=ids[role],
+            dictionary_file=dictionary.resolve() if role in _ACCEPTORS else None,
             access_control=acl)
         path = out / f"{role}.json5"
         _write_private(path, f"// stmpc.access: Zenoh session config for the {role} "
@@ -194,7 +195,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--endpoint", default=DEFAULT_ENDPOINT, help="where the vehicle listens")
     p.add_argument("--vehicle-id", default="auv1")
     p.add_argument("--interface", action="append", default=[], metavar="NAME",
-                   help="owners must arrive on this network interface (repeatable)")
+                   help="the controller must arrive on this interface (repeatable)")
     p.add_argument("--no-acl", action="store_true", help="authentication only, no ACL")
     a = p.parse_args(argv)
     paths = write_access_configs(a.directory, a.endpoint, a.vehicle_id,

@@ -45,8 +45,7 @@ class PlayedController:
                  policy: str = "structured") -> None:
         import zenoh
 
-        limits = ContentLimits(box=scenario.limits.box, norm_max=scenario.limits.input_norm_max,
-                               max_count=scenario.ocp.horizon_samples)
+        limits = ContentLimits.from_limits(scenario.limits, scenario.ocp.horizon_samples)
         self.scenario = scenario
         self.key = key
         self.codec = Codec(system_id=CONTROLLER_SYSID, key=key, clock=time.time, limits=limits)
