@@ -199,8 +199,15 @@ def bar_chart(result: dict[str, Any], path: str | Path) -> str:
     fig, (ax_b, ax_s) = plt.subplots(1, 2, figsize=(10, 3.8), layout="constrained")
     x = range(len(names))
     bars = ax_b.bar(x, [m["bytes"] for m in med], color=colors)
-    for b, m in zip(bars, med, strict=True):
-        ax_b.annotate(f"{m['bytes']:g} B\n{m['bytes_per_s']:.1f} B/s",
+    base = result["policies"].get(BASELINE)
+    if base is not None:
+        ax_b.axhline(0.3 * base["median"]["bytes"], color="0.4", lw=0.9, ls="--")
+        ax_b.annotate("0.3 x periodic", (len(names) - 0.5, 0.3 * base["median"]["bytes"]),
+                      ha="right", va="bottom", fontsize=7, color="0.3")
+    for b, m, n in zip(bars, med, names, strict=True):
+        ratio = result["policies"][n]["ratio_to_periodic"]["bytes"]
+        extra = f"\n{ratio:.2f} x" if ratio is not None and n != BASELINE else ""
+        ax_b.annotate(f"{m['bytes']:g} B\n{m['bytes_per_s']:.1f} B/s{extra}",
                       (b.get_x() + b.get_width() / 2, b.get_height()), ha="center",
                       va="bottom", fontsize=7, xytext=(0, 2), textcoords="offset points")
     ax_b.set_ylabel("bytes, both directions (median)")

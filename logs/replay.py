@@ -15,9 +15,11 @@ different links.
 
 from __future__ import annotations
 
+import bisect
 import threading
 import time
 import tomllib
+from collections import Counter
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -111,7 +113,7 @@ class VerifyResult:
     ok: bool
     scenario: str
     policy: str
-    lead_samples: int
+    lead_ms: int
     states: int
     trajectories_recorded: int
     trajectories_recomputed: int
@@ -204,8 +206,8 @@ def verify_recording(rec: Recording) -> VerifyResult:
     recorded = [m for m in (f.decode() for f in rec.frames_on("trajectory"))
                 if isinstance(m, InputTrajectory)]
     notes: list[str] = []
-    lead = _lead_samples(rec, states, recorded, scenario.run.period_ms, notes)
-    ctl = Controller(scenario, make_policy(policy_name, scenario), lead_samples=lead)
+    lead = _lead_ms(rec, states, recorded, notes)
+    ctl = Controller(scenario, make_policy(policy_name, scenario), lead_ms=lead)
     result = VerifyResult(True, scenario.name, policy_name, lead, len(states), len(recorded), 0,
                           0, 0, rec.complete, notes=notes)
     if not rec.complete:
@@ -234,15 +236,23 @@ def verify_recording(rec: Recording) -> VerifyResult:
     return result
 
 
-def _lead_samples(rec: Recording, states: list[VehicleState], trajectories: list[InputTrajectory],
-                  period_ms: int, notes: list[str]) -> int:
-    """The controller's delay compensation: from the metadata, else from the first answer
-    (its start_ms is the first state's time plus lead samples)."""
-    if rec.metadata.get("lead_samples"):
-        return int(rec.metadata["lead_samples"])
-    if not states or not trajectories:
-        return 0
-    lead = max(0, (trajectories[0].start_ms - states[0].time_ms) // period_ms)
+def _lead_ms(rec: Recording, states: list[VehicleState], trajectories: list[InputTrajectory],
+             notes: list[str]) -> int:
+    """The controller's delay compensation (real time): from the metadata, else inferred.
+
+    With a lead, the vehicle sends its state ``lead_ms`` before t_{n+1} and the plan starts at
+    t_{n+1}; so the most common gap between a trajectory's start and the last state before it
+    is the lead (0 in lockstep).
+    """
+    if rec.metadata.get("lead_ms"):
+        return int(rec.metadata["lead_ms"])
+    times = sorted(s.time_ms for s in states)
+    gaps: Counter[int] = Counter()
+    for t in trajectories:
+        i = bisect.bisect_right(times, t.start_ms)
+        if i:
+            gaps[t.start_ms - times[i - 1]] += 1
+    lead = gaps.most_common(1)[0][0] if gaps else 0
     if lead:
-        notes.append(f"note: lead_samples = {lead}, inferred from the first trajectory")
+        notes.append(f"note: lead_ms = {lead}, inferred from the recorded trigger times")
     return lead
