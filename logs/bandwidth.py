@@ -31,7 +31,7 @@ from logs.channels import TO_CONTROLLER, TO_VEHICLE
 from logs.reader import read_recording
 from stmpc.scenario import Scenario, load_scenario
 
-__all__ = ["run_bandwidth_bench", "DEFAULT_POLICIES", "RunFigures", "bar_chart"]
+__all__ = ["DEFAULT_POLICIES", "RunFigures", "bar_chart", "run_bandwidth_bench"]
 
 DEFAULT_POLICIES = ("periodic", "periodic-dual", "seed", "structured", "fixed", "event")
 BASELINE = "periodic"

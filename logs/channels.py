@@ -34,20 +34,20 @@ from protocol.wire import HEADER, HEADER_LEN, IFLAG_SIGNED, MAGIC_V2, SIGNATURE_
 
 __all__ = [
     "MESSAGE_ENCODING",
+    "MIRROR_SCHEMAS",
+    "MIRROR_SUFFIX",
+    "OTHER",
     "SCHEMA_ENCODING",
     "SCHEMA_NAME",
-    "MIRROR_SUFFIX",
-    "TO_VEHICLE",
     "TO_CONTROLLER",
-    "OTHER",
+    "TO_VEHICLE",
     "FrameInfo",
-    "direction",
-    "message_kind",
-    "dialect_xml",
-    "frame_info",
     "decode_frame",
+    "dialect_xml",
+    "direction",
+    "frame_info",
+    "message_kind",
     "mirror_json",
-    "MIRROR_SCHEMAS",
 ]
 
 MESSAGE_ENCODING = "mavlink2"

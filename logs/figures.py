@@ -11,8 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from protocol import Mode
 from logs.plots import SELF_COLOR, TIME_COLOR, Series, draw_figures
+from protocol import Mode
 from stmpc.scenario import Scenario, load_scenario
 from stmpc.simulate import RunResult, run_inprocess
 

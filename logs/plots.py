@@ -19,10 +19,12 @@ import matplotlib
 
 matplotlib.use("Agg")  # files only; never a display
 
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
+from matplotlib.axes import Axes
+from matplotlib.figure import Figure
 
-__all__ = ["Series", "draw_figures", "FIGURE_NAMES", "SELF_COLOR", "TIME_COLOR"]
+__all__ = ["FIGURE_NAMES", "SELF_COLOR", "TIME_COLOR", "Series", "draw_figures"]
 
 FIGURE_NAMES = ("fig1_x.png", "fig2_y.png", "fig3_path.png", "fig4_triggers.png")
 SELF_COLOR = "tab:green"
@@ -51,17 +53,17 @@ class Series:
     local_from_s: float | None = None  # the vehicle entered the terminal set (local law)
 
 
-def _style(ax: plt.Axes) -> None:
+def _style(ax: Axes) -> None:
     ax.grid(True, alpha=0.3)
     ax.spines[["top", "right"]].set_visible(False)
 
 
-def _note(fig: plt.Figure, note: str | None) -> None:
+def _note(fig: Figure, note: str | None) -> None:
     if note:  # supxlabel takes part in the constrained layout, so it never overlaps
         fig.supxlabel(textwrap.fill(note, 120), x=0.01, ha="left", fontsize=7, color="0.35")
 
 
-def _local(ax: plt.Axes, series: list[Series], end_s: float) -> None:
+def _local(ax: Axes, series: list[Series], end_s: float) -> None:
     """Shade where the first series' vehicle runs its local law: no messages there."""
     s = series[0]
     if s.local_from_s is not None and s.local_from_s < end_s:
@@ -70,7 +72,7 @@ def _local(ax: plt.Axes, series: list[Series], end_s: float) -> None:
 
 
 def _time_figure(series: list[Series], axis: int, ylabel: str, title: str, note: str | None,
-                 end_s: float) -> plt.Figure:
+                 end_s: float) -> Figure:
     fig, ax = plt.subplots(figsize=(7.0, 3.6), layout="constrained")
     _local(ax, series, end_s)
     ax.set_xlim(0, end_s)
@@ -98,7 +100,7 @@ def _time_figure(series: list[Series], axis: int, ylabel: str, title: str, note:
 
 
 def _path_figure(series: list[Series], target: tuple[float, float], note: str | None
-                 ) -> plt.Figure:
+                 ) -> Figure:
     fig, ax = plt.subplots(figsize=(7.0, 4.2), layout="constrained")
     for rank, s in enumerate(series):
         z = 3 + len(series) - rank
@@ -130,7 +132,7 @@ def _path_figure(series: list[Series], target: tuple[float, float], note: str | 
     return fig
 
 
-def _trigger_figure(s: Series, samples: int, dt_s: float, note: str | None) -> plt.Figure:
+def _trigger_figure(s: Series, samples: int, dt_s: float, note: str | None) -> Figure:
     fig, ax = plt.subplots(figsize=(7.0, 2.8), layout="constrained")
     _local(ax, [s], samples * dt_s)
     t = np.arange(samples) * dt_s

@@ -23,7 +23,7 @@ from mcap.writer import MCAP0_MAGIC
 from logs.channels import MESSAGE_ENCODING, TO_CONTROLLER, TO_VEHICLE, decode_frame, direction
 from protocol import Message as ProtocolMessage
 
-__all__ = ["Frame", "Recording", "read_recording", "RecordingError"]
+__all__ = ["Frame", "Recording", "RecordingError", "read_recording"]
 
 
 class RecordingError(ValueError):
@@ -87,7 +87,8 @@ class Recording:
         return (st.message_count == sum(counted.values())
                 and all(counted[self.topics[cid]] == n for cid, n in per_channel.items()))
 
-    def keys(self) -> list[str]:
+    def raw_keys(self) -> list[str]:
+        """The keys that carried a raw frame, sorted."""
         return sorted({f.key for f in self.frames})
 
     def frames_on(self, suffix: str) -> list[Frame]:

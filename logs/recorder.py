@@ -21,10 +21,10 @@ import platform
 import queue
 import threading
 import time
-from datetime import datetime, timezone
+from collections.abc import Callable
+from datetime import UTC, datetime
 from importlib import metadata as importlib_metadata
 from importlib import resources
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -33,7 +33,7 @@ import numpy as np
 from logs.writer import McapLog
 from stmpc.transport import Keys, TransportOptions, zenoh_config
 
-__all__ = ["run_recorder", "recording_metadata", "SUBSCRIBE_KEY", "recorder_alive_key"]
+__all__ = ["SUBSCRIBE_KEY", "recorder_alive_key", "recording_metadata", "run_recorder"]
 
 SUBSCRIBE_KEY = "stmpc/**"
 
@@ -71,7 +71,7 @@ def recording_metadata(scenario: str | None, policy: str | None, seed: int | Non
         "seed": "" if seed is None else str(seed),
         "vehicle_id": keys.vehicle_id,
         "key_expr": SUBSCRIBE_KEY,
-        "started_utc": datetime.now(timezone.utc).isoformat(timespec="milliseconds"),
+        "started_utc": datetime.now(UTC).isoformat(timespec="milliseconds"),
         "signing": "frames are stored as sent (signed); no signing key is ever recorded",
         "versions": json.dumps({
             "stmpc": _version("stmpc"),
@@ -83,8 +83,9 @@ def recording_metadata(scenario: str | None, policy: str | None, seed: int | Non
     }
     text = _scenario_text(scenario) if scenario else None
     if text is not None:
-        from stmpc.scenario import parse_scenario
         import tomllib
+
+        from stmpc.scenario import parse_scenario
 
         s = parse_scenario(tomllib.loads(text))
         meta["scenario_toml"] = text
@@ -154,8 +155,11 @@ def run_recorder(path: str | Path, transport: TransportOptions, keys: Keys, *,
                 live.declare_subscriber(keys.controller_alive, on_alive("controller"),
                                         history=True)
             token = session.liveliness().declare_token(recorder_alive_key(keys))
-            threading.Thread(target=lambda: (stop.wait(), inbox.put(("stop", True))),
-                             daemon=True, name="recorder-stop").start()
+            def relay_stop() -> None:
+                stop.wait()
+                inbox.put(("stop", True))
+
+            threading.Thread(target=relay_stop, daemon=True, name="recorder-stop").start()
             ready = ready or threading.Event()
             if not until_vehicle_leaves:
                 ready.set()
@@ -163,7 +167,7 @@ def run_recorder(path: str | Path, transport: TransportOptions, keys: Keys, *,
                 interrupted = _wait(inbox, linger_s, ready, lambda: last_sample[0], quiet_s)
             except KeyboardInterrupt:  # SIGINT in a caller that keeps Python's default
                 interrupted = True
-            token.undeclare()
+            token.undeclare()  # type: ignore[no-untyped-call]
         log.finish()
         return {**log.stats(), "interrupted": interrupted}
 
@@ -176,17 +180,18 @@ def _wait(inbox: queue.Queue[tuple[str, bool]], linger_s: float, ready: threadin
     ``ready`` is set when the vehicle is first seen: then this session is connected to it, and
     its subscriber is declared there, before the vehicle can publish anything.
 
-    Rule: once both nodes are gone, wait until no sample has arrived for ``quiet_s``. Zenoh
-    sends declarations (a token going away) at a higher priority than data, so the news that
-    a node left may overtake its last frames.
+    Rule: once both nodes are gone, wait until no sample has arrived for ``quiet_s``: the
+    removal of a token can overtake data published before it on the same link (seen with
+    zenoh 1.10: a few of 200 frames put just before ``undeclare`` arrive after the DELETE).
     """
     vehicle_seen = False
     controller_alive = False
     left_at: float | None = None
     done = False
     while True:
+        timeout: float | None
         if done:
-            timeout: float | None = quiet_s - (time.monotonic() - last_sample_at())
+            timeout = quiet_s - (time.monotonic() - last_sample_at())
             if timeout <= 0:
                 return False
         elif left_at is not None:

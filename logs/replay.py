@@ -27,7 +27,7 @@ from logs.reader import Recording
 from protocol import InputTrajectory, VehicleState
 from stmpc.transport import TransportOptions, zenoh_config
 
-__all__ = ["replay", "verify_recording", "VerifyResult", "Difference", "CODE_TOLERANCE"]
+__all__ = ["CODE_TOLERANCE", "Difference", "VerifyResult", "replay", "verify_recording"]
 
 CODE_TOLERANCE = 1  # codes: one quantization step
 

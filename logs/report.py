@@ -22,7 +22,7 @@ from logs.channels import OTHER, TO_CONTROLLER, TO_VEHICLE, direction
 from logs.reader import Recording, read_recording
 from protocol import InputTrajectory, Reason, VehicleState, VehicleStatus, dequantize
 
-__all__ = ["report_recording", "print_report", "recording_series"]
+__all__ = ["print_report", "recording_series", "report_recording"]
 
 
 def _scenario(rec: Recording) -> Any:

@@ -20,7 +20,7 @@ from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
 from types import TracebackType
-from typing import Any, BinaryIO
+from typing import Any, BinaryIO, Self
 
 import numpy as np
 from mcap.writer import CompressionType, Writer
@@ -37,7 +37,7 @@ from logs.channels import (
     mirror_json,
 )
 
-__all__ = ["McapLog", "PROFILE", "METADATA_NAME"]
+__all__ = ["METADATA_NAME", "PROFILE", "McapLog"]
 
 PROFILE = "stmpc"
 METADATA_NAME = "stmpc"
@@ -117,7 +117,7 @@ class McapLog:
 
     # -- context manager -------------------------------------------------------------------
 
-    def __enter__(self) -> McapLog:
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
@@ -220,7 +220,7 @@ class McapLog:
             self._finished = True
             self._lock.notify_all()
             try:
-                self._writer.finish()
+                self._writer.finish()  # type: ignore[no-untyped-call]
             finally:
                 self._file.close()
         self._flusher.join(timeout=5.0)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 import queue
 import time
@@ -182,7 +183,7 @@ def test_replay_republishes_the_raw_payloads(demo: dict[str, Any]) -> None:
         heard = _collect(got, len(rec.frames))
     finally:
         session.close()
-    for key in rec.keys():
+    for key in rec.raw_keys():
         assert [d for _, k, d in heard if k == key] == [f.data for f in rec.frames if f.key == key]
 
 
@@ -202,7 +203,7 @@ def test_replay_keeps_the_spacing_scaled(tmp_path: Path) -> None:
     finally:
         session.close()
     assert [d for _, _, d in heard] == payloads
-    gaps = [b[0] - a[0] for a, b in zip(heard, heard[1:], strict=False)]
+    gaps = [b[0] - a[0] for a, b in itertools.pairwise(heard)]
     assert all(0.08 <= g <= 0.3 for g in gaps), gaps  # 0.2 s / speed 2 = 0.1 s each
     assert out["wall_s"] >= 0.29
 

@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 import pytest
+from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader, make_reader
 
 from logs.channels import (
@@ -114,8 +115,8 @@ def test_box_gives_inputs_in_units(tmp_path: Path, seed_scenario) -> None:
     path = tmp_path / "run.mcap"
     _write(path, _frames(1), box=seed_scenario.limits.box)
     with path.open("rb") as f:
-        traj = [json.loads(m.data) for _, ch, m in make_reader(f).iter_messages()
-                if ch.topic == TRAJ + "/json"][0]
+        traj = next(json.loads(m.data) for _, ch, m in make_reader(f).iter_messages()
+                    if ch.topic == TRAJ + "/json")
     assert traj["first_input"]["surge_mps"] == pytest.approx(120 * 2.0 / 127)
     assert len(traj["inputs"]) == traj["count"] == 2
 
@@ -185,11 +186,9 @@ def test_the_flusher_puts_a_lone_message_on_disk_without_further_traffic(tmp_pat
         # and the mcap library's own linear reader reads it too, up to the open end
         with path.open("rb") as f:
             got = []
-            try:
+            with pytest.raises(McapError):  # it stops at the unfinished end of the file
                 for _, _, m in NonSeekingReader(f).iter_messages(log_time_order=False):
                     got.append(bytes(m.data))
-            except Exception:  # noqa: BLE001 - the unfinished end of the file
-                pass
         assert data in got
     assert 0.04 <= waited < 1.0
 
