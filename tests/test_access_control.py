@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import os
 import queue
+import signal
 import stat
 import threading
 import time
@@ -23,7 +24,7 @@ import numpy as np
 import pytest
 
 from controller.node import CONTROLLER_SYSID
-from protocol import Codec, InputTrajectory, Reason, TrajectoryFlags, VehicleState
+from protocol import Codec, InputTrajectory, Mode, Reason, TrajectoryFlags, VehicleState
 from stmpc.access import ROLES, Identity, session_config, vehicle_acl, write_access_configs
 from stmpc.simulate import run_inprocess
 from stmpc.transport import Keys
@@ -243,3 +244,34 @@ def test_spoofed_controller_liveliness_never_reaches_the_vehicle(nodes, acl) -> 
         token.undeclare()
         sub.undeclare()
         intruder.close()
+
+
+def test_controller_killed_with_access_control_on_failsafe_within_1s(nodes) -> None:
+    """The ACL lets the controller's token through, and so its loss: SIGKILL still shows."""
+    paths = write_access_configs(nodes.tmp / "zenoh", nodes.endpoint)
+    v = nodes.vehicle("--realtime", "--zenoh-config", str(paths["vehicle"]))
+    observer = zopen(paths["recorder"])
+    heard: queue.Queue[tuple[float, bytes]] = queue.Queue()
+    observer.declare_subscriber(KEYS.state,
+                                lambda s: heard.put((time.monotonic(), s.payload.to_bytes())))
+    codec = Codec(system_id=200, key=nodes.key.read_bytes(), clock=time.time)
+    c = nodes.controller("--lead-ms", "200", "--zenoh-config", str(paths["controller"]))
+
+    def expect(reason: Reason, timeout_s: float) -> tuple[float, VehicleState]:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            t, frame = heard.get(timeout=max(0.0, deadline - time.monotonic()))
+            msg = codec.decode(frame)
+            if isinstance(msg, VehicleState) and msg.reason == reason:
+                return t, msg
+
+    try:
+        expect(Reason.TRIGGER, 30)  # engaged: a trajectory got through the ACL
+        killed = time.monotonic()
+        os.kill(c.proc.pid, signal.SIGKILL)
+        t, msg = expect(Reason.FAILSAFE_ENTERED, 5)
+        assert msg.mode == Mode.FAILSAFE and t - killed <= 1.0, t - killed
+    finally:
+        observer.close()
+    v.proc.send_signal(signal.SIGINT)
+    v.proc.wait(timeout=10)
