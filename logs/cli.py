@@ -47,6 +47,8 @@ def cmd_record(a: argparse.Namespace) -> int:
     keys = Keys(a.vehicle_id)
     out = a.out or f"runs/record-{datetime.now().strftime('%Y%m%d-%H%M%S')}.mcap"
     meta = recording_metadata(a.scenario, a.policy, a.seed, keys)
+    if a.lead_ms is not None:
+        meta["lead_ms"] = str(a.lead_ms)
     stop = _stop_on_signals()
     print(f"record: {out} <- stmpc/** ({', '.join(options_from_args(a).connect or ())})",
           file=sys.stderr, flush=True)
@@ -114,7 +116,10 @@ def add_logs_parsers(sub: Any) -> None:
     r.add_argument("--until-vehicle-leaves", action="store_true",
                    help="stop when the vehicle's liveliness token goes away")
     r.add_argument("--print-ready", action="store_true",
-                   help='print {"ready": true} on stdout once subscribed (before the summary)')
+                   help='print {"ready": true} on stdout once recording (with '
+                        "--until-vehicle-leaves: once the vehicle is seen), before the summary")
+    r.add_argument("--lead-ms", type=int, default=None,
+                   help="for the metadata: the controller's delay compensation (for --verify)")
     r.add_argument("--max-unflushed-s", type=float, default=0.5,
                    help="longest a message waits in memory before it is on disk")
     add_transport_flags(r, listens=False)

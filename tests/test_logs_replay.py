@@ -215,3 +215,14 @@ def test_verify_passes_for_every_policy(policy: str, tmp_path: Path) -> None:
     result = verify_recording(read_recording(summary["mcap"]))
     assert result.ok, result.describe()
     assert result.compared == summary["published_to_vehicle"]
+
+
+def test_verify_passes_on_a_real_time_recording_with_delay_compensation(tmp_path: Path
+                                                                         ) -> None:
+    # Real time on a scaled clock (0.05 wall s per simulated s): the controller plans from
+    # the state predicted over its lead; verify infers the lead from the trigger times.
+    summary = run_demo(DemoConfig(policy="structured", seed=1, record=True, realtime=True,
+                                  time_scale=0.05, out_dir=str(tmp_path)))
+    result = verify_recording(read_recording(summary["mcap"]))
+    assert result.ok, result.describe()
+    assert result.lead_ms == summary.get("lead_ms", result.lead_ms) and result.lead_ms > 0
