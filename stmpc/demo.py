@@ -90,15 +90,22 @@ def _finish(child: Child, timeout_s: float) -> dict[str, Any]:
     return json.loads(lines[-1]) if lines else {}
 
 
-def _await_ready(child: Child, timeout_s: float) -> None:
+def _await_ready(child: Child, timeout_s: float, watch: tuple[Child, ...] = ()) -> None:
     """Block until the child prints its first stdout line (the recorder's {"ready": true},
-    once it is subscribed), so it misses nothing; a child that exits first fails the demo."""
+    once it is recording), so it misses nothing. A child that exits first, or one of
+    ``watch`` that exits meanwhile (its stdout reaches EOF), fails the demo."""
     assert child.proc.stdout is not None
-    readable, _, _ = select.select([child.proc.stdout], [], [], timeout_s)
-    if not (readable and child.proc.stdout.readline()):
-        code = child.proc.poll()
-        raise DemoFailed(child.name, code if code is not None else -1,
-                         f"(not ready within {timeout_s} s)\n" + child.stderr())
+    streams: dict[Any, Child] = {c.proc.stdout: c for c in (child, *watch) if c.proc.stdout}
+    readable, _, _ = select.select(list(streams), [], [], timeout_s)
+    if child.proc.stdout in readable and child.proc.stdout.readline():
+        return
+    failed = next((streams[s] for s in readable if s is not child.proc.stdout), child)
+    try:
+        code = failed.proc.wait(timeout=5.0)
+    except subprocess.TimeoutExpired:
+        code = -1
+    why = "" if readable else f"(not ready within {timeout_s} s)\n"
+    raise DemoFailed(failed.name, code, why + failed.stderr())
 
 
 @dataclass
@@ -162,7 +169,7 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
                     "record", "--connect", endpoint, "--out", str(mcap_path),
                     "--scenario", cfg.scenario, "--policy", cfg.policy, "--seed", str(cfg.seed),
                     "--until-vehicle-leaves", "--print-ready"], work))
-                _await_ready(children[-1], 30.0)  # subscribed before anyone publishes
+                _await_ready(children[-1], 30.0, watch=(children[0],))  # before anyone publishes
         ctrl_args = ["controller", *common, *link, "--policy", cfg.policy, "--connect", endpoint,
                      "--link-seed", str(1000 + cfg.seed)]
         if cfg.realtime:
