@@ -1,7 +1,8 @@
 """`stmpc report RUN.mcap`: what a recording says, from the recording alone.
 
 Per key and per direction: messages, bytes (the sum of the recorded payloads) and bytes per
-second; OCP solves (trajectories that carry inputs); the trigger times; and Figures 1-4.
+second; OCP solves (distinct trajectories that carry inputs: a retried state is answered with
+the same trajectory again, not a new solve); the trigger times; and Figures 1-4.
 
 Bytes per second are over the run's duration on the vehicle's clock, ``samples x period``
 (samples from the vehicle's final VehicleStatus, else from the scenario in the metadata): a
@@ -55,6 +56,18 @@ def _duration(rec: Recording, scenario: Any) -> tuple[float, str, int | None]:
     return span, "log_time span", None
 
 
+def _distinct(trajectories: list[InputTrajectory]) -> list[InputTrajectory]:
+    """Each trajectory once, in order: a frame sent again (the answer to a retried state)
+    carries the same trajectory_id and start_ms."""
+    seen: set[tuple[int, int]] = set()
+    out = []
+    for t in trajectories:
+        if (t.trajectory_id, t.start_ms) not in seen:
+            seen.add((t.trajectory_id, t.start_ms))
+            out.append(t)
+    return out
+
+
 def _log_span_s(rec: Recording) -> float:
     if len(rec.frames) < 2:
         return 0.0
@@ -83,7 +96,7 @@ def report_recording(path: str | Path, *, out_dir: str | Path | None = None,
         k["bytes_per_s"] = _per_s(k["bytes"], duration_s)
     trajectories = [m for m in (f.decode() for f in rec.frames_on("trajectory"))
                     if isinstance(m, InputTrajectory)]
-    solves = [t for t in trajectories if t.count > 0]
+    solves = _distinct([t for t in trajectories if t.count > 0])
     total = rec.bytes()
     out: dict[str, Any] = {
         "path": str(rec.path),
@@ -104,7 +117,8 @@ def report_recording(path: str | Path, *, out_dir: str | Path | None = None,
         "total": {"messages": rec.count(TO_VEHICLE) + rec.count(TO_CONTROLLER), "bytes": total,
                   "bytes_per_s": _per_s(total, duration_s)},
         "solves": len(solves),
-        "trajectories": len(trajectories),
+        "trajectories": len(_distinct(trajectories)),
+        "trajectory_frames": len(trajectories),
         "states": len(rec.frames_on("state")),
         "trigger_times_s": [t.start_ms / 1000 for t in solves],
         "statistics_match": rec.statistics_match(),
@@ -129,8 +143,8 @@ def recording_series(rec: Recording, scenario: Any) -> Any:
     by_time = {s.time_ms: s for s in states}
     plans = []
     triggers = []
-    for t in (m for m in (f.decode() for f in rec.frames_on("trajectory"))
-              if isinstance(m, InputTrajectory)):
+    for t in _distinct([m for m in (f.decode() for f in rec.frames_on("trajectory"))
+                        if isinstance(m, InputTrajectory)]):
         if not t.count:
             continue
         triggers.append(t.start_ms / 1000)
@@ -185,7 +199,8 @@ def print_report(r: dict[str, Any]) -> None:
     bps = "" if t["bytes_per_s"] is None else f"{t['bytes_per_s']:.2f}"
     print(f"  {'(both directions)':<28}{'':<15}{t['messages']:>9}{t['bytes']:>8}{bps:>9}")
     print(f"  OCP solves (trajectories with inputs) {r['solves']} of {r['trajectories']} "
-          f"trajectories; trigger times (s) {r['trigger_times_s']}")
+          f"trajectories ({r['trajectory_frames']} frames); trigger times (s) "
+          f"{r['trigger_times_s']}")
     print(f"  summary statistics match the messages: {r['statistics_match']}")
     for p in r["figures"]:
         print(f"  {p}")
