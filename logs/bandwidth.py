@@ -201,15 +201,16 @@ def bar_chart(result: dict[str, Any], path: str | Path) -> str:
     bars = ax_b.bar(x, [m["bytes"] for m in med], color=colors)
     base = result["policies"].get(BASELINE)
     if base is not None:
-        ax_b.axhline(0.3 * base["median"]["bytes"], color="0.4", lw=0.9, ls="--")
-        ax_b.annotate("0.3 x periodic", (len(names) - 0.5, 0.3 * base["median"]["bytes"]),
-                      ha="right", va="bottom", fontsize=7, color="0.3")
+        ax_b.axhline(0.3 * base["median"]["bytes"], color="0.4", lw=0.9, ls="--", zorder=0,
+                     label="0.3 x periodic (target)")
+        ax_b.legend(frameon=False, fontsize=8, loc="upper right")
     for b, m, n in zip(bars, med, names, strict=True):
         ratio = result["policies"][n]["ratio_to_periodic"]["bytes"]
         extra = f"\n{ratio:.2f} x" if ratio is not None and n != BASELINE else ""
         ax_b.annotate(f"{m['bytes']:g} B\n{m['bytes_per_s']:.1f} B/s{extra}",
                       (b.get_x() + b.get_width() / 2, b.get_height()), ha="center",
-                      va="bottom", fontsize=7, xytext=(0, 2), textcoords="offset points")
+                      va="bottom", fontsize=7, xytext=(0, 2), textcoords="offset points",
+                      bbox={"fc": "white", "ec": "none", "pad": 0.5, "alpha": 0.85})
     ax_b.set_ylabel("bytes, both directions (median)")
     ax_b.set_title("Recorded bytes per run")
     bars = ax_s.bar(x, [m["solves"] for m in med], color=colors)
