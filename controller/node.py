@@ -87,7 +87,8 @@ def run_controller(scenario: Scenario, transport: TransportOptions, keys: Keys,
         inbox.put(("vehicle", sample.kind == zenoh.SampleKind.PUT))
 
     with zenoh.open(zenoh_config(transport)) as session:
-        pub = session.declare_publisher(keys.trajectory, express=True)
+        pub = session.declare_publisher(
+            keys.trajectory, express=True, congestion_control=zenoh.CongestionControl.BLOCK)
         sender = EmulatedSender(lambda b: pub.put(b, timestamp=session.new_timestamp()),
                                 opts.link, seed=opts.link_seed, time_scale=opts.time_scale)
         session.declare_subscriber(keys.state, on_frame)

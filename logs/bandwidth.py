@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from logs.channels import TO_CONTROLLER, TO_VEHICLE
+from stmpc.link import parse_link
 from logs.reader import read_recording
 from stmpc.scenario import Scenario, load_scenario
 
@@ -60,13 +61,20 @@ class RunFigures:
     mcap: str
 
 
+REALTIME_SCALE = 0.1  # wall seconds per simulated second for runs over a non-ideal link
+
+
 def _one_run(scenario: Scenario, policy: str, seed: int, link: str | None, loss: float,
              rec_dir: Path) -> RunFigures:
     from stmpc.demo import DemoConfig, run_demo
 
     t0 = time.monotonic()
+    # A link with delay or a bandwidth cap only means something on a clock: run those in
+    # real time (time-scaled, the link scaled with it); the ideal link runs in lockstep.
+    realtime = not parse_link(link).ideal
     summary = run_demo(DemoConfig(scenario=scenario.name, policy=policy, seed=seed, record=True,
-                                  out_dir=str(rec_dir), link=link, loss=loss))
+                                  out_dir=str(rec_dir), link=link, loss=loss, realtime=realtime,
+                                  time_scale=REALTIME_SCALE))
     if not summary.get("mcap"):
         raise RuntimeError("the demo made no recording (is logs.recorder importable?)")
     rec = read_recording(summary["mcap"])
@@ -182,7 +190,9 @@ def _summarise(scenario: str, seeds: int, runs: dict[str, list[RunFigures]], lin
             "dry_sample_share": _median([r.dry_samples / r.samples if r.samples else 0.0
                                          for r in rs]),
         }
+    realtime = not parse_link(link).ideal
     return {"scenario": scenario, "seeds": seeds, "link": link, "loss": loss,
+            "clock": f"real time x{REALTIME_SCALE}" if realtime else "lockstep",
             "policies": policies}
 
 

@@ -60,7 +60,8 @@ def run_latency_bench(scenario: Scenario, count: int = 200, policy: str = "perio
     buffer = TrajectoryBuffer(period)
     rtt_ms: list[float] = []
     with zenoh.open(zenoh_config(TransportOptions(listen=(endpoint,)))) as session:
-        pub = session.declare_publisher(keys.state, express=True)
+        pub = session.declare_publisher(
+            keys.state, express=True, congestion_control=zenoh.CongestionControl.BLOCK)
         session.declare_subscriber(keys.trajectory,
                                    lambda s: answers.put((time.perf_counter(),
                                                           s.payload.to_bytes())))

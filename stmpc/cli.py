@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import sys
 from typing import Any
 
@@ -178,6 +179,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    # A parent (stmpc.demo.spawn_node) may start us with SIGINT/SIGTERM blocked, so that a
+    # Ctrl-C cannot fall between fork and its bookkeeping; pending signals arrive here.
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)

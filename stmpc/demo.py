@@ -50,17 +50,31 @@ class Child:
             return ""
 
 
-def spawn_node(name: str, args: list[str], workdir: Path) -> Child:
-    """Start ``python -m stmpc.cli ARGS`` with stderr to a file (read on failure)."""
+def spawn_node(name: str, args: list[str], workdir: Path,
+               registry: list[Child] | None = None) -> Child:
+    """Start ``python -m stmpc.cli ARGS`` with stderr to a file (read on failure).
+
+    Rule: with a registry, the child is in it before a Ctrl-C can interrupt us (signals are
+    blocked from fork to append), so stopping the registry never leaves a process behind.
+    The child inherits the blocked mask and unblocks it first thing (stmpc.cli.main).
+    """
     err = workdir / f"{name}.stderr"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "stmpc.cli", *args],
-        stdout=subprocess.PIPE,
-        stderr=err.open("w"),
-        text=True,
-        start_new_session=True,  # our own signal handling; the demo forwards Ctrl-C
-    )
-    return Child(name, proc, err)
+    blocked = {signal.SIGINT, signal.SIGTERM}
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, blocked)
+    try:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "stmpc.cli", *args],
+            stdout=subprocess.PIPE,
+            stderr=err.open("w"),
+            text=True,
+            start_new_session=True,  # our own signal handling; the demo forwards Ctrl-C
+        )
+        child = Child(name, proc, err)
+        if registry is not None:
+            registry.append(child)
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+    return child
 
 
 def _stop(children: list[Child], timeout_s: float = 5.0) -> None:
@@ -157,7 +171,7 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
         if cfg.realtime:
             vehicle_args += ["--realtime", "--time-scale", str(cfg.time_scale),
                              "--lead-ms", str(lead)]
-        children.append(spawn_node("vehicle", vehicle_args + cfg.extra_vehicle, work))
+        spawn_node("vehicle", vehicle_args + cfg.extra_vehicle, work, registry=children)
         if cfg.record:
             try:
                 import logs.recorder  # noqa: F401
@@ -165,16 +179,16 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
                 pass
             else:
                 mcap_path = out_dir / f"{cfg.scenario}-{cfg.policy}-seed{cfg.seed}.mcap"
-                children.append(spawn_node("recorder", [
+                spawn_node("recorder", [
                     "record", "--connect", endpoint, "--out", str(mcap_path),
                     "--scenario", cfg.scenario, "--policy", cfg.policy, "--seed", str(cfg.seed),
-                    "--until-vehicle-leaves", "--print-ready"], work))
+                    "--until-vehicle-leaves", "--print-ready"], work, registry=children)
                 _await_ready(children[-1], 30.0, watch=(children[0],))  # before anyone publishes
         ctrl_args = ["controller", *common, *link, "--policy", cfg.policy, "--connect", endpoint,
                      "--link-seed", str(1000 + cfg.seed)]
         if cfg.realtime:
             ctrl_args += ["--lead-ms", str(lead), "--time-scale", str(cfg.time_scale)]
-        children.append(spawn_node("controller", ctrl_args + cfg.extra_controller, work))
+        spawn_node("controller", ctrl_args + cfg.extra_controller, work, registry=children)
         v = _finish(children[0], cfg.timeout_s)
         c = _finish(children[-1], 30.0)
         rec = _finish(children[1], 30.0) if mcap_path is not None else {}

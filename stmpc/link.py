@@ -147,6 +147,8 @@ class EmulatedSender:
         with self._cv:
             while self._heap and self._clock() < deadline:
                 self._cv.wait(0.01)
+            self.dropped += len(self._heap)  # never delivered: counted, like any loss
+            self._heap.clear()
             self._closed = True
             self._cv.notify_all()
         if self._thread is not None:

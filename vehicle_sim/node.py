@@ -116,8 +116,11 @@ def run_vehicle(scenario: Scenario, transport: TransportOptions, keys: Keys,
 
     with zenoh.open(zenoh_config(transport)) as session:
         pubs = {
-            VehicleState: session.declare_publisher(keys.state, express=True),
-            VehicleStatus: session.declare_publisher(keys.status, express=True),
+            # BLOCK: under CPU load the default DROP gives up on a frame after 1 ms queued
+            VehicleState: session.declare_publisher(
+                keys.state, express=True, congestion_control=zenoh.CongestionControl.BLOCK),
+            VehicleStatus: session.declare_publisher(
+                keys.status, express=True, congestion_control=zenoh.CongestionControl.BLOCK),
         }
 
         def putter(pub: Any) -> Callable[[bytes], None]:
@@ -208,11 +211,13 @@ def run_vehicle(scenario: Scenario, transport: TransportOptions, keys: Keys,
 
 def _run_lockstep(vehicle: Vehicle, opts: VehicleOptions, inbox: queue.Queue, handle: Any,
                   publish: Any, stop: threading.Event, report: VehicleReport) -> None:
+    # an answer over an emulated link takes its round trip (wall clock) in lockstep too
+    timeout_s = max(opts.answer_timeout_s, 1.5 * opts.link.round_trip_s() + 0.5)
     while not vehicle.done and not stop.is_set():
         tries = 0
         while vehicle.awaiting_ms is not None and not stop.is_set():
             try:
-                handle(inbox.get(timeout=opts.answer_timeout_s))
+                handle(inbox.get(timeout=timeout_s))
             except queue.Empty:
                 if tries >= opts.retries:
                     break  # go on without an answer: the buffer runs dry, failsafe acts
