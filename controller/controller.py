@@ -26,7 +26,21 @@ from protocol import (
 from stmpc.kinematics import rollout, rollout_pieces
 from stmpc.scenario import Scenario
 
-__all__ = ["Controller", "TriggerRecord"]
+__all__ = ["Controller", "TriggerRecord", "state_margin_m"]
+
+
+def state_margin_m(scenario: Scenario) -> np.ndarray | None:
+    """Eq. 13 tightening of a state box, shape (N + 1,): the position deviation bound of
+    docs/theory.md §4.4(a) at the largest planar speed, b(t) = alpha_bar int_0^t
+    sqrt(1 + (v (t - r))^2) dr = alpha_bar (t/2 sqrt(1 + v^2 t^2) + asinh(v t) / (2 v)).
+    None when the scenario sets no state box (the seed scenario)."""
+    if scenario.ocp.state_box_m is None:
+        return None
+    lim = scenario.limits
+    v = min(lim.input_norm_max, float(np.hypot(lim.surge_max_mps, lim.sway_max_mps)))
+    t = np.arange(scenario.ocp.horizon_samples + 1) * scenario.dt
+    return scenario.disturbance.bound * (t / 2 * np.sqrt(1 + (v * t) ** 2)
+                                         + np.arcsinh(v * t) / (2 * v))
 
 
 @dataclass(frozen=True)
@@ -50,6 +64,7 @@ class Controller:
         # Delay compensation (real time): the vehicle measures lead_ms before t_{n+1}; plan
         # from the state predicted to t_{n+1} under the inputs the vehicle applies meanwhile.
         self.lead_ms = lead_ms
+        self._margin = state_margin_m(scenario)
         period = scenario.run.period_ms
         # with one request in flight, the next cannot leave before this plan has started
         self.min_interval = max(1, -(-lead_ms // period))
@@ -118,7 +133,7 @@ class Controller:
             if 0 < shift < s.ocp.horizon_samples:
                 warm = self.ocp.warm_start(self._warm, shift)
         t0 = time.perf_counter()
-        sol = self.ocp.solve(x, warm)
+        sol = self.ocp.solve(x, warm, self._margin)
         solve_ms = (time.perf_counter() - t0) * 1e3
         fallback = not sol.success
         if not fallback:  # warm-start from the solver's own solution (primal and dual)

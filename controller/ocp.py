@@ -162,6 +162,7 @@ class Ocp:
         self._norm2 = scenario.limits.input_norm_max**2
         self._P = scenario.P
         self._rho_f = scenario.rho_f
+        self._h_max = scenario.terminal_heading_max_rad
         self._coeffs = sinc_coefficients(scenario.limits.yaw_rate_max_radps * dt)
 
         x = ca.SX.sym("x", 3)
@@ -190,6 +191,10 @@ class Ocp:
         self._lbx = np.tile(np.r_[-inf, -inf, -inf, -self._box], n)
         self._lbx = np.r_[self._lbx, -inf, -inf, -inf]
         self._ubx = -self._lbx
+        # xi_f also bounds the heading error (scenario.in_terminal_set)
+        h_max = scenario.terminal_heading_max_rad
+        self._lbx[-1] = scenario.run.target_state[2] - h_max
+        self._ubx[-1] = scenario.run.target_state[2] + h_max
         self._lbg = np.r_[np.tile([0.0, 0.0, 0.0, -inf], n), -inf]
         self._ubg = np.r_[np.tile([0.0, 0.0, 0.0, self._norm2], n), self._rho_f]
 
@@ -415,6 +420,7 @@ class Ocp:
             "box": float(np.max(np.abs(u) - self._box)),
             "norm": float(np.max(np.sum(u**2, axis=1)) - self._norm2),
             "terminal": float(e_n @ self._P @ e_n - self._rho_f),
+            "terminal_heading": float(abs(e_n[2]) - self._h_max),
         }
         bounds = self._position_bounds(margin_m)
         if bounds is not None:

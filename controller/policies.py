@@ -62,7 +62,7 @@ class TriggerDecision:
     """interval_samples: m >= 1; send_samples >= m inputs go on the wire.
 
     promise: the decrease claimed, J(t_n+m) - J(t_n) <= -promise, or None where the policy
-    claims nothing (then the controller checks eq. 24 with L_Q, for information only).
+    claims nothing (then nothing is checked).
     bound_m: the deviation bound beta(j dt) the rule relied on, j = 0..m (for the tests).
     """
 
@@ -163,9 +163,11 @@ def seed_constants(s: Scenario) -> SeedConstants:
 
 
 class SeedRule:
-    """Eq. 25 as the paper gives it: the largest t with
-    beta_rate [L_F (t_n + T - t) + L_E] (t - t_n) <= Psi L_Q(t), checked on the sample grid;
-    the trigger comes at the first sample where it fails (at least one sample on)."""
+    """Eq. 25 as the paper gives it: eq. 23,
+    beta_rate [L_F (t_n + T - t) + L_E] (t - t_n) <= Psi L_Q(t), checked on the sample grid
+    from t_n on; the trigger comes at the first sample where it fails ("when time t does not
+    meet (24), the system should be triggered again"), at least one sample on. (It can hold
+    again at t = t_n + T, where the L_F term vanishes; the first failure decides.)"""
 
     name = "seed"
     dual_mode = True
@@ -229,6 +231,10 @@ class StructuredRule:
         c = 0.5 * z * half**2
         sigma_p = np.sqrt((1 - k * s.dt * sinc) ** 2 + (k * s.dt * c) ** 2)
         self.contraction = float(max(np.max(sigma_p), abs(1 - k3 * s.dt)))
+        self.heading_contraction = abs(1 - k3 * s.dt)
+        # a ball of this radius lies inside xi_f (E <= lambda_max(P) ||e||^2; heading bound)
+        self.terminal_radius = min(math.sqrt(s.rho_f / float(np.max(np.diag(s.P)))),
+                                   s.terminal_heading_max_rad)
 
     def deviation_bounds(self, inputs: np.ndarray, m: int, h_s: float | None = None
                          ) -> tuple[np.ndarray, np.ndarray]:
@@ -310,7 +316,7 @@ class StructuredRule:
             kf = np.arange(m, n + 1)
             worst = self._local_region(e_hat[kf], bp, bh)
             steps = n + m - kf
-            reach = worst * self.contraction**steps <= s.ocp.terminal_set_radius
+            reach = worst * self.contraction**steps <= self.terminal_radius
             rotated_ok = np.array([not np.any(speed[m:k] > planar_max + 1e-12) for k in kf])
             valid = reach & rotated_ok  # NaN compares False
             if not np.any(valid):

@@ -41,8 +41,9 @@ class LinkProfile:
     def ideal(self) -> bool:
         return not (self.delay_s or self.jitter_s or self.bandwidth_bps)
 
-    def round_trip_s(self, up_bytes: int = 45, down_bytes: int = 60) -> float:
-        """Worst one-request round trip: both delays, both jitters, both transmissions."""
+    def round_trip_s(self, up_bytes: int = 45 + 47, down_bytes: int = 41 + 3 * 20) -> float:
+        """Worst one-request round trip: both delays and jitters, and the transmissions of a
+        state behind one queued status frame, and of an answer of up to 20 samples."""
         tx = (up_bytes + down_bytes) * 8 / self.bandwidth_bps if self.bandwidth_bps else 0.0
         return 2 * (self.delay_s + self.jitter_s) + tx
 

@@ -179,9 +179,16 @@ class Scenario:
         """rho_xi of Assumption 3: the level set where the local law respects the input limits."""
         return float(np.min(np.diag(self.P)) * self.ocp.local_set_radius**2)
 
+    @property
+    def terminal_heading_max_rad(self) -> float:
+        """|heading error| in xi_f, so that the local law's yaw rate k3 |e| stays <= omega_bar."""
+        return self.limits.yaw_rate_max_radps / self.ocp.local_gain[2]
+
     def in_terminal_set(self, x: np.ndarray) -> bool:
+        """xi_f = {e^T P e <= rho_f} with |e_heading| <= omega_bar / k3 (the local law
+        respects its yaw-rate limit there: Assumption 3's xi_f inside xi)."""
         e = np.asarray(x, dtype=float) - np.array(self.run.target_state)
-        return bool(e @ self.P @ e <= self.rho_f)
+        return bool(e @ self.P @ e <= self.rho_f and abs(e[2]) <= self.terminal_heading_max_rad)
 
     def with_overrides(self, **changes: Any) -> Scenario:
         return replace(self, **changes)
@@ -255,6 +262,10 @@ def _check(s: Scenario) -> None:
         raise ScenarioError("disturbance.model", f"must be one of {_MODELS}")
     if s.disturbance.bound < 0:
         raise ScenarioError("disturbance.bound", "must be >= 0")
+    if s.disturbance.model == "constant" and (
+            float(np.linalg.norm(s.disturbance.current_mps)) > s.disturbance.bound + 1e-12):
+        # the trigger rules and the tightening take alpha_bar = bound: it must hold
+        raise ScenarioError("disturbance.current_mps", "its norm must not exceed disturbance.bound")
     positive("disturbance.substeps", s.disturbance.substeps)
     if s.run.period_ms % s.disturbance.substeps:
         raise ScenarioError("disturbance.substeps", "must divide the sample period in ms")

@@ -78,12 +78,16 @@ def run_inprocess(
     *,
     solver: str | None = None,
     fixed_interval: int | None = None,
+    lead_ms: int = 0,
 ) -> RunResult:
-    """Run one scenario, one policy, one disturbance seed, lockstep, in this process."""
+    """Run one scenario, one policy, one disturbance seed, lockstep, in this process.
+
+    ``lead_ms`` > 0 runs the real-time protocol (ask lead_ms before t_{n+1}, plan from the
+    predicted state) on a link that answers at once."""
     pol = make_policy(policy, scenario, fixed_interval) if isinstance(policy, str) else policy
     t0 = time.perf_counter()
-    vehicle = Vehicle(scenario, seed)
-    controller = Controller(scenario, pol, solver)
+    vehicle = Vehicle(scenario, seed, lead_ms=lead_ms)
+    controller = Controller(scenario, pol, solver, lead_ms=lead_ms)
     codecs = CodecPair(scenario)
     res = RunResult(scenario.name, pol.name, seed, vehicle.history, controller.records, 0, 0.0,
                     False, [], 0, 0, 0)
@@ -107,7 +111,7 @@ def run_inprocess(
             vehicle.receive(traj)
         if vehicle.done:
             break
-        outbox = vehicle.tick()
+        outbox = vehicle.substep()
     return finish(res, scenario, vehicle, controller, time.perf_counter() - t0)
 
 

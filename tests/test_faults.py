@@ -23,7 +23,7 @@ def nodes(tmp_path: Path):
 
 
 def test_thirty_percent_loss_on_either_channel_still_reaches_the_terminal_set() -> None:
-    out = run_loss_bench(seeds=4, losses=(0.3,), progress=False)
+    out = run_loss_bench(seeds=4, losses=(0.3,), time_scale=0.1, progress=False)
     for channel in ("trajectory", "state"):
         row = out["channels"][channel]["0.3"]
         assert row["reached_terminal_set_share"] >= 0.95, (channel, row)

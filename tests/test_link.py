@@ -51,7 +51,7 @@ def test_time_scale_shrinks_the_link() -> None:
 
 def test_presets_and_bad_values() -> None:
     assert PRESETS["acoustic-400"].delay_s == pytest.approx(1000 / 1500)
-    assert PRESETS["acoustic-400"].lead_ms(200) == 3600  # 3.53 s round trip + solve
+    assert PRESETS["acoustic-400"].lead_ms(200) == 5400  # 5.29 s round trip + solve
     assert PRESETS["ideal"].lead_ms(200) == 200
     assert parse_link(None, 0.3).loss == 0.3
     with pytest.raises(ValueError, match="unknown link preset"):

@@ -89,11 +89,25 @@ def frames(n: int) -> list[tuple[str, bytes]]:
     return out
 
 
+_STARTED: list[Child] = []
+
+
+@pytest.fixture(autouse=True)
+def _no_recorder_left_behind():
+    """Whatever a test does or fails to do, its recorder processes end with it."""
+    yield
+    while _STARTED:
+        c = _STARTED.pop()
+        if c.proc.poll() is None:
+            c.proc.kill()
+        c.proc.wait(timeout=10)
+
+
 def start_recorder(tmp: Path, endpoint: str, *extra: str) -> tuple[Child, Path]:
     out = tmp / "run.mcap"
     child = spawn_node("recorder", ["record", "--connect", endpoint, "--out", str(out),
                                     "--scenario", "seed", "--policy", "structured", "--seed", "7",
-                                    *extra], tmp)
+                                    *extra], tmp, registry=_STARTED)
     return child, out
 
 

@@ -123,3 +123,81 @@ def test_event_policy_sends_the_horizon_and_the_vehicle_checks(seed_scenario) ->
 def test_unknown_policy() -> None:
     with pytest.raises(ValueError, match="unknown policy"):
         make_policy("sometimes", None)  # type: ignore[arg-type]
+
+
+def test_state_box_is_tightened_by_the_deviation_bound(seed_scenario) -> None:
+    """Eq. 13 is wired in: with a state box, the OCP is tightened by b(k dt). Over a 30 s
+    horizon b grows to hundreds of metres, so the tightened box empties and the solve fails;
+    the controller then sends the shifted previous plan or zero velocity, never garbage."""
+    from dataclasses import replace
+
+    from controller.controller import state_margin_m
+
+    s = seed_scenario.with_overrides(ocp=replace(seed_scenario.ocp, state_box_m=(60.0, 20.0)))
+    margin = state_margin_m(s)
+    assert margin is not None and margin[0] == 0.0 and np.all(np.diff(margin) > 0)
+    rule = StructuredRule(s)
+    bp, _ = rule.deviation_bounds(np.tile([2.0, 0.0, 0.0], (30, 1)), 30)
+    np.testing.assert_allclose(margin, bp, rtol=1e-3)  # closed form = the rule's bound at v_max
+    assert margin[-1] > 100  # the finding: the tightening is vacuous at this horizon
+    r = run_inprocess(s, "periodic", 0)
+    assert all(rec.fallback for rec in r.records)  # every solve refused: infeasible
+    lim = s.limits
+    assert np.all(np.abs(r.history.inputs) <= lim.box + 1e-9)
+    assert np.all(np.linalg.norm(r.history.inputs, axis=1) <= lim.input_norm_max + 1e-9)
+
+
+def _check_bounds(r: RunResult, period_ms: int) -> tuple[int, float]:
+    """Measured deviation <= beta at every sample; returns (samples checked, max ratio)."""
+    h = r.history
+    checked, worst = 0, 0.0
+    for k in range(len(h.deviation_m)):
+        j = int(h.elapsed[k])
+        if j <= 0:
+            continue
+        bound = r.bounds[(k - j) * period_ms]
+        assert h.deviation_m[k] <= bound[j] + 1e-5, (k, j, h.deviation_m[k], bound[j])
+        worst = max(worst, h.deviation_m[k] / bound[j])
+        checked += 1
+    return checked, worst
+
+
+@pytest.mark.parametrize("current", [(0.0, 0.0, 0.5), (0.0, 0.0, -0.5), (0.3, -0.3, 0.2828),
+                                     (-0.5, 0.0, 0.0)])
+def test_structured_rule_under_worst_case_constant_disturbances(seed_scenario, current) -> None:
+    """Adversarial: a constant alpha of the full norm (heading drift 0.5 rad/s is the case the
+    bound is built for). The bound holds, is used (not slack), and the promise is kept."""
+    from dataclasses import replace
+
+    s = seed_scenario.with_overrides(disturbance=replace(
+        seed_scenario.disturbance, model="constant", current_mps=current))
+    r = run_inprocess(s, "structured", 0)
+    checked, worst = _check_bounds(r, s.run.period_ms)
+    assert checked > 10
+    assert r.lyapunov_violations == 0 and r.lyapunov_checks >= 3
+    if current[2] != 0.0:
+        assert worst > 0.5  # a heading drift uses a good share of the bound
+
+
+@pytest.mark.parametrize("current", [None, (0.0, 0.0, 0.5)])
+def test_structured_rule_with_delay_compensation(seed_scenario, current) -> None:
+    """Real-time protocol in process: the vehicle asks 200 ms early, the controller plans from
+    the predicted state; the bound (from the measurement on) and the promise still hold."""
+    from dataclasses import replace
+
+    s = seed_scenario
+    if current is not None:
+        s = s.with_overrides(disturbance=replace(s.disturbance, model="constant",
+                                                 current_mps=current))
+    r = run_inprocess(s, "structured", 1, lead_ms=200)
+    assert r.in_terminal_set and r.lyapunov_violations == 0 and r.lyapunov_checks >= 3
+    h = r.history
+    for k in range(len(h.deviation_m)):
+        j = int(h.elapsed[k])
+        if j <= 0:
+            continue
+        bound = r.bounds[(k - j) * s.run.period_ms]
+        # plan index j is j samples + 200 ms after the measurement: take the next entry
+        assert h.deviation_m[k] <= bound[min(j + 1, len(bound) - 1)] + 1e-5
+    lockstep = run_inprocess(s, "structured", 1)
+    assert r.solves >= lockstep.solves  # the delay costs triggers, it does not save them

@@ -48,11 +48,16 @@ def test_terminal_set_is_robustly_invariant(seed_scenario) -> None:
     rng = np.random.default_rng(2)
     r = s.ocp.terminal_set_radius
     xs = rng.standard_normal((3000, 3))
-    xs = r * xs / np.linalg.norm(xs, axis=1, keepdims=True)
+    xs = (1 - 1e-12) * r * xs / np.linalg.norm(xs, axis=1, keepdims=True)  # on the boundary
+    h_max = s.terminal_heading_max_rad
+    xs[:, 2] = np.clip(xs[:, 2], -h_max, h_max)  # xi_f bounds the heading error too
     alphas = rng.standard_normal((3000, 3))
     alphas = s.disturbance.bound * alphas / np.linalg.norm(alphas, axis=1, keepdims=True)
     for x, a in zip(xs, alphas, strict=True):
-        xn = step_exact(x, local_law(x, s.K), s.dt, a)
+        assert s.in_terminal_set(x)
+        u = local_law(x, s.K)
+        np.testing.assert_allclose(enforce_limits(u, s.limits), u, atol=1e-12)  # unclipped
+        xn = step_exact(x, u, s.dt, a)
         assert s.in_terminal_set(xn)
 
 

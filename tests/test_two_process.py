@@ -47,12 +47,13 @@ def test_controller_may_start_first(seed_scenario, nodes) -> None:
 
 
 def test_realtime_runs_on_the_wall_clock(nodes) -> None:
-    v = nodes.vehicle("--realtime", "--time-scale", "0.05", "--seed", "2")
+    # 0.2 s per sample: the 200 ms lead is 40 ms of wall clock, ample on a loaded machine
+    v = nodes.vehicle("--realtime", "--time-scale", "0.2", "--seed", "2")
     c = nodes.controller("--lead-ms", "200")
     t0 = time.monotonic()
     vr, cr = nodes.report(v), nodes.report(c)
     assert vr["samples"] == 45 and vr["in_terminal_set"]
-    assert vr["wall_s"] >= 45 * 0.05 * 0.95 and time.monotonic() - t0 >= 45 * 0.05
+    assert vr["wall_s"] >= 45 * 0.2 * 0.95 and time.monotonic() - t0 >= 45 * 0.2
     assert vr["dry_samples"] == 0 and cr["solves"] >= 2
 
 

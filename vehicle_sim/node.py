@@ -68,6 +68,7 @@ class VehicleReport:
     accepted: int = 0
     ignored: int = 0
     dry_samples: int = 0
+    late_trajectories: int = 0
     failsafe_entries: int = 0
     retries: int = 0
     wall_s: float = 0.0
@@ -199,6 +200,7 @@ def run_vehicle(scenario: Scenario, transport: TransportOptions, keys: Keys,
     report.accepted = vehicle.accepted
     report.ignored = vehicle.ignored
     report.dry_samples = vehicle.dry_samples
+    report.late_trajectories = vehicle.late
     report.failsafe_entries = sum(1 for t in vehicle.transitions if t[2].name == "FAILSAFE")
     report.final_state = [float(v) for v in h.states[vehicle.k]]
     report.in_terminal_set = scenario.in_terminal_set(h.states[vehicle.k])

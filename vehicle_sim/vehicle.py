@@ -110,6 +110,7 @@ class Vehicle:
         self.history = VehicleHistory.empty(scenario.run.samples)
         self.history.states[0] = self.plant.x
         self.dry_samples = 0
+        self.late = 0
         self.accepted = 0
         self.ignored = 0
         self.refused_frames = 0  # set by the node from its codec's counters
@@ -182,12 +183,12 @@ class Vehicle:
     def receive(self, traj: InputTrajectory) -> bool:
         """Accept a trajectory into the buffer, or ignore it (duplicate, stale, past).
 
-        Rule: ids are never reused within a run and start times never go back, so a
-        duplicated or reordered frame is recognised by (id, start) and ignored.
+        Rule: start times never go back, and at one start time an id is taken once, so a
+        duplicated or reordered frame is recognised by (start, id) and ignored (ids may wrap).
         """
         stale = (
-            traj.trajectory_id in self._seen_ids
-            or traj.start_ms < self._last_start_ms
+            traj.start_ms < self._last_start_ms
+            or (traj.start_ms == self._last_start_ms and traj.trajectory_id in self._seen_ids)
             or (self.awaiting_ms is not None and traj.start_ms < self.awaiting_ms)
             or traj.start_ms > self.time_ms + self.period_ms * 1000  # absurdly far ahead
             or (self.mode == Mode.LOCAL and self.awaiting_ms is None)  # xi_f: nothing asked
@@ -201,8 +202,12 @@ class Vehicle:
         if stale:
             self.ignored += 1
             return False
+        if traj.start_ms != self._last_start_ms:
+            self._seen_ids.clear()  # only ids at the latest start time matter (ids wrap)
         self._seen_ids.add(traj.trajectory_id)
         self._last_start_ms = traj.start_ms
+        if traj.start_ms < self.time_ms:
+            self.late += 1  # its first samples have passed: skipped, the rest kept
         self.accepted += 1
         self.trajectory_id = traj.trajectory_id
         self.flags = TrajectoryFlags(traj.flags)
@@ -247,9 +252,6 @@ class Vehicle:
         return t, np.array(durations), np.array(prefix)
 
     def controller_lost(self) -> list[VehicleState]:
-        # A new controller numbers its trajectories afresh; start times still rule out
-        # anything older than what was accepted.
-        self._seen_ids.clear()
         return self._to_failsafe("controller_lost")
 
     def link_untrusted(self) -> list[VehicleState]:
