@@ -59,6 +59,7 @@ class RunFigures:
     published_messages: dict[str, int]
     wall_s: float
     mcap: str
+    link_dropped: int = 0
 
 
 REALTIME_SCALE = 0.1  # wall seconds per simulated second for runs over a non-ideal link
@@ -90,6 +91,7 @@ def _one_run(scenario: Scenario, policy: str, seed: int, link: str | None, loss:
         bytes_per_s=total / (samples * scenario.dt) if samples else float("nan"),
         cost=float(summary["cost"]), in_terminal_set=bool(summary["in_terminal_set"]),
         dry_samples=int(summary["dry_samples"]),
+        link_dropped=int(summary.get("link_dropped", 0)),
         recorded_equals_published=recorded == published and rec.complete,
         recorded_messages=recorded, published_messages=published,
         wall_s=time.monotonic() - t0, mcap=str(summary["mcap"]),
@@ -187,6 +189,8 @@ def _summarise(scenario: str, seeds: int, runs: dict[str, list[RunFigures]], lin
                 "bytes": _ratio(med["bytes"], base["bytes"] if base else None),
             },
             "recorded_equals_published": all(r.recorded_equals_published for r in rs),
+            # frames the emulated link lost (sent, never delivered): not in the bytes above
+            "link_dropped": _median([r.link_dropped for r in rs]),
             "dry_sample_share": _median([r.dry_samples / r.samples if r.samples else 0.0
                                          for r in rs]),
         }
@@ -237,7 +241,8 @@ def bar_chart(result: dict[str, Any], path: str | Path) -> str:
         ax.spines[["top", "right"]].set_visible(False)
     link = result.get("link") or "ideal link"
     loss = f", loss {result['loss']:g}" if result.get("loss") else ""
-    fig.suptitle(f"stmpc bench bandwidth: scenario {result['scenario']}, seeds 0..{result['seeds'] - 1}"
+    seeds = f"seeds 0..{result['seeds'] - 1}"
+    fig.suptitle(f"stmpc bench bandwidth: scenario {result['scenario']}, {seeds}"
                  f", {link}{loss}, signed MAVLink 2 frames", fontsize=10)
     fig.savefig(path, dpi=150)
     plt.close(fig)

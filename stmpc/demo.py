@@ -224,6 +224,7 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
         "in_terminal_set": v["in_terminal_set"],
         "final_state": v["final_state"],
         "dry_samples": v["dry_samples"],
+        "link_dropped": c.get("link_dropped", 0) + v.get("link_dropped", 0),
         "realtime": cfg.realtime,
         "lead_ms": lead if cfg.realtime else 0,
         "cost": cost,

@@ -16,7 +16,7 @@ from logs.reader import read_recording
 PNG = b"\x89PNG\r\n\x1a\n"
 MEDIAN_KEYS = {"solves", "messages", "bytes", "bytes_per_s", "cost"}
 POLICY_KEYS = {"median", "in_terminal_set", "ratio_to_periodic", "recorded_equals_published",
-               "dry_sample_share"}
+               "dry_sample_share", "link_dropped"}
 
 
 def check_shape(out: dict[str, Any], policies: list[str], seeds: int) -> None:
