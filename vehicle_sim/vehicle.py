@@ -215,6 +215,12 @@ class Vehicle:
         self.next_trigger_ms = traj.next_trigger_ms
         self.awaiting_ms = None
         if count == 0:
+            if traj.start_ms > self.time_ms and self.mode == Mode.MPC:
+                # "xi_f by t_{n+1}", predicted over the lead: keep the plan in force; the check
+                # at each sample switches to the local law on entering xi_f, and if that has
+                # not happened by the predicted time, the vehicle asks again.
+                self.next_trigger_ms = traj.start_ms + self.lead_ms
+                return True
             self.buffer.clear()
             self._plan = None
             if self.flags & TrajectoryFlags.DUAL_MODE:
