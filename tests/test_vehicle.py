@@ -70,3 +70,14 @@ def test_mode_table_has_no_exit_from_local_but_leaving_xi_f() -> None:
     local_events = {e for (m, e) in TRANSITIONS if m == Mode.LOCAL}
     assert local_events == {"trajectory", "terminal_left"}
     assert TRANSITIONS[(Mode.MPC, "terminal_set")] == Mode.LOCAL
+
+
+def test_an_answer_to_no_request_is_counted_as_unmatched(seed_scenario) -> None:
+    # A controller planning 2 s ahead for a vehicle that asks with no lead: the plan starts
+    # where no request of the vehicle's fits; the vehicle must refuse it, and say so.
+    s = seed_scenario
+    v = Vehicle(s, 0, lead_ms=0)
+    v.begin()
+    assert not v.receive(traj(s, 1, 2000, 3))
+    assert v.unmatched == 1 and v.ignored == 1 and v.mode == Mode.WAITING
+    assert v.receive(traj(s, 2, 0, 3)) and v.unmatched == 1

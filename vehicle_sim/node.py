@@ -69,6 +69,7 @@ class VehicleReport:
     ignored: int = 0
     dry_samples: int = 0
     late_trajectories: int = 0
+    unmatched_trajectories: int = 0
     failsafe_entries: int = 0
     retries: int = 0
     wall_s: float = 0.0
@@ -201,6 +202,10 @@ def run_vehicle(scenario: Scenario, transport: TransportOptions, keys: Keys,
     report.ignored = vehicle.ignored
     report.dry_samples = vehicle.dry_samples
     report.late_trajectories = vehicle.late
+    report.unmatched_trajectories = vehicle.unmatched
+    if vehicle.unmatched:
+        print(f"vehicle: {vehicle.unmatched} trajectories answered no request of ours; "
+              f"is --lead-ms ({opts.lead_ms}) the same on the controller?", file=sys.stderr)
     report.failsafe_entries = sum(1 for t in vehicle.transitions if t[2].name == "FAILSAFE")
     report.final_state = [float(v) for v in h.states[vehicle.k]]
     report.in_terminal_set = scenario.in_terminal_set(h.states[vehicle.k])

@@ -111,6 +111,7 @@ class Vehicle:
         self.history.states[0] = self.plant.x
         self.dry_samples = 0
         self.late = 0
+        self.unmatched = 0
         self.accepted = 0
         self.ignored = 0
         self.refused_frames = 0  # set by the node from its codec's counters
@@ -196,6 +197,8 @@ class Vehicle:
         anchor = self._anchor(traj.start_ms)
         if anchor is None:
             stale = True  # not an answer to any state we published
+            if traj.start_ms >= self._last_start_ms:
+                self.unmatched += 1  # new, yet no request of ours fits: a lead mismatch?
         count = len(traj.codes) // 3
         if not stale and count and traj.start_ms + count * self.period_ms <= self.time_ms:
             stale = True  # entirely in the past
