@@ -20,11 +20,9 @@ from controller.policies import make_policy
 from protocol import Codec, ContentLimits, ProtocolError, VehicleState, load_key
 from stmpc.link import EmulatedSender, LinkProfile
 from stmpc.scenario import Scenario
-from stmpc.transport import Keys, TransportOptions, zenoh_config
+from stmpc.transport import CONTROLLER_SYSID, Keys, TransportOptions, zenoh_config
 
 __all__ = ["ControllerOptions", "ControllerReport", "run_controller"]
-
-CONTROLLER_SYSID = 255
 
 
 @dataclass(frozen=True)

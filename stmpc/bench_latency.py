@@ -32,7 +32,7 @@ from protocol import (
 from stmpc.demo import free_port, spawn_node
 from stmpc.scenario import Scenario
 from stmpc.simulate import run_inprocess
-from stmpc.transport import Keys, TransportOptions, zenoh_config
+from stmpc.transport import VEHICLE_SYSID, Keys, TransportOptions, zenoh_config
 from vehicle_sim.buffer import TrajectoryBuffer
 
 __all__ = ["run_latency_bench"]
@@ -53,7 +53,7 @@ def run_latency_bench(scenario: Scenario, count: int = 200, policy: str = "perio
     keys = Keys("bench")
     states = run_inprocess(scenario, "periodic", 0).history.states[:-1]
     period = scenario.run.period_ms
-    codec = Codec(system_id=1, key=load_key(str(key_path)), clock=time.time,
+    codec = Codec(system_id=VEHICLE_SYSID, key=load_key(str(key_path)), clock=time.time,
                   limits=ContentLimits.from_limits(scenario.limits, scenario.ocp.horizon_samples))
     answers: queue.Queue[tuple[float, bytes]] = queue.Queue()
     up: queue.Queue[bool] = queue.Queue()

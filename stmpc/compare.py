@@ -41,14 +41,13 @@ def compare_policies(
     *,
     solver: str | None = None,
     fixed_interval: int | None = None,
-    keep_runs: dict[tuple[str, int], RunResult] | None = None,
     progress: Any = None,
 ) -> dict[str, Any]:
     """The JSON object of `stmpc simulate --json` (shape fixed by issue 2)."""
     for name in policies:
         if name not in POLICY_NAMES:
             raise ValueError(f"unknown policy {name!r} (known: {', '.join(POLICY_NAMES)})")
-    runs: dict[tuple[str, int], RunResult] = {} if keep_runs is None else keep_runs
+    runs: dict[tuple[str, int], RunResult] = {}
     needed = list(dict.fromkeys(["periodic", *policies]))
     for name in needed:
         for seed in seeds:

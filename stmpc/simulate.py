@@ -15,13 +15,10 @@ from controller.controller import Controller, TriggerRecord
 from controller.policies import TriggerPolicy, make_policy
 from protocol import Codec, ContentLimits, InputTrajectory, VehicleState
 from stmpc.scenario import Scenario
+from stmpc.transport import CONTROLLER_SYSID, VEHICLE_SYSID
 from vehicle_sim.vehicle import Vehicle, VehicleHistory
 
-__all__ = ["RunResult", "run_inprocess", "closed_loop_cost", "CodecPair", "VEHICLE_SYSID",
-           "CONTROLLER_SYSID"]
-
-VEHICLE_SYSID = 1
-CONTROLLER_SYSID = 255
+__all__ = ["RunResult", "run_inprocess", "closed_loop_cost", "CodecPair"]
 
 
 def closed_loop_cost(scenario: Scenario, states: np.ndarray, inputs: np.ndarray) -> float:

@@ -13,6 +13,8 @@ from pathlib import Path
 
 __all__ = [
     "DEFAULT_ENDPOINT",
+    "VEHICLE_SYSID",
+    "CONTROLLER_SYSID",
     "Keys",
     "TransportOptions",
     "add_transport_flags",
@@ -21,6 +23,10 @@ __all__ = [
 ]
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+
+# MAVLink system ids of the two roles (the vehicle id is in the key names)
+VEHICLE_SYSID = 1
+CONTROLLER_SYSID = 255
 
 
 @dataclass(frozen=True)

@@ -30,12 +30,10 @@ from protocol import (
 )
 from stmpc.link import EmulatedSender, LinkProfile
 from stmpc.scenario import Scenario
-from stmpc.transport import Keys, TransportOptions, zenoh_config
+from stmpc.transport import VEHICLE_SYSID, Keys, TransportOptions, zenoh_config
 from vehicle_sim.vehicle import Vehicle
 
 __all__ = ["VehicleOptions", "VehicleReport", "run_vehicle"]
-
-VEHICLE_SYSID = 1
 
 # Rule: this many refused frames in a row, with no verified one between, means the link can
 # no longer be trusted (a single forgery must not stop the vehicle).
