@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+import zenoh
 
 from controller.node import CONTROLLER_SYSID
 from protocol import Codec, InputTrajectory, Mode, Reason, TrajectoryFlags, VehicleState
@@ -73,7 +74,9 @@ class Intruder:
     def __init__(self, session: Any, key: bytes) -> None:
         self.session = session
         self.codec = Codec(system_id=CONTROLLER_SYSID, key=key, clock=time.time)
-        self.pub = session.declare_publisher(KEYS.trajectory, express=True)
+        # BLOCK: a frame dropped here would make 'never reaches the vehicle' pass vacuously
+        self.pub = session.declare_publisher(KEYS.trajectory, express=True,
+                                             congestion_control=zenoh.CongestionControl.BLOCK)
         self.sent_ids: list[int] = []
         self._next_id = 40000
 
@@ -229,7 +232,8 @@ def test_spoofed_controller_liveliness_never_reaches_the_vehicle(nodes, acl) -> 
     intruder = zopen(paths["intruder"])
     states: queue.Queue[bytes] = queue.Queue()
     sub = intruder.declare_subscriber(KEYS.state, lambda s: states.put(s.payload.to_bytes()))
-    wait_matched(intruder.declare_publisher(KEYS.trajectory))
+    wait_matched(intruder.declare_publisher(
+        KEYS.trajectory, congestion_control=zenoh.CongestionControl.BLOCK))
     token = intruder.liveliness().declare_token(KEYS.controller_alive)
     try:
         if acl:

@@ -61,7 +61,9 @@ class PlayedController:
             KEYS.vehicle_alive,
             lambda smp: self.inbox.put(None) if smp.kind == zenoh.SampleKind.DELETE else None,
             history=True)
-        self.pub = s.declare_publisher(KEYS.trajectory, express=True)
+        # BLOCK, as the nodes do: DROP loses frames under CPU load and the counts would be off
+        self.pub = s.declare_publisher(KEYS.trajectory, express=True,
+                                       congestion_control=zenoh.CongestionControl.BLOCK)
         # Declared last, as the controller node does: the vehicle starts when it sees this.
         self.token = s.liveliness().declare_token(KEYS.controller_alive)
 
