@@ -14,6 +14,8 @@ import numpy as np
 
 from controller.ocp import Ocp, OcpSolution
 from controller.policies import TriggerContext, TriggerDecision, TriggerPolicy, lq
+from model.kinematics import rollout, rollout_pieces
+from model.scenario import Scenario
 from protocol import (
     InputTrajectory,
     Mode,
@@ -23,8 +25,6 @@ from protocol import (
     dequantize,
     quantize,
 )
-from stmpc.kinematics import rollout, rollout_pieces
-from stmpc.scenario import Scenario
 
 __all__ = ["Controller", "TriggerRecord", "state_margin_m"]
 

@@ -15,12 +15,12 @@ import time
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
+from bus.transport import CONTROLLER_SYSID, Keys, TransportOptions, zenoh_config
 from controller.controller import Controller
 from controller.policies import make_policy
+from model.link import EmulatedSender, LinkProfile
+from model.scenario import Scenario
 from protocol import Codec, ContentLimits, ProtocolError, VehicleState, load_key
-from stmpc.link import EmulatedSender, LinkProfile
-from stmpc.scenario import Scenario
-from stmpc.transport import CONTROLLER_SYSID, Keys, TransportOptions, zenoh_config
 
 __all__ = ["ControllerOptions", "ControllerReport", "run_controller"]
 

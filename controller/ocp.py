@@ -7,12 +7,12 @@
           e_N^T P e_N <= rho_f                                          (xi_f)
 
 F is the exact solution of eq. 1 over one sample with the input held (see
-:func:`stmpc.kinematics.step_exact`): heading += omega dt, position += R2(heading) [[S, -C],
+:func:`model.kinematics.step_exact`): heading += omega dt, position += R2(heading) [[S, -C],
 [C, S]] [mu, nu] with S = dt sinc(z), C = dt (z/2) sinc(z/2)^2, z = omega dt. sinc is a Taylor
 polynomial, exact to < 1e-13 on |z| <= yaw_rate_max dt, so the NLP is smooth everywhere (no
 branch or division at omega = 0) and the prediction equals the simulator's rollout.
 
-Solvers (chosen by ``controller.bench_solver``, numbers in docs/solver.md):
+Solvers (chosen by ``stmpc.bench.solver``, numbers in docs/solver.md):
 - ``"ipopt"``: plain CasADi nlpsol IPOPT, default options, primal warm start. The reference.
 - ``"fast"``: CasADi sqpmethod, exact Hessian made positive definite per block (eigen-clip),
   QP by qrqp (sparse active set), warm-started in primal AND dual variables from the shifted
@@ -33,8 +33,8 @@ from typing import Any, Self
 import casadi as ca
 import numpy as np
 
-from stmpc.kinematics import local_law, step_exact
-from stmpc.scenario import Scenario
+from model.kinematics import local_law, step_exact
+from model.scenario import Scenario
 
 __all__ = ["CHECK_TOL", "Ocp", "OcpSolution", "WarmStart", "sinc_coefficients"]
 
@@ -88,7 +88,7 @@ def _sinc(z: ca.SX, coeffs: tuple[float, ...]) -> ca.SX:
 
 
 def _step_sx(x: ca.SX, u: ca.SX, dt: float, coeffs: tuple[float, ...]) -> ca.SX:
-    """The exact ZOH step of eq. 1, symbolic; mirrors stmpc.kinematics.step_exact (alpha = 0)."""
+    """The exact ZOH step of eq. 1, symbolic; mirrors model.kinematics.step_exact (alpha = 0)."""
     z = u[2] * dt
     big_s = dt * _sinc(z, coeffs)
     half = _sinc(z / 2, coeffs)
@@ -443,7 +443,7 @@ class Ocp:
 def _steps(states: np.ndarray, inputs: np.ndarray, dt: float) -> np.ndarray:
     """step_exact (alpha = 0) from every row of states (M, 3) with inputs (M, 3), vectorized.
 
-    The same closed form as stmpc.kinematics (np.sinc, not the OCP's polynomial), so the check
+    The same closed form as model.kinematics (np.sinc, not the OCP's polynomial), so the check
     is independent of the transcription; a test holds the two to 1e-12.
     """
     mu, nu, om = inputs[:, 0], inputs[:, 1], inputs[:, 2]

@@ -15,20 +15,20 @@ from typing import Protocol
 
 import numpy as np
 
+from model.scenario import Scenario
 from protocol import TrajectoryFlags
-from stmpc.scenario import Scenario
 
 __all__ = [
+    "POLICY_NAMES",
+    "EventTriggered",
+    "Fixed",
+    "Periodic",
+    "SeedRule",
+    "StructuredRule",
     "TriggerContext",
     "TriggerDecision",
     "TriggerPolicy",
-    "Periodic",
-    "Fixed",
-    "SeedRule",
-    "StructuredRule",
-    "EventTriggered",
     "make_policy",
-    "POLICY_NAMES",
     "seed_constants",
     "stage_costs",
 ]
@@ -145,9 +145,9 @@ class SeedConstants:
     """The constants of eqs. 13, 17-25 as we read them (docs/theory.md, 'The seed rule')."""
 
     beta_rate: float  # d beta / dt of eq. 13: 2 sqrt(2 (mu_bar^2 + nu_bar^2)) + alpha_bar
-    L_F: float  # noqa: N815 - Lemma 3
-    L_E: float  # noqa: N815 - Lipschitz constant of E on xi
-    L_max_m: float  # noqa: N815
+    L_F: float
+    L_E: float
+    L_max_m: float
 
 
 def seed_constants(s: Scenario) -> SeedConstants:

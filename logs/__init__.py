@@ -1,4 +1,6 @@
-"""logs: MCAP recording of the Zenoh bus, replay, reports, figures and the bandwidth bench.
+"""logs: MCAP recording of the Zenoh bus, replay (and --verify against the controller), reports.
+
+Layer 4: imports ``controller``, ``vehicle_sim``, ``bus``, ``model``, ``protocol``; never the application.
 
 The project proves what the self-triggered controller saves from recordings, not from
 counters in the code: bandwidth is the sum of the recorded payloads (one MAVLink 2 frame per
@@ -12,8 +14,7 @@ Modules:
 * :mod:`logs.recorder` — the `stmpc record` process.
 * :mod:`logs.replay` — `stmpc replay` (onto the bus, or ``--verify`` the controller).
 * :mod:`logs.report` — `stmpc report` (imports matplotlib).
-* :mod:`logs.figures` — Figures 1-4 from the in-process simulation (imports matplotlib).
-* :mod:`logs.bandwidth` — `stmpc bench bandwidth`.
+* :mod:`logs.plots` — Figures 1-4 drawn from series (imports matplotlib).
 """
 
 from logs.channels import MESSAGE_ENCODING, SCHEMA_ENCODING, TO_CONTROLLER, TO_VEHICLE, direction

@@ -1,44 +1,18 @@
-"""`stmpc record`, `stmpc replay` and `stmpc report` (registered by stmpc.processes)."""
+"""`stmpc record`, `stmpc replay` and `stmpc report` (registered by stmpc.cli)."""
 
 from __future__ import annotations
 
 import argparse
 import json
-import os
-import signal
 import sys
 import threading
 from datetime import datetime
 from typing import Any
 
-from stmpc.transport import Keys, add_transport_flags, options_from_args
+from bus.cli import stop_on_signals
+from bus.transport import Keys, add_transport_flags, options_from_args
 
 __all__ = ["add_logs_parsers"]
-
-
-def _stop_on_signals() -> threading.Event:
-    """SIGINT and SIGTERM set the returned event, and the command ends cleanly (the session
-    closed, the file finished).
-
-    Rule: the handler raises nothing and takes no lock: it writes one byte to a pipe, and a
-    thread turns that into the event. An exception raised wherever the main thread happens to
-    be (say, inside the writer's finish) could tear the file; a lock could deadlock against
-    the very code it interrupted.
-    """
-    stop = threading.Event()
-    read_fd, write_fd = os.pipe()
-
-    def handler(signum: int, frame: Any) -> None:
-        os.write(write_fd, b"\0")
-
-    def relay() -> None:
-        os.read(read_fd, 1)
-        stop.set()
-
-    threading.Thread(target=relay, name="signals", daemon=True).start()
-    signal.signal(signal.SIGINT, handler)
-    signal.signal(signal.SIGTERM, handler)
-    return stop
 
 
 def cmd_record(a: argparse.Namespace) -> int:
@@ -49,7 +23,7 @@ def cmd_record(a: argparse.Namespace) -> int:
     meta = recording_metadata(a.scenario, a.policy, a.seed, keys)
     if a.lead_ms is not None:
         meta["lead_ms"] = str(a.lead_ms)
-    stop = _stop_on_signals()
+    stop = stop_on_signals()
     print(f"record: {out} <- stmpc/** ({', '.join(options_from_args(a).connect or ())})",
           file=sys.stderr, flush=True)
     ready = threading.Event()
@@ -85,7 +59,7 @@ def cmd_replay(a: argparse.Namespace) -> int:
         return 0 if result.ok else 1
     from logs.replay import replay
 
-    stop = _stop_on_signals()
+    stop = stop_on_signals()
     speed = None if a.fast else a.speed
     out = replay(rec, options_from_args(a), speed=speed, wait_subscribers_s=a.wait_s, stop=stop)
     if a.json:

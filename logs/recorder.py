@@ -30,8 +30,8 @@ from typing import Any
 
 import numpy as np
 
+from bus.transport import Keys, TransportOptions, zenoh_config
 from logs.writer import McapLog
-from stmpc.transport import Keys, TransportOptions, zenoh_config
 
 __all__ = ["SUBSCRIBE_KEY", "recorder_alive_key", "recording_metadata", "run_recorder"]
 
@@ -51,11 +51,11 @@ def _version(dist: str) -> str:
 
 
 def _scenario_text(name_or_path: str) -> str | None:
-    """The TOML of a scenario, resolved as :func:`stmpc.scenario.load_scenario` does."""
+    """The TOML of a scenario, resolved as :func:`model.scenario.load_scenario` does."""
     path = Path(name_or_path)
     if path.suffix == ".toml" or path.exists():
         return path.read_text() if path.is_file() else None
-    res = resources.files("stmpc.scenarios").joinpath(f"{name_or_path}.toml")
+    res = resources.files("model.scenarios").joinpath(f"{name_or_path}.toml")
     return res.read_text() if res.is_file() else None
 
 
@@ -85,7 +85,7 @@ def recording_metadata(scenario: str | None, policy: str | None, seed: int | Non
     if text is not None:
         import tomllib
 
-        from stmpc.scenario import parse_scenario
+        from model.scenario import parse_scenario
 
         s = parse_scenario(tomllib.loads(text))
         meta["scenario_toml"] = text
@@ -100,7 +100,7 @@ def _box(meta: dict[str, str]) -> np.ndarray | None:
         return None
     import tomllib
 
-    from stmpc.scenario import parse_scenario
+    from model.scenario import parse_scenario
 
     return parse_scenario(tomllib.loads(text)).limits.box
 

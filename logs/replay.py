@@ -23,9 +23,9 @@ from collections import Counter
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
+from bus.transport import TransportOptions, zenoh_config
 from logs.reader import Recording
 from protocol import InputTrajectory, VehicleState
-from stmpc.transport import TransportOptions, zenoh_config
 
 __all__ = ["CODE_TOLERANCE", "Difference", "VerifyResult", "replay", "verify_recording"]
 
@@ -139,7 +139,7 @@ class VerifyResult:
 
 
 def _scenario_of(rec: Recording) -> Any:
-    from stmpc.scenario import load_scenario, parse_scenario
+    from model.scenario import load_scenario, parse_scenario
 
     text = rec.scenario_toml()
     if text:

@@ -27,7 +27,7 @@ __all__ = ["print_report", "recording_series", "report_recording"]
 
 
 def _scenario(rec: Recording) -> Any:
-    from stmpc.scenario import load_scenario, parse_scenario
+    from model.scenario import load_scenario, parse_scenario
 
     text = rec.scenario_toml()
     if text:
@@ -136,7 +136,7 @@ def recording_series(rec: Recording, scenario: Any) -> Any:
     """The recording as a sparse :class:`logs.plots.Series`: the trigger states as points,
     and each received plan rolled out open loop from the state it answered."""
     from logs.plots import SELF_COLOR, TIME_COLOR, Series
-    from stmpc.kinematics import rollout
+    from model.kinematics import rollout
 
     states = [m for m in (f.decode() for f in rec.frames_on("state"))
               if isinstance(m, VehicleState)]

@@ -1,5 +1,7 @@
 """protocol: the stmpc MAVLink 2 dialect, sans-IO.
 
+Layer 0, the bottom: imports nothing of the project (numpy and pymavlink's generated module only).
+
 This package contains no networking code, no threads and no clock of its own: bytes in,
 messages out (as h11 does for HTTP). Transports (Zenoh, the in-memory link, the link emulator)
 live elsewhere and call :meth:`Codec.encode`, :meth:`Codec.decode` and :meth:`Codec.feed`.

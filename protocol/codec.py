@@ -65,7 +65,7 @@ from .wire import (
     unpack_payload,
 )
 
-__all__ = ["Codec", "KEY_LEN", "NEW_STREAM_MAX_AGE_S", "signing_timestamp"]
+__all__ = ["KEY_LEN", "NEW_STREAM_MAX_AGE_S", "Codec", "signing_timestamp"]
 
 KEY_LEN = 32
 NEW_STREAM_MAX_AGE_S = 60.0

@@ -9,20 +9,20 @@ value out of range, a trajectory too long for one frame, a bad key file).
 from __future__ import annotations
 
 __all__ = [
-    "ProtocolError",
-    "RemoteProtocolError",
-    "LocalProtocolError",
-    "MalformedFrame",
+    "REFUSAL_REASONS",
     "BadCrc",
-    "UnknownMessage",
-    "Unsigned",
     "BadSignature",
-    "Replayed",
-    "Mavlink1Frame",
     "IncompatFlags",
     "InvalidContent",
+    "LocalProtocolError",
+    "MalformedFrame",
+    "Mavlink1Frame",
+    "ProtocolError",
+    "RemoteProtocolError",
+    "Replayed",
     "TrajectoryTooLong",
-    "REFUSAL_REASONS",
+    "UnknownMessage",
+    "Unsigned",
 ]
 
 

@@ -47,7 +47,7 @@ from .wire import (
     signature,
 )
 
-__all__ = ["run_fuzz", "main", "HANG_S"]
+__all__ = ["HANG_S", "main", "run_fuzz"]
 
 HANG_S = 1.0
 _T0 = 1_765_000_000.0  # a fixed wall-clock time for every codec: results depend only on the seed

@@ -17,7 +17,7 @@ import sys
 from importlib import metadata
 from pathlib import Path
 
-__all__ = ["XML_PATH", "DIALECT_DIR", "generate", "main"]
+__all__ = ["DIALECT_DIR", "XML_PATH", "generate", "main"]
 
 XML_PATH = Path(__file__).with_name("stmpc.xml")
 DIALECT_DIR = Path(__file__).with_name("_dialect")

@@ -29,7 +29,7 @@ import numpy as np
 from .errors import LocalProtocolError
 from .messages import CODE_MAX
 
-__all__ = ["quantize", "dequantize", "code_values", "sample_norms"]
+__all__ = ["code_values", "dequantize", "quantize", "sample_norms"]
 
 
 def _check_box(box: np.ndarray) -> np.ndarray:

@@ -15,7 +15,7 @@ from .messages import Message
 from .samples import typical_state, typical_status, typical_trajectory
 from .wire import wire_size
 
-__all__ = ["TRAJECTORY_COUNTS", "size_table", "main"]
+__all__ = ["TRAJECTORY_COUNTS", "main", "size_table"]
 
 TRAJECTORY_COUNTS = (1, 2, 3, 4, 5, 6, 8, 10, 30)
 

@@ -17,7 +17,7 @@ from .errors import InvalidContent, LocalProtocolError
 from .messages import MAX_SAMPLES_PER_FRAME, InputTrajectory, Message
 from .packing import code_values, sample_norms
 
-__all__ = ["ContentLimits", "check_content", "NORM_TOLERANCE"]
+__all__ = ["NORM_TOLERANCE", "ContentLimits", "check_content"]
 
 # Relative slack on the norm check of received inputs. quantize() guarantees the norm with the
 # very same arithmetic, so our own frames pass with zero slack; the slack only forgives a peer

@@ -30,21 +30,21 @@ from .errors import InvalidContent
 from .messages import InputTrajectory, InvalidMessage, Message, VehicleState, VehicleStatus
 
 __all__ = [
+    "CRC_LEN",
+    "HEADER_LEN",
+    "IFLAG_SIGNED",
+    "LAYOUTS",
     "MAGIC_V1",
     "MAGIC_V2",
-    "HEADER_LEN",
-    "CRC_LEN",
-    "SIGNATURE_LEN",
-    "IFLAG_SIGNED",
     "MAX_PAYLOAD_LEN",
+    "SIGNATURE_LEN",
     "SIGNING_EPOCH_S",
     "Layout",
-    "LAYOUTS",
+    "crc16",
     "layout_of",
     "pack_payload",
-    "unpack_payload",
-    "crc16",
     "signature",
+    "unpack_payload",
     "wire_size",
 ]
 

@@ -8,6 +8,13 @@ import signal
 import sys
 from typing import Any
 
+from bus.cli import scenario_arg
+from controller.cli import add_controller_parser, policies_arg
+from logs.cli import add_logs_parsers
+from stmpc.bench.cli import add_bench_parser
+from stmpc.demo import add_demo_parser
+from vehicle_sim.cli import add_vehicle_parser
+
 __all__ = ["main"]
 
 
@@ -16,32 +23,11 @@ def _emit(obj: dict[str, Any]) -> None:
     sys.stdout.flush()
 
 
-def _policies(arg: str) -> list[str]:
-    from controller.policies import POLICY_NAMES
-
-    if arg == "all":
-        return list(POLICY_NAMES)
-    names = [p.strip() for p in arg.split(",") if p.strip()]
-    for n in names:
-        if n not in POLICY_NAMES:
-            raise SystemExit(f"stmpc: unknown policy {n!r} (known: {', '.join(POLICY_NAMES)})")
-    return names
-
-
-def _scenario(name: str):  # noqa: ANN202
-    from stmpc.scenario import ScenarioError, load_scenario
-
-    try:
-        return load_scenario(name)
-    except ScenarioError as exc:
-        raise SystemExit(f"stmpc: scenario error: {exc}") from exc
-
-
 def cmd_simulate(a: argparse.Namespace) -> int:
     from stmpc.compare import compare_policies
 
-    scenario = _scenario(a.scenario)
-    policies = _policies(a.policy)
+    scenario = scenario_arg(a.scenario)
+    policies = policies_arg(a.policy)
     seeds = list(range(a.seeds)) if a.seed is None else [a.seed]
 
     def progress(name: str, seed: int) -> None:
@@ -67,38 +53,11 @@ def cmd_simulate(a: argparse.Namespace) -> int:
 
 
 def cmd_figures(a: argparse.Namespace) -> int:
-    from logs.figures import figures_from_simulation
+    from stmpc.figures import figures_from_simulation
 
-    paths = figures_from_simulation(_scenario(a.scenario), a.policy, a.seed, a.out)
+    paths = figures_from_simulation(scenario_arg(a.scenario), a.policy, a.seed, a.out)
     for p in paths:
         print(p)
-    return 0
-
-
-def cmd_bench(a: argparse.Namespace) -> int:
-    if a.what == "solver":
-        from controller.bench_solver import run_bench
-
-        out = run_bench(_scenario(a.scenario), repeats=a.repeats)
-    elif a.what == "loss":
-        from stmpc.bench_loss import run_loss_bench
-
-        out = run_loss_bench(a.scenario, seeds=a.seeds, policy=a.policy or "structured",
-                             time_scale=a.time_scale)
-    elif a.what == "latency":
-        from stmpc.bench_latency import run_latency_bench
-
-        out = run_latency_bench(_scenario(a.scenario), count=a.count)
-    else:
-        from logs.bandwidth import run_bandwidth_bench
-
-        out = run_bandwidth_bench(_scenario(a.scenario), seeds=a.seeds, link=a.link, loss=a.loss,
-                                  policies=_policies(a.policy) if a.policy else None,
-                                  out_dir=a.out)
-    if a.json:
-        _emit(out)
-    else:
-        print(json.dumps(out, indent=2))
     return 0
 
 
@@ -143,20 +102,7 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--out", default="docs/figures")
     f.set_defaults(func=cmd_figures)
 
-    b = sub.add_parser("bench", help="benchmarks (print figures, never assert)")
-    b.add_argument("what", choices=["solver", "latency", "bandwidth", "loss"])
-    b.add_argument("--time-scale", type=float, default=0.05,
-                   help="loss bench: wall seconds per simulated second")
-    b.add_argument("--scenario", default="seed")
-    b.add_argument("--repeats", type=int, default=3)
-    b.add_argument("--count", type=int, default=200)
-    b.add_argument("--seeds", type=int, default=5)
-    b.add_argument("--policy", default=None)
-    b.add_argument("--link", default=None, help="link preset, e.g. acoustic-400")
-    b.add_argument("--loss", type=float, default=0.0)
-    b.add_argument("--out", default="runs/bench")
-    b.add_argument("--json", action="store_true")
-    b.set_defaults(func=cmd_bench)
+    add_bench_parser(sub)
 
     z = sub.add_parser("fuzz", help="fuzz the MAVLink codec")
     z.add_argument("--count", type=int, default=10000)
@@ -169,12 +115,10 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("--force", action="store_true")
     k.set_defaults(func=cmd_keygen)
 
-    try:  # the process commands register themselves where their modules exist
-        from stmpc.processes import register
-
-        register(sub)
-    except ImportError:
-        pass
+    add_vehicle_parser(sub)
+    add_controller_parser(sub)
+    add_demo_parser(sub)
+    add_logs_parsers(sub)
     return p
 
 

@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 
 from controller.policies import POLICY_NAMES
-from stmpc.scenario import Scenario
+from model.scenario import Scenario
 from stmpc.simulate import RunResult, run_inprocess
 
 __all__ = ["compare_policies", "max_deviation_m"]

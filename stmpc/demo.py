@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-__all__ = ["add_demo_parser", "run_demo", "DemoFailed", "free_port", "spawn_node"]
+__all__ = ["DemoFailed", "add_demo_parser", "free_port", "run_demo", "spawn_node"]
 
 
 class DemoFailed(RuntimeError):
@@ -142,8 +142,8 @@ class DemoConfig:
 
 def _lead(cfg: DemoConfig) -> int:
     """Real time: ask early enough that the answer arrives over the link in time."""
-    from stmpc.link import parse_link
-    from stmpc.scenario import load_scenario
+    from model.link import parse_link
+    from model.scenario import load_scenario
 
     s = load_scenario(cfg.scenario)
     profile = parse_link(cfg.link or s.link.preset, cfg.loss or s.link.loss)
@@ -200,7 +200,7 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
         raise
     import numpy as np
 
-    from stmpc.scenario import load_scenario
+    from model.scenario import load_scenario
     from stmpc.simulate import closed_loop_cost
 
     scenario = load_scenario(cfg.scenario)
@@ -259,7 +259,7 @@ def cmd_demo(a: argparse.Namespace) -> int:
     cfg = DemoConfig(scenario=a.scenario, policy=a.policy, seed=a.seed, realtime=a.realtime,
                      time_scale=a.time_scale, record=not a.no_record, out_dir=a.out,
                      key=a.key, port=a.port, link=a.link, loss=a.loss)
-    from stmpc.scenario import ScenarioError, load_scenario
+    from model.scenario import ScenarioError, load_scenario
 
     try:
         load_scenario(cfg.scenario)  # a bad file is named here, before any process starts

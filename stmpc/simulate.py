@@ -11,14 +11,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from bus.transport import CONTROLLER_SYSID, VEHICLE_SYSID
 from controller.controller import Controller, TriggerRecord
 from controller.policies import TriggerPolicy, make_policy
+from model.scenario import Scenario
 from protocol import Codec, ContentLimits, InputTrajectory, VehicleState
-from stmpc.scenario import Scenario
-from stmpc.transport import CONTROLLER_SYSID, VEHICLE_SYSID
 from vehicle_sim.vehicle import Vehicle, VehicleHistory
 
-__all__ = ["RunResult", "run_inprocess", "closed_loop_cost", "CodecPair"]
+__all__ = ["CodecPair", "RunResult", "closed_loop_cost", "run_inprocess"]
 
 
 def closed_loop_cost(scenario: Scenario, states: np.ndarray, inputs: np.ndarray) -> float:

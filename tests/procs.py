@@ -10,11 +10,11 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
+from bus.transport import Keys, TransportOptions, zenoh_config
 from protocol import Codec, generate_key
 from stmpc.demo import Child, free_port, spawn_node
-from stmpc.transport import Keys, TransportOptions, zenoh_config
 
-__all__ = ["Nodes", "Listener", "listen_bus", "free_port"]
+__all__ = ["Listener", "Nodes", "free_port", "listen_bus"]
 
 
 class Nodes:

@@ -1,7 +1,7 @@
-"""Zenoh access control (stmpc.access): with it on, a trajectory published under another
+"""Zenoh access control (bus.access): with it on, a trajectory published under another
 identity never reaches the vehicle, and the lockstep run still completes.
 
-Real vehicle (and controller) processes on loopback, with the configs stmpc.access writes.
+Real vehicle (and controller) processes on loopback, with the configs bus.access writes.
 Every "never arrives" is witnessed by something that does arrive: the vehicle asks again
 (a RETRY state) instead of proceeding, and its report counts every frame its subscriber got.
 Each case also runs with authentication only (``access_control=False``), where the same
@@ -24,11 +24,11 @@ import numpy as np
 import pytest
 import zenoh
 
+from bus.access import ROLES, Identity, session_config, vehicle_acl, write_access_configs
+from bus.transport import Keys
 from controller.node import CONTROLLER_SYSID
 from protocol import Codec, InputTrajectory, Mode, Reason, TrajectoryFlags, VehicleState
-from stmpc.access import ROLES, Identity, session_config, vehicle_acl, write_access_configs
 from stmpc.simulate import run_inprocess
-from stmpc.transport import Keys
 from tests.procs import Nodes
 from tests.test_security_e2e import PlayedController
 
@@ -44,7 +44,7 @@ def nodes(tmp_path: Path):
 
 
 def zconfig(source: Path | dict[str, Any]) -> Any:
-    """A zenoh.Config from a config file or from a dict (as stmpc.access builds them)."""
+    """A zenoh.Config from a config file or from a dict (as bus.access builds them)."""
     import zenoh
 
     if isinstance(source, Path):

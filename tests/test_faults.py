@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from protocol import InputTrajectory, Mode, Reason, VehicleState
-from stmpc.bench_loss import run_loss_bench
+from stmpc.bench.loss import run_loss_bench
 from tests.procs import Nodes, listen_bus
 
 

@@ -9,9 +9,9 @@ from typing import Any
 
 import pytest
 
-from logs.bandwidth import RunFigures, run_bandwidth_bench
-from logs.figures import figures_from_simulation
 from logs.reader import read_recording
+from stmpc.bench.bandwidth import RunFigures, run_bandwidth_bench
+from stmpc.figures import figures_from_simulation
 
 PNG = b"\x89PNG\r\n\x1a\n"
 MEDIAN_KEYS = {"solves", "messages", "bytes", "bytes_per_s", "cost"}

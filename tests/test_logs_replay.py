@@ -13,6 +13,7 @@ from typing import Any
 
 import pytest
 
+from bus.transport import TransportOptions, zenoh_config
 from logs.reader import Frame, read_recording
 from logs.replay import replay, verify_recording
 from logs.report import report_recording
@@ -20,7 +21,6 @@ from logs.writer import McapLog
 from protocol import Codec, InputTrajectory, generate_key, load_key
 from stmpc.cli import main
 from stmpc.demo import DemoConfig, free_port, run_demo
-from stmpc.transport import TransportOptions, zenoh_config
 
 
 @pytest.fixture(scope="module")

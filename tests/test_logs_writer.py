@@ -174,13 +174,20 @@ def test_a_torn_file_reads_back_up_to_the_last_flush(tmp_path: Path) -> None:
 
 def test_the_flusher_puts_a_lone_message_on_disk_without_further_traffic(tmp_path: Path
                                                                           ) -> None:
+    """The flush deadline is read from the writer's clock, so a fake clock decides it: no
+    flush before the deadline, however long the wall clock runs; a flush once it passes."""
     path = tmp_path / "run.mcap"
     key, data = _frames(1)[0]
-    with McapLog(path, max_unflushed_s=0.05) as log:
-        t0 = time.monotonic()
+    now = [100.0]
+    with McapLog(path, max_unflushed_s=0.05, clock=lambda: now[0]) as log:
         log.write(key, data, T0_NS)
-        assert log.wait_flushed(5.0)
-        waited = time.monotonic() - t0
+        assert not log.wait_flushed(0.2)  # the clock has not moved: still in memory
+        assert log.flushes == 0
+        now[0] += 0.05
+        with log._lock:
+            log._lock.notify_all()  # wake the flusher to read the clock again
+        assert log.wait_flushed(10.0)
+        assert log.flushes == 1
         rec = read_recording(path)  # the writer is still open: no summary yet
         assert not rec.complete and [f.data for f in rec.frames] == [data]
         # and the mcap library's own linear reader reads it too, up to the open end
@@ -190,7 +197,6 @@ def test_the_flusher_puts_a_lone_message_on_disk_without_further_traffic(tmp_pat
                 for _, _, m in NonSeekingReader(f).iter_messages(log_time_order=False):
                     got.append(bytes(m.data))
         assert data in got
-    assert 0.04 <= waited < 1.0
 
 
 def test_not_an_mcap_file(tmp_path: Path) -> None:

@@ -8,10 +8,10 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from controller.bench_solver import closed_loop_states
 from controller.ocp import CHECK_TOL, Ocp, OcpSolution, WarmStart, _sinc, _steps, sinc_coefficients
-from stmpc.kinematics import local_law, rollout, step_exact
-from stmpc.scenario import load_scenario
+from model.kinematics import local_law, rollout, step_exact
+from model.scenario import load_scenario
+from stmpc.bench.solver import closed_loop_states
 
 SOLVERS = ("fast", "ipopt")
 

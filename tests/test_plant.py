@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from stmpc.scenario import DisturbanceConfig
+from model.scenario import DisturbanceConfig
 from vehicle_sim.disturbance import disturbance_sequence
 from vehicle_sim.plant import Plant, enforce_limits
 

@@ -8,9 +8,9 @@ import sys
 from pathlib import Path
 
 from protocol import Codec, wire_size
-from protocol.bench import run_codec_bench
 from protocol.samples import typical_state, typical_status, typical_trajectory
 from protocol.sizes import TRAJECTORY_COUNTS, size_table
+from stmpc.bench.codec import run_codec_bench
 
 ROOT = Path(__file__).resolve().parents[1]
 

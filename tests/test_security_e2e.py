@@ -20,13 +20,13 @@ from typing import Any
 import numpy as np
 import pytest
 
+from bus.transport import Keys, TransportOptions, zenoh_config
 from controller.controller import Controller
 from controller.node import CONTROLLER_SYSID
 from controller.policies import make_policy
+from model.scenario import Scenario
 from protocol import Codec, ContentLimits, InputTrajectory, VehicleState
-from stmpc.scenario import Scenario
 from stmpc.simulate import run_inprocess
-from stmpc.transport import Keys, TransportOptions, zenoh_config
 from tests.procs import Nodes
 
 KEYS = Keys()

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from controller.policies import StructuredRule
-from stmpc.kinematics import local_law, step_exact
+from model.kinematics import local_law, step_exact
 from vehicle_sim.plant import enforce_limits
 
 

@@ -112,7 +112,7 @@ def test_stopped_demo_leaves_no_process(tmp_path: Path) -> None:
 
 def test_demo_names_a_bad_scenario_key(tmp_path: Path) -> None:
     bad = tmp_path / "bad.toml"
-    bad.write_text((Path(__file__).parents[1] / "stmpc/scenarios/seed.toml").read_text()
+    bad.write_text((Path(__file__).parents[1] / "model/scenarios/seed.toml").read_text()
                    .replace("samples = 45", "samples = 45\nsampels = 3"))
     out = subprocess.run([sys.executable, "-m", "stmpc.cli", "demo", "--scenario", str(bad),
                           "--out", str(tmp_path)], capture_output=True, text=True, timeout=120)

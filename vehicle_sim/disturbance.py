@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from stmpc.scenario import Scenario
+from model.scenario import Scenario
 
 __all__ = ["disturbance_sequence"]
 

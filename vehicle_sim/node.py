@@ -19,6 +19,9 @@ from typing import Any
 
 import numpy as np
 
+from bus.transport import VEHICLE_SYSID, Keys, TransportOptions, zenoh_config
+from model.link import EmulatedSender, LinkProfile
+from model.scenario import Scenario
 from protocol import (
     Codec,
     ContentLimits,
@@ -28,9 +31,6 @@ from protocol import (
     VehicleStatus,
     load_key,
 )
-from stmpc.link import EmulatedSender, LinkProfile
-from stmpc.scenario import Scenario
-from stmpc.transport import VEHICLE_SYSID, Keys, TransportOptions, zenoh_config
 from vehicle_sim.vehicle import Vehicle
 
 __all__ = ["VehicleOptions", "VehicleReport", "run_vehicle"]

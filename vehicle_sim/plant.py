@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from stmpc.kinematics import step_exact
-from stmpc.scenario import Limits, Scenario
+from model.kinematics import step_exact
+from model.scenario import Limits, Scenario
 from vehicle_sim.disturbance import disturbance_sequence
 
 __all__ = ["Plant", "enforce_limits"]

@@ -14,6 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from model.kinematics import local_law, rollout, rollout_pieces
+from model.scenario import Scenario
 from protocol import (
     InputTrajectory,
     Mode,
@@ -23,12 +25,10 @@ from protocol import (
     VehicleStatus,
     dequantize,
 )
-from stmpc.kinematics import local_law, rollout, rollout_pieces
-from stmpc.scenario import Scenario
 from vehicle_sim.buffer import TrajectoryBuffer
 from vehicle_sim.plant import Plant
 
-__all__ = ["Vehicle", "VehicleHistory", "TRANSITIONS"]
+__all__ = ["TRANSITIONS", "Vehicle", "VehicleHistory"]
 
 # The mode table: (mode, event) -> next mode. Events not listed leave the mode unchanged.
 TRANSITIONS: dict[tuple[Mode, str], Mode] = {

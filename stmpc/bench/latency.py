@@ -18,6 +18,8 @@ from typing import Any
 
 import numpy as np
 
+from bus.transport import VEHICLE_SYSID, Keys, TransportOptions, zenoh_config
+from model.scenario import Scenario
 from protocol import (
     Codec,
     ContentLimits,
@@ -30,9 +32,7 @@ from protocol import (
     load_key,
 )
 from stmpc.demo import free_port, spawn_node
-from stmpc.scenario import Scenario
 from stmpc.simulate import run_inprocess
-from stmpc.transport import VEHICLE_SYSID, Keys, TransportOptions, zenoh_config
 from vehicle_sim.buffer import TrajectoryBuffer
 
 __all__ = ["run_latency_bench"]

@@ -12,13 +12,13 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = [
-    "rotation",
     "f",
-    "step_exact",
-    "rollout",
-    "rollout_pieces",
     "local_law",
     "planar_turn_integrals",
+    "rollout",
+    "rollout_pieces",
+    "rotation",
+    "step_exact",
 ]
 
 

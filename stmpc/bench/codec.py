@@ -1,4 +1,4 @@
-"""Codec throughput: ``python -m protocol.bench [--count N] [--unsigned] [--json]``.
+"""Codec throughput: ``python -m stmpc.bench.codec [--count N] [--unsigned] [--json]``.
 
 Encodes ``count`` frames of each typical message (a state, trajectories of 5 and 30 samples),
 signed as the system sends them, then decodes them on a receiver that verifies signatures,
@@ -15,12 +15,12 @@ import sys
 import time
 from typing import Any
 
-from .codec import Codec
-from .messages import Message
-from .samples import SEED_BOX, SEED_NORM_MAX, typical_state, typical_trajectory
-from .validation import ContentLimits
+from protocol.codec import Codec
+from protocol.messages import Message
+from protocol.samples import SEED_BOX, SEED_NORM_MAX, typical_state, typical_trajectory
+from protocol.validation import ContentLimits
 
-__all__ = ["run_codec_bench", "main"]
+__all__ = ["main", "run_codec_bench"]
 
 _KEY = bytes(range(32))
 
@@ -75,7 +75,7 @@ def run_codec_bench(count: int = 5000, signed: bool = True, repeats: int = 3) ->
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m protocol.bench", description=__doc__,
+    parser = argparse.ArgumentParser(prog="python -m stmpc.bench.codec", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--count", type=int, default=5000)
     parser.add_argument("--unsigned", action="store_true", help="bench without signing")

@@ -12,9 +12,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 __all__ = [
+    "CONTROLLER_SYSID",
     "DEFAULT_ENDPOINT",
     "VEHICLE_SYSID",
-    "CONTROLLER_SYSID",
     "Keys",
     "TransportOptions",
     "add_transport_flags",
@@ -64,7 +64,7 @@ class TransportOptions:
     config_file: str | None = None
 
 
-def zenoh_config(opts: TransportOptions):  # noqa: ANN201 - zenoh.Config
+def zenoh_config(opts: TransportOptions):
     """A zenoh.Config: the JSON5 file if given, then the flags on top of it."""
     import zenoh
 

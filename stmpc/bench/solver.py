@@ -7,8 +7,8 @@ those states, interleaved state by state, each warm-started from its own shifted
 solution (eq. 14), ``repeats`` times. The first state of each pass has no previous solution;
 it is solved cold and left out of the timing.
 
-    python -m controller.bench_solver --json      (stmpc bench solver --json calls run_bench)
-    python -m controller.bench_solver --candidates   (the table in docs/solver.md)
+    python -m stmpc.bench.solver --json      (stmpc bench solver --json calls run_bench)
+    python -m stmpc.bench.solver --candidates   (the table in docs/solver.md)
 """
 
 from __future__ import annotations
@@ -22,8 +22,8 @@ import casadi as ca
 import numpy as np
 
 from controller.ocp import Ocp, OcpSolution
-from stmpc.kinematics import step_exact
-from stmpc.scenario import Scenario, load_scenario
+from model.kinematics import step_exact
+from model.scenario import Scenario, load_scenario
 
 __all__ = ["closed_loop_states", "compare_candidates", "main", "run_bench"]
 

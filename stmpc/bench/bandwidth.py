@@ -29,8 +29,8 @@ from typing import Any, TextIO
 
 from logs.channels import TO_CONTROLLER, TO_VEHICLE
 from logs.reader import read_recording
-from stmpc.link import parse_link
-from stmpc.scenario import Scenario, load_scenario
+from model.link import parse_link
+from model.scenario import Scenario, load_scenario
 
 __all__ = ["DEFAULT_POLICIES", "RunFigures", "bar_chart", "run_bandwidth_bench"]
 

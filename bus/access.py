@@ -28,7 +28,7 @@ a matching ``deny`` beats ``allow``; across the subjects a transport matches, on
 wins; a message no rule allows gets ``default_permission``; a rule matches a message when the
 rule's key expression includes the message's.
 
-Run ``python -m stmpc.access DIR --endpoint tcp/127.0.0.1:7447`` to write the files; pass each
+Run ``python -m bus.access DIR --endpoint tcp/127.0.0.1:7447`` to write the files; pass each
 to its node with ``--zenoh-config FILE`` (docs/access_control.md).
 """
 
@@ -43,7 +43,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from stmpc.transport import DEFAULT_ENDPOINT, Keys
+from bus.transport import DEFAULT_ENDPOINT, Keys
 
 __all__ = [
     "ROLES",
@@ -117,7 +117,7 @@ def session_config(*, listen: Iterable[str] = (), connect: Iterable[str] = (),
                    access_control: dict[str, Any] | None = None) -> dict[str, Any]:
     """One session's configuration as a dict (what is written, as JSON, to a .json5 file).
 
-    Multicast scouting is off (as in :func:`stmpc.transport.zenoh_config`); gossip stays on,
+    Multicast scouting is off (as in :func:`bus.transport.zenoh_config`); gossip stays on,
     which is how a recorder connected to the vehicle reaches the controller.
     """
     conf: dict[str, Any] = {"mode": "peer", "scouting": {"multicast": {"enabled": False}}}
@@ -183,14 +183,14 @@ def write_access_configs(directory: str | Path, endpoint: str = DEFAULT_ENDPOINT
             dictionary_file=dictionary.resolve() if role in _ACCEPTORS else None,
             access_control=acl)
         path = out / f"{role}.json5"
-        _write_private(path, f"// stmpc.access: Zenoh session config for the {role} "
+        _write_private(path, f"// bus.access: Zenoh session config for the {role} "
                              f"(vehicle {vehicle_id!r})\n" + json.dumps(conf, indent=2) + "\n")
         paths[role] = path
     return paths
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m stmpc.access", description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(prog="python -m bus.access", description=__doc__.split("\n")[0])
     p.add_argument("directory")
     p.add_argument("--endpoint", default=DEFAULT_ENDPOINT, help="where the vehicle listens")
     p.add_argument("--vehicle-id", default="auv1")

@@ -20,14 +20,14 @@ from typing import Any
 import numpy as np
 
 __all__ = [
+    "DisturbanceConfig",
+    "Limits",
+    "LinkConfig",
+    "OcpConfig",
+    "RunConfig",
     "Scenario",
     "ScenarioError",
-    "RunConfig",
-    "Limits",
-    "DisturbanceConfig",
-    "OcpConfig",
     "TriggerConfig",
-    "LinkConfig",
     "load_scenario",
     "parse_scenario",
 ]
@@ -108,7 +108,7 @@ class OcpConfig:
 
 @dataclass(frozen=True)
 class LinkConfig:
-    """The link between the processes (stmpc.link presets); CLI flags override it."""
+    """The link between the processes (model.link presets); CLI flags override it."""
 
     preset: str = "ideal"
     loss: float = 0.0
@@ -142,20 +142,20 @@ class Scenario:
         return self.run.sample_period_s
 
     @property
-    def Q(self) -> np.ndarray:  # noqa: N802 - the paper's name
+    def Q(self) -> np.ndarray:
         return np.diag(self.ocp.state_weights)
 
     @property
-    def R(self) -> np.ndarray:  # noqa: N802
+    def R(self) -> np.ndarray:
         return np.diag(self.ocp.input_weights)
 
     @property
-    def K(self) -> np.ndarray:  # noqa: N802
+    def K(self) -> np.ndarray:
         """Local gain; the local law is u = -R(heading)^T K x (body frame), see kinematics."""
         return np.diag(self.ocp.local_gain)
 
     @property
-    def P(self) -> np.ndarray:  # noqa: N802
+    def P(self) -> np.ndarray:
         """Terminal weight: per axis the exact discrete cost-to-go of the local law, times margin.
 
         With u = -R^T K x held over one sample, each axis contracts by (1 - k dt) (exactly for
@@ -295,7 +295,7 @@ def _check(s: Scenario) -> None:
     positive("trigger.event_threshold_m", s.trigger.event_threshold_m)
     if s.trigger.reserve_samples < 0:
         raise ScenarioError("trigger.reserve_samples", "must be >= 0")
-    from stmpc.link import PRESETS
+    from model.link import PRESETS
 
     if s.link.preset not in PRESETS:
         raise ScenarioError("link.preset", f"must be one of {tuple(PRESETS)}")
@@ -333,7 +333,7 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
         except OSError as exc:
             raise ScenarioError("scenario", f"cannot read {path}: {exc.strerror}") from exc
     else:
-        res = resources.files("stmpc.scenarios").joinpath(f"{name_or_path}.toml")
+        res = resources.files("model.scenarios").joinpath(f"{name_or_path}.toml")
         if not res.is_file():
             raise ScenarioError("scenario", f"no bundled scenario named {name_or_path!r}")
         text = res.read_text()

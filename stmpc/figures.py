@@ -12,8 +12,8 @@ from pathlib import Path
 import numpy as np
 
 from logs.plots import SELF_COLOR, TIME_COLOR, Series, draw_figures
+from model.scenario import Scenario, load_scenario
 from protocol import Mode
-from stmpc.scenario import Scenario, load_scenario
 from stmpc.simulate import RunResult, run_inprocess
 
 __all__ = ["figures_from_simulation"]

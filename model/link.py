@@ -15,7 +15,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
-__all__ = ["LinkProfile", "PRESETS", "EmulatedSender", "parse_link"]
+__all__ = ["PRESETS", "EmulatedSender", "LinkProfile", "parse_link"]
 
 
 @dataclass(frozen=True)

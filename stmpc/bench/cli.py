@@ -1,0 +1,89 @@
+"""`stmpc bench NAME`: one subcommand per benchmark, each with only its own flags."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import Any
+
+from bus.cli import scenario_arg
+
+__all__ = ["add_bench_parser"]
+
+
+def _emit(out: dict[str, Any], as_json: bool) -> int:
+    sys.stdout.write((json.dumps(out) if as_json else json.dumps(out, indent=2)) + "\n")
+    sys.stdout.flush()
+    return 0
+
+
+def _solver(a: argparse.Namespace) -> int:
+    from stmpc.bench.solver import run_bench
+
+    return _emit(run_bench(scenario_arg(a.scenario), repeats=a.repeats), a.json)
+
+
+def _latency(a: argparse.Namespace) -> int:
+    from stmpc.bench.latency import run_latency_bench
+
+    return _emit(run_latency_bench(scenario_arg(a.scenario), count=a.count), a.json)
+
+
+def _bandwidth(a: argparse.Namespace) -> int:
+    from controller.cli import policies_arg
+    from stmpc.bench.bandwidth import run_bandwidth_bench
+
+    out = run_bandwidth_bench(scenario_arg(a.scenario), seeds=a.seeds, link=a.link, loss=a.loss,
+                              policies=policies_arg(a.policy) if a.policy else None,
+                              out_dir=a.out)
+    return _emit(out, a.json)
+
+
+def _loss(a: argparse.Namespace) -> int:
+    from stmpc.bench.loss import run_loss_bench
+
+    out = run_loss_bench(a.scenario, seeds=a.seeds, policy=a.policy, time_scale=a.time_scale)
+    return _emit(out, a.json)
+
+
+def _codec(a: argparse.Namespace) -> int:
+    from stmpc.bench.codec import run_codec_bench
+
+    return _emit(run_codec_bench(a.count, signed=not a.unsigned), a.json)
+
+
+def add_bench_parser(sub: Any) -> None:
+    b = sub.add_parser("bench", help="benchmarks (print figures, never assert)")
+    benches = b.add_subparsers(dest="bench", required=True, metavar="NAME")
+
+    def bench(name: str, help_: str, func: Any, *, scenario: bool = True) -> argparse.ArgumentParser:
+        p = benches.add_parser(name, help=help_)
+        if scenario:
+            p.add_argument("--scenario", default="seed")
+        p.add_argument("--json", action="store_true", help="print one JSON object")
+        p.set_defaults(func=func)
+        return p
+
+    p = bench("solver", "OCP solve times, the chosen solver against plain IPOPT", _solver)
+    p.add_argument("--repeats", type=int, default=3)
+
+    p = bench("latency", "state -> trajectory round trip through two real processes", _latency)
+    p.add_argument("--count", type=int, default=200)
+
+    p = bench("bandwidth", "bytes per policy from MCAP recordings of real processes", _bandwidth)
+    p.add_argument("--seeds", type=int, default=5)
+    p.add_argument("--policy", default=None, help="a policy name, a comma list, or 'all'")
+    p.add_argument("--link", default=None, help="link preset, e.g. acoustic-400")
+    p.add_argument("--loss", type=float, default=0.0)
+    p.add_argument("--out", default="runs/bench")
+
+    p = bench("loss", "reaching xi_f under frame loss, real processes in real time", _loss)
+    p.add_argument("--seeds", type=int, default=5)
+    p.add_argument("--policy", default="structured")
+    p.add_argument("--time-scale", type=float, default=0.05,
+                   help="wall seconds per simulated second")
+
+    p = bench("codec", "encode/decode rates of the MAVLink codec", _codec, scenario=False)
+    p.add_argument("--count", type=int, default=5000)
+    p.add_argument("--unsigned", action="store_true", help="bench without signing")
