@@ -26,7 +26,7 @@ from .errors import (
     UnknownMessage,
     Unsigned,
 )
-from .keys import generate_key, load_key
+from .keys import derive_key, generate_key, load_key
 from .messages import (
     MAX_SAMPLES_PER_FRAME,
     InputTrajectory,
@@ -37,6 +37,7 @@ from .messages import (
     TrajectoryFlags,
     VehicleState,
     VehicleStatus,
+    saturate,
 )
 from .packing import dequantize, quantize
 from .validation import ContentLimits
@@ -52,6 +53,7 @@ __all__ = [
     "VehicleStatus",
     "Message",
     "MAX_SAMPLES_PER_FRAME",
+    "saturate",
     # codec
     "Codec",
     "ContentLimits",
@@ -63,6 +65,7 @@ __all__ = [
     "dequantize",
     # keys
     "generate_key",
+    "derive_key",
     "load_key",
     # errors
     "ProtocolError",

@@ -8,6 +8,8 @@ write: a key anyone can read signs nothing.
 
 from __future__ import annotations
 
+import hashlib
+import hmac
 import os
 import stat
 from pathlib import Path
@@ -15,7 +17,7 @@ from pathlib import Path
 from .codec import KEY_LEN
 from .errors import LocalProtocolError
 
-__all__ = ["generate_key", "load_key"]
+__all__ = ["generate_key", "load_key", "derive_key"]
 
 
 def generate_key(path: str | os.PathLike[str], *, overwrite: bool = False) -> Path:
@@ -80,3 +82,16 @@ def load_key(path: str | os.PathLike[str]) -> bytes:
             f"a key is exactly {KEY_LEN}"
         )
     return data
+
+
+def derive_key(fleet_key: bytes, vehicle_id: str) -> bytes:
+    """The vehicle's own 32-byte signing key, derived from the fleet key (HMAC-SHA256).
+
+    Both ends derive it from the one fleet key file and the vehicle id, so no per-vehicle file
+    is needed, and a frame signed for one vehicle fails the signature check of every other.
+    """
+    if len(fleet_key) != KEY_LEN:
+        raise LocalProtocolError(f"fleet key: expected {KEY_LEN} bytes, got {len(fleet_key)}")
+    if not vehicle_id:
+        raise LocalProtocolError("derive_key: empty vehicle id")
+    return hmac.new(fleet_key, b"stmpc-vehicle-key:" + vehicle_id.encode(), hashlib.sha256).digest()

@@ -22,22 +22,22 @@ from typing import Any, TypeAlias
 from .errors import LocalProtocolError, TrajectoryTooLong
 
 __all__ = [
+    "CODE_MAX",
+    "MAX_SAMPLES_PER_FRAME",
+    "InputTrajectory",
+    "InvalidMessage",
+    "Message",
     "Mode",
     "Reason",
     "TrajectoryFlags",
     "VehicleState",
-    "InputTrajectory",
     "VehicleStatus",
-    "Message",
-    "InvalidMessage",
-    "MAX_SAMPLES_PER_FRAME",
-    "CODE_MAX",
 ]
 
-# One frame's payload is at most 255 bytes; the trajectory's fixed fields take 16 of them
-# (2 x uint32, 3 x uint16, 2 x uint8), which leaves 239 bytes, i.e. 79 samples of 3 int8 codes.
-# The dialect's codes array is int8[237] = 3 * 79 (tests check both numbers against the XML).
-MAX_SAMPLES_PER_FRAME = 79
+# One frame's payload is at most 255 bytes; the trajectory's fixed fields take 23 of them
+# (3 x uint32, 4 x uint16, 3 x uint8), which leaves 232 bytes, i.e. 77 samples of 3 int8 codes.
+# The dialect's codes array is int8[231] = 3 * 77 (tests check both numbers against the XML).
+MAX_SAMPLES_PER_FRAME = 77
 CODE_MAX = 127  # codes are in [-127, 127]; -128 is not used, so the scale is symmetric
 
 _UINT16 = 0xFFFF
@@ -73,9 +73,14 @@ class TrajectoryFlags(IntFlag):
     NONE = 0
     DUAL_MODE = 1
     EVENT_CHECK = 2
+    SOFT_TERMINAL = 4
+    TRACK = 8
 
 
-_ALL_FLAGS = int(TrajectoryFlags.DUAL_MODE | TrajectoryFlags.EVENT_CHECK)
+_ALL_FLAGS = int(TrajectoryFlags.DUAL_MODE | TrajectoryFlags.EVENT_CHECK
+                 | TrajectoryFlags.SOFT_TERMINAL | TrajectoryFlags.TRACK)
+_UINT8 = 0xFF
+_INT8_MAX = 0x7F  # int8 fields use [-127, 127], symmetric
 
 
 class InvalidMessage(LocalProtocolError):
@@ -133,6 +138,14 @@ class VehicleState:
     heading_rad : heading, world frame, radians (float32 on the wire).
     mode, reason : what the vehicle is doing, and why it sent this state.
     trajectory_id : uint16, the trajectory being executed; 0 = none.
+    run_id : uint32, random per run (0 only in tests of the codec); answers must name it.
+    request_id : uint16, advances by one per state sent in the run; the answer names it.
+    lead_ms : uint16, plan from the state predicted this far past ``time_ms``.
+    current_x_cmps, current_y_cmps, current_heading_cradps : int8, the estimated current
+        c_hat, world frame, in hundredths (cm/s, crad/s; |c| <= 1.27 per axis): 3 bytes, last
+        on the wire, so a zero current costs nothing after truncation.
+    current_error_bound_c : uint8, bound on ||c - c_hat|| in hundredths (m/s and rad/s
+        together), rounded up; 0 = no estimate. Build from SI with :meth:`current_fields`.
     """
 
     time_ms: int
@@ -142,14 +155,50 @@ class VehicleState:
     mode: Mode
     reason: Reason
     trajectory_id: int
+    run_id: int = 0
+    request_id: int = 0
+    lead_ms: int = 0
+    current_x_cmps: int = 0
+    current_y_cmps: int = 0
+    current_heading_cradps: int = 0
+    current_error_bound_c: int = 0
 
     def __post_init__(self) -> None:
         _uint(self, "time_ms", _UINT32)
         for name in ("x_m", "y_m", "heading_rad"):
             _float32(self, name)
+        for name in ("current_x_cmps", "current_y_cmps", "current_heading_cradps"):
+            _uint(self, name, _INT8_MAX, minimum=-_INT8_MAX)
+        _uint(self, "current_error_bound_c", _UINT8)
         _enum(self, "mode", Mode)
         _enum(self, "reason", Reason)
         _uint(self, "trajectory_id", _UINT16)
+        _uint(self, "run_id", _UINT32)
+        _uint(self, "request_id", _UINT16)
+        _uint(self, "lead_ms", _UINT16)
+
+    @property
+    def current(self) -> tuple[float, float, float]:
+        """The estimated current (x m/s, y m/s, heading rad/s), world frame."""
+        return (self.current_x_cmps / 100.0, self.current_y_cmps / 100.0,
+                self.current_heading_cradps / 100.0)
+
+    @property
+    def current_error_bound(self) -> float:
+        """Bound on the estimate's error, m/s and rad/s together (0: no estimate)."""
+        return self.current_error_bound_c / 100.0
+
+    @staticmethod
+    def current_fields(current: Any, error_bound: float) -> dict[str, int]:
+        """Keyword fields for a current estimate given in SI. Each axis is rounded to a
+        hundredth (and clipped to +-1.27); the bound is widened by that rounding and rounded
+        up, so ||c - c_hat_sent|| <= bound still holds when ||c - c_hat|| <= error_bound."""
+        c = [float(v) for v in current]
+        codes = [max(-_INT8_MAX, min(_INT8_MAX, round(v * 100.0))) for v in c]
+        err = math.sqrt(sum((v - q / 100.0) ** 2 for v, q in zip(c, codes, strict=True)))
+        bound = min(_UINT8, math.ceil((float(error_bound) + err) * 100.0 - 1e-9))
+        return {"current_x_cmps": codes[0], "current_y_cmps": codes[1],
+                "current_heading_cradps": codes[2], "current_error_bound_c": bound}
 
 
 @dataclass(frozen=True)
@@ -166,6 +215,8 @@ class InputTrajectory:
     event_threshold_cm : uint16, the event-check threshold; 0 = none.
     codes : int8 codes, sample-major [mu0, nu0, om0, mu1, ...], each in [-127, 127], length
         3*count with count <= MAX_SAMPLES_PER_FRAME (see :func:`protocol.quantize`).
+    target_system : uint8, MAVLink system id of the vehicle the plan is for.
+    run_id, request_id : the state this answers (its run and request).
     """
 
     trajectory_id: int
@@ -175,6 +226,9 @@ class InputTrajectory:
     flags: TrajectoryFlags
     event_threshold_cm: int
     codes: tuple[int, ...]
+    target_system: int = 0
+    run_id: int = 0
+    request_id: int = 0
 
     @property
     def count(self) -> int:
@@ -187,6 +241,9 @@ class InputTrajectory:
         _uint(self, "period_ms", _UINT16, minimum=1)
         _uint(self, "next_trigger_ms", _UINT32)
         _uint(self, "event_threshold_cm", _UINT16)
+        _uint(self, "target_system", _UINT8)
+        _uint(self, "run_id", _UINT32)
+        _uint(self, "request_id", _UINT16)
         flags = self.flags
         if isinstance(flags, bool) or not isinstance(flags, numbers.Integral):
             raise InvalidMessage("flags", f"expected TrajectoryFlags, got {flags!r}")
@@ -241,8 +298,11 @@ class VehicleStatus:
     samples : uint32, samples simulated so far.
     dry_samples : uint32, samples at which the buffer had no input for "now".
     refused_frames : uint32, frames the vehicle's codec refused.
-    trajectories_accepted : uint16, trajectories put in the buffer.
-    trajectories_ignored : uint16, trajectories ignored as duplicate or stale.
+    trajectories_accepted : uint32, trajectories put in the buffer.
+    trajectories_ignored : uint32, trajectories ignored as duplicate or stale.
+    run_id : uint32, the run.
+    failsafe_entries : uint16, times the failsafe took over.
+    Counters saturate at their type's maximum (use :func:`saturate`).
     """
 
     time_ms: int
@@ -253,15 +313,22 @@ class VehicleStatus:
     refused_frames: int
     trajectories_accepted: int
     trajectories_ignored: int
+    run_id: int = 0
+    failsafe_entries: int = 0
 
     def __post_init__(self) -> None:
         _uint(self, "time_ms", _UINT32)
         _enum(self, "mode", Mode)
         _enum(self, "reason", Reason)
-        for name in ("samples", "dry_samples", "refused_frames"):
+        for name in ("samples", "dry_samples", "refused_frames", "run_id"):
             _uint(self, name, _UINT32)
-        for name in ("trajectories_accepted", "trajectories_ignored"):
+        for name in ("trajectories_accepted", "trajectories_ignored", "failsafe_entries"):
             _uint(self, name, _UINT16)
+
+
+def saturate(count: int, maximum: int = _UINT16) -> int:
+    """A counter as the wire carries it: never above ``maximum`` (uint16 by default)."""
+    return min(int(count), maximum)
 
 
 Message: TypeAlias = VehicleState | InputTrajectory | VehicleStatus

@@ -90,6 +90,8 @@ def typical_state() -> VehicleState:
     return VehicleState(
         time_ms=12_000, x_m=-21.5, y_m=7.25, heading_rad=-0.31,
         mode=Mode.MPC, reason=Reason.TRIGGER, trajectory_id=9,
+        run_id=0x5EED_0001, request_id=9, lead_ms=200,
+        **VehicleState.current_fields((0.21, -0.08, 0.05), 0.03),
     )
 
 
@@ -98,6 +100,7 @@ def typical_status() -> VehicleStatus:
     return VehicleStatus(
         time_ms=45_000, mode=Mode.LOCAL, reason=Reason.END, samples=45, dry_samples=0,
         refused_frames=0, trajectories_accepted=9, trajectories_ignored=0,
+        run_id=0x5EED_0001,
     )
 
 
@@ -119,4 +122,5 @@ def typical_trajectory(count: int) -> InputTrajectory:
         trajectory_id=9, start_ms=start_ms, period_ms=1000,
         next_trigger_ms=start_ms + max(count, 1) * 1000 if count else start_ms,
         flags=TrajectoryFlags.DUAL_MODE, event_threshold_cm=0, codes=codes,
+        target_system=1, run_id=0x5EED_0001, request_id=9,
     )

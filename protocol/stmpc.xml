@@ -10,7 +10,7 @@
   `python -m protocol.generate`; tests/test_protocol_dialect.py fails while they differ.
 -->
 <mavlink>
-  <version>1</version>
+  <version>2</version>
   <dialect>0</dialect>
   <enums>
     <enum name="STMPC_MODE">
@@ -63,6 +63,12 @@
       <entry value="2" name="STMPC_TRAJECTORY_FLAGS_EVENT_CHECK">
         <description>Send the state early when it deviates from the prediction by more than event_threshold_cm.</description>
       </entry>
+      <entry value="4" name="STMPC_TRAJECTORY_FLAGS_SOFT_TERMINAL">
+        <description>The plan does not reach the terminal set within the horizon (softened terminal constraint): no cost decrease is promised.</description>
+      </entry>
+      <entry value="8" name="STMPC_TRAJECTORY_FLAGS_TRACK">
+        <description>Track the plan's predicted states with the vehicle's feedback law between triggers (tube), instead of applying the inputs open loop.</description>
+      </entry>
     </enum>
   </enums>
   <messages>
@@ -75,6 +81,13 @@
       <field type="uint8_t" name="mode" enum="STMPC_MODE">Mode the vehicle is in.</field>
       <field type="uint8_t" name="reason" enum="STMPC_REASON">Why this state was sent.</field>
       <field type="uint16_t" name="trajectory_id">Trajectory being executed; 0 = none.</field>
+      <field type="uint32_t" name="run_id">Random per run, non-zero; every answer must name it.</field>
+      <field type="uint16_t" name="request_id">Advances by one per state sent in the run; the answer names it.</field>
+      <field type="uint16_t" name="lead_ms" units="ms">Plan from the state predicted this far past time_ms (the vehicle's measured round trip).</field>
+      <field type="int8_t" name="current_x_cmps" units="cm/s">Estimated current, x, world frame. The current fields are one byte each and declared last, so in still water (all zero) MAVLink 2 truncation drops them from the frame.</field>
+      <field type="int8_t" name="current_y_cmps" units="cm/s">Estimated current, y, world frame.</field>
+      <field type="int8_t" name="current_heading_cradps" units="crad/s">Estimated current, heading rate.</field>
+      <field type="uint8_t" name="current_error_bound_c">Bound on the 2-norm of the estimate's error, in hundredths (cm/s and crad/s together), rounded up; 0 = no estimate.</field>
     </message>
     <message id="62001" name="STMPC_INPUT_TRAJECTORY">
       <description>Controller to vehicle: quantized inputs for [start_ms, next_trigger_ms) and the next trigger time.</description>
@@ -85,8 +98,10 @@
       <field type="uint8_t" name="flags" enum="STMPC_TRAJECTORY_FLAGS" display="bitmask">Options.</field>
       <field type="uint16_t" name="event_threshold_cm" units="cm">Event-check threshold; 0 = none.</field>
       <field type="uint8_t" name="count">Number of input samples; codes holds 3*count values.</field>
-      <extensions/>
-      <field type="int8_t[237]" name="codes">Sample-major [mu0, nu0, om0, mu1, ...], code = round(u_i / bound_i * 127), each in [-127, 127]. Last field, so trailing-zero truncation shortens short trajectories.</field>
+      <field type="uint8_t" name="target_system">MAVLink system id of the vehicle this plan is for.</field>
+      <field type="uint32_t" name="run_id">The run_id of the state this answers.</field>
+      <field type="uint16_t" name="request_id">The request_id of the state this answers.</field>
+      <field type="int8_t[231]" name="codes">Sample-major [mu0, nu0, om0, mu1, ...], code = round(u_i / bound_i * 127), each in [-127, 127]. Declared last and of the smallest type, so it is last on the wire and trailing-zero truncation shortens short trajectories; no extensions marker, so its type and length are in CRC_EXTRA.</field>
     </message>
     <message id="62002" name="STMPC_VEHICLE_STATUS">
       <description>Vehicle to controller and recorder: counters, sent at mode changes and at the end of the run.</description>
@@ -94,10 +109,12 @@
       <field type="uint8_t" name="mode" enum="STMPC_MODE">Mode the vehicle is in.</field>
       <field type="uint8_t" name="reason" enum="STMPC_REASON">Why this status was sent.</field>
       <field type="uint32_t" name="samples">Samples simulated so far.</field>
-      <field type="uint32_t" name="dry_samples">Samples at which the buffer had no input for now.</field>
-      <field type="uint32_t" name="refused_frames">Frames the vehicle's codec refused.</field>
-      <field type="uint16_t" name="trajectories_accepted">Trajectories put in the buffer.</field>
-      <field type="uint16_t" name="trajectories_ignored">Trajectories ignored as duplicate or stale.</field>
+      <field type="uint32_t" name="dry_samples">Samples at which the buffer had no input for now (saturates).</field>
+      <field type="uint32_t" name="refused_frames">Frames the vehicle's codec refused (saturates).</field>
+      <field type="uint16_t" name="trajectories_accepted">Trajectories put in the buffer (saturates at 65535).</field>
+      <field type="uint16_t" name="trajectories_ignored">Trajectories ignored as duplicate or stale (saturates at 65535).</field>
+      <field type="uint32_t" name="run_id">The run this status belongs to.</field>
+      <field type="uint16_t" name="failsafe_entries">Times the failsafe took over (saturates at 65535).</field>
     </message>
   </messages>
 </mavlink>

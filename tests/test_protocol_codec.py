@@ -157,7 +157,8 @@ def test_pymavlink_reads_our_frames_and_we_read_its_frames() -> None:
     theirs.signing.secret_key = KEY
     theirs.signing.sign_outgoing = True
     theirs.signing.timestamp = signing_timestamp(T0)
-    frame = dialect.MAVLink_stmpc_vehicle_state_message(1000, 1.5, -2.0, 0.25, 1, 1, 7).pack(theirs)
+    frame = dialect.MAVLink_stmpc_vehicle_state_message(
+        1000, 1.5, -2.0, 0.25, 1, 1, 7, 0, 0, 0, 0, 0, 0, 0).pack(theirs)
     assert receiver().decode(bytes(frame)) == state(x_m=1.5, y_m=-2.0, heading_rad=0.25,
                                                     trajectory_id=7)
 
@@ -237,7 +238,7 @@ def test_codec_misconfiguration_is_a_local_error(kwargs) -> None:
 
 def test_too_long_trajectory_is_refused_not_cut() -> None:
     codes = (1,) * (3 * (MAX_SAMPLES_PER_FRAME + 1))
-    with pytest.raises(TrajectoryTooLong, match=r"80 samples .* at most 79.*nothing was cut"):
+    with pytest.raises(TrajectoryTooLong, match=r"78 samples .* at most 77.*nothing was cut"):
         InputTrajectory(1, 0, 1000, 1000, TrajectoryFlags.NONE, 0, codes)
     assert issubclass(TrajectoryTooLong, LocalProtocolError)
     longest = trajectory(MAX_SAMPLES_PER_FRAME)
@@ -259,7 +260,7 @@ def test_too_long_trajectory_is_refused_not_cut() -> None:
         (lambda: trajectory(0, next_trigger_ms=2000), "next_trigger_ms"),
         (lambda: trajectory(1, codes=(0, -128, 0)), "codes[1]"),
         (lambda: trajectory(1, codes=(0, 0)), "codes"),
-        (lambda: trajectory(flags=4), "flags"),
+        (lambda: trajectory(flags=16), "flags"),
         (lambda: VehicleStatus(0, Mode.MPC, Reason.END, 0, 0, 0, 1 << 16, 0),
          "trajectories_accepted"),
     ],
@@ -435,12 +436,16 @@ def test_bad_crc_is_refused() -> None:
 def traj_payload(start_ms=1000, next_ms=2000, tid=7, period_ms=1000, threshold_cm=0, flags=1,
                  count=1, codes=(1, 1, 1)) -> bytes:
     """A raw trajectory payload in wire order (uint32 x2, uint16 x3, uint8 x2, int8[])."""
-    return struct.pack("<IIHHHBB", start_ms, next_ms, tid, period_ms, threshold_cm, flags,
-                       count) + struct.pack(f"<{len(codes)}b", *codes)
+    # wire order (mavgen sorts by type size): start, next, run_id, id, period, threshold,
+    # request_id, flags, count, target_system, codes
+    return struct.pack("<IIIHHHHBBB", start_ms, next_ms, 0, tid, period_ms, threshold_cm, 0,
+                       flags, count, 0) + struct.pack(f"<{len(codes)}b", *codes)
 
 
 def state_payload(x_m=1.0) -> bytes:
-    return struct.pack("<IfffHBB", 1000, x_m, 2.0, 0.5, 3, 1, 1)
+    # time, x, y, heading, run_id, trajectory_id, request_id, lead_ms, mode, reason (the
+    # current fields after them are zero, so truncated)
+    return struct.pack("<IfffIHHHBB", 1000, x_m, 2.0, 0.5, 0, 3, 0, 0, 1, 1)
 
 
 @pytest.mark.parametrize(
@@ -496,7 +501,7 @@ def test_malformed_frames_are_refused(frame) -> None:
         None: b"\xfd" + good[1:11],
         "trailing": good + b"\x00",
         "truncated": good[:-1],
-        "too-long": reframe(good, payload=good[10:30] + b"\x01", key=KEY),
+        "too-long": reframe(good, payload=bytes(range(1, 34)), key=KEY),  # max is 32
         "zero-len": reframe(good, payload=b"", key=KEY),
     }.get(frame, frame)
     refused(receiver(), data, "malformed")

@@ -48,18 +48,34 @@ def test_ids_are_in_a_private_range() -> None:
     assert all(msgid < 1 << 24 for msgid in LAYOUTS)
 
 
-def test_codes_are_the_last_extension_field_and_fit_one_payload() -> None:
+def test_codes_are_the_last_field_inside_crc_extra_and_fit_one_payload() -> None:
     xml = mavparse.MAVXML(str(generate.XML_PATH), mavparse.PROTOCOL_2_0)
     traj = next(m for m in xml.message if m.name == "STMPC_INPUT_TRAJECTORY")
-    assert traj.ordered_fieldnames[-1] == "codes"
-    assert traj.extensions_start == len(traj.fields) - 1
+    assert traj.ordered_fieldnames[-1] == "codes"  # last on the wire: truncation shortens it
+    assert traj.extensions_start is None  # no marker: codes' type and length are in CRC_EXTRA
     codes = traj.fields[-1]
     assert codes.type == "int8_t" and codes.array_length == 3 * MAX_SAMPLES_PER_FRAME
     fixed = traj.wire_length - codes.array_length
-    assert fixed == 16
+    assert fixed == 23
     assert traj.wire_length <= MAX_PAYLOAD_LEN
     # one more sample would not fit a 255-byte payload
     assert fixed + 3 * (MAX_SAMPLES_PER_FRAME + 1) > MAX_PAYLOAD_LEN
+
+
+@pytest.mark.parametrize("variant", ['type="int8_t[100]"', 'type="uint8_t[231]"',
+                                     'type="int16_t[115]"'])
+def test_crc_extra_changes_when_the_codes_definition_changes(tmp_path, variant: str) -> None:
+    """A peer built from another definition of `codes` is refused by its CRC (issue 12)."""
+    text = generate.XML_PATH.read_text()
+    assert 'type="int8_t[231]" name="codes"' in text
+    other = tmp_path / "stmpc.xml"
+    other.write_text(text.replace('type="int8_t[231]" name="codes"', f'{variant} name="codes"'))
+
+    def crc(path) -> int:
+        xml = mavparse.MAVXML(str(path), mavparse.PROTOCOL_2_0)
+        return next(m for m in xml.message if m.name == "STMPC_INPUT_TRAJECTORY").crc_extra
+
+    assert crc(other) != crc(generate.XML_PATH)
 
 
 def test_dataclass_fields_are_the_dialect_fields() -> None:

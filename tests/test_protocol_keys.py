@@ -65,3 +65,14 @@ def test_missing_file_and_directory_are_refused(tmp_path: Path) -> None:
     d.mkdir(mode=0o700)
     with pytest.raises(LocalProtocolError, match="not a regular file"):
         load_key(d)
+
+
+def test_derived_keys_differ_per_vehicle_and_are_stable() -> None:
+    from protocol import derive_key
+
+    fleet = bytes(range(32))
+    a, b = derive_key(fleet, "auv1"), derive_key(fleet, "auv2")
+    assert len(a) == len(b) == 32 and a != b and a != fleet
+    assert derive_key(fleet, "auv1") == a
+    with pytest.raises(LocalProtocolError):
+        derive_key(b"short", "auv1")

@@ -19,12 +19,13 @@ def test_size_table_matches_encoded_frames_and_the_formula() -> None:
     table = {row["message"]: row for row in size_table()}
     tx = Codec(system_id=1, key=bytes(32), clock=lambda: 1.7e9)
     plain = Codec(system_id=1, key=None, clock=lambda: 1.7e9, require_signed=False)
-    assert table["STMPC_VEHICLE_STATE"]["signed"] == len(tx.encode(typical_state())) == 45
-    assert table["STMPC_VEHICLE_STATUS"]["unsigned"] == len(plain.encode(typical_status())) == 34
+    # a state with a current estimate uses every byte; in still water its last 4 are cut
+    assert table["STMPC_VEHICLE_STATE"]["signed"] == len(tx.encode(typical_state())) == 57
+    assert table["STMPC_VEHICLE_STATUS"]["unsigned"] == len(plain.encode(typical_status())) == 40
     for n in TRAJECTORY_COUNTS:
         row = table[f"STMPC_INPUT_TRAJECTORY, {n} sample{'s' if n > 1 else ''}"]
-        assert row["unsigned"] == 28 + 3 * n == wire_size(typical_trajectory(n), signed=False)
-        assert row["signed"] == 41 + 3 * n == len(tx.encode(typical_trajectory(n)))
+        assert row["unsigned"] == 35 + 3 * n == wire_size(typical_trajectory(n), signed=False)
+        assert row["signed"] == 48 + 3 * n == len(tx.encode(typical_trajectory(n)))
 
 
 def test_sizes_command_prints_the_table() -> None:
@@ -37,7 +38,7 @@ def test_bench_reports_rates_for_each_case() -> None:
     out = run_codec_bench(count=50, repeats=1)
     for name in ("state", "trajectory_5", "trajectory_30"):
         assert out[name]["encode_per_s"] > 0 and out[name]["decode_per_s"] > 0
-    assert out["trajectory_5"]["frame_bytes"] == 56
+    assert out["trajectory_5"]["frame_bytes"] == 63
 
 
 def test_fuzz_command_prints_one_json_line() -> None:

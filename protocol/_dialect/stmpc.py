@@ -401,8 +401,12 @@ STMPC_TRAJECTORY_FLAGS_DUAL_MODE = 1
 enums["STMPC_TRAJECTORY_FLAGS"][1] = EnumEntry("STMPC_TRAJECTORY_FLAGS_DUAL_MODE", """Switch to the local law when the state enters the terminal set.""")
 STMPC_TRAJECTORY_FLAGS_EVENT_CHECK = 2
 enums["STMPC_TRAJECTORY_FLAGS"][2] = EnumEntry("STMPC_TRAJECTORY_FLAGS_EVENT_CHECK", """Send the state early when it deviates from the prediction by more than event_threshold_cm.""")
-STMPC_TRAJECTORY_FLAGS_ENUM_END = 3
-enums["STMPC_TRAJECTORY_FLAGS"][3] = EnumEntry("STMPC_TRAJECTORY_FLAGS_ENUM_END", """""")
+STMPC_TRAJECTORY_FLAGS_SOFT_TERMINAL = 4
+enums["STMPC_TRAJECTORY_FLAGS"][4] = EnumEntry("STMPC_TRAJECTORY_FLAGS_SOFT_TERMINAL", """The plan does not reach the terminal set within the horizon (softened terminal constraint): no cost decrease is promised.""")
+STMPC_TRAJECTORY_FLAGS_TRACK = 8
+enums["STMPC_TRAJECTORY_FLAGS"][8] = EnumEntry("STMPC_TRAJECTORY_FLAGS_TRACK", """Track the plan's predicted states with the vehicle's feedback law between triggers (tube), instead of applying the inputs open loop.""")
+STMPC_TRAJECTORY_FLAGS_ENUM_END = 9
+enums["STMPC_TRAJECTORY_FLAGS"][9] = EnumEntry("STMPC_TRAJECTORY_FLAGS_ENUM_END", """""")
 
 # message IDs
 MAVLINK_MSG_ID_BAD_DATA = -1
@@ -420,22 +424,22 @@ class MAVLink_stmpc_vehicle_state_message(MAVLink_message):
 
     id = MAVLINK_MSG_ID_STMPC_VEHICLE_STATE
     msgname = "STMPC_VEHICLE_STATE"
-    fieldnames = ["time_ms", "x_m", "y_m", "heading_rad", "mode", "reason", "trajectory_id"]
-    ordered_fieldnames = ["time_ms", "x_m", "y_m", "heading_rad", "trajectory_id", "mode", "reason"]
-    fieldtypes = ["uint32_t", "float", "float", "float", "uint8_t", "uint8_t", "uint16_t"]
+    fieldnames = ["time_ms", "x_m", "y_m", "heading_rad", "mode", "reason", "trajectory_id", "run_id", "request_id", "lead_ms", "current_x_cmps", "current_y_cmps", "current_heading_cradps", "current_error_bound_c"]
+    ordered_fieldnames = ["time_ms", "x_m", "y_m", "heading_rad", "run_id", "trajectory_id", "request_id", "lead_ms", "mode", "reason", "current_x_cmps", "current_y_cmps", "current_heading_cradps", "current_error_bound_c"]
+    fieldtypes = ["uint32_t", "float", "float", "float", "uint8_t", "uint8_t", "uint16_t", "uint32_t", "uint16_t", "uint16_t", "int8_t", "int8_t", "int8_t", "uint8_t"]
     fielddisplays_by_name: Dict[str, str] = {}
     fieldenums_by_name: Dict[str, str] = {"mode": "STMPC_MODE", "reason": "STMPC_REASON"}
-    fieldunits_by_name: Dict[str, str] = {"time_ms": "ms", "x_m": "m", "y_m": "m", "heading_rad": "rad"}
-    native_format = bytearray(b"<IfffHBB")
-    orders = [0, 1, 2, 3, 5, 6, 4]
-    lengths = [1, 1, 1, 1, 1, 1, 1]
-    array_lengths = [0, 0, 0, 0, 0, 0, 0]
-    crc_extra = 103
-    unpacker = struct.Struct("<IfffHBB")
+    fieldunits_by_name: Dict[str, str] = {"time_ms": "ms", "x_m": "m", "y_m": "m", "heading_rad": "rad", "lead_ms": "ms", "current_x_cmps": "cm/s", "current_y_cmps": "cm/s", "current_heading_cradps": "crad/s"}
+    native_format = bytearray(b"<IfffIHHHBBbbbB")
+    orders = [0, 1, 2, 3, 8, 9, 5, 4, 6, 7, 10, 11, 12, 13]
+    lengths = [1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1]
+    array_lengths = [0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0]
+    crc_extra = 179
+    unpacker = struct.Struct("<IfffIHHHBBbbbB")
     instance_field = None
     instance_offset = -1
 
-    def __init__(self, time_ms: int, x_m: float, y_m: float, heading_rad: float, mode: int, reason: int, trajectory_id: int):
+    def __init__(self, time_ms: int, x_m: float, y_m: float, heading_rad: float, mode: int, reason: int, trajectory_id: int, run_id: int, request_id: int, lead_ms: int, current_x_cmps: int, current_y_cmps: int, current_heading_cradps: int, current_error_bound_c: int):
         MAVLink_message.__init__(self, MAVLink_stmpc_vehicle_state_message.id, MAVLink_stmpc_vehicle_state_message.msgname)
         self._fieldnames = MAVLink_stmpc_vehicle_state_message.fieldnames
         self._instance_field = MAVLink_stmpc_vehicle_state_message.instance_field
@@ -447,9 +451,16 @@ class MAVLink_stmpc_vehicle_state_message(MAVLink_message):
         self.mode = mode
         self.reason = reason
         self.trajectory_id = trajectory_id
+        self.run_id = run_id
+        self.request_id = request_id
+        self.lead_ms = lead_ms
+        self.current_x_cmps = current_x_cmps
+        self.current_y_cmps = current_y_cmps
+        self.current_heading_cradps = current_heading_cradps
+        self.current_error_bound_c = current_error_bound_c
 
     def pack(self, mav: "MAVLink", force_mavlink1: bool = False) -> bytes:
-        return self._pack(mav, self.crc_extra, self.unpacker.pack(self.time_ms, self.x_m, self.y_m, self.heading_rad, self.trajectory_id, self.mode, self.reason), force_mavlink1=force_mavlink1)
+        return self._pack(mav, self.crc_extra, self.unpacker.pack(self.time_ms, self.x_m, self.y_m, self.heading_rad, self.run_id, self.trajectory_id, self.request_id, self.lead_ms, self.mode, self.reason, self.current_x_cmps, self.current_y_cmps, self.current_heading_cradps, self.current_error_bound_c), force_mavlink1=force_mavlink1)
 
 
 # Define name on the class for backwards compatibility (it is now msgname).
@@ -465,22 +476,22 @@ class MAVLink_stmpc_input_trajectory_message(MAVLink_message):
 
     id = MAVLINK_MSG_ID_STMPC_INPUT_TRAJECTORY
     msgname = "STMPC_INPUT_TRAJECTORY"
-    fieldnames = ["trajectory_id", "start_ms", "period_ms", "next_trigger_ms", "flags", "event_threshold_cm", "count", "codes"]
-    ordered_fieldnames = ["start_ms", "next_trigger_ms", "trajectory_id", "period_ms", "event_threshold_cm", "flags", "count", "codes"]
-    fieldtypes = ["uint16_t", "uint32_t", "uint16_t", "uint32_t", "uint8_t", "uint16_t", "uint8_t", "int8_t"]
+    fieldnames = ["trajectory_id", "start_ms", "period_ms", "next_trigger_ms", "flags", "event_threshold_cm", "count", "target_system", "run_id", "request_id", "codes"]
+    ordered_fieldnames = ["start_ms", "next_trigger_ms", "run_id", "trajectory_id", "period_ms", "event_threshold_cm", "request_id", "flags", "count", "target_system", "codes"]
+    fieldtypes = ["uint16_t", "uint32_t", "uint16_t", "uint32_t", "uint8_t", "uint16_t", "uint8_t", "uint8_t", "uint32_t", "uint16_t", "int8_t"]
     fielddisplays_by_name: Dict[str, str] = {"flags": "bitmask"}
     fieldenums_by_name: Dict[str, str] = {"flags": "STMPC_TRAJECTORY_FLAGS"}
     fieldunits_by_name: Dict[str, str] = {"start_ms": "ms", "period_ms": "ms", "next_trigger_ms": "ms", "event_threshold_cm": "cm"}
-    native_format = bytearray(b"<IIHHHBBb")
-    orders = [2, 0, 3, 1, 5, 4, 6, 7]
-    lengths = [1, 1, 1, 1, 1, 1, 1, 237]
-    array_lengths = [0, 0, 0, 0, 0, 0, 0, 237]
-    crc_extra = 197
-    unpacker = struct.Struct("<IIHHHBB237b")
+    native_format = bytearray(b"<IIIHHHHBBBb")
+    orders = [3, 0, 4, 1, 7, 5, 8, 9, 2, 6, 10]
+    lengths = [1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 231]
+    array_lengths = [0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 231]
+    crc_extra = 67
+    unpacker = struct.Struct("<IIIHHHHBBB231b")
     instance_field = None
     instance_offset = -1
 
-    def __init__(self, trajectory_id: int, start_ms: int, period_ms: int, next_trigger_ms: int, flags: int, event_threshold_cm: int, count: int, codes: Sequence[int] = (0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0)):
+    def __init__(self, trajectory_id: int, start_ms: int, period_ms: int, next_trigger_ms: int, flags: int, event_threshold_cm: int, count: int, target_system: int, run_id: int, request_id: int, codes: Sequence[int]):
         MAVLink_message.__init__(self, MAVLink_stmpc_input_trajectory_message.id, MAVLink_stmpc_input_trajectory_message.msgname)
         self._fieldnames = MAVLink_stmpc_input_trajectory_message.fieldnames
         self._instance_field = MAVLink_stmpc_input_trajectory_message.instance_field
@@ -492,10 +503,13 @@ class MAVLink_stmpc_input_trajectory_message(MAVLink_message):
         self.flags = flags
         self.event_threshold_cm = event_threshold_cm
         self.count = count
+        self.target_system = target_system
+        self.run_id = run_id
+        self.request_id = request_id
         self.codes = codes
 
     def pack(self, mav: "MAVLink", force_mavlink1: bool = False) -> bytes:
-        return self._pack(mav, self.crc_extra, self.unpacker.pack(self.start_ms, self.next_trigger_ms, self.trajectory_id, self.period_ms, self.event_threshold_cm, self.flags, self.count, self.codes[0], self.codes[1], self.codes[2], self.codes[3], self.codes[4], self.codes[5], self.codes[6], self.codes[7], self.codes[8], self.codes[9], self.codes[10], self.codes[11], self.codes[12], self.codes[13], self.codes[14], self.codes[15], self.codes[16], self.codes[17], self.codes[18], self.codes[19], self.codes[20], self.codes[21], self.codes[22], self.codes[23], self.codes[24], self.codes[25], self.codes[26], self.codes[27], self.codes[28], self.codes[29], self.codes[30], self.codes[31], self.codes[32], self.codes[33], self.codes[34], self.codes[35], self.codes[36], self.codes[37], self.codes[38], self.codes[39], self.codes[40], self.codes[41], self.codes[42], self.codes[43], self.codes[44], self.codes[45], self.codes[46], self.codes[47], self.codes[48], self.codes[49], self.codes[50], self.codes[51], self.codes[52], self.codes[53], self.codes[54], self.codes[55], self.codes[56], self.codes[57], self.codes[58], self.codes[59], self.codes[60], self.codes[61], self.codes[62], self.codes[63], self.codes[64], self.codes[65], self.codes[66], self.codes[67], self.codes[68], self.codes[69], self.codes[70], self.codes[71], self.codes[72], self.codes[73], self.codes[74], self.codes[75], self.codes[76], self.codes[77], self.codes[78], self.codes[79], self.codes[80], self.codes[81], self.codes[82], self.codes[83], self.codes[84], self.codes[85], self.codes[86], self.codes[87], self.codes[88], self.codes[89], self.codes[90], self.codes[91], self.codes[92], self.codes[93], self.codes[94], self.codes[95], self.codes[96], self.codes[97], self.codes[98], self.codes[99], self.codes[100], self.codes[101], self.codes[102], self.codes[103], self.codes[104], self.codes[105], self.codes[106], self.codes[107], self.codes[108], self.codes[109], self.codes[110], self.codes[111], self.codes[112], self.codes[113], self.codes[114], self.codes[115], self.codes[116], self.codes[117], self.codes[118], self.codes[119], self.codes[120], self.codes[121], self.codes[122], self.codes[123], self.codes[124], self.codes[125], self.codes[126], self.codes[127], self.codes[128], self.codes[129], self.codes[130], self.codes[131], self.codes[132], self.codes[133], self.codes[134], self.codes[135], self.codes[136], self.codes[137], self.codes[138], self.codes[139], self.codes[140], self.codes[141], self.codes[142], self.codes[143], self.codes[144], self.codes[145], self.codes[146], self.codes[147], self.codes[148], self.codes[149], self.codes[150], self.codes[151], self.codes[152], self.codes[153], self.codes[154], self.codes[155], self.codes[156], self.codes[157], self.codes[158], self.codes[159], self.codes[160], self.codes[161], self.codes[162], self.codes[163], self.codes[164], self.codes[165], self.codes[166], self.codes[167], self.codes[168], self.codes[169], self.codes[170], self.codes[171], self.codes[172], self.codes[173], self.codes[174], self.codes[175], self.codes[176], self.codes[177], self.codes[178], self.codes[179], self.codes[180], self.codes[181], self.codes[182], self.codes[183], self.codes[184], self.codes[185], self.codes[186], self.codes[187], self.codes[188], self.codes[189], self.codes[190], self.codes[191], self.codes[192], self.codes[193], self.codes[194], self.codes[195], self.codes[196], self.codes[197], self.codes[198], self.codes[199], self.codes[200], self.codes[201], self.codes[202], self.codes[203], self.codes[204], self.codes[205], self.codes[206], self.codes[207], self.codes[208], self.codes[209], self.codes[210], self.codes[211], self.codes[212], self.codes[213], self.codes[214], self.codes[215], self.codes[216], self.codes[217], self.codes[218], self.codes[219], self.codes[220], self.codes[221], self.codes[222], self.codes[223], self.codes[224], self.codes[225], self.codes[226], self.codes[227], self.codes[228], self.codes[229], self.codes[230], self.codes[231], self.codes[232], self.codes[233], self.codes[234], self.codes[235], self.codes[236]), force_mavlink1=force_mavlink1)
+        return self._pack(mav, self.crc_extra, self.unpacker.pack(self.start_ms, self.next_trigger_ms, self.run_id, self.trajectory_id, self.period_ms, self.event_threshold_cm, self.request_id, self.flags, self.count, self.target_system, self.codes[0], self.codes[1], self.codes[2], self.codes[3], self.codes[4], self.codes[5], self.codes[6], self.codes[7], self.codes[8], self.codes[9], self.codes[10], self.codes[11], self.codes[12], self.codes[13], self.codes[14], self.codes[15], self.codes[16], self.codes[17], self.codes[18], self.codes[19], self.codes[20], self.codes[21], self.codes[22], self.codes[23], self.codes[24], self.codes[25], self.codes[26], self.codes[27], self.codes[28], self.codes[29], self.codes[30], self.codes[31], self.codes[32], self.codes[33], self.codes[34], self.codes[35], self.codes[36], self.codes[37], self.codes[38], self.codes[39], self.codes[40], self.codes[41], self.codes[42], self.codes[43], self.codes[44], self.codes[45], self.codes[46], self.codes[47], self.codes[48], self.codes[49], self.codes[50], self.codes[51], self.codes[52], self.codes[53], self.codes[54], self.codes[55], self.codes[56], self.codes[57], self.codes[58], self.codes[59], self.codes[60], self.codes[61], self.codes[62], self.codes[63], self.codes[64], self.codes[65], self.codes[66], self.codes[67], self.codes[68], self.codes[69], self.codes[70], self.codes[71], self.codes[72], self.codes[73], self.codes[74], self.codes[75], self.codes[76], self.codes[77], self.codes[78], self.codes[79], self.codes[80], self.codes[81], self.codes[82], self.codes[83], self.codes[84], self.codes[85], self.codes[86], self.codes[87], self.codes[88], self.codes[89], self.codes[90], self.codes[91], self.codes[92], self.codes[93], self.codes[94], self.codes[95], self.codes[96], self.codes[97], self.codes[98], self.codes[99], self.codes[100], self.codes[101], self.codes[102], self.codes[103], self.codes[104], self.codes[105], self.codes[106], self.codes[107], self.codes[108], self.codes[109], self.codes[110], self.codes[111], self.codes[112], self.codes[113], self.codes[114], self.codes[115], self.codes[116], self.codes[117], self.codes[118], self.codes[119], self.codes[120], self.codes[121], self.codes[122], self.codes[123], self.codes[124], self.codes[125], self.codes[126], self.codes[127], self.codes[128], self.codes[129], self.codes[130], self.codes[131], self.codes[132], self.codes[133], self.codes[134], self.codes[135], self.codes[136], self.codes[137], self.codes[138], self.codes[139], self.codes[140], self.codes[141], self.codes[142], self.codes[143], self.codes[144], self.codes[145], self.codes[146], self.codes[147], self.codes[148], self.codes[149], self.codes[150], self.codes[151], self.codes[152], self.codes[153], self.codes[154], self.codes[155], self.codes[156], self.codes[157], self.codes[158], self.codes[159], self.codes[160], self.codes[161], self.codes[162], self.codes[163], self.codes[164], self.codes[165], self.codes[166], self.codes[167], self.codes[168], self.codes[169], self.codes[170], self.codes[171], self.codes[172], self.codes[173], self.codes[174], self.codes[175], self.codes[176], self.codes[177], self.codes[178], self.codes[179], self.codes[180], self.codes[181], self.codes[182], self.codes[183], self.codes[184], self.codes[185], self.codes[186], self.codes[187], self.codes[188], self.codes[189], self.codes[190], self.codes[191], self.codes[192], self.codes[193], self.codes[194], self.codes[195], self.codes[196], self.codes[197], self.codes[198], self.codes[199], self.codes[200], self.codes[201], self.codes[202], self.codes[203], self.codes[204], self.codes[205], self.codes[206], self.codes[207], self.codes[208], self.codes[209], self.codes[210], self.codes[211], self.codes[212], self.codes[213], self.codes[214], self.codes[215], self.codes[216], self.codes[217], self.codes[218], self.codes[219], self.codes[220], self.codes[221], self.codes[222], self.codes[223], self.codes[224], self.codes[225], self.codes[226], self.codes[227], self.codes[228], self.codes[229], self.codes[230]), force_mavlink1=force_mavlink1)
 
 
 # Define name on the class for backwards compatibility (it is now msgname).
@@ -511,22 +525,22 @@ class MAVLink_stmpc_vehicle_status_message(MAVLink_message):
 
     id = MAVLINK_MSG_ID_STMPC_VEHICLE_STATUS
     msgname = "STMPC_VEHICLE_STATUS"
-    fieldnames = ["time_ms", "mode", "reason", "samples", "dry_samples", "refused_frames", "trajectories_accepted", "trajectories_ignored"]
-    ordered_fieldnames = ["time_ms", "samples", "dry_samples", "refused_frames", "trajectories_accepted", "trajectories_ignored", "mode", "reason"]
-    fieldtypes = ["uint32_t", "uint8_t", "uint8_t", "uint32_t", "uint32_t", "uint32_t", "uint16_t", "uint16_t"]
+    fieldnames = ["time_ms", "mode", "reason", "samples", "dry_samples", "refused_frames", "trajectories_accepted", "trajectories_ignored", "run_id", "failsafe_entries"]
+    ordered_fieldnames = ["time_ms", "samples", "dry_samples", "refused_frames", "run_id", "trajectories_accepted", "trajectories_ignored", "failsafe_entries", "mode", "reason"]
+    fieldtypes = ["uint32_t", "uint8_t", "uint8_t", "uint32_t", "uint32_t", "uint32_t", "uint16_t", "uint16_t", "uint32_t", "uint16_t"]
     fielddisplays_by_name: Dict[str, str] = {}
     fieldenums_by_name: Dict[str, str] = {"mode": "STMPC_MODE", "reason": "STMPC_REASON"}
     fieldunits_by_name: Dict[str, str] = {"time_ms": "ms"}
-    native_format = bytearray(b"<IIIIHHBB")
-    orders = [0, 6, 7, 1, 2, 3, 4, 5]
-    lengths = [1, 1, 1, 1, 1, 1, 1, 1]
-    array_lengths = [0, 0, 0, 0, 0, 0, 0, 0]
-    crc_extra = 77
-    unpacker = struct.Struct("<IIIIHHBB")
+    native_format = bytearray(b"<IIIIIHHHBB")
+    orders = [0, 8, 9, 1, 2, 3, 5, 6, 4, 7]
+    lengths = [1, 1, 1, 1, 1, 1, 1, 1, 1, 1]
+    array_lengths = [0, 0, 0, 0, 0, 0, 0, 0, 0, 0]
+    crc_extra = 114
+    unpacker = struct.Struct("<IIIIIHHHBB")
     instance_field = None
     instance_offset = -1
 
-    def __init__(self, time_ms: int, mode: int, reason: int, samples: int, dry_samples: int, refused_frames: int, trajectories_accepted: int, trajectories_ignored: int):
+    def __init__(self, time_ms: int, mode: int, reason: int, samples: int, dry_samples: int, refused_frames: int, trajectories_accepted: int, trajectories_ignored: int, run_id: int, failsafe_entries: int):
         MAVLink_message.__init__(self, MAVLink_stmpc_vehicle_status_message.id, MAVLink_stmpc_vehicle_status_message.msgname)
         self._fieldnames = MAVLink_stmpc_vehicle_status_message.fieldnames
         self._instance_field = MAVLink_stmpc_vehicle_status_message.instance_field
@@ -539,9 +553,11 @@ class MAVLink_stmpc_vehicle_status_message(MAVLink_message):
         self.refused_frames = refused_frames
         self.trajectories_accepted = trajectories_accepted
         self.trajectories_ignored = trajectories_ignored
+        self.run_id = run_id
+        self.failsafe_entries = failsafe_entries
 
     def pack(self, mav: "MAVLink", force_mavlink1: bool = False) -> bytes:
-        return self._pack(mav, self.crc_extra, self.unpacker.pack(self.time_ms, self.samples, self.dry_samples, self.refused_frames, self.trajectories_accepted, self.trajectories_ignored, self.mode, self.reason), force_mavlink1=force_mavlink1)
+        return self._pack(mav, self.crc_extra, self.unpacker.pack(self.time_ms, self.samples, self.dry_samples, self.refused_frames, self.run_id, self.trajectories_accepted, self.trajectories_ignored, self.failsafe_entries, self.mode, self.reason), force_mavlink1=force_mavlink1)
 
 
 # Define name on the class for backwards compatibility (it is now msgname).
@@ -949,7 +965,7 @@ class MAVLink(object):
         m._header = MAVLink_header(msgId, incompat_flags, compat_flags, mlen, seq, srcSystem, srcComponent)
         return m
 
-    def stmpc_vehicle_state_encode(self, time_ms: int, x_m: float, y_m: float, heading_rad: float, mode: int, reason: int, trajectory_id: int) -> MAVLink_stmpc_vehicle_state_message:
+    def stmpc_vehicle_state_encode(self, time_ms: int, x_m: float, y_m: float, heading_rad: float, mode: int, reason: int, trajectory_id: int, run_id: int, request_id: int, lead_ms: int, current_x_cmps: int, current_y_cmps: int, current_heading_cradps: int, current_error_bound_c: int) -> MAVLink_stmpc_vehicle_state_message:
         """
         Vehicle to controller: the measured state, sent only at trigger times
         and mode changes.
@@ -961,11 +977,18 @@ class MAVLink(object):
         mode                      : Mode the vehicle is in. (type:uint8_t, values:STMPC_MODE)
         reason                    : Why this state was sent. (type:uint8_t, values:STMPC_REASON)
         trajectory_id             : Trajectory being executed; 0 = none. (type:uint16_t)
+        run_id                    : Random per run, non-zero; every answer must name it. (type:uint32_t)
+        request_id                : Advances by one per state sent in the run; the answer names it. (type:uint16_t)
+        lead_ms                   : Plan from the state predicted this far past time_ms (the vehicle's measured round trip). [ms] (type:uint16_t)
+        current_x_cmps            : Estimated current, x, world frame. The current fields are one byte each and declared last, so in still water (all zero) MAVLink 2 truncation drops them from the frame. [cm/s] (type:int8_t)
+        current_y_cmps            : Estimated current, y, world frame. [cm/s] (type:int8_t)
+        current_heading_cradps        : Estimated current, heading rate. [crad/s] (type:int8_t)
+        current_error_bound_c        : Bound on the 2-norm of the estimate's error, in hundredths (cm/s and crad/s together), rounded up; 0 = no estimate. (type:uint8_t)
 
         """
-        return MAVLink_stmpc_vehicle_state_message(time_ms, x_m, y_m, heading_rad, mode, reason, trajectory_id)
+        return MAVLink_stmpc_vehicle_state_message(time_ms, x_m, y_m, heading_rad, mode, reason, trajectory_id, run_id, request_id, lead_ms, current_x_cmps, current_y_cmps, current_heading_cradps, current_error_bound_c)
 
-    def stmpc_vehicle_state_send(self, time_ms: int, x_m: float, y_m: float, heading_rad: float, mode: int, reason: int, trajectory_id: int, force_mavlink1: bool = False) -> None:
+    def stmpc_vehicle_state_send(self, time_ms: int, x_m: float, y_m: float, heading_rad: float, mode: int, reason: int, trajectory_id: int, run_id: int, request_id: int, lead_ms: int, current_x_cmps: int, current_y_cmps: int, current_heading_cradps: int, current_error_bound_c: int, force_mavlink1: bool = False) -> None:
         """
         Vehicle to controller: the measured state, sent only at trigger times
         and mode changes.
@@ -977,28 +1000,18 @@ class MAVLink(object):
         mode                      : Mode the vehicle is in. (type:uint8_t, values:STMPC_MODE)
         reason                    : Why this state was sent. (type:uint8_t, values:STMPC_REASON)
         trajectory_id             : Trajectory being executed; 0 = none. (type:uint16_t)
+        run_id                    : Random per run, non-zero; every answer must name it. (type:uint32_t)
+        request_id                : Advances by one per state sent in the run; the answer names it. (type:uint16_t)
+        lead_ms                   : Plan from the state predicted this far past time_ms (the vehicle's measured round trip). [ms] (type:uint16_t)
+        current_x_cmps            : Estimated current, x, world frame. The current fields are one byte each and declared last, so in still water (all zero) MAVLink 2 truncation drops them from the frame. [cm/s] (type:int8_t)
+        current_y_cmps            : Estimated current, y, world frame. [cm/s] (type:int8_t)
+        current_heading_cradps        : Estimated current, heading rate. [crad/s] (type:int8_t)
+        current_error_bound_c        : Bound on the 2-norm of the estimate's error, in hundredths (cm/s and crad/s together), rounded up; 0 = no estimate. (type:uint8_t)
 
         """
-        self.send(self.stmpc_vehicle_state_encode(time_ms, x_m, y_m, heading_rad, mode, reason, trajectory_id), force_mavlink1=force_mavlink1)
+        self.send(self.stmpc_vehicle_state_encode(time_ms, x_m, y_m, heading_rad, mode, reason, trajectory_id, run_id, request_id, lead_ms, current_x_cmps, current_y_cmps, current_heading_cradps, current_error_bound_c), force_mavlink1=force_mavlink1)
 
-    def stmpc_input_trajectory_encode(self, trajectory_id: int, start_ms: int, period_ms: int, next_trigger_ms: int, flags: int, event_threshold_cm: int, count: int, codes: Sequence[int] = (0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0)) -> MAVLink_stmpc_input_trajectory_message:
-        """
-        Controller to vehicle: quantized inputs for [start_ms,
-        next_trigger_ms) and the next trigger time.
-
-        trajectory_id             : 1..65535; 0 is reserved for none. (type:uint16_t)
-        start_ms                  : t_n: time of the first input sample. [ms] (type:uint32_t)
-        period_ms                 : Time between input samples; greater than 0. [ms] (type:uint16_t)
-        next_trigger_ms           : t_{n+1}: when the vehicle sends its next state. [ms] (type:uint32_t)
-        flags                     : Options. (type:uint8_t, values:STMPC_TRAJECTORY_FLAGS)
-        event_threshold_cm        : Event-check threshold; 0 = none. [cm] (type:uint16_t)
-        count                     : Number of input samples; codes holds 3*count values. (type:uint8_t)
-        codes                     : Sample-major [mu0, nu0, om0, mu1, ...], code = round(u_i / bound_i * 127), each in [-127, 127]. Last field, so trailing-zero truncation shortens short trajectories. (type:int8_t)
-
-        """
-        return MAVLink_stmpc_input_trajectory_message(trajectory_id, start_ms, period_ms, next_trigger_ms, flags, event_threshold_cm, count, codes)
-
-    def stmpc_input_trajectory_send(self, trajectory_id: int, start_ms: int, period_ms: int, next_trigger_ms: int, flags: int, event_threshold_cm: int, count: int, codes: Sequence[int] = (0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0), force_mavlink1: bool = False) -> None:
+    def stmpc_input_trajectory_encode(self, trajectory_id: int, start_ms: int, period_ms: int, next_trigger_ms: int, flags: int, event_threshold_cm: int, count: int, target_system: int, run_id: int, request_id: int, codes: Sequence[int]) -> MAVLink_stmpc_input_trajectory_message:
         """
         Controller to vehicle: quantized inputs for [start_ms,
         next_trigger_ms) and the next trigger time.
@@ -1010,12 +1023,35 @@ class MAVLink(object):
         flags                     : Options. (type:uint8_t, values:STMPC_TRAJECTORY_FLAGS)
         event_threshold_cm        : Event-check threshold; 0 = none. [cm] (type:uint16_t)
         count                     : Number of input samples; codes holds 3*count values. (type:uint8_t)
-        codes                     : Sample-major [mu0, nu0, om0, mu1, ...], code = round(u_i / bound_i * 127), each in [-127, 127]. Last field, so trailing-zero truncation shortens short trajectories. (type:int8_t)
+        target_system             : MAVLink system id of the vehicle this plan is for. (type:uint8_t)
+        run_id                    : The run_id of the state this answers. (type:uint32_t)
+        request_id                : The request_id of the state this answers. (type:uint16_t)
+        codes                     : Sample-major [mu0, nu0, om0, mu1, ...], code = round(u_i / bound_i * 127), each in [-127, 127]. Declared last and of the smallest type, so it is last on the wire and trailing-zero truncation shortens short trajectories; no extensions marker, so its type and length are in CRC_EXTRA. (type:int8_t)
 
         """
-        self.send(self.stmpc_input_trajectory_encode(trajectory_id, start_ms, period_ms, next_trigger_ms, flags, event_threshold_cm, count, codes), force_mavlink1=force_mavlink1)
+        return MAVLink_stmpc_input_trajectory_message(trajectory_id, start_ms, period_ms, next_trigger_ms, flags, event_threshold_cm, count, target_system, run_id, request_id, codes)
 
-    def stmpc_vehicle_status_encode(self, time_ms: int, mode: int, reason: int, samples: int, dry_samples: int, refused_frames: int, trajectories_accepted: int, trajectories_ignored: int) -> MAVLink_stmpc_vehicle_status_message:
+    def stmpc_input_trajectory_send(self, trajectory_id: int, start_ms: int, period_ms: int, next_trigger_ms: int, flags: int, event_threshold_cm: int, count: int, target_system: int, run_id: int, request_id: int, codes: Sequence[int], force_mavlink1: bool = False) -> None:
+        """
+        Controller to vehicle: quantized inputs for [start_ms,
+        next_trigger_ms) and the next trigger time.
+
+        trajectory_id             : 1..65535; 0 is reserved for none. (type:uint16_t)
+        start_ms                  : t_n: time of the first input sample. [ms] (type:uint32_t)
+        period_ms                 : Time between input samples; greater than 0. [ms] (type:uint16_t)
+        next_trigger_ms           : t_{n+1}: when the vehicle sends its next state. [ms] (type:uint32_t)
+        flags                     : Options. (type:uint8_t, values:STMPC_TRAJECTORY_FLAGS)
+        event_threshold_cm        : Event-check threshold; 0 = none. [cm] (type:uint16_t)
+        count                     : Number of input samples; codes holds 3*count values. (type:uint8_t)
+        target_system             : MAVLink system id of the vehicle this plan is for. (type:uint8_t)
+        run_id                    : The run_id of the state this answers. (type:uint32_t)
+        request_id                : The request_id of the state this answers. (type:uint16_t)
+        codes                     : Sample-major [mu0, nu0, om0, mu1, ...], code = round(u_i / bound_i * 127), each in [-127, 127]. Declared last and of the smallest type, so it is last on the wire and trailing-zero truncation shortens short trajectories; no extensions marker, so its type and length are in CRC_EXTRA. (type:int8_t)
+
+        """
+        self.send(self.stmpc_input_trajectory_encode(trajectory_id, start_ms, period_ms, next_trigger_ms, flags, event_threshold_cm, count, target_system, run_id, request_id, codes), force_mavlink1=force_mavlink1)
+
+    def stmpc_vehicle_status_encode(self, time_ms: int, mode: int, reason: int, samples: int, dry_samples: int, refused_frames: int, trajectories_accepted: int, trajectories_ignored: int, run_id: int, failsafe_entries: int) -> MAVLink_stmpc_vehicle_status_message:
         """
         Vehicle to controller and recorder: counters, sent at mode changes and
         at the end of the run.
@@ -1024,15 +1060,17 @@ class MAVLink(object):
         mode                      : Mode the vehicle is in. (type:uint8_t, values:STMPC_MODE)
         reason                    : Why this status was sent. (type:uint8_t, values:STMPC_REASON)
         samples                   : Samples simulated so far. (type:uint32_t)
-        dry_samples               : Samples at which the buffer had no input for now. (type:uint32_t)
-        refused_frames            : Frames the vehicle's codec refused. (type:uint32_t)
-        trajectories_accepted        : Trajectories put in the buffer. (type:uint16_t)
-        trajectories_ignored        : Trajectories ignored as duplicate or stale. (type:uint16_t)
+        dry_samples               : Samples at which the buffer had no input for now (saturates). (type:uint32_t)
+        refused_frames            : Frames the vehicle's codec refused (saturates). (type:uint32_t)
+        trajectories_accepted        : Trajectories put in the buffer (saturates at 65535). (type:uint16_t)
+        trajectories_ignored        : Trajectories ignored as duplicate or stale (saturates at 65535). (type:uint16_t)
+        run_id                    : The run this status belongs to. (type:uint32_t)
+        failsafe_entries          : Times the failsafe took over (saturates at 65535). (type:uint16_t)
 
         """
-        return MAVLink_stmpc_vehicle_status_message(time_ms, mode, reason, samples, dry_samples, refused_frames, trajectories_accepted, trajectories_ignored)
+        return MAVLink_stmpc_vehicle_status_message(time_ms, mode, reason, samples, dry_samples, refused_frames, trajectories_accepted, trajectories_ignored, run_id, failsafe_entries)
 
-    def stmpc_vehicle_status_send(self, time_ms: int, mode: int, reason: int, samples: int, dry_samples: int, refused_frames: int, trajectories_accepted: int, trajectories_ignored: int, force_mavlink1: bool = False) -> None:
+    def stmpc_vehicle_status_send(self, time_ms: int, mode: int, reason: int, samples: int, dry_samples: int, refused_frames: int, trajectories_accepted: int, trajectories_ignored: int, run_id: int, failsafe_entries: int, force_mavlink1: bool = False) -> None:
         """
         Vehicle to controller and recorder: counters, sent at mode changes and
         at the end of the run.
@@ -1041,10 +1079,12 @@ class MAVLink(object):
         mode                      : Mode the vehicle is in. (type:uint8_t, values:STMPC_MODE)
         reason                    : Why this status was sent. (type:uint8_t, values:STMPC_REASON)
         samples                   : Samples simulated so far. (type:uint32_t)
-        dry_samples               : Samples at which the buffer had no input for now. (type:uint32_t)
-        refused_frames            : Frames the vehicle's codec refused. (type:uint32_t)
-        trajectories_accepted        : Trajectories put in the buffer. (type:uint16_t)
-        trajectories_ignored        : Trajectories ignored as duplicate or stale. (type:uint16_t)
+        dry_samples               : Samples at which the buffer had no input for now (saturates). (type:uint32_t)
+        refused_frames            : Frames the vehicle's codec refused (saturates). (type:uint32_t)
+        trajectories_accepted        : Trajectories put in the buffer (saturates at 65535). (type:uint16_t)
+        trajectories_ignored        : Trajectories ignored as duplicate or stale (saturates at 65535). (type:uint16_t)
+        run_id                    : The run this status belongs to. (type:uint32_t)
+        failsafe_entries          : Times the failsafe took over (saturates at 65535). (type:uint16_t)
 
         """
-        self.send(self.stmpc_vehicle_status_encode(time_ms, mode, reason, samples, dry_samples, refused_frames, trajectories_accepted, trajectories_ignored), force_mavlink1=force_mavlink1)
+        self.send(self.stmpc_vehicle_status_encode(time_ms, mode, reason, samples, dry_samples, refused_frames, trajectories_accepted, trajectories_ignored, run_id, failsafe_entries), force_mavlink1=force_mavlink1)
