@@ -14,11 +14,14 @@ import numpy as np
 __all__ = [
     "f",
     "local_law",
+    "path_error",
     "planar_turn_integrals",
     "rollout",
     "rollout_pieces",
     "rotation",
+    "state_error",
     "step_exact",
+    "wrap_angle",
 ]
 
 
@@ -106,11 +109,58 @@ def rollout_pieces(x0: np.ndarray, durations_s: np.ndarray, inputs: np.ndarray) 
     return out
 
 
-def local_law(x: np.ndarray, gain: np.ndarray, target: np.ndarray | None = None) -> np.ndarray:
-    """The local law of the dual mode, body frame: u = -R(heading)^T K (x - x_d).
+def wrap_angle(angle_rad: float | np.ndarray) -> float | np.ndarray:
+    """The angle in [-pi, pi): a + 2 pi j for the integer j that lands there (elementwise)."""
+    a = np.asarray(angle_rad, dtype=float)
+    out = (a + np.pi) % (2.0 * np.pi) - np.pi
+    return float(out) if out.ndim == 0 else out
 
-    With K = diag(k, k, k3) the nominal closed loop is exactly x_dot = -K (x - x_d) in the world
-    frame: the rotation cancels, which is what makes the terminal ingredients exact.
+
+def state_error(x: np.ndarray, target: np.ndarray | None = None) -> np.ndarray:
+    """x - x_d with the heading error wrapped to [-pi, pi): the same pose, the same error.
+
+    Works on one state (3,) or a stack (M, 3), each row wrapped on its own.
     """
-    e = np.asarray(x, dtype=float) - (np.zeros(3) if target is None else np.asarray(target))
-    return rotation(float(x[2])).T @ (-np.asarray(gain, dtype=float).reshape(3, 3) @ e)
+    e = np.array(x, dtype=float)
+    if target is not None:
+        e = e - np.asarray(target, dtype=float)
+    e[..., 2] = wrap_angle(e[..., 2])
+    return e
+
+
+def path_error(states: np.ndarray, target: np.ndarray | None = None) -> np.ndarray:
+    """Errors along a continuous path (M, 3): the first heading error wrapped to [-pi, pi),
+    the later ones following it continuously (e_k = e_0 + (heading_k - heading_0)).
+
+    This is the error the OCP penalises: smooth in the decision variables (no cut at +-pi
+    inside a horizon), and the same for every 2 pi shift of the whole path, so two
+    representations of one pose give one cost. Equal to :func:`state_error` row by row
+    while the path's heading error stays in [-pi, pi).
+    """
+    xs = np.asarray(states, dtype=float).reshape(-1, 3)
+    e = xs - (np.zeros(3) if target is None else np.asarray(target, dtype=float))
+    if len(e):
+        e[:, 2] -= e[0, 2] - wrap_angle(e[0, 2])
+    return e
+
+
+def local_law(
+    x: np.ndarray,
+    gain: np.ndarray,
+    target: np.ndarray | None = None,
+    current: np.ndarray | None = None,
+) -> np.ndarray:
+    """The local law of the dual mode, body frame: u = R(heading)^T (-K e - c).
+
+    e = :func:`state_error` (heading wrapped, so the law never unwinds whole turns) and c the
+    world-frame current (c_x, c_y, c_heading) fed forward. With K = diag(k, k, k3) the closed
+    loop under x' = R u + c is exactly x_dot = -K e in the world frame: the rotation and the
+    current cancel, which is what makes the terminal ingredients exact and leaves a constant
+    current no steady offset. The law does not clip: ||K e + c|| <= ||K e|| + ||c|| must be
+    within the limits where it is used (the vehicle clips whatever it receives).
+    """
+    e = state_error(x, target)
+    v = -np.asarray(gain, dtype=float).reshape(3, 3) @ e
+    if current is not None:
+        v = v - np.asarray(current, dtype=float).reshape(3)
+    return rotation(float(x[2])).T @ v

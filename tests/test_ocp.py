@@ -109,9 +109,19 @@ def test_start_in_the_terminal_set(ocps, scenario, solver):
 
 
 @pytest.mark.parametrize("solver", SOLVERS)
-def test_unreachable_terminal_set_reports_failure(ocps, scenario, solver):
-    # 200 m away, at most 2 m/s for 30 s: xi_f cannot be reached within the horizon.
-    sol = ocps[solver].solve(np.array([-200.0, 0.0, 0.0]))
+def test_unreachable_terminal_set_gives_a_soft_plan(ocps, scenario, solver):
+    # 200 m away, at most 2 m/s for 30 s: xi_f cannot be reached within the horizon. The plan
+    # is still a checked one (inputs in U, model exact), heading for xi_f, and says it is soft.
+    x = np.array([-200.0, 0.0, 0.0])
+    sol = ocps[solver].solve(x)
+    assert sol.success, sol.status
+    assert sol.soft_terminal and sol.terminal_excess > 0
+    assert np.linalg.norm(sol.states[-1, :2]) == pytest.approx(200.0 - 60.0, abs=0.5)
+    assert np.all(np.sum(sol.inputs**2, axis=1) <= scenario.limits.input_norm_max**2 + CHECK_TOL)
+
+
+def test_hard_terminal_reports_an_unreachable_set_as_failure(scenario):
+    sol = Ocp(scenario, "fast", terminal="hard").solve(np.array([-200.0, 0.0, 0.0]))
     assert not sol.success
     assert isinstance(sol.status, str) and sol.status
 

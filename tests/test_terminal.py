@@ -5,8 +5,14 @@ from __future__ import annotations
 import numpy as np
 
 from controller.policies import StructuredRule
-from model.kinematics import local_law, step_exact
+from model.kinematics import local_law, state_error, step_exact
 from vehicle_sim.plant import enforce_limits
+
+
+def _in_terminal_set(s, x) -> bool:
+    """xi_f on the wrapped error (the local law wraps the heading error)."""
+    e = state_error(x, s.run.target_state)
+    return bool(e @ s.P @ e <= s.rho_f and abs(e[2]) <= s.terminal_heading_max_rad)
 
 
 def _ball(rng: np.random.Generator, n: int, radius: float) -> np.ndarray:
@@ -34,9 +40,10 @@ def test_terminal_cost_decreases_by_the_stage_cost(seed_scenario) -> None:
         if s.ocp.local_gain[2] * abs(x[2]) > s.limits.yaw_rate_max_radps:
             continue
         u = local_law(x, s.K)
-        xn = step_exact(x, u, s.dt)
-        decrease = xn @ s.P @ xn - x @ s.P @ x
-        stage = s.dt * (x @ s.Q @ x + u @ s.R @ u)
+        xn = state_error(step_exact(x, u, s.dt))
+        e = state_error(x)
+        decrease = xn @ s.P @ xn - e @ s.P @ e
+        stage = s.dt * (e @ s.Q @ e + u @ s.R @ u)
         worst = max(worst, decrease + stage)
     assert worst <= 1e-12
 
@@ -54,11 +61,11 @@ def test_terminal_set_is_robustly_invariant(seed_scenario) -> None:
     alphas = rng.standard_normal((3000, 3))
     alphas = s.disturbance.bound * alphas / np.linalg.norm(alphas, axis=1, keepdims=True)
     for x, a in zip(xs, alphas, strict=True):
-        assert s.in_terminal_set(x)
+        assert _in_terminal_set(s, x)
         u = local_law(x, s.K)
         np.testing.assert_allclose(enforce_limits(u, s.limits), u, atol=1e-12)  # unclipped
         xn = step_exact(x, u, s.dt, a)
-        assert s.in_terminal_set(xn)
+        assert _in_terminal_set(s, xn)
 
 
 def test_contraction_bound_covers_the_local_law(seed_scenario) -> None:
@@ -68,5 +75,5 @@ def test_contraction_bound_covers_the_local_law(seed_scenario) -> None:
     for x in _ball(rng, 2000, s.ocp.local_set_radius):
         if s.ocp.local_gain[2] * abs(x[2]) > s.limits.yaw_rate_max_radps:
             continue
-        xn = step_exact(x, local_law(x, s.K), s.dt)
-        assert np.linalg.norm(xn) <= c * np.linalg.norm(x) + 1e-12
+        xn = state_error(step_exact(x, local_law(x, s.K), s.dt))
+        assert np.linalg.norm(xn) <= c * np.linalg.norm(state_error(x)) + 1e-12
