@@ -1,7 +1,9 @@
 """Flags and start-up that every node process shares: scenario, key, link, signals.
 
 Each node package (``vehicle_sim.cli``, ``controller.cli``, ``logs.cli``) builds its own
-subcommand from these; the application (``stmpc.cli``) only registers them.
+subcommand from these; the application (``stmpc.cli``) only registers them. Every flag is
+checked by range when it is parsed (``bus.args``), the scenario and the key file included, so
+a bad one is one line and exit 2 before any session opens.
 """
 
 from __future__ import annotations
@@ -10,12 +12,42 @@ import argparse
 import os
 import signal
 import threading
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from model.link import LinkProfile, parse_link
-from model.scenario import Scenario, ScenarioError, load_scenario
+from bus.args import (
+    CliError,
+    Parser,
+    nonneg_int,
+    one_line,
+    open_regular,
+    probability,
+    run_main,
+    validate_vehicle_id,
+)
 
-__all__ = ["add_node_flags", "link_from_args", "scenario_arg", "stop_on_signals"]
+if TYPE_CHECKING:
+    from model.link import LinkProfile
+    from model.scenario import Scenario
+
+__all__ = [
+    "CliError",
+    "Parser",
+    "add_node_flags",
+    "check_lead",
+    "check_zenoh_config",
+    "key_file",
+    "link_from_args",
+    "link_preset",
+    "node_seed",
+    "recording_file",
+    "run_main",
+    "scenario_arg",
+    "scenario_name",
+    "stop_on_signals",
+    "validate_vehicle_id",
+]
+
+node_seed = nonneg_int  # a seed of numpy's and random's generators: >= 0
 
 
 def stop_on_signals() -> threading.Event:
@@ -45,21 +77,133 @@ def stop_on_signals() -> threading.Event:
 
 def add_node_flags(p: argparse.ArgumentParser) -> None:
     """Scenario, signing and link flags of the vehicle and the controller."""
-    p.add_argument("--scenario", default="seed")
-    p.add_argument("--key", default=None, metavar="FILE", help="32-byte signing key file")
+    p.add_argument("--scenario", default="seed", type=scenario_name)
+    p.add_argument("--key", default=None, metavar="FILE", type=key_file,
+                   help="32-byte signing key file (mode 0600)")
     p.add_argument("--unsigned", action="store_true", help="no signing (tests of refusal only)")
-    p.add_argument("--link", default=None, help="link preset for frames this node sends")
-    p.add_argument("--loss", type=float, default=0.0, help="loss rate for frames it sends")
+    p.add_argument("--link", default=None, type=link_preset,
+                   help="link preset for frames this node sends")
+    p.add_argument("--loss", type=probability, default=0.0,
+                   help="loss rate for frames it sends, in [0, 1)")
 
 
 def scenario_arg(name: str) -> Scenario:
-    """A scenario by preset name or path, or one line on stderr and exit 2."""
+    """A scenario by preset name or path, or CliError (one line, exit 2)."""
+    from model.scenario import ScenarioError, load_scenario
+
     try:
-        return load_scenario(name)
+        scenario = load_scenario(name)
     except ScenarioError as exc:
-        raise SystemExit(f"stmpc: scenario error: {exc}") from exc
+        raise CliError(f"scenario {name}: {exc}") from None
+    except UnicodeDecodeError as exc:
+        raise CliError(f"scenario {name}: not UTF-8 text (byte {exc.start})") from None
+    why = _out_of_range(scenario)
+    if why:
+        raise CliError(f"scenario {name}: {why}")
+    return scenario
+
+
+def _out_of_range(s: Scenario) -> str | None:
+    """Values the scenario parser lets through that no run can carry out (caught here, at the
+    one door every command's scenario passes; model.scenario is the better home for them)."""
+    end_ms = s.run.samples * s.run.period_ms
+    if end_ms > 0xFFFFFFFF:
+        return (f"run.samples: {s.run.samples} samples of {s.run.period_ms} ms end at "
+                f"{end_ms} ms, past the wire's uint32 time_ms ({0xFFFFFFFF} ms, 49.7 days)")
+    if not s.disturbance.bound < s.limits.input_norm_max:
+        return (f"disturbance.bound: {s.disturbance.bound:g} must be below "
+                f"limits.input_norm_max ({s.limits.input_norm_max:g}): against a disturbance "
+                "as fast as the vehicle's fastest input no set is robustly invariant")
+    return None
+
+
+def scenario_name(text: str) -> str:
+    """``type=`` for --scenario: the name, once the file has loaded and passed every check."""
+    try:
+        scenario_arg(text)
+    except CliError as exc:
+        raise argparse.ArgumentTypeError(str(exc).removeprefix("scenario ")) from None
+    return text
+
+
+def link_preset(text: str) -> str:
+    from model.link import PRESETS
+
+    if text not in PRESETS:
+        raise argparse.ArgumentTypeError(
+            f"unknown link preset {text!r} (known: {', '.join(PRESETS)})")
+    return text
+
+
+def key_file(text: str) -> str:
+    """``type=`` for --key: the path, once it has loaded as a key (a regular file of 32 bytes
+    that only its owner can read). A FIFO or a device is refused, never waited on."""
+    from protocol import load_key
+    from protocol.errors import LocalProtocolError
+
+    try:
+        load_key(text)
+    except LocalProtocolError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
+
+
+def recording_file(text: str) -> str:
+    """``type=`` for RUN.mcap: a regular file that begins with the MCAP magic."""
+    magic = b"\x89MCAP0\r\n"  # the MCAP spec's; spelled here so parsing imports no mcap
+    try:
+        fd = open_regular(text, "recording")
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    try:
+        head = os.read(fd, len(magic))
+    except OSError as exc:
+        raise argparse.ArgumentTypeError(f"{text}: cannot read: {exc.strerror}") from None
+    finally:
+        os.close(fd)
+    if not head:
+        raise argparse.ArgumentTypeError(f"{text}: empty file, not an MCAP recording")
+    if head != magic:
+        raise argparse.ArgumentTypeError(f"{text}: not an MCAP recording (no MCAP magic)")
+    return text
+
+
+def check_zenoh_config(path: str | None) -> None:
+    """CliError unless ``path`` (if given) is a Zenoh JSON5 config that Zenoh accepts."""
+    if path is None:
+        return
+    try:
+        os.close(open_regular(path, "Zenoh config"))
+    except ValueError as exc:
+        raise CliError(f"--zenoh-config {exc}") from None
+    import zenoh
+
+    try:
+        zenoh.Config.from_file(path)
+    except Exception as exc:  # zenoh.ZError: its message carries the Rust source location
+        raise CliError(f"--zenoh-config {path}: {_zenoh_reason(exc)}") from None
+
+
+def _zenoh_reason(exc: Exception) -> str:
+    import re
+
+    text = re.sub(r"\s+at /\S+:\d+\.?", "", one_line(str(exc), 2000))
+    return one_line(text, 300)
+
+
+def check_lead(lead_ms: int, scenario: Scenario) -> None:
+    """The lead is a whole number of the plant's substeps (the vehicle asks on that grid)."""
+    substep = scenario.run.period_ms // scenario.disturbance.substeps
+    if lead_ms % substep:
+        raise CliError(f"--lead-ms {lead_ms}: not a whole number of substeps "
+                       f"({substep} ms in scenario {scenario.name})")
 
 
 def link_from_args(a: argparse.Namespace, scenario: Scenario) -> LinkProfile:
     """--link/--loss, else the scenario file's [link] table."""
-    return parse_link(a.link or scenario.link.preset, a.loss or scenario.link.loss)
+    from model.link import parse_link
+
+    try:
+        return parse_link(a.link or scenario.link.preset, a.loss or scenario.link.loss)
+    except ValueError as exc:
+        raise CliError(f"link: {exc}") from None

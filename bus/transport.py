@@ -74,6 +74,12 @@ def zenoh_config(opts: TransportOptions):
         conf = zenoh.Config()
         conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("mode", json.dumps(opts.mode))
+    if opts.mode == "client" and not opts.config_file:
+        # #11 (routers): a client waits for its router at open, and after an outage comes
+        # back within ~0.5 s of the router (default backoff: 1 s .. 4 s)
+        conf.insert_json5("connect/timeout_ms", "-1")
+        conf.insert_json5("connect/retry", "{period_init_ms: 100, period_max_ms: 500, "
+                                           "period_increase_factor: 1.5}")
     if opts.connect:
         conf.insert_json5("connect/endpoints", json.dumps(list(opts.connect)))
     if opts.listen:
@@ -84,10 +90,16 @@ def zenoh_config(opts: TransportOptions):
 def add_transport_flags(p: argparse.ArgumentParser, *, listens: bool) -> None:
     """The Zenoh examples' flags. ``listens``: the default role (vehicle listens)."""
     p.add_argument("--mode", choices=["peer", "client", "router"], default="peer")
-    p.add_argument("--connect", action="append", default=None, metavar="ENDPOINT")
-    p.add_argument("--listen", action="append", default=None, metavar="ENDPOINT")
-    p.add_argument("--zenoh-config", default=None, metavar="FILE", help="Zenoh JSON5 config")
-    p.add_argument("--vehicle-id", default="auv1")
+    # every value checked when parsed (bus.args): one line and exit 2, never a traceback
+    from bus.args import connect_endpoint, listen_endpoint, regular_file, vehicle_id
+
+    p.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
+                   type=connect_endpoint)
+    p.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
+                   type=listen_endpoint)
+    p.add_argument("--zenoh-config", default=None, metavar="FILE", help="Zenoh JSON5 config",
+                   type=regular_file("Zenoh config"))
+    p.add_argument("--vehicle-id", default="auv1", type=vehicle_id)
     p.set_defaults(_listens=listens)
 
 

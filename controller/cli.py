@@ -6,25 +6,47 @@ import argparse
 import sys
 from typing import Any
 
-from bus.cli import add_node_flags, link_from_args, scenario_arg, stop_on_signals
+from bus.args import CliError, positive_float, positive_int, uint16_ms
+from bus.cli import (
+    add_node_flags,
+    check_lead,
+    check_zenoh_config,
+    link_from_args,
+    node_seed,
+    scenario_arg,
+    stop_on_signals,
+)
 from bus.transport import Keys, add_transport_flags, options_from_args
 
-__all__ = ["add_controller_parser", "controller_main", "policies_arg"]
+__all__ = ["add_controller_parser", "controller_main", "policies_arg", "policy_list",
+           "policy_name"]
 
 
 def add_controller_parser(sub: Any) -> argparse.ArgumentParser:
     c = sub.add_parser("controller", help="the remote controller process")
     add_node_flags(c)
-    c.add_argument("--policy", default="structured")
+    c.add_argument("--policy", default="structured", type=policy_name)
     c.add_argument("--solver", choices=["fast", "ipopt"], default=None)
-    c.add_argument("--fixed-interval", type=int, default=None)
-    c.add_argument("--lead-ms", type=int, default=0,
+    c.add_argument("--fixed-interval", type=positive_int, default=None)
+    c.add_argument("--lead-ms", type=uint16_ms, default=0,
                    help="plan from the state predicted this far ahead (= the vehicle's lead)")
     c.add_argument("--stay", action="store_true", help="keep serving after the vehicle leaves")
-    c.add_argument("--link-seed", type=int, default=1, help="seed of the link emulator's loss")
-    c.add_argument("--time-scale", type=float, default=1.0,
+    c.add_argument("--link-seed", type=node_seed, default=1,
+                   help="seed of the link emulator's loss")
+    c.add_argument("--time-scale", type=positive_float, default=1.0,
                    help="wall seconds per link second (match a time-scaled vehicle)")
     add_transport_flags(c, listens=False)
+    # --fleet (#11): one process serving every vehicle that announces itself (controller.fleet)
+    f = c.add_argument_group("fleet (--fleet)")
+    f.add_argument("--fleet", action="store_true",
+                   help="serve every vehicle on the bus; --key is the fleet key")
+    f.add_argument("--workers", type=positive_int, default=None, help="solver threads (cores)")
+    f.add_argument("--runs", type=positive_int, default=None,
+                   help="exit after this many vehicle runs have ended")
+    f.add_argument("--until-idle", type=positive_float, default=None, metavar="S",
+                   help="exit after S seconds with no vehicle (while the bus is connected)")
+    f.add_argument("--forget-after", type=positive_float, default=30.0, metavar="S",
+                   help="a vehicle gone this long is forgotten")
     c.set_defaults(func=controller_main)
     return c
 
@@ -32,24 +54,58 @@ def add_controller_parser(sub: Any) -> argparse.ArgumentParser:
 def controller_main(a: argparse.Namespace) -> int:
     from controller.node import ControllerOptions, run_controller
 
-    stop = stop_on_signals()
+    if a.fleet:
+        from controller.fleet import fleet_main
+
+        return fleet_main(a)
     scenario = scenario_arg(a.scenario)
+    if a.key is None and not a.unsigned:
+        raise CliError("a signing key is required (--key FILE, or --unsigned)")
+    check_lead(a.lead_ms, scenario)
+    link = link_from_args(a, scenario)
+    check_zenoh_config(a.zenoh_config)
+    stop = stop_on_signals()
     opts = ControllerOptions(policy=a.policy, solver=a.solver, fixed_interval=a.fixed_interval,
                              lead_ms=a.lead_ms, key_path=a.key, unsigned=a.unsigned,
-                             exit_on_end=not a.stay, link=link_from_args(a, scenario),
+                             exit_on_end=not a.stay, link=link,
                              link_seed=a.link_seed, time_scale=a.time_scale)
     report = run_controller(scenario, options_from_args(a), Keys(a.vehicle_id), opts, stop)
     sys.stdout.write(report.to_json() + "\n")
     return 0
 
 
-def policies_arg(arg: str) -> list[str]:
+def _policy_names() -> tuple[str, ...]:
     from controller.policies import POLICY_NAMES
 
+    return tuple(POLICY_NAMES)
+
+
+def policies_arg(arg: str) -> list[str]:
+    """'all', one name or a comma list -> the names; CliError for an unknown one."""
+    known = _policy_names()
     if arg == "all":
-        return list(POLICY_NAMES)
+        return list(known)
     names = [p.strip() for p in arg.split(",") if p.strip()]
+    if not names:
+        raise CliError(f"no policy named in {arg!r} (known: {', '.join(known)}, or all)")
     for n in names:
-        if n not in POLICY_NAMES:
-            raise SystemExit(f"stmpc: unknown policy {n!r} (known: {', '.join(POLICY_NAMES)})")
+        if n not in known:
+            raise CliError(f"unknown policy {n!r} (known: {', '.join(known)})")
     return names
+
+
+def policy_list(text: str) -> str:
+    """``type=`` for --policy NAME|LIST|all; returns the text (policies_arg splits it)."""
+    try:
+        policies_arg(text)
+    except CliError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
+
+
+def policy_name(text: str) -> str:
+    """``type=`` for --policy NAME: exactly one known policy."""
+    known = _policy_names()
+    if text not in known:
+        raise argparse.ArgumentTypeError(f"unknown policy {text!r} (known: {', '.join(known)})")
+    return text

@@ -9,8 +9,10 @@ import threading
 from datetime import datetime
 from typing import Any
 
-from bus.cli import stop_on_signals
+from bus.args import CliError, nonneg_float, positive_float, uint16_ms
+from bus.cli import check_zenoh_config, node_seed, recording_file, scenario_name, stop_on_signals
 from bus.transport import Keys, add_transport_flags, options_from_args
+from controller.cli import policy_name
 
 __all__ = ["add_logs_parsers"]
 
@@ -18,6 +20,7 @@ __all__ = ["add_logs_parsers"]
 def cmd_record(a: argparse.Namespace) -> int:
     from logs.recorder import recording_metadata, run_recorder
 
+    check_zenoh_config(a.zenoh_config)
     keys = Keys(a.vehicle_id)
     out = a.out or f"runs/record-{datetime.now().strftime('%Y%m%d-%H%M%S')}.mcap"
     meta = recording_metadata(a.scenario, a.policy, a.seed, keys)
@@ -44,21 +47,41 @@ def cmd_record(a: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_replay(a: argparse.Namespace) -> int:
-    from logs.reader import read_recording
+def _read(path: str) -> Any:
+    from logs.reader import RecordingError, read_recording
 
-    rec = read_recording(a.path)
+    try:
+        return read_recording(path)
+    except (RecordingError, OSError) as exc:
+        raise CliError(str(exc)) from None
+
+
+def cmd_replay(a: argparse.Namespace) -> int:
+    """Exit status with --verify: 0 the same decisions, 1 a difference, 2 nothing to verify
+    (no messages, or no trajectory recorded nor recomputed: an OK would say nothing)."""
+    rec = _read(a.path)
     if a.verify:
         from logs.replay import verify_recording
 
-        result = verify_recording(rec)
+        if not rec.frames:
+            raise CliError(f"{a.path}: 0 messages recorded; nothing to verify")
+        try:
+            result = verify_recording(rec)
+        except ValueError as exc:  # no scenario or policy in the metadata, a bad scenario
+            raise CliError(f"{a.path}: {exc}") from None
         if a.json:
             sys.stdout.write(json.dumps(result.to_dict()) + "\n")
         else:
             print(result.describe())
+        if result.ok and result.compared == 0:
+            raise CliError(f"{a.path}: verified nothing ({result.states} states, "
+                           "0 trajectories recorded or recomputed)")
         return 0 if result.ok else 1
     from logs.replay import replay
 
+    if not rec.frames:
+        raise CliError(f"{a.path}: 0 messages recorded; nothing to replay")
+    check_zenoh_config(a.zenoh_config)
     stop = stop_on_signals()
     speed = None if a.fast else a.speed
     out = replay(rec, options_from_args(a), speed=speed, wait_subscribers_s=a.wait_s, stop=stop)
@@ -71,9 +94,13 @@ def cmd_replay(a: argparse.Namespace) -> int:
 
 
 def cmd_report(a: argparse.Namespace) -> int:
+    from logs.reader import RecordingError
     from logs.report import print_report, report_recording
 
-    out = report_recording(a.path, out_dir=a.out, figures=not a.no_figures)
+    try:
+        out = report_recording(a.path, out_dir=a.out, figures=not a.no_figures)
+    except (RecordingError, OSError) as exc:
+        raise CliError(str(exc)) from None
     if a.json:
         sys.stdout.write(json.dumps(out) + "\n")
     else:
@@ -84,36 +111,38 @@ def cmd_report(a: argparse.Namespace) -> int:
 def add_logs_parsers(sub: Any) -> None:
     r = sub.add_parser("record", help="record every sample on stmpc/** to an MCAP file")
     r.add_argument("--out", default=None, metavar="PATH", help="the .mcap file to write")
-    r.add_argument("--scenario", default=None, help="for the metadata (and replay --verify)")
-    r.add_argument("--policy", default=None, help="for the metadata")
-    r.add_argument("--seed", type=int, default=None, help="for the metadata")
+    r.add_argument("--scenario", default=None, type=scenario_name,
+                   help="for the metadata (and replay --verify)")
+    r.add_argument("--policy", default=None, type=policy_name, help="for the metadata")
+    r.add_argument("--seed", type=node_seed, default=None, help="for the metadata")
     r.add_argument("--until-vehicle-leaves", action="store_true",
                    help="stop when the vehicle's liveliness token goes away")
     r.add_argument("--print-ready", action="store_true",
                    help='print {"ready": true} on stdout once recording (with '
                         "--until-vehicle-leaves: once the vehicle is seen), before the summary")
-    r.add_argument("--lead-ms", type=int, default=None,
+    r.add_argument("--lead-ms", type=uint16_ms, default=None,
                    help="for the metadata: the controller's delay compensation (for --verify)")
-    r.add_argument("--max-unflushed-s", type=float, default=0.5,
+    r.add_argument("--max-unflushed-s", type=positive_float, default=0.5,
                    help="longest a message waits in memory before it is on disk")
     add_transport_flags(r, listens=False)
     r.set_defaults(func=cmd_record)
 
     p = sub.add_parser("replay", help="re-publish a recording, or --verify the controller on it")
-    p.add_argument("path", metavar="RUN.mcap")
+    p.add_argument("path", metavar="RUN.mcap", type=recording_file)
     speed = p.add_mutually_exclusive_group()
-    speed.add_argument("--speed", type=float, default=1.0, help="time scale (2 = twice as fast)")
+    speed.add_argument("--speed", type=positive_float, default=1.0,
+                       help="time scale (2 = twice as fast)")
     speed.add_argument("--fast", action="store_true", help="as fast as possible")
     p.add_argument("--verify", action="store_true",
                    help="no network: re-run the controller on the recorded states and compare")
-    p.add_argument("--wait-s", type=float, default=5.0,
+    p.add_argument("--wait-s", type=nonneg_float, default=5.0,
                    help="wait up to this long for a subscriber before publishing")
     p.add_argument("--json", action="store_true")
     add_transport_flags(p, listens=False)
     p.set_defaults(func=cmd_replay)
 
     q = sub.add_parser("report", help="messages, bytes and figures from a recording")
-    q.add_argument("path", metavar="RUN.mcap")
+    q.add_argument("path", metavar="RUN.mcap", type=recording_file)
     q.add_argument("--out", default=None, metavar="DIR", help="where the PNGs go "
                    "(default: beside the recording, in RUN-report/)")
     q.add_argument("--no-figures", action="store_true")

@@ -61,13 +61,19 @@ def load_key(path: str | os.PathLike[str]) -> bytes:
     """
     source = Path(path)
     try:
-        fd = os.open(source, os.O_RDONLY)
+        # O_NONBLOCK: opening a FIFO for reading would otherwise wait for a writer, for ever
+        # and deaf to signals (the open is retried after each handler); here it returns at
+        # once and the fstat below refuses it. On a regular file the flag changes nothing.
+        fd = os.open(source, os.O_RDONLY | os.O_NONBLOCK | os.O_NOCTTY | os.O_CLOEXEC)
     except OSError as exc:
-        raise LocalProtocolError(f"{source}: cannot open the key file: {exc}") from None
+        raise LocalProtocolError(
+            f"{source}: cannot open the key file: {exc.strerror or exc}") from None
     try:
         info = os.fstat(fd)  # the file we opened, not whatever the path points at later
         if not stat.S_ISREG(info.st_mode):
-            raise LocalProtocolError(f"{source}: not a regular file")
+            kind = ("a directory" if stat.S_ISDIR(info.st_mode) else
+                    "a FIFO" if stat.S_ISFIFO(info.st_mode) else "a special file")
+            raise LocalProtocolError(f"{source}: not a regular file ({kind}), not a key file")
         if info.st_mode & 0o077:
             raise LocalProtocolError(
                 f"{source}: mode {stat.S_IMODE(info.st_mode):04o} lets group or others access "

@@ -4,15 +4,17 @@ from __future__ import annotations
 
 import argparse
 import json
-import signal
+import os
 import sys
 from typing import Any
 
-from bus.cli import scenario_arg
-from controller.cli import add_controller_parser, policies_arg
+from bus.args import CliError, Parser, nonneg_int, positive_int, run_main
+from bus.cli import node_seed, scenario_arg, scenario_name
+from controller.cli import add_controller_parser, policies_arg, policy_list, policy_name
 from logs.cli import add_logs_parsers
 from stmpc.bench.cli import add_bench_parser
 from stmpc.demo import add_demo_parser
+from stmpc.fleet_cli import add_fleet_parsers
 from vehicle_sim.cli import add_vehicle_parser
 
 __all__ = ["main"]
@@ -74,39 +76,47 @@ def cmd_fuzz(a: argparse.Namespace) -> int:
 
 def cmd_keygen(a: argparse.Namespace) -> int:
     from protocol import generate_key
+    from protocol.errors import LocalProtocolError
 
-    generate_key(a.path, overwrite=a.force)
+    if not a.force and os.path.lexists(a.path):
+        raise CliError(f"{a.path}: file exists; refusing to overwrite a key (--force replaces it)")
+    try:
+        generate_key(a.path, overwrite=a.force)
+    except LocalProtocolError as exc:
+        raise CliError(str(exc)) from None
     print(a.path)
     return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="stmpc", description=__doc__)
+    p = Parser(prog="stmpc", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
 
     s = sub.add_parser("simulate", help="in-process comparison of trigger policies")
-    s.add_argument("--scenario", default="seed")
-    s.add_argument("--policy", default="all", help="a policy name, a comma list, or 'all'")
-    s.add_argument("--seeds", type=int, default=20, help="disturbance seeds 0..N-1")
-    s.add_argument("--seed", type=int, default=None, help="one seed only")
+    s.add_argument("--scenario", default="seed", type=scenario_name)
+    s.add_argument("--policy", default="all", type=policy_list,
+                   help="a policy name, a comma list, or 'all'")
+    s.add_argument("--seeds", type=positive_int, default=20, help="disturbance seeds 0..N-1")
+    s.add_argument("--seed", type=node_seed, default=None, help="one seed only")
     s.add_argument("--solver", choices=["fast", "ipopt"], default=None)
-    s.add_argument("--fixed-interval", type=int, default=None, help="m for the `fixed` policy")
+    s.add_argument("--fixed-interval", type=positive_int, default=None,
+                   help="m for the `fixed` policy")
     s.add_argument("--json", action="store_true")
     s.add_argument("--verbose", action="store_true")
     s.set_defaults(func=cmd_simulate)
 
     f = sub.add_parser("figures", help="PNG figures like the seed's Figures 1-4")
-    f.add_argument("--scenario", default="seed")
-    f.add_argument("--policy", default="structured")
-    f.add_argument("--seed", type=int, default=0)
+    f.add_argument("--scenario", default="seed", type=scenario_name)
+    f.add_argument("--policy", default="structured", type=policy_name)
+    f.add_argument("--seed", type=node_seed, default=0)
     f.add_argument("--out", default="docs/figures")
     f.set_defaults(func=cmd_figures)
 
     add_bench_parser(sub)
 
     z = sub.add_parser("fuzz", help="fuzz the MAVLink codec")
-    z.add_argument("--count", type=int, default=10000)
-    z.add_argument("--seed", type=int, default=0)
+    z.add_argument("--count", type=positive_int, default=10000)
+    z.add_argument("--seed", type=nonneg_int, default=0)
     z.add_argument("--json", action="store_true")
     z.set_defaults(func=cmd_fuzz)
 
@@ -119,18 +129,14 @@ def build_parser() -> argparse.ArgumentParser:
     add_controller_parser(sub)
     add_demo_parser(sub)
     add_logs_parsers(sub)
+    add_fleet_parsers(sub)  # fleet-sim, router (#11)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
-    # A parent (stmpc.demo.spawn_node) may start us with SIGINT/SIGTERM blocked, so that a
-    # Ctrl-C cannot fall between fork and its bookkeeping; pending signals arrive here.
-    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
-    args = build_parser().parse_args(argv)
-    try:
-        return int(args.func(args) or 0)
-    except KeyboardInterrupt:
-        return 130
+    """Exit status: 0 done, 1 a run that failed or an internal error, 2 bad input (one line
+    `stmpc: <command>: <what>: <why>` on stderr, see bus.args), 130 interrupted."""
+    return run_main(build_parser(), argv)
 
 
 if __name__ == "__main__":

@@ -2,14 +2,19 @@
 Zenoh on loopback, the seed scenario in simulated time, and a summary of what was saved.
 
 Rule: a child that fails makes the demo fail with that child's exit status, its stderr shown;
-Ctrl-C (or SIGTERM) stops all of them, and no process is left behind.
+Ctrl-C (or SIGTERM) stops all of them, and no process is left behind. Every argument is checked
+before any process starts (exit 2, one line). A run in which the vehicle does not end in xi_f
+exits 1. The signing key the demo makes lives in a temporary directory that is removed on every
+exit path (done, failed, interrupted).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import select
+import shutil
 import signal
 import socket
 import subprocess
@@ -19,6 +24,10 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+from bus.args import port, positive_float, probability
+from bus.cli import key_file, link_preset, node_seed, scenario_name
+from controller.cli import policy_name
 
 __all__ = ["DemoFailed", "add_demo_parser", "free_port", "run_demo", "spawn_node"]
 
@@ -151,11 +160,20 @@ def _lead(cfg: DemoConfig) -> int:
 
 
 def run_demo(cfg: DemoConfig) -> dict[str, Any]:
-    from protocol import generate_key
-
+    """Run the three processes; the summary. The temporary directory (the key the demo made,
+    the children's stderr) is removed on every way out, an exception or Ctrl-C included."""
     out_dir = Path(cfg.out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     work = Path(tempfile.mkdtemp(prefix="stmpc-demo-"))
+    try:
+        return _run_demo(cfg, out_dir, work)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+
+def _run_demo(cfg: DemoConfig, out_dir: Path, work: Path) -> dict[str, Any]:
+    from protocol import generate_key
+
     key = Path(cfg.key) if cfg.key else work / "signing.key"
     if not key.exists():
         generate_key(str(key))
@@ -178,7 +196,8 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
             except ImportError:
                 pass
             else:
-                mcap_path = out_dir / f"{cfg.scenario}-{cfg.policy}-seed{cfg.seed}.mcap"
+                name = Path(cfg.scenario).stem  # a scenario given as a path: its file name
+                mcap_path = out_dir / f"{name}-{cfg.policy}-seed{cfg.seed}.mcap"
                 spawn_node("recorder", [
                     "record", "--connect", endpoint, "--out", str(mcap_path),
                     "--scenario", cfg.scenario, "--policy", cfg.policy, "--seed", str(cfg.seed),
@@ -192,11 +211,12 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
         v = _finish(children[0], cfg.timeout_s)
         c = _finish(children[-1], 30.0)
         rec = _finish(children[1], 30.0) if mcap_path is not None else {}
-    except KeyboardInterrupt:
-        _stop(children)
-        raise
-    except BaseException:
-        _stop(children)
+    except BaseException:  # Ctrl-C included: stop every child, with signals held meanwhile
+        held = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+        try:
+            _stop(children)
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, held)
         raise
     import numpy as np
 
@@ -255,45 +275,60 @@ def _print_summary(s: dict[str, Any]) -> None:
     print(f"  recording            {s['mcap']}")
 
 
+def _interrupt(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt  # SIGTERM takes the Ctrl-C path: children stopped, key removed
+
+
 def cmd_demo(a: argparse.Namespace) -> int:
+    """Exit status: 0 the vehicle ended in xi_f; 1 it did not (one line says so), or a child
+    failed (its status if > 0, its stderr shown); 2 bad input (checked when parsed, before any
+    process starts); 130 interrupted."""
     cfg = DemoConfig(scenario=a.scenario, policy=a.policy, seed=a.seed, realtime=a.realtime,
                      time_scale=a.time_scale, record=not a.no_record, out_dir=a.out,
                      key=a.key, port=a.port, link=a.link, loss=a.loss)
-    from model.scenario import ScenarioError, load_scenario
-
-    try:
-        load_scenario(cfg.scenario)  # a bad file is named here, before any process starts
-    except ScenarioError as exc:
-        print(f"stmpc demo: scenario error: {exc}", file=sys.stderr)
-        return 2
+    signal.signal(signal.SIGTERM, _interrupt)
     try:
         summary = run_demo(cfg)
     except DemoFailed as exc:
-        print(f"stmpc demo: {exc}", file=sys.stderr)
+        print(f"stmpc: demo: {exc}", file=sys.stderr)
         return exc.code if exc.code > 0 else 1
     except KeyboardInterrupt:
-        print("stmpc demo: interrupted; all processes stopped", file=sys.stderr)
+        print("stmpc: demo: interrupted; all processes stopped", file=sys.stderr)
         return 130
     if a.json:
         sys.stdout.write(json.dumps(summary) + "\n")
     else:
         _print_summary(summary)
+    if not summary["in_terminal_set"]:
+        v = summary["vehicle"]
+        print(f"stmpc: demo: the vehicle did not reach xi_f (final state "
+              f"{[round(x, 3) for x in summary['final_state']]}, {summary['dry_samples']} dry "
+              f"samples, {v['failsafe_entries']} failsafe entries)", file=sys.stderr)
+        return 1
     return 0
+
+
+def demo_key(text: str) -> str:
+    """``type=`` for demo --key: a path that does not exist yet (the demo writes a key there,
+    and leaves it: the user named it), or an existing valid key file."""
+    return text if not os.path.lexists(text) else key_file(text)
 
 
 def add_demo_parser(sub: Any) -> None:
     d = sub.add_parser("demo", help="vehicle + controller + recorder over Zenoh on loopback")
-    d.add_argument("--scenario", default="seed")
-    d.add_argument("--policy", default="structured")
-    d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--scenario", default="seed", type=scenario_name)
+    d.add_argument("--policy", default="structured", type=policy_name)
+    d.add_argument("--seed", type=node_seed, default=0)
     d.add_argument("--realtime", action="store_true")
-    d.add_argument("--time-scale", type=float, default=1.0)
+    d.add_argument("--time-scale", type=positive_float, default=1.0)
     d.add_argument("--no-record", action="store_true")
     d.add_argument("--out", default="runs")
-    d.add_argument("--key", default=None)
-    d.add_argument("--port", type=int, default=None)
-    d.add_argument("--link", default=None)
-    d.add_argument("--loss", type=float, default=0.0)
+    d.add_argument("--key", default=None, type=demo_key,
+                   help="signing key file (made there if missing; default: a temporary one, "
+                        "removed at exit)")
+    d.add_argument("--port", type=port, default=None)
+    d.add_argument("--link", default=None, type=link_preset)
+    d.add_argument("--loss", type=probability, default=0.0)
     d.add_argument("--json", action="store_true")
     d.set_defaults(func=cmd_demo)
 

@@ -7,7 +7,9 @@ import json
 import sys
 from typing import Any
 
-from bus.cli import scenario_arg
+from bus.args import positive_float, positive_int, probability
+from bus.cli import link_preset, scenario_arg, scenario_name
+from controller.cli import policy_list, policy_name
 
 __all__ = ["add_bench_parser"]
 
@@ -60,30 +62,32 @@ def add_bench_parser(sub: Any) -> None:
     def bench(name: str, help_: str, func: Any, *, scenario: bool = True) -> argparse.ArgumentParser:
         p = benches.add_parser(name, help=help_)
         if scenario:
-            p.add_argument("--scenario", default="seed")
+            p.add_argument("--scenario", default="seed", type=scenario_name)
         p.add_argument("--json", action="store_true", help="print one JSON object")
         p.set_defaults(func=func)
         return p
 
     p = bench("solver", "OCP solve times, the chosen solver against plain IPOPT", _solver)
-    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--repeats", type=positive_int, default=3)
 
     p = bench("latency", "state -> trajectory round trip through two real processes", _latency)
-    p.add_argument("--count", type=int, default=200)
+    p.add_argument("--count", type=positive_int, default=200)
 
     p = bench("bandwidth", "bytes per policy from MCAP recordings of real processes", _bandwidth)
-    p.add_argument("--seeds", type=int, default=5)
-    p.add_argument("--policy", default=None, help="a policy name, a comma list, or 'all'")
-    p.add_argument("--link", default=None, help="link preset, e.g. acoustic-400")
-    p.add_argument("--loss", type=float, default=0.0)
+    p.add_argument("--seeds", type=positive_int, default=5)
+    p.add_argument("--policy", default=None, type=policy_list,
+                   help="a policy name, a comma list, or 'all'")
+    p.add_argument("--link", default=None, type=link_preset,
+                   help="link preset, e.g. acoustic-400")
+    p.add_argument("--loss", type=probability, default=0.0)
     p.add_argument("--out", default="runs/bench")
 
     p = bench("loss", "reaching xi_f under frame loss, real processes in real time", _loss)
-    p.add_argument("--seeds", type=int, default=5)
-    p.add_argument("--policy", default="structured")
-    p.add_argument("--time-scale", type=float, default=0.05,
+    p.add_argument("--seeds", type=positive_int, default=5)
+    p.add_argument("--policy", default="structured", type=policy_name)
+    p.add_argument("--time-scale", type=positive_float, default=0.05,
                    help="wall seconds per simulated second")
 
     p = bench("codec", "encode/decode rates of the MAVLink codec", _codec, scenario=False)
-    p.add_argument("--count", type=int, default=5000)
+    p.add_argument("--count", type=positive_int, default=5000)
     p.add_argument("--unsigned", action="store_true", help="bench without signing")
