@@ -68,7 +68,12 @@ CURRENT_HEADING_MAX = 1.28
 TERMINAL_PENALTY = 1e3  # rho: cost per unit of e_N^T P e_N - rho_f (exact penalty, see above)
 _SINC_TOL = 1e-13  # truncation error bound of the sinc polynomial on its design interval
 
-_IPOPT_PLAIN: dict[str, Any] = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes"}
+_IPOPT_PLAIN: dict[str, Any] = {
+    "ipopt.print_level": 0,
+    "print_time": False,
+    "ipopt.sb": "yes",
+    "show_eval_warnings": False,
+}
 _SQP: dict[str, Any] = {
     "qpsol": "qrqp",
     "qpsol_options": {
@@ -88,7 +93,15 @@ _SQP: dict[str, Any] = {
     "print_iteration": False,
     "print_status": False,
     "print_time": False,
+    "show_eval_warnings": False,  # a NaN in a trial point is a failed solve, reported as such
 }
+# Warm-started in primal and dual variables, the SQP takes full steps (no line search): near a
+# solution the line search is what fails. The primal step there is ~1e-7, the merit function
+# cannot resolve its Armijo decrease in floating point, so each trial cuts the step, primal
+# AND dual, and the dual error that is left (~1e-5, from the shifted tail) shrinks by a
+# constant factor per iteration until sqpmethod gives up (Search_Direction_Becomes_Too_Small).
+# From a cold guess the line search stays (fewer IPOPT fallbacks measured: docs/solver.md).
+_SQP_WARM: dict[str, Any] = dict(_SQP, max_iter_ls=0)
 
 
 def sinc_coefficients(z_max: float, tol: float = _SINC_TOL) -> tuple[float, ...]:
@@ -254,6 +267,14 @@ class Ocp:
         cost += terminal_cost + self.terminal_penalty * slack
         g.append(terminal_cost - slack)
         self._nlp = {"x": ca.vertcat(*w), "p": c, "f": cost, "g": ca.vertcat(*g)}
+        # d/dx_0 of the Lagrangian f + lam_g^T g: the multiplier of the fixed x_0 (its equal
+        # bounds) is minus this at a KKT point. A shifted warm start carries the multiplier of
+        # the old x_1 (a free variable, ~0) there instead, which is all of its dual error.
+        lam_g = ca.SX.sym("lam_g", self._nlp["g"].shape[0])
+        lagr = cost + ca.dot(lam_g, self._nlp["g"])
+        self._x0_gradient = ca.Function(
+            "x0_gradient", [self._nlp["x"], c, lam_g], [ca.gradient(lagr, xs[0])]
+        )
 
         inf = np.inf
         self._lbx = np.tile(np.r_[-inf, -inf, -inf, -self._box], n)
@@ -269,16 +290,22 @@ class Ocp:
 
         self._solvers: dict[str, ca.Function] = {}
         t0 = time.perf_counter()
-        self._get("sqpmethod" if name == "fast" else "ipopt")
+        for solver_name in ("sqpmethod", "sqpwarm") if name == "fast" else ("ipopt",):
+            self._get(solver_name)
         self.build_ms = (time.perf_counter() - t0) * 1e3
         self._last_multipliers: tuple[np.ndarray, np.ndarray] | None = None
 
     # -- building blocks ----------------------------------------------------------------------
-    def _get(self, plugin: str) -> ca.Function:
-        if plugin not in self._solvers:
-            opts = _SQP if plugin == "sqpmethod" else _IPOPT_PLAIN
-            self._solvers[plugin] = ca.nlpsol(f"ocp_{plugin}", plugin, self._nlp, opts)
-        return self._solvers[plugin]
+    def _get(self, name: str) -> ca.Function:
+        """"sqpmethod" (cold: line search), "sqpwarm" (dual warm start: full steps), "ipopt"."""
+        if name not in self._solvers:
+            plugin, opts = {
+                "sqpmethod": ("sqpmethod", _SQP),
+                "sqpwarm": ("sqpmethod", _SQP_WARM),
+                "ipopt": ("ipopt", _IPOPT_PLAIN),
+            }[name]
+            self._solvers[name] = ca.nlpsol(f"ocp_{name}", plugin, self._nlp, opts)
+        return self._solvers[name]
 
     def _pack(self, states: np.ndarray, inputs: np.ndarray, slack: float = 0.0) -> np.ndarray:
         n = self.N
@@ -412,8 +439,18 @@ class Ocp:
         x0n[2] += shift
         guess = self.initial_guess(x0n, c) if warm is None else warm
         states0 = np.array(guess[0], dtype=float)
+        inputs0 = np.array(guess[1], dtype=float)
         # bring the guess into the NLP's frame too, whatever turn it was expressed in
         states0[:, 2] += 2 * math.pi * round((x0n[2] - states0[0, 2]) / (2 * math.pi))
+        if warm is not None and np.all(np.isfinite(states0[0])):
+            # the candidate of docs/theory.md 4.4(b): translate the guess by the deviation e
+            # and rotate its planar inputs by -e_heading. It stays an exact trajectory of the
+            # model (R(h + e) Rot(-e) = R(h)), so the SQP starts primal feasible in the gaps.
+            e = x0n - states0[0]
+            states0 = states0 + e
+            co, si = math.cos(e[2]), math.sin(e[2])
+            mu, nu = inputs0[:, 0].copy(), inputs0[:, 1].copy()
+            inputs0[:, 0], inputs0[:, 1] = co * mu + si * nu, -si * mu + co * nu
         states0[0] = x0n
         lbx, ubx = self._lbx.copy(), self._ubx.copy()
         lbg, ubg = self._lbg, self._ubg
@@ -438,7 +475,7 @@ class Ocp:
             ubg = ubg.copy()
             ubg[3 : 4 * self.N : 4] = norm**2
         args = {
-            "x0": self._pack(states0, np.asarray(guess[1], dtype=float)),
+            "x0": self._pack(states0, inputs0),
             "p": c,
             "lbx": lbx,
             "ubx": ubx,
@@ -447,7 +484,10 @@ class Ocp:
         }
         mult = getattr(guess, "multipliers", None)
         if mult is not None and len(mult[0]) == len(lbx) and len(mult[1]) == len(lbg):
-            args["lam_x0"], args["lam_g0"] = mult
+            lam_x = np.array(mult[0], dtype=float)
+            grad = self._x0_gradient(args["x0"], c, mult[1])
+            lam_x[:3] = -np.asarray(grad, dtype=float).ravel()
+            args["lam_x0"], args["lam_g0"] = lam_x, mult[1]
         return args
 
     # -- solve --------------------------------------------------------------------------------
@@ -499,7 +539,8 @@ class Ocp:
         primal = {k: v for k, v in args.items() if not k.startswith("lam_")}
         check = (x0, margin_m, c, m, shift)
         if self.solver == "fast":
-            sol, elapsed = self._call("sqpmethod", args, check)
+            sqp = "sqpwarm" if "lam_x0" in args else "sqpmethod"
+            sol, elapsed = self._call(sqp, args, check)
             if not sol.success:  # one retry by the reference before giving up
                 retry, more = self._call("ipopt", primal, check)
                 elapsed += more
