@@ -1,11 +1,15 @@
 """Benchmark of the OCP solver setup against plain CasADi + IPOPT, on the same problems.
 
-The problems: the states of one closed-loop periodic run of the scenario (every sample solved,
-no dual mode), the plant perturbed by alpha uniform in the ball ||alpha|| <= bound, redrawn
-``substeps`` times a sample from numpy default_rng(0). Both solvers then solve every one of
-those states, interleaved state by state, each warm-started from its own shifted previous
-solution (eq. 14), ``repeats`` times. The first state of each pass has no previous solution;
-it is solved cold and left out of the timing.
+Three cases, one entry each (``CASES``): still water, the scenario's own disturbance (the
+seed's: alpha uniform in ||alpha|| <= 0.5, redrawn ``substeps`` times a sample from numpy
+default_rng(0)), and a constant current at the bound, c = (0.3, -0.3, 0.2828) (|c| = 0.5, with
+a heading rate), which the OCP is told (``current=c``, as a library user with a perfect
+estimate would). The problems of a case: the states of one closed loop driven by the fast
+solver as a library user runs it (``Ocp.solve`` every sample, warm-started from the shifted
+previous solution, the first input applied, 45 samples: the approach AND the near-target
+phase). Both solvers then solve every one of those states, interleaved state by state, each
+along its own warm-start chain (eq. 14), ``repeats`` times. The first state of each pass has
+no previous solution; it is solved cold and left out of the timing.
 
     python -m stmpc.bench.solver --json      (stmpc bench solver --json calls run_bench)
     python -m stmpc.bench.solver --candidates   (the table in docs/solver.md)
@@ -16,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from collections.abc import Callable
 from typing import Any
 
 import casadi as ca
@@ -25,7 +30,10 @@ from controller.ocp import Ocp, OcpSolution
 from model.kinematics import step_exact
 from model.scenario import Scenario, load_scenario
 
-__all__ = ["closed_loop_states", "compare_candidates", "main", "run_bench"]
+__all__ = ["CASES", "closed_loop_states", "compare_candidates", "main", "run_bench", "run_case"]
+
+CURRENT = (0.3, -0.3, 0.2828)  # m/s, m/s, rad/s in the world frame: ||c|| = 0.49999
+CASES = ("still", "disturbance", "current")
 
 
 def _ball(rng: np.random.Generator, radius: float) -> np.ndarray:
@@ -34,81 +42,138 @@ def _ball(rng: np.random.Generator, radius: float) -> np.ndarray:
     return d / np.linalg.norm(d) * radius * rng.uniform() ** (1.0 / 3.0)
 
 
-def closed_loop_states(scenario: Scenario, ocp: Ocp, seed: int = 0) -> list[np.ndarray]:
+def _case(scenario: Scenario, case: str) -> tuple[Callable[[np.random.Generator], np.ndarray],
+                                                  tuple[float, float, float] | None]:
+    """(alpha drawn per substep, the current the OCP is told) of a case."""
+    if case == "still":
+        return (lambda rng: np.zeros(3)), None
+    if case == "disturbance":
+        d = scenario.disturbance
+        if d.model == "constant":
+            c = np.array(d.current_mps, dtype=float)
+            return (lambda rng: c), None
+        bound = d.bound if d.model != "none" else 0.0
+        return (lambda rng: _ball(rng, bound)), None
+    if case == "current":
+        c = np.array(CURRENT)
+        return (lambda rng: c), CURRENT
+    raise ValueError(f"case must be one of {CASES}, got {case!r}")
+
+
+def closed_loop_states(
+    scenario: Scenario, ocp: Ocp, seed: int = 0, case: str = "disturbance"
+) -> list[np.ndarray]:
     """States x(t_n) of a periodic closed loop driven by ``ocp``, shape (3,) each.
 
     A failed solve keeps applying the shifted previous plan, as the controller would.
     """
+    draw, current = _case(scenario, case)
     rng = np.random.default_rng(seed)
     x = np.array(scenario.run.initial_state, dtype=float)
     h = scenario.dt / scenario.disturbance.substeps
-    bound = scenario.disturbance.bound if scenario.disturbance.model != "none" else 0.0
     out: list[np.ndarray] = []
     prev: OcpSolution | None = None
     for _ in range(scenario.run.samples):
         out.append(x.copy())
-        warm = None if prev is None else ocp.warm_start(prev, 1)
-        sol = ocp.solve(x, warm)
+        warm = None if prev is None else ocp.warm_start(prev, 1, current)
+        sol = ocp.solve(x, warm, current=current)
         if sol.success:
             prev = sol
         elif prev is not None:
-            st, inp = ocp.warm_start(prev, 1)
+            st, inp = ocp.warm_start(prev, 1, current)
             prev = OcpSolution(True, "shifted", st, inp, ocp.cost_of(st, inp), 0.0, 0)
         else:
             raise RuntimeError(f"first solve failed: {sol.status}")
         u = prev.inputs[0]
         for _ in range(scenario.disturbance.substeps):
-            x = step_exact(x, u, h, _ball(rng, bound))
+            x = step_exact(x, u, h, draw(rng))
     return out
 
 
-def run_bench(scenario: Scenario, repeats: int = 3) -> dict:
-    """Median and p90 solve time of the chosen ("fast") setup and plain IPOPT, in ms.
-
-    Returns {"median_ms", "p90_ms", "ipopt_median_ms", "ratio"} and, for the record: "solver",
-    "solves" (timed solves per solver), "fast_failures", "ipopt_failures",
-    "max_cost_rel_diff" (fast vs IPOPT), "fast_iterations_median", "ipopt_iterations_median",
-    "build_ms" / "ipopt_build_ms" (first-call cost: building the NLP and its derivatives).
-    """
-    fast = Ocp(scenario, "fast")
-    ref = Ocp(scenario, "ipopt")
-    states = closed_loop_states(scenario, fast)
+def run_case(scenario: Scenario, case: str, repeats: int = 3,
+             ocps: tuple[Ocp, Ocp] | None = None) -> dict[str, Any]:
+    """One case: median and p90 solve time of "fast" and plain IPOPT (ms), fallbacks, ..."""
+    fast, ref = ocps if ocps is not None else (Ocp(scenario, "fast"), Ocp(scenario, "ipopt"))
+    _, current = _case(scenario, case)
+    states = closed_loop_states(scenario, fast, case=case)
     times: dict[str, list[float]] = {"fast": [], "ipopt": []}
     iters: dict[str, list[int]] = {"fast": [], "ipopt": []}
     failures = {"fast": 0, "ipopt": 0}
+    fallbacks = soft = 0
     worst = 0.0
+    near = []  # solve ms within 1 m of the target (the phase that used to fall back)
     for _ in range(repeats):
         prev: dict[str, OcpSolution | None] = {"fast": None, "ipopt": None}
         for i, x in enumerate(states):
             costs = {}
             for name, ocp in (("fast", fast), ("ipopt", ref)):
                 p = prev[name]
-                warm = None if p is None else ocp.warm_start(p, 1)
-                sol = ocp.solve(x, warm)
+                warm = None if p is None else ocp.warm_start(p, 1, current)
+                sol = ocp.solve(x, warm, current=current)
                 if i > 0:
                     times[name].append(sol.solve_ms)
                     iters[name].append(sol.iterations)
                     failures[name] += not sol.success
+                    if name == "fast":
+                        fallbacks += "ipopt after" in sol.status
+                        soft += sol.soft_terminal
+                        if np.hypot(*(x[:2] - scenario.run.target_state[:2])) < 1.0:
+                            near.append(sol.solve_ms)
                 prev[name] = sol if sol.success else None
                 costs[name] = sol.cost if sol.success else np.nan
             if np.isfinite(costs["fast"]) and np.isfinite(costs["ipopt"]):
                 worst = max(worst, abs(costs["fast"] - costs["ipopt"]) / max(1.0, costs["ipopt"]))
     med = float(np.median(times["fast"]))
     ref_med = float(np.median(times["ipopt"]))
+    # per state, the fastest of its repeats: what the solver costs without the other jobs of
+    # a shared machine preempting it (a 2-core VM: a preemption adds ~4 ms to one solve)
+    best = np.min(np.reshape(times["fast"], (repeats, -1)), axis=0)
     return {
         "median_ms": round(med, 4),
         "p90_ms": round(float(np.percentile(times["fast"], 90)), 4),
+        "p90_best_of_repeats_ms": round(float(np.percentile(best, 90)), 4),
+        "max_ms": round(float(np.max(times["fast"])), 3),
         "ipopt_median_ms": round(ref_med, 4),
+        "ipopt_p90_ms": round(float(np.percentile(times["ipopt"], 90)), 4),
         "ratio": round(med / ref_med, 4),
-        "solver": "sqpmethod+qrqp (exact Hessian, eigen-clip, primal-dual warm start)",
         "solves": len(times["fast"]),
+        "fallbacks": fallbacks,
         "fast_failures": failures["fast"],
         "ipopt_failures": failures["ipopt"],
+        "soft_terminal": soft,
+        "near_target_solves": len(near),
+        "near_target_p90_ms": round(float(np.percentile(near, 90)), 4) if near else None,
         "max_cost_rel_diff": float(f"{worst:.3g}"),
         "fast_iterations_median": float(np.median(iters["fast"])),
         "ipopt_iterations_median": float(np.median(iters["ipopt"])),
+        "current": list(current) if current is not None else None,
+    }
+
+
+def run_bench(scenario: Scenario, repeats: int = 3) -> dict:
+    """Every case of ``CASES``; the top-level figures are the worst case's.
+
+    Returns {"cases": {case: run_case(...)}, "median_ms", "p90_ms" (largest over the cases),
+    "ratio" (largest), "ipopt_median_ms" (of the case with the largest ratio), "fallbacks"
+    (total), "solver", "solves", "build_ms" / "ipopt_build_ms" (first-call cost: building the
+    NLP and its derivatives)}.
+    """
+    fast = Ocp(scenario, "fast")
+    ref = Ocp(scenario, "ipopt")
+    cases = {case: run_case(scenario, case, repeats, (fast, ref)) for case in CASES}
+    worst_ratio = max(cases.values(), key=lambda c: c["ratio"])
+    return {
+        "median_ms": max(c["median_ms"] for c in cases.values()),
+        "p90_ms": max(c["p90_ms"] for c in cases.values()),
+        "ipopt_median_ms": worst_ratio["ipopt_median_ms"],
+        "ratio": worst_ratio["ratio"],
+        "fallbacks": sum(c["fallbacks"] for c in cases.values()),
+        "solver": "sqpmethod+qrqp (exact Hessian, eigen-clip, primal-dual warm start, "
+                  "full steps when warm)",
+        "solves": sum(c["solves"] for c in cases.values()),
         "build_ms": round(fast.build_ms, 1),
         "ipopt_build_ms": round(ref.build_ms, 1),
+        "cases": cases,
     }
 
 
