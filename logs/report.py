@@ -56,15 +56,42 @@ def _duration(rec: Recording, scenario: Any) -> tuple[float, str, int | None]:
     return span, "log_time span", None
 
 
-def _distinct(trajectories: list[InputTrajectory]) -> list[InputTrajectory]:
+def _distinct(trajectories: list[InputTrajectory],
+              vehicles: list[str] | None = None) -> list[InputTrajectory]:
     """Each trajectory once, in order: a frame sent again (the answer to a retried state)
-    carries the same trajectory_id and start_ms."""
-    seen: set[tuple[int, int]] = set()
+    carries the same trajectory_id and start_ms. Per vehicle (``vehicles[i]`` is the id in
+    the key of ``trajectories[i]``): in a fleet, two vehicles' plans may share both (#11)."""
+    seen: set[tuple[str, int, int]] = set()
     out = []
-    for t in trajectories:
-        if (t.trajectory_id, t.start_ms) not in seen:
-            seen.add((t.trajectory_id, t.start_ms))
+    for i, t in enumerate(trajectories):
+        k = (vehicles[i] if vehicles is not None else "", t.trajectory_id, t.start_ms)
+        if k not in seen:
+            seen.add(k)
             out.append(t)
+    return out
+
+
+def vehicle_of(key: str) -> str:
+    """The vehicle id in a key ``stmpc/<id>/...``."""
+    parts = key.split("/")
+    return parts[1] if len(parts) > 2 else ""
+
+
+def _per_vehicle(rec: Recording) -> dict[str, dict[str, Any]]:
+    """Solves, trajectories, frames, states and trigger times of each vehicle in the file."""
+    out: dict[str, dict[str, Any]] = {}
+    by: dict[str, list[InputTrajectory]] = {}
+    for f in rec.frames_on("trajectory"):
+        m = f.decode()
+        if isinstance(m, InputTrajectory):
+            by.setdefault(vehicle_of(f.key), []).append(m)
+    states: Counter[str] = Counter(vehicle_of(f.key) for f in rec.frames_on("state"))
+    for vid in sorted(set(by) | set(states)):
+        trajs = by.get(vid, [])
+        solves = _distinct([t for t in trajs if t.count > 0])
+        out[vid] = {"solves": len(solves), "trajectories": len(_distinct(trajs)),
+                    "trajectory_frames": len(trajs), "states": states[vid],
+                    "trigger_times_s": [t.start_ms / 1000 for t in solves]}
     return out
 
 
@@ -96,7 +123,12 @@ def report_recording(path: str | Path, *, out_dir: str | Path | None = None,
         k["bytes_per_s"] = _per_s(k["bytes"], duration_s)
     trajectories = [m for m in (f.decode() for f in rec.frames_on("trajectory"))
                     if isinstance(m, InputTrajectory)]
-    solves = _distinct([t for t in trajectories if t.count > 0])
+    vehicles = _per_vehicle(rec)
+    solves_n = sum(v["solves"] for v in vehicles.values())
+    distinct_n = sum(v["trajectories"] for v in vehicles.values())
+    single = len(vehicles) <= 1
+    triggers = (next(iter(vehicles.values()))["trigger_times_s"] if vehicles else []) if single \
+        else sorted(t for v in vehicles.values() for t in v["trigger_times_s"])
     total = rec.bytes()
     out: dict[str, Any] = {
         "path": str(rec.path),
@@ -116,16 +148,17 @@ def report_recording(path: str | Path, *, out_dir: str | Path | None = None,
         },
         "total": {"messages": rec.count(TO_VEHICLE) + rec.count(TO_CONTROLLER), "bytes": total,
                   "bytes_per_s": _per_s(total, duration_s)},
-        "solves": len(solves),
-        "trajectories": len(_distinct(trajectories)),
+        "solves": solves_n,  # totals over the vehicles; per vehicle in "vehicles"
+        "trajectories": distinct_n,
         "trajectory_frames": len(trajectories),
         "states": len(rec.frames_on("state")),
-        "trigger_times_s": [t.start_ms / 1000 for t in solves],
+        "trigger_times_s": triggers,
+        "vehicles": vehicles,
         "statistics_match": rec.statistics_match(),
         "undecoded": sum(1 for f in rec.frames if f.decode() is None),
         "figures": [],
     }
-    if figures and scenario is not None and samples:
+    if figures and scenario is not None and samples and single:  # (a fleet: no figures yet)
         target = Path(out_dir) if out_dir is not None else rec.path.with_name(
             rec.path.stem + "-report")
         out["figures"] = _figures(rec, scenario, samples, target)
@@ -201,6 +234,13 @@ def print_report(r: dict[str, Any]) -> None:
     print(f"  OCP solves (trajectories with inputs) {r['solves']} of {r['trajectories']} "
           f"trajectories ({r['trajectory_frames']} frames); trigger times (s) "
           f"{r['trigger_times_s']}")
+    if len(r.get("vehicles", {})) > 1:
+        print(f"  {'vehicle':<16}{'solves':>7}{'trajectories':>13}{'frames':>8}{'states':>8}")
+        for vid, v in r["vehicles"].items():
+            print(f"  {vid:<16}{v['solves']:>7}{v['trajectories']:>13}"
+                  f"{v['trajectory_frames']:>8}{v['states']:>8}")
+        print(f"  {'(' + str(len(r['vehicles'])) + ' vehicles)':<16}{r['solves']:>7}"
+              f"{r['trajectories']:>13}{r['trajectory_frames']:>8}{r['states']:>8}")
     print(f"  summary statistics match the messages: {r['statistics_match']}")
     for p in r["figures"]:
         print(f"  {p}")

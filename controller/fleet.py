@@ -1,0 +1,416 @@
+"""`stmpc controller --fleet`: one process, ONE Zenoh session, every vehicle that announces
+itself (a liveliness token on ``stmpc/<id>/alive/vehicle``) served by its own sans-IO
+:class:`Controller` and its own :class:`Codec` (the vehicle's key, derived from the fleet key).
+
+Scheduling (rules, stated once):
+- Earliest deadline first. A request's deadline is the wall-clock instant of the plan's start
+  t_{n+1} (the state's time plus the lead, onto the sample grid, scaled by ``time_scale``);
+  in lockstep it is the arrival. Workers (threads, one per core) take the vehicle whose
+  request is due first. One solve per vehicle at a time: its Controller is not shared.
+- Load is shed explicitly: a vehicle's requests queued while it waits are coalesced, and only
+  the newest is answered (the older ones are superseded: counted as ``coalesced``). An answer
+  published after its deadline is counted as ``late``; both are reported per vehicle, in the
+  totals, and on stderr once a second while they grow (``fleet: overload ...``).
+- A vehicle's token going away suspends its state; a vehicle not back within
+  ``forget_after_s`` is forgotten (its figures are kept in the report). A new run_id on the
+  same id starts a fresh Controller. The process ends only when told: a signal, ``runs`` END
+  statuses seen, or ``until_idle_s`` seconds with no vehicle while the bus is connected
+  (in client mode: a router is reachable), so a router outage is waited out.
+
+Why threads: measured on this 2-core machine, two threads solving the seed OCP take 0.62 x
+the time of one thread doing both (CasADi releases the GIL inside the solve; the Python
+around it does not). See docs and /README "Fleet".
+"""
+
+from __future__ import annotations
+
+import heapq
+import json
+import os
+import queue
+import resource
+import sys
+import threading
+import time
+from dataclasses import asdict, dataclass, field, replace
+from typing import Any
+
+from bus.identity import alive_elsewhere, validate_vehicle_id
+from bus.transport import CONTROLLER_SYSID, TransportOptions, zenoh_config
+from controller.controller import Controller
+from controller.policies import make_policy
+from model.scenario import Scenario
+from protocol import (
+    Codec,
+    ContentLimits,
+    ProtocolError,
+    Reason,
+    VehicleState,
+    VehicleStatus,
+    derive_key,
+    load_key,
+)
+
+__all__ = ["FleetOptions", "FleetReport", "run_fleet_controller", "set_lead"]
+
+
+@dataclass(frozen=True)
+class FleetOptions:
+    policy: str = "structured"
+    solver: str | None = None
+    fixed_interval: int | None = None
+    lead_ms: int | None = None  # None: each vehicle's own (the state's lead_ms field)
+    key_path: str | None = None  # the FLEET key: each vehicle's key is derived from it
+    unsigned: bool = False
+    workers: int = 0  # 0: one per core
+    runs: int = 0  # exit after this many END statuses (0: not on a count)
+    until_idle_s: float | None = None
+    forget_after_s: float = 30.0
+    time_scale: float = 1.0
+    log_overload: bool = True
+
+
+@dataclass
+class VehicleFigures:
+    vehicle_id: str
+    sysid: int = 0
+    runs: int = 0
+    states: int = 0
+    solves: int = 0
+    trajectories_sent: int = 0
+    coalesced: int = 0
+    late: int = 0
+    ended: bool = False
+    refused: dict[str, int] = field(default_factory=dict)
+    lyapunov_violations: int = 0
+    lyapunov_checks: int = 0
+    trigger_times_s: list[float] = field(default_factory=list)
+    solve_ms: list[float] = field(default_factory=list)
+
+
+@dataclass
+class FleetReport:
+    workers: int = 0
+    vehicles: dict[str, VehicleFigures] = field(default_factory=dict)
+    totals: dict[str, Any] = field(default_factory=dict)
+    max_queue: int = 0
+    duplicates_refused: list[str] = field(default_factory=list)
+    bad_ids: list[str] = field(default_factory=list)
+    cpu_s: float = 0.0
+    rss_mb: float = 0.0
+    wall_s: float = 0.0
+    outages: int = 0
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self))
+
+
+def set_lead(controller: Controller, lead_ms: int) -> None:
+    """Plan from the state predicted ``lead_ms`` ahead (what Controller(lead_ms=) sets)."""
+    period = controller.scenario.run.period_ms
+    controller.lead_ms = lead_ms
+    controller.min_interval = max(1, -(-lead_ms // period))
+
+
+class _Served:
+    """One vehicle being served: its Controller, codec, publisher and token."""
+
+    def __init__(self, vehicle_id: str, controller: Controller, codec: Codec, pub: Any,
+                 token: Any) -> None:
+        self.id = vehicle_id
+        self.controller = controller
+        self.codec = codec
+        self.pub = pub
+        self.token = token
+        self.lock = threading.Lock()  # the codec (decode in the loop, encode in a worker)
+        self.pending: tuple[VehicleState, float, float] | None = None  # state, arrival, due
+        self.busy = False
+        self.queued = False
+        self.present = True
+        self.absent_since = 0.0
+        self.run_id = 0
+        self.figures = VehicleFigures(vehicle_id)
+
+
+def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: FleetOptions,
+                         stop: threading.Event | None = None,
+                         ready: threading.Event | None = None) -> FleetReport:
+    import zenoh
+
+    stop = stop or threading.Event()
+    fleet_key = None if opts.unsigned else load_key(opts.key_path) if opts.key_path else None
+    if fleet_key is None and not opts.unsigned:
+        raise SystemExit("stmpc: controller --fleet: a fleet key is required (--key FILE)")
+    limits = ContentLimits.from_limits(scenario.limits, scenario.ocp.horizon_samples)
+    period = scenario.run.period_ms
+    workers = opts.workers or os.cpu_count() or 1
+    report = FleetReport(workers=workers)
+    served: dict[str, _Served] = {}
+    events: queue.Queue[tuple[str, str, Any, float]] = queue.Queue()
+    heap: list[tuple[float, int, str]] = []
+    cv = threading.Condition()
+    seq = [0]
+    closing = [False]
+    t_start = time.monotonic()
+    cpu0 = time.process_time()
+
+    def vid_of(key: Any) -> str:
+        return str(key).split("/")[1]
+
+    def on_state(sample: Any) -> None:
+        events.put(("state", vid_of(sample.key_expr), sample.payload.to_bytes(),
+                    time.monotonic()))
+
+    def on_status(sample: Any) -> None:
+        events.put(("status", vid_of(sample.key_expr), sample.payload.to_bytes(), 0.0))
+
+    def on_alive(sample: Any) -> None:
+        events.put(("alive", vid_of(sample.key_expr), sample.kind == zenoh.SampleKind.PUT, 0.0))
+
+    def deadline(state: VehicleState, arrival: float, lead_ms: int) -> float:
+        start_ms = -(-(state.time_ms + lead_ms) // period) * period
+        return arrival + (start_ms - state.time_ms) / 1000.0 * opts.time_scale
+
+    def worker() -> None:
+        while True:
+            with cv:
+                while not heap and not closing[0]:
+                    cv.wait()
+                if not heap:
+                    return
+                _, _, vid = heapq.heappop(heap)
+                s = served.get(vid)
+                if s is None or s.pending is None or s.busy:
+                    if s is not None:
+                        s.queued = False
+                    continue
+                state, _arrival, due = s.pending
+                s.pending = None
+                s.queued = False
+                s.busy = True
+            try:
+                _serve(s, state, due)
+            finally:
+                with cv:
+                    s.busy = False
+                    if s.pending is not None and not s.queued:
+                        _push(s)
+
+    def _push(s: _Served) -> None:  # under cv
+        assert s.pending is not None
+        seq[0] += 1
+        heapq.heappush(heap, (s.pending[2], seq[0], s.id))
+        s.queued = True
+        report.max_queue = max(report.max_queue, len(heap))
+        cv.notify()
+
+    def _serve(s: _Served, state: VehicleState, due: float) -> None:
+        c = s.controller
+        before = c.solves
+        reply = c.on_state(state)
+        if reply is None:
+            return
+        reply = replace(reply, target_system=s.figures.sysid, run_id=state.run_id,
+                        request_id=state.request_id)
+        with s.lock:
+            frame = s.codec.encode(reply)
+        s.pub.put(frame)
+        s.figures.trajectories_sent += 1
+        if c.solves > before:
+            s.figures.solves += 1
+            rec = c.records[-1]
+            s.figures.trigger_times_s.append(rec.time_ms / 1000)
+            s.figures.solve_ms.append(round(rec.solve_ms, 3))
+        if (opts.lead_ms is not None or state.lead_ms) and time.monotonic() > due:
+            s.figures.late += 1
+
+    def new_controller(lead_ms: int) -> Controller:
+        policy = make_policy(opts.policy, scenario, opts.fixed_interval)
+        return Controller(scenario, policy, opts.solver, lead_ms=lead_ms)
+
+    ended_runs = 0
+    with zenoh.open(zenoh_config(transport)) as session:
+        session.declare_subscriber("stmpc/*/state", on_state)
+        session.declare_subscriber("stmpc/*/status", on_status)
+        session.liveliness().declare_subscriber("stmpc/*/alive/vehicle", on_alive, history=True)
+        threads = [threading.Thread(target=worker, name=f"solve{i}", daemon=True)
+                   for i in range(workers)]
+        for t in threads:
+            t.start()
+
+        def wake_on_stop() -> None:
+            stop.wait()
+            events.put(("stop", "", None, 0.0))
+
+        threading.Thread(target=wake_on_stop, daemon=True).start()
+        if ready is not None:
+            ready.set()
+
+        def admit(vid: str) -> _Served | None:
+            try:
+                validate_vehicle_id(vid)
+            except ValueError as exc:  # (IdentityError is one)
+                report.bad_ids.append(vid)
+                print(f"stmpc: controller --fleet: {exc}; not served", file=sys.stderr)
+                return None
+            ctrl_key = f"stmpc/{vid}/alive/controller"
+            if alive_elsewhere(session, ctrl_key, timeout_s=0.5):
+                report.duplicates_refused.append(vid)
+                print(f"stmpc: controller --fleet: {vid!r} already has a controller "
+                      f"({ctrl_key} is alive); not served", file=sys.stderr)
+                return None
+            key = None if fleet_key is None else derive_key(fleet_key, vid)
+            codec = Codec(system_id=CONTROLLER_SYSID, key=key, clock=time.time,
+                          require_signed=key is not None, limits=limits)
+            pub = session.declare_publisher(f"stmpc/{vid}/trajectory", express=True,
+                                            congestion_control=zenoh.CongestionControl.BLOCK)
+            token = session.liveliness().declare_token(ctrl_key)
+            s = _Served(vid, new_controller(opts.lead_ms or 0), codec, pub, token)
+            served[vid] = s
+            report.vehicles[vid] = s.figures
+            return s
+
+        def forget(s: _Served) -> None:
+            with cv:
+                served.pop(s.id, None)
+            s.token.undeclare()
+            s.pub.undeclare()
+            s.figures.refused = dict(s.codec.refused)
+            s.figures.lyapunov_violations += s.controller.lyapunov_violations
+            s.figures.lyapunov_checks += s.controller.lyapunov_checks
+
+        def connected() -> bool:
+            if transport.mode != "client":
+                return True
+            return bool(list(session.info.routers_zid()))
+
+        last_log = time.monotonic()
+        logged = (0, 0)
+        idle_since: float | None = None
+        was_connected = True
+        while True:
+            try:
+                kind, vid, value, arrival = events.get(timeout=0.2)
+            except queue.Empty:
+                kind = "tick"
+            now = time.monotonic()
+            if kind == "stop":
+                break
+            if kind == "alive":
+                s = served.get(vid)
+                if value:
+                    if s is None:
+                        admit(vid)
+                    else:
+                        s.present = True
+                elif s is not None:
+                    s.present, s.absent_since = False, now
+            elif kind in ("state", "status"):
+                s = served.get(vid)
+                if s is None:
+                    continue  # not (yet) admitted: its token comes first
+                try:
+                    with s.lock:
+                        msg = s.codec.decode(value)
+                except ProtocolError:
+                    continue
+                if isinstance(msg, VehicleStatus):
+                    if msg.reason == Reason.END and not s.figures.ended:
+                        s.figures.ended = True
+                        ended_runs += 1
+                elif isinstance(msg, VehicleState):
+                    s.figures.states += 1
+                    if s.figures.sysid == 0:
+                        s.figures.sysid = value[5]  # MAVLink 2 header: the sender's system id
+                    with cv:
+                        if msg.run_id and msg.run_id != s.run_id:
+                            if s.run_id:  # a new run on this id: a fresh controller
+                                s.figures.lyapunov_violations += s.controller.lyapunov_violations
+                                s.figures.lyapunov_checks += s.controller.lyapunov_checks
+                                s.controller = new_controller(opts.lead_ms or 0)
+                                s.figures.ended = False
+                            s.run_id = msg.run_id
+                            s.figures.runs += 1
+                        lead = opts.lead_ms if opts.lead_ms is not None else msg.lead_ms
+                        if lead != s.controller.lead_ms and not s.busy:
+                            set_lead(s.controller, lead)
+                        if s.pending is not None:
+                            s.figures.coalesced += 1  # superseded before it was served
+                        s.pending = (msg, arrival, deadline(msg, arrival, lead))
+                        if not s.busy and not s.queued:
+                            _push(s)
+            for s in list(served.values()):
+                if not s.present and now - s.absent_since > opts.forget_after_s and not s.busy:
+                    forget(s)
+            is_connected = connected()
+            if was_connected and not is_connected:
+                report.outages += 1
+                print("fleet: the router is unreachable; waiting for it", file=sys.stderr,
+                      flush=True)
+            elif is_connected and not was_connected:
+                print("fleet: the router is back", file=sys.stderr, flush=True)
+            was_connected = is_connected
+            if opts.log_overload and now - last_log >= 1.0:
+                figs = list(report.vehicles.values())
+                shed = (sum(f.coalesced for f in figs), sum(f.late for f in figs))
+                if shed != logged:
+                    print(f"fleet: overload: {shed[0] - logged[0]} requests coalesced, "
+                          f"{shed[1] - logged[1]} late answers in the last second "
+                          f"({sum(1 for s in served.values() if s.present)} vehicles)",
+                          file=sys.stderr, flush=True)
+                    logged = shed
+                last_log = now
+            if opts.runs and ended_runs >= opts.runs:
+                break
+            present = any(s.present for s in served.values())
+            if opts.until_idle_s is not None and report.vehicles:
+                if present or not is_connected:
+                    idle_since = None
+                elif idle_since is None:
+                    idle_since = now
+                elif now - idle_since >= opts.until_idle_s:
+                    break
+        with cv:
+            closing[0] = True
+            heap.clear()
+            cv.notify_all()
+        for t in threads:
+            t.join(timeout=10.0)
+        for s in list(served.values()):
+            forget(s)
+    report.wall_s = time.monotonic() - t_start
+    report.cpu_s = time.process_time() - cpu0
+    report.rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    figs = list(report.vehicles.values())
+    report.totals = {
+        "vehicles": len(figs),
+        "runs": sum(f.runs for f in figs),
+        "ended": sum(1 for f in figs if f.ended),
+        "states": sum(f.states for f in figs),
+        "solves": sum(f.solves for f in figs),
+        "trajectories_sent": sum(f.trajectories_sent for f in figs),
+        "coalesced": sum(f.coalesced for f in figs),
+        "late": sum(f.late for f in figs),
+        "lyapunov_violations": sum(f.lyapunov_violations for f in figs),
+    }
+    return report
+
+
+def fleet_main(a: Any) -> int:
+    """`stmpc controller --fleet ...` (flags in controller.cli)."""
+    from bus.cli import scenario_arg, stop_on_signals
+    from bus.transport import options_from_args
+
+    scenario = scenario_arg(a.scenario)
+    if a.key is None and not a.unsigned:
+        print("stmpc: controller: a fleet key is required (--key FILE, or --unsigned)",
+              file=sys.stderr)
+        return 2
+    stop = stop_on_signals()
+    opts = FleetOptions(policy=a.policy, solver=a.solver, fixed_interval=a.fixed_interval,
+                        lead_ms=a.lead_ms or None, key_path=a.key, unsigned=a.unsigned,
+                        workers=a.workers or 0, runs=a.runs or 0, until_idle_s=a.until_idle,
+                        forget_after_s=a.forget_after, time_scale=a.time_scale)
+    report = run_fleet_controller(scenario, options_from_args(a), opts, stop)
+    sys.stdout.write(report.to_json() + "\n")
+    return 0

@@ -1,0 +1,65 @@
+"""The fleet's subcommands, registered by ``stmpc.cli``: ``fleet-sim`` and ``router``
+(light to import: the work is imported when the command runs)."""
+
+from __future__ import annotations
+
+import json
+import sys
+from typing import Any
+
+__all__ = ["add_fleet_parsers"]
+
+
+def add_fleet_parsers(sub: Any) -> None:
+    from stmpc.router import add_router_parser
+
+    add_fleet_sim_parser(sub)
+    add_router_parser(sub)
+
+
+def add_fleet_sim_parser(sub: Any) -> None:
+    from bus.cli import add_node_flags
+    from bus.transport import add_transport_flags
+
+    p = sub.add_parser("fleet-sim", help="many simulated vehicles in one process (benchmarks)")
+    add_node_flags(p)
+    p.add_argument("--vehicles", type=int, default=4)
+    p.add_argument("--prefix", default="auv", help="ids are PREFIX1..PREFIXN")
+    p.add_argument("--first-seed", type=int, default=0)
+    p.add_argument("--realtime", action="store_true")
+    p.add_argument("--time-scale", type=float, default=1.0)
+    p.add_argument("--lead-ms", type=int, default=200)
+    p.add_argument("--no-stagger", action="store_true")
+    p.add_argument("--full", action="store_true", help="states and inputs per vehicle")
+    add_transport_flags(p, listens=True)
+    p.set_defaults(func=fleet_sim_main)
+
+
+def fleet_sim_main(a: Any) -> int:
+    from bus.cli import scenario_arg, stop_on_signals
+    from bus.transport import options_from_args
+
+    if not 1 <= a.vehicles <= 65535:
+        print(f"stmpc: fleet-sim: --vehicles: must be 1..65535, got {a.vehicles}",
+              file=sys.stderr)
+        return 2
+    from stmpc.fleet_sim import FleetSimOptions, IdentityError, fleet_ids, run_fleet_sim
+
+    try:
+        fleet_ids(a.prefix, a.vehicles)
+    except ValueError as exc:
+        print(f"stmpc: fleet-sim: --prefix: {exc}", file=sys.stderr)
+        return 2
+    stop = stop_on_signals()
+    scenario = scenario_arg(a.scenario)
+    opts = FleetSimOptions(vehicles=a.vehicles, prefix=a.prefix, first_seed=a.first_seed,
+                           realtime=a.realtime, time_scale=a.time_scale, lead_ms=a.lead_ms,
+                           key_path=a.key, unsigned=a.unsigned, stagger=not a.no_stagger,
+                           full=a.full)
+    try:
+        out = run_fleet_sim(scenario, options_from_args(a), opts, stop)
+    except IdentityError as exc:
+        print(f"stmpc: fleet-sim: {exc}", file=sys.stderr)
+        return 2
+    sys.stdout.write(json.dumps(out) + "\n")
+    return 130 if stop.is_set() else 0

@@ -1,0 +1,249 @@
+"""`stmpc fleet-sim --vehicles N`: many vehicles in one process, one Zenoh session, one thread.
+
+Each vehicle is a :class:`vehicle_sim.runner.VehicleRunner` (the loop of the one-vehicle
+process, which stays): id ``<prefix><i>`` (i = 1..N), MAVLink system id ``(i - 1) % 250 + 1``
+(repeats past 250: see :mod:`bus.identity`), key ``derive_key(fleet key, id)``, disturbance
+seed ``first_seed + i - 1``. One wildcard subscriber per key kind routes frames by the id in
+the key; one heap of the runners' deadlines drives them all.
+
+Start: a vehicle begins when its controller's token is up. In real time the starts are
+staggered over one sample period (vehicle i at (i - 1) / N of a period after the first
+controller appeared), as vehicles launched one after another would be; ``--no-stagger``
+starts them together (the worst case for the controller: every request at the same instant).
+
+Refused loudly at start-up (one line, exit 2): an id of ours already alive on the bus.
+"""
+
+from __future__ import annotations
+
+import heapq
+import queue
+import resource
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any
+
+from bus.identity import MAX_VEHICLE_SYSID, IdentityError, alive_elsewhere, validate_vehicle_id
+from bus.transport import TransportOptions, zenoh_config
+from model.scenario import Scenario
+from protocol import Message, Reason, VehicleState, VehicleStatus, derive_key, load_key
+from vehicle_sim.runner import VehicleOptions, VehicleRunner
+
+__all__ = ["FleetSimOptions", "fleet_ids", "fleet_sysid", "run_fleet_sim"]
+
+
+@dataclass(frozen=True)
+class FleetSimOptions:
+    vehicles: int = 4
+    prefix: str = "auv"
+    first_seed: int = 0
+    realtime: bool = False
+    time_scale: float = 1.0
+    lead_ms: int = 0
+    key_path: str | None = None  # the fleet key
+    unsigned: bool = False
+    stagger: bool = True
+    wait_controller_s: float = 30.0
+    retries: int = 3
+    full: bool = False  # per-vehicle states and inputs in the report
+
+
+def fleet_ids(prefix: str, n: int) -> list[str]:
+    return [validate_vehicle_id(f"{prefix}{i}") for i in range(1, n + 1)]
+
+
+def fleet_sysid(index: int) -> int:
+    """MAVLink system id of the fleet's vehicle number ``index`` (0-based)."""
+    return index % MAX_VEHICLE_SYSID + 1
+
+
+class _Hosted:
+    def __init__(self, vid: str, runner: VehicleRunner, state_pub: Any, status_pub: Any,
+                 token: Any) -> None:
+        self.id = vid
+        self.runner = runner
+        self.pubs = {VehicleState: state_pub, VehicleStatus: status_pub}
+        self.token = token
+        self.controller_up = False
+        self.started = False
+        self.start_at: float | None = None
+        self.start_retries = 0
+        self.scheduled = float("inf")
+
+
+def run_fleet_sim(scenario: Scenario, transport: TransportOptions, opts: FleetSimOptions,
+                  stop: threading.Event | None = None) -> dict[str, Any]:
+    import zenoh
+
+    stop = stop or threading.Event()
+    if opts.unsigned:
+        fleet_key = None
+    elif opts.key_path is None:
+        raise IdentityError("a fleet key is required (--key FILE, or --unsigned)")
+    else:
+        fleet_key = load_key(opts.key_path)
+    ids = fleet_ids(opts.prefix, opts.vehicles)
+    index = {vid: i for i, vid in enumerate(ids)}
+    inbox: queue.Queue[tuple[str, str, Any]] = queue.Queue()
+    hosted: list[_Hosted] = []
+    heap: list[tuple[float, int]] = []
+    cpu0 = time.process_time()
+
+    def vid_of(key: Any) -> str:
+        return str(key).split("/")[1]
+
+    def on_frame(sample: Any) -> None:
+        inbox.put(("frame", vid_of(sample.key_expr), sample.payload.to_bytes()))
+
+    def on_alive(sample: Any) -> None:
+        inbox.put(("alive", vid_of(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))
+
+    def schedule(i: int) -> None:
+        h = hosted[i]
+        if not h.started or h.runner.done:
+            return
+        d = h.runner.deadline()
+        if d < h.scheduled:
+            h.scheduled = d
+            heapq.heappush(heap, (d, i))
+
+    with zenoh.open(zenoh_config(transport)) as session:
+        taken = sorted({vid_of(k) for k in alive_elsewhere(session, "stmpc/*/alive/vehicle")}
+                       & set(ids))
+        if taken:
+            raise IdentityError(f"vehicle id {taken[0]!r} is already on the bus "
+                                f"({len(taken)} of ours are); refusing to start a second "
+                                "vehicle with it")
+        session.declare_subscriber("stmpc/*/trajectory", on_frame)
+        for i, vid in enumerate(ids):
+            lead = opts.lead_ms if opts.realtime else 0
+            vopts = VehicleOptions(seed=opts.first_seed + i, realtime=opts.realtime,
+                                   lead_ms=lead, unsigned=opts.unsigned,
+                                   retries=opts.retries, time_scale=opts.time_scale)
+            state_pub = session.declare_publisher(
+                f"stmpc/{vid}/state", express=True,
+                congestion_control=zenoh.CongestionControl.BLOCK)
+            status_pub = session.declare_publisher(
+                f"stmpc/{vid}/status", express=True,
+                congestion_control=zenoh.CongestionControl.BLOCK)
+            box: list[_Hosted] = []
+
+            def send(msg: Message, frame: bytes, box: list[_Hosted] = box) -> None:
+                h = box[0]
+                if (isinstance(msg, VehicleState) and msg.reason == Reason.RETRY
+                        and h.runner.vehicle.accepted == 0):
+                    h.start_retries += 1  # the first request asked again: not a storm
+                h.pubs[type(msg)].put(frame)
+
+            key = None if fleet_key is None else derive_key(fleet_key, vid)
+            runner = VehicleRunner(scenario, vopts, send, key=key, system_id=fleet_sysid(i))
+            token = session.liveliness().declare_token(f"stmpc/{vid}/alive/vehicle")
+            box.append(_Hosted(vid, runner, state_pub, status_pub, token))
+            hosted.append(box[0])
+        # after our tokens: a controller that sees them can be heard
+        session.liveliness().declare_subscriber("stmpc/*/alive/controller", on_alive,
+                                                history=True)
+        period_s = scenario.dt * (opts.time_scale if opts.realtime else 0.0)
+        first_up: float | None = None
+        give_up = time.monotonic() + opts.wait_controller_s
+        t0 = time.monotonic()
+        while not stop.is_set():
+            now = time.monotonic()
+            if all(h.runner.done for h in hosted):
+                break
+            waiting = [h for h in hosted if not h.started]
+            if waiting and now > give_up and first_up is None:
+                raise IdentityError(f"no controller for {waiting[0].id} after "
+                                    f"{opts.wait_controller_s} s")
+            timeout = 0.2
+            if heap:
+                timeout = min(timeout, max(0.0, heap[0][0] - now))
+            pending_start = [h.start_at for h in waiting if h.start_at is not None]
+            if pending_start:
+                timeout = min(timeout, max(0.0, min(pending_start) - now))
+            try:
+                item = inbox.get(timeout=timeout)
+            except queue.Empty:
+                item = None
+            while item is not None:
+                kind, vid, value = item
+                i = index.get(vid)
+                if i is not None:
+                    h = hosted[i]
+                    if kind == "frame":
+                        if h.started:
+                            h.runner.frame(value)
+                    elif h.started:
+                        h.runner.controller_alive(value)
+                    elif value and not h.controller_up:
+                        h.controller_up = True
+                        now = time.monotonic()
+                        if first_up is None:
+                            first_up = now
+                        offset = (i / len(ids)) * period_s if opts.stagger else 0.0
+                        h.start_at = max(now, first_up + offset)
+                    if h.started:
+                        schedule(i)
+                try:
+                    item = inbox.get_nowait()
+                except queue.Empty:
+                    item = None
+            now = time.monotonic()
+            for i, h in enumerate(hosted):
+                if not h.started and h.start_at is not None and now >= h.start_at:
+                    h.started = True
+                    h.runner.start(now)
+                    schedule(i)
+            while heap and heap[0][0] <= now:
+                d, i = heapq.heappop(heap)
+                h = hosted[i]
+                if d != h.scheduled:
+                    continue  # superseded by an earlier entry
+                h.scheduled = float("inf")
+                h.runner.poll(now)
+                schedule(i)
+        wall_s = time.monotonic() - t0
+        for h in hosted:
+            h.token.undeclare()
+    vehicles = {}
+    for i, h in enumerate(hosted):
+        r = h.runner.finish() if h.started else None
+        if r is None:
+            vehicles[h.id] = {"started": False, "in_terminal_set": False}
+            continue
+        entry = {
+            "started": True, "seed": opts.first_seed + i, "sysid": fleet_sysid(i),
+            "samples": r.samples, "in_terminal_set": r.in_terminal_set,
+            "final_state": r.final_state, "late_trajectories": r.late_trajectories,
+            "retries": r.retries - h.start_retries, "start_retries": h.start_retries,
+            "failsafe_entries": r.failsafe_entries, "dry_samples": r.dry_samples,
+            "accepted": r.accepted, "ignored": r.ignored,
+            "unmatched_trajectories": r.unmatched_trajectories,
+            "solves_requested": r.solves_requested, "refused": r.refused,
+            "ended_in_failsafe": bool(r.modes) and r.modes[-1] == 3,
+        }
+        if opts.full:
+            entry["states"] = r.states
+            entry["inputs"] = r.inputs
+            entry["transitions"] = r.transitions
+        vehicles[h.id] = entry
+    ran = [v for v in vehicles.values() if v["started"]]
+    return {
+        "vehicles": vehicles,
+        "totals": {
+            "vehicles": len(ids),
+            "started": len(ran),
+            "in_terminal_set": sum(1 for v in ran if v["in_terminal_set"]),
+            "late_plans": sum(v["late_trajectories"] for v in ran),
+            "retries": sum(v["retries"] for v in ran),
+            "start_retries": sum(v["start_retries"] for v in ran),
+            "failsafe_entries": sum(v["failsafe_entries"] for v in ran),
+            "flagged_failsafe": sum(1 for v in ran if v["failsafe_entries"]),
+            "dry_samples": sum(v["dry_samples"] for v in ran),
+        },
+        "wall_s": wall_s,
+        "cpu_s": time.process_time() - cpu0,
+        "rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+    }
+

@@ -1,0 +1,223 @@
+"""#11: identity, the fleet controller, the fleet simulator and the router, as real processes on
+loopback (127.0.0.1): one router, every node in client mode."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from bus.identity import IdentityError, vehicle_sysid
+from bus.identity import validate_vehicle_id as identity_validate
+from protocol import generate_key
+from stmpc.demo import Child, free_port, spawn_node
+from stmpc.fleet_sim import fleet_sysid
+from stmpc.simulate import run_inprocess
+
+
+class Fleet:
+    """A router on a free loopback port and the nodes around it (client mode)."""
+
+    def __init__(self, tmp: Path) -> None:
+        self.tmp = tmp
+        self.key = tmp / "fleet.key"
+        generate_key(str(self.key))
+        self.port = free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.children: list[Child] = []
+        self.router: Child | None = None
+
+    def _spawn(self, name: str, args: list[str]) -> Child:
+        c = spawn_node(name, args, self.tmp)
+        self.children.append(c)
+        return c
+
+    def start_router(self, name: str = "router") -> Child:
+        self.router = self._spawn(name, ["router", "--listen", self.endpoint])
+        assert self.router.proc.stdout is not None
+        line = self.router.proc.stdout.readline()  # {"ready": true, ...} once listening
+        assert json.loads(line)["ready"], self.router.stderr()
+        return self.router
+
+    def client(self) -> list[str]:
+        return ["--mode", "client", "--connect", self.endpoint]
+
+    def controller(self, *extra: str) -> Child:
+        return self._spawn("controller", ["controller", "--fleet", "--key", str(self.key),
+                                          *self.client(), *extra])
+
+    def sim(self, *extra: str, name: str = "fleet-sim") -> Child:
+        return self._spawn(name, ["fleet-sim", "--key", str(self.key), *self.client(), *extra])
+
+    @staticmethod
+    def result(child: Child, timeout_s: float = 120.0) -> dict[str, Any]:
+        out, _ = child.proc.communicate(timeout=timeout_s)
+        assert child.proc.returncode == 0, child.stderr()
+        return json.loads(out.strip().splitlines()[-1])
+
+    def close(self) -> None:
+        for c in self.children:
+            if c.proc.poll() is None:
+                c.proc.kill()
+            c.proc.wait(timeout=10)
+
+
+@pytest.fixture
+def fleet(tmp_path: Path):
+    f = Fleet(tmp_path)
+    yield f
+    f.close()
+
+
+def _stmpc(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "stmpc.cli", *args], check=False,
+                          capture_output=True,
+                          text=True, timeout=60)
+
+
+# -- identity --------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("bad", ["*", "auv*", "**", "a/b", "$*", "a?b", "", "x" * 65, "é"])
+def test_bad_vehicle_ids_refused(bad: str) -> None:
+    with pytest.raises(ValueError):
+        identity_validate(bad)
+
+
+def test_good_vehicle_ids() -> None:
+    for good in ("auv1", "AUV_2", "x-y", "a" * 64):
+        assert identity_validate(good) == good
+
+
+def test_single_vehicle_wildcard_id_refused_in_one_line() -> None:
+    for role in ("vehicle", "controller"):
+        out = _stmpc(role, "--unsigned", "--vehicle-id", "*")
+        assert out.returncode == 2, out.stderr
+        lines = out.stderr.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("stmpc: ") and "'*'" in lines[0], lines
+
+
+def test_a_distinct_sysid_per_vehicle() -> None:
+    assert vehicle_sysid("auv7") == 7 and vehicle_sysid("auv1") == 1
+    assert vehicle_sysid("auv300") == vehicle_sysid("auv300")  # derived, stable
+    assert 1 <= vehicle_sysid("auv300") <= 250 and 1 <= vehicle_sysid("alpha") <= 250
+    assert vehicle_sysid("alpha", configured=42) == 42
+    with pytest.raises(IdentityError):
+        vehicle_sysid("alpha", configured=255)  # the controller's
+    ids = [fleet_sysid(i) for i in range(250)]
+    assert sorted(ids) == list(range(1, 251))  # 250 vehicles: 250 distinct system ids
+    assert fleet_sysid(250) == 1  # past 250 they repeat (the keys keep streams apart)
+
+
+# -- the fleet through a router --------------------------------------------------------------
+
+def test_fleet_controller_serves_3_vehicles_equal_to_their_single_runs(fleet, seed_scenario,
+                                                                       tmp_path) -> None:
+    """Lockstep, through a router: each vehicle's run equals run_inprocess with its seed; the
+    recording of the whole fleet reports per vehicle (the de-duplication bug: two vehicles'
+    plans share trajectory_id and start_ms)."""
+    from logs.report import report_recording
+
+    fleet.start_router()
+    mcap = tmp_path / "fleet.mcap"
+    rec = fleet._spawn("recorder", ["record", *fleet.client(), "--out", str(mcap),
+                                    "--scenario", "seed", "--print-ready"])
+    assert rec.proc.stdout is not None and json.loads(rec.proc.stdout.readline())["ready"]
+    ctrl = fleet.controller("--runs", "3")
+    sim = fleet.sim("--vehicles", "3", "--full")
+    s, c = fleet.result(sim), fleet.result(ctrl)
+    rec.proc.send_signal(signal.SIGINT)
+    fleet.result(rec, 30)
+    assert s["totals"]["in_terminal_set"] == 3 and s["totals"]["retries"] == 0
+    for i in range(3):
+        vid = f"auv{i + 1}"
+        ref = run_inprocess(seed_scenario, "structured", i)
+        v = s["vehicles"][vid]
+        np.testing.assert_allclose(np.array(v["states"]), ref.history.states, atol=1e-6, rtol=0)
+        assert c["vehicles"][vid]["trigger_times_s"] == ref.trigger_times_s
+        assert c["vehicles"][vid]["solves"] == ref.solves
+        assert c["vehicles"][vid]["sysid"] == i + 1 == v["sysid"]
+        assert c["vehicles"][vid]["refused"] == {}
+    assert c["totals"]["vehicles"] == 3 and c["totals"]["ended"] == 3
+    r = report_recording(mcap, figures=False)
+    refs = [run_inprocess(seed_scenario, "structured", i) for i in range(3)]
+    assert sorted(r["vehicles"]) == ["auv1", "auv2", "auv3"]
+    for i, ref in enumerate(refs):
+        assert r["vehicles"][f"auv{i + 1}"]["solves"] == ref.solves
+        assert r["vehicles"][f"auv{i + 1}"]["trigger_times_s"] == ref.trigger_times_s
+    assert r["solves"] == sum(ref.solves for ref in refs) == c["totals"]["solves"]
+
+
+def test_duplicate_vehicle_id_refused_loudly(fleet, tmp_path) -> None:
+    fleet.start_router()
+    first = fleet.sim("--vehicles", "2", name="first")  # no controller: it holds its tokens
+    with_token = _wait_token(fleet.endpoint, "stmpc/auv2/alive/vehicle")
+    assert with_token, first.stderr()
+    again = fleet.sim("--vehicles", "3", name="again")  # auv1, auv2 taken
+    _, _ = again.proc.communicate(timeout=60)
+    assert again.proc.returncode == 2
+    lines = again.stderr().strip().splitlines()
+    assert len(lines) == 1 and "already on the bus" in lines[0], lines
+    single = _stmpc("vehicle", "--key", str(fleet.key), *fleet.client(), "--vehicle-id", "auv1")
+    assert single.returncode == 2, single.stderr
+    lines = single.stderr.strip().splitlines()
+    assert len(lines) == 1 and "'auv1' is already on the bus" in lines[0], lines
+
+
+def _wait_token(endpoint: str, key: str, timeout_s: float = 30.0) -> bool:
+    import zenoh
+
+    from bus.transport import TransportOptions, zenoh_config
+
+    seen = threading.Event()
+    conf = zenoh_config(TransportOptions(mode="client", connect=(endpoint,)))
+    with zenoh.open(conf) as session:
+        session.liveliness().declare_subscriber(
+            key, lambda s: seen.set() if s.kind == zenoh.SampleKind.PUT else None, history=True)
+        return seen.wait(timeout_s)
+
+
+def test_router_killed_and_restarted_mid_run_the_run_completes(fleet) -> None:
+    """Real time (x0.2): the router dies (SIGKILL) after the first plans; vehicles go to
+    failsafe, the controller waits, a new router on the same port, and the run completes."""
+    router = fleet.start_router()
+    ctrl = fleet.controller("--runs", "2", "--lead-ms", "200", "--time-scale", "0.2")
+    sim = fleet.sim("--vehicles", "2", "--realtime", "--time-scale", "0.2", "--lead-ms", "200")
+    # mid-run: wait until both vehicles have a plan (their trigger requests are on the bus)
+    assert _wait_states(fleet.endpoint, 4), sim.stderr()
+    os.kill(router.proc.pid, signal.SIGKILL)
+    router.proc.wait(timeout=10)
+    fleet.start_router("router2")
+    s, c = fleet.result(sim), fleet.result(ctrl)
+    assert s["totals"]["started"] == 2
+    for v in s["vehicles"].values():
+        assert v["samples"] == 45  # the run completes
+        assert v["failsafe_entries"] >= 1  # the outage was felt ...
+        assert v["accepted"] >= 2  # ... and plans came again after it
+    assert c["totals"]["ended"] == 2 and c["outages"] >= 1
+
+
+def _wait_states(endpoint: str, n: int, timeout_s: float = 60.0) -> bool:
+    import zenoh
+
+    from bus.transport import TransportOptions, zenoh_config
+
+    count = [0]
+    done = threading.Event()
+
+    def on(sample: Any) -> None:
+        count[0] += 1
+        if count[0] >= n:
+            done.set()
+
+    conf = zenoh_config(TransportOptions(mode="client", connect=(endpoint,)))
+    with zenoh.open(conf) as session:
+        session.declare_subscriber("stmpc/*/state", on)
+        return done.wait(timeout_s)
