@@ -52,8 +52,6 @@ def add_controller_parser(sub: Any) -> argparse.ArgumentParser:
 
 
 def controller_main(a: argparse.Namespace) -> int:
-    from controller.node import ControllerOptions, run_controller
-
     if a.fleet:
         from controller.fleet import fleet_main
 
@@ -64,6 +62,8 @@ def controller_main(a: argparse.Namespace) -> int:
     check_lead(a.lead_ms, scenario)
     link = link_from_args(a, scenario)
     check_zenoh_config(a.zenoh_config)
+    from controller.node import ControllerOptions, run_controller
+
     stop = stop_on_signals()
     opts = ControllerOptions(policy=a.policy, solver=a.solver, fixed_interval=a.fixed_interval,
                              lead_ms=a.lead_ms, key_path=a.key, unsigned=a.unsigned,

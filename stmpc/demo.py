@@ -20,6 +20,7 @@ import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -99,17 +100,29 @@ def _stop(children: list[Child], timeout_s: float = 5.0) -> None:
             c.proc.wait()
 
 
-def _finish(child: Child, timeout_s: float) -> dict[str, Any]:
-    try:
-        out, _ = child.proc.communicate(timeout=timeout_s)
-    except subprocess.TimeoutExpired:
-        child.proc.kill()
-        child.proc.communicate()
-        raise DemoFailed(child.name, -9, f"(did not finish within {timeout_s} s)\n"
-                         + child.stderr()) from None
+def _finish(child: Child, timeout_s: float, watch: tuple[Child, ...] = ()) -> dict[str, Any]:
+    """The child's last stdout line as JSON, once it exits 0. Rule: one of ``watch`` that
+    exits non-zero meanwhile fails the demo at once, named (a controller that dies must not
+    leave the vehicle waiting for it and then be blamed on the vehicle)."""
+    outs: list[str] = []
+    reader = threading.Thread(target=lambda: outs.append(child.proc.communicate()[0]),
+                              name=f"{child.name}-stdout", daemon=True)
+    reader.start()  # drains the pipe, so a long report never blocks the child
+    deadline = time.monotonic() + timeout_s
+    while reader.is_alive():
+        reader.join(0.1)
+        for w in watch:
+            code = w.proc.poll()
+            if code is not None and code != 0:
+                raise DemoFailed(w.name, code, w.stderr())
+        if reader.is_alive() and time.monotonic() > deadline:
+            child.proc.kill()
+            reader.join()
+            raise DemoFailed(child.name, -9, f"(did not finish within {timeout_s} s)\n"
+                             + child.stderr())
     if child.proc.returncode != 0:
         raise DemoFailed(child.name, child.proc.returncode, child.stderr())
-    lines = [ln for ln in out.splitlines() if ln.strip()]
+    lines = [ln for ln in (outs[0] if outs else "").splitlines() if ln.strip()]
     return json.loads(lines[-1]) if lines else {}
 
 
@@ -208,7 +221,7 @@ def _run_demo(cfg: DemoConfig, out_dir: Path, work: Path) -> dict[str, Any]:
         if cfg.realtime:
             ctrl_args += ["--lead-ms", str(lead), "--time-scale", str(cfg.time_scale)]
         spawn_node("controller", ctrl_args + cfg.extra_controller, work, registry=children)
-        v = _finish(children[0], cfg.timeout_s)
+        v = _finish(children[0], cfg.timeout_s, watch=tuple(children[1:]))
         c = _finish(children[-1], 30.0)
         rec = _finish(children[1], 30.0) if mcap_path is not None else {}
     except BaseException:  # Ctrl-C included: stop every child, with signals held meanwhile
@@ -232,6 +245,7 @@ def _run_demo(cfg: DemoConfig, out_dir: Path, work: Path) -> dict[str, Any]:
     else:
         to_vehicle, to_controller = c.get("bytes_sent", 0), v.get("bytes_sent", 0)
     return {
+        "scenario": scenario.name,
         "samples": v["samples"],
         "solves": c["solves"],
         "controller_wakeups": c["wakeups"],
@@ -260,7 +274,7 @@ def _run_demo(cfg: DemoConfig, out_dir: Path, work: Path) -> dict[str, Any]:
 
 def _print_summary(s: dict[str, Any]) -> None:
     total = s["bytes_to_vehicle"] + s["bytes_to_controller"]
-    print(f"stmpc demo: seed scenario, policy {s['policy']}, "
+    print(f"stmpc demo: scenario {s['scenario']}, policy {s['policy']}, "
           f"{'real time' if s['realtime'] else 'simulated time (lockstep)'}")
     print(f"  samples              {s['samples']}")
     print(f"  OCP solves           {s['solves']}  (periodic MPC would solve {s['samples']})")

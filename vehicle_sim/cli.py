@@ -38,8 +38,6 @@ def add_vehicle_parser(sub: Any) -> argparse.ArgumentParser:
 
 
 def vehicle_main(a: argparse.Namespace) -> int:
-    from vehicle_sim.node import VehicleOptions, main_vehicle
-
     scenario = scenario_arg(a.scenario)
     if a.key is None and not a.unsigned:
         raise CliError("a signing key is required (--key FILE, or --unsigned)")
@@ -48,6 +46,8 @@ def vehicle_main(a: argparse.Namespace) -> int:
     check_lead(lead, scenario)
     link = link_from_args(a, scenario)
     check_zenoh_config(a.zenoh_config)
+    from vehicle_sim.node import VehicleOptions, main_vehicle
+
     stop = stop_on_signals()
     opts = VehicleOptions(seed=a.seed, realtime=a.realtime, lead_ms=lead, key_path=a.key,
                           unsigned=a.unsigned, wait_controller_s=a.wait_controller_s,
