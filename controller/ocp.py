@@ -65,7 +65,7 @@ __all__ = [
 CHECK_TOL = 1e-6  # absolute slack of the independent check of a returned solution
 # |c_heading| the model is exact for (rad/s): what the state message can carry (int8 hundredths)
 CURRENT_HEADING_MAX = 1.28
-TERMINAL_PENALTY = 1e3  # rho: cost per unit of e_N^T P e_N - rho_f (exact penalty, see above)
+TERMINAL_PENALTY = 100.0  # rho: cost per unit of e_N^T P e_N - rho_f (exact penalty, see above)
 _SINC_TOL = 1e-13  # truncation error bound of the sinc polynomial on its design interval
 
 _IPOPT_PLAIN: dict[str, Any] = {

@@ -91,22 +91,30 @@ def closed_loop_states(
 
 
 def run_case(scenario: Scenario, case: str, repeats: int = 3,
-             ocps: tuple[Ocp, Ocp] | None = None) -> dict[str, Any]:
-    """One case: median and p90 solve time of "fast" and plain IPOPT (ms), fallbacks, ..."""
-    fast, ref = ocps if ocps is not None else (Ocp(scenario, "fast"), Ocp(scenario, "ipopt"))
+             ocps: tuple[Ocp, ...] | None = None) -> dict[str, Any]:
+    """One case: median and p90 solve time of "fast" and plain IPOPT (ms), fallbacks, ...
+
+    Two references: plain IPOPT on the same NLP (soft terminal constraint: "ipopt_*",
+    "ratio"), and plain IPOPT on the NLP with the hard terminal constraint, as before #10
+    ("ipopt_hard_*"): the slack's bound costs IPOPT's barrier more than the SQP.
+    """
+    if ocps is None:
+        ocps = (Ocp(scenario, "fast"), Ocp(scenario, "ipopt"),
+                Ocp(scenario, "ipopt", terminal="hard"))
+    fast, ref, hard = ocps
     _, current = _case(scenario, case)
     states = closed_loop_states(scenario, fast, case=case)
-    times: dict[str, list[float]] = {"fast": [], "ipopt": []}
-    iters: dict[str, list[int]] = {"fast": [], "ipopt": []}
-    failures = {"fast": 0, "ipopt": 0}
+    times: dict[str, list[float]] = {"fast": [], "ipopt": [], "hard": []}
+    iters: dict[str, list[int]] = {"fast": [], "ipopt": [], "hard": []}
+    failures = {"fast": 0, "ipopt": 0, "hard": 0}
     fallbacks = soft = 0
     worst = 0.0
     near = []  # solve ms within 1 m of the target (the phase that used to fall back)
     for _ in range(repeats):
-        prev: dict[str, OcpSolution | None] = {"fast": None, "ipopt": None}
+        prev: dict[str, OcpSolution | None] = {"fast": None, "ipopt": None, "hard": None}
         for i, x in enumerate(states):
             costs = {}
-            for name, ocp in (("fast", fast), ("ipopt", ref)):
+            for name, ocp in (("fast", fast), ("ipopt", ref), ("hard", hard)):
                 p = prev[name]
                 warm = None if p is None else ocp.warm_start(p, 1, current)
                 sol = ocp.solve(x, warm, current=current)
@@ -136,10 +144,13 @@ def run_case(scenario: Scenario, case: str, repeats: int = 3,
         "ipopt_median_ms": round(ref_med, 4),
         "ipopt_p90_ms": round(float(np.percentile(times["ipopt"], 90)), 4),
         "ratio": round(med / ref_med, 4),
+        "ipopt_hard_median_ms": round(float(np.median(times["hard"])), 4),
+        "ratio_to_ipopt_hard": round(med / float(np.median(times["hard"])), 4),
         "solves": len(times["fast"]),
         "fallbacks": fallbacks,
         "fast_failures": failures["fast"],
         "ipopt_failures": failures["ipopt"],
+        "ipopt_hard_failures": failures["hard"],
         "soft_terminal": soft,
         "near_target_solves": len(near),
         "near_target_p90_ms": round(float(np.percentile(near, 90)), 4) if near else None,
@@ -154,19 +165,22 @@ def run_bench(scenario: Scenario, repeats: int = 3) -> dict:
     """Every case of ``CASES``; the top-level figures are the worst case's.
 
     Returns {"cases": {case: run_case(...)}, "median_ms", "p90_ms" (largest over the cases),
-    "ratio" (largest), "ipopt_median_ms" (of the case with the largest ratio), "fallbacks"
+    "ratio" and "ratio_to_ipopt_hard" (largest), "ipopt_median_ms" (of the case with the
+    largest ratio), "fallbacks"
     (total), "solver", "solves", "build_ms" / "ipopt_build_ms" (first-call cost: building the
     NLP and its derivatives)}.
     """
     fast = Ocp(scenario, "fast")
     ref = Ocp(scenario, "ipopt")
-    cases = {case: run_case(scenario, case, repeats, (fast, ref)) for case in CASES}
+    hard = Ocp(scenario, "ipopt", terminal="hard")
+    cases = {case: run_case(scenario, case, repeats, (fast, ref, hard)) for case in CASES}
     worst_ratio = max(cases.values(), key=lambda c: c["ratio"])
     return {
         "median_ms": max(c["median_ms"] for c in cases.values()),
         "p90_ms": max(c["p90_ms"] for c in cases.values()),
         "ipopt_median_ms": worst_ratio["ipopt_median_ms"],
         "ratio": worst_ratio["ratio"],
+        "ratio_to_ipopt_hard": max(c["ratio_to_ipopt_hard"] for c in cases.values()),
         "fallbacks": sum(c["fallbacks"] for c in cases.values()),
         "solver": "sqpmethod+qrqp (exact Hessian, eigen-clip, primal-dual warm start, "
                   "full steps when warm)",
