@@ -17,10 +17,27 @@ Modules:
 * :mod:`logs.plots` — Figures 1-4 drawn from series (imports matplotlib).
 """
 
-from logs.channels import MESSAGE_ENCODING, SCHEMA_ENCODING, TO_CONTROLLER, TO_VEHICLE, direction
-from logs.reader import Frame, Recording, RecordingError, read_recording
-from logs.replay import Difference, VerifyResult, replay, verify_recording
-from logs.writer import McapLog
+from typing import Any
+
+# Imported when first used (PEP 562), so `import logs.cli` (every `stmpc` command, `--help`
+# included) loads neither mcap nor numpy.
+_EXPORTS = {
+    **dict.fromkeys(("MESSAGE_ENCODING", "SCHEMA_ENCODING", "TO_CONTROLLER", "TO_VEHICLE",
+                     "direction"), "logs.channels"),
+    **dict.fromkeys(("Frame", "Recording", "RecordingError", "read_recording"), "logs.reader"),
+    **dict.fromkeys(("Difference", "VerifyResult", "replay", "verify_recording"), "logs.replay"),
+    "McapLog": "logs.writer",
+}
+
+
+def __getattr__(name: str) -> Any:
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'logs' has no attribute {name!r}")
+    import importlib
+
+    return getattr(importlib.import_module(module), name)
+
 
 __all__ = [
     "MESSAGE_ENCODING",

@@ -1,21 +1,15 @@
-"""`python -m vehicle_sim`: the same process and flags as `stmpc vehicle`."""
+"""`python -m vehicle_sim`: the same process, flags and exit statuses as `stmpc vehicle`."""
 
-import argparse
-import signal
 import sys
 
+from bus.args import Parser, run_main
 from vehicle_sim.cli import add_vehicle_parser
 
 
 def main() -> int:
-    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
-    parser = argparse.ArgumentParser(prog="python -m vehicle_sim")
+    parser = Parser(prog="stmpc")  # errors read "stmpc: vehicle: ...", as from stmpc itself
     add_vehicle_parser(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(["vehicle", *sys.argv[1:]])
-    try:
-        return int(args.func(args) or 0)
-    except KeyboardInterrupt:
-        return 130
+    return run_main(parser, ["vehicle", *sys.argv[1:]])
 
 
 sys.exit(main())
