@@ -14,7 +14,13 @@ import numpy as np
 
 from controller.ocp import Ocp, OcpSolution
 from controller.policies import TriggerContext, TriggerDecision, TriggerPolicy, lq
-from model.kinematics import rollout, rollout_pieces
+from model.current import (
+    prediction_current,
+    residual_bound,
+    rollout_current,
+    rollout_pieces_current,
+)
+from model.kinematics import local_law, wrap_angle
 from model.scenario import Scenario
 from protocol import (
     InputTrajectory,
@@ -55,6 +61,8 @@ class TriggerRecord:
     promise: float | None
     lq: float
     fallback: bool
+    soft_terminal: bool = False
+    candidate_sent: bool = False  # the quantized candidate cost less than the new plan
 
 
 class Controller:
@@ -73,6 +81,8 @@ class Controller:
         self.records: list[TriggerRecord] = []
         self.lyapunov_violations = 0
         self.lyapunov_checks = 0
+        self.promises_voided = 0  # the prediction's current changed: another J, no check
+        self._prev_current = np.zeros(3)
         self.wakeups = 0
         self._prev: OcpSolution | None = None  # the committed (quantized) plan
         self._warm: OcpSolution | None = None
@@ -122,7 +132,11 @@ class Controller:
         measured = np.array([state.x_m, state.y_m, state.heading_rad], dtype=float)
         start_ms = -(-(state.time_ms + self.lead_ms) // period) * period  # onto the grid
         lead = self._lead_pieces(state, start_ms)
-        x = rollout_pieces(measured, *lead)[-1]
+        # the current the vehicle measured (model.current: the same c_p on both sides)
+        c_hat = np.array(state.current, dtype=float)
+        c_bound = state.current_error_bound
+        c_p = prediction_current(s, c_hat, c_bound)
+        x = rollout_pieces_current(measured, *lead, c_p)[-1]
         if self.policy.dual_mode and s.in_terminal_set(x):
             self._prev_decision = None
             d = TriggerDecision(1, 0, None, TrajectoryFlags.DUAL_MODE)
@@ -131,9 +145,9 @@ class Controller:
         if self._warm is not None:
             shift = (start_ms - self._warm_time_ms) // period
             if 0 < shift < s.ocp.horizon_samples:
-                warm = self.ocp.warm_start(self._warm, shift)
+                warm = self.ocp.warm_start(self._warm, shift, current=c_p)
         t0 = time.perf_counter()
-        sol = self.ocp.solve(x, warm, self._margin)
+        sol = self.ocp.solve(x, warm, self._margin, current=c_p)
         solve_ms = (time.perf_counter() - t0) * 1e3
         fallback = not sol.success
         if not fallback:  # warm-start from the solver's own solution (primal and dual)
@@ -144,25 +158,39 @@ class Controller:
             inputs = sol.inputs
         codes = quantize(inputs, s.limits.box, s.limits.input_norm_max)
         applied = dequantize(codes, s.limits.box)
-        states = rollout(x, applied, s.dt)
+        states = rollout_current(x, applied, s.dt, c_p)
         cost = self.ocp.cost_of(states, applied)
-        ctx = TriggerContext(s, states, applied, cost, *lead)
+        soft = bool(getattr(sol, "soft_terminal", False)) or not s.in_terminal_set(states[-1])
+        # Quantization inside the proof: the decrease promised at t_n is checked on plans as
+        # sent. The candidate of the promise (docs/theory.md 4.4 (b)), quantized, is a plan we
+        # may send too: when it costs less than the new plan, send it instead.
+        cand = self._quantized_candidate(x, start_ms, c_p)
+        candidate_sent = False
+        if cand is not None and (cand[3] < cost or fallback):
+            codes, applied, states, cost = cand
+            candidate_sent, soft = True, False
+        tau = self.lead_ms / 1000.0 + np.arange(len(applied) + 1) * s.dt
+        residual = residual_bound(s, c_hat, c_bound, tau)
+        ctx = TriggerContext(s, states, applied, cost, *lead, current=c_p, residual=residual,
+                             soft_terminal=soft)
         decision = self.policy.decide(ctx)
         if decision.interval_samples < self.min_interval:
             # The next measurement cannot come before this plan starts: with one request in
             # flight, the link's round trip bounds the trigger rate. Say so, do not pretend.
             decision = replace(decision, interval_samples=self.min_interval, promise=None)
-        if fallback:  # retry at the next sample; claim nothing
+        if fallback and not candidate_sent:  # retry at the next sample; claim nothing
             decision = TriggerDecision(1, 1, None, decision.flags, decision.event_threshold_m)
-        self._check_promise(cost, start_ms)
+        self._check_promise(cost, start_ms, c_p)
         self.records.append(
             TriggerRecord(start_ms, not fallback, solve_ms, decision.interval_samples, cost,
-                          decision.promise, lq(ctx, decision.interval_samples), fallback)
+                          decision.promise, lq(ctx, decision.interval_samples), fallback,
+                          soft, candidate_sent)
         )
         self._prev = OcpSolution(True, "committed", states, applied, cost, solve_ms, 0)
         self._prev_time_ms = start_ms
         self._prev_decision = decision
         self._prev_cost = cost
+        self._prev_current = c_p
         self.plans[start_ms] = applied
         self.bounds[start_ms] = decision.bound_m
         next_ms = start_ms + decision.interval_samples * period
@@ -170,6 +198,44 @@ class Controller:
         send = min(max(decision.send_samples,
                        decision.interval_samples + self.min_interval), len(applied))
         return self._trajectory(start_ms, codes[: 3 * send], decision, next_ms)
+
+    def _quantized_candidate(self, x: np.ndarray, start_ms: int, c_p: np.ndarray
+                             ) -> tuple[tuple[int, ...], np.ndarray, np.ndarray, float] | None:
+        """At the trigger a promise scheduled: the committed plan's rest with (mu, nu) rotated
+        by -e_heading, then the local law (current fed forward), quantized and rolled out
+        from x; None elsewhere or when it misses xi_f. (codes, inputs, states, cost)."""
+        s = self.scenario
+        d = self._prev_decision
+        if d is None or d.promise is None or self._prev is None:
+            return None
+        m = (start_ms - self._prev_time_ms) // s.run.period_ms
+        if m != d.interval_samples or not 0 < m < len(self._prev.inputs):
+            return None
+        if not np.allclose(c_p, self._prev_current):
+            return None
+        n = s.ocp.horizon_samples
+        e_h = float(wrap_angle(x[2] - self._prev.states[m, 2]))
+        co, si = np.cos(-e_h), np.sin(-e_h)
+        rest = self._prev.inputs[m:].copy()
+        rest[:, :2] = np.column_stack([co * rest[:, 0] - si * rest[:, 1],
+                                       si * rest[:, 0] + co * rest[:, 1]])
+        if np.any(np.abs(rest) > s.limits.box + 1e-9):
+            return None
+        inputs = np.zeros((n, 3))
+        inputs[: len(rest)] = rest
+        xs = rollout_current(x, rest, s.dt, c_p)
+        xk = xs[-1]
+        target = np.array(s.run.target_state)
+        for k in range(len(rest), n):
+            u = local_law(xk, s.K, target, c_p)
+            inputs[k] = u
+            xk = rollout_current(xk, u[None, :], s.dt, c_p)[-1]
+        codes = quantize(inputs, s.limits.box, s.limits.input_norm_max)
+        applied = dequantize(codes, s.limits.box)
+        states = rollout_current(x, applied, s.dt, c_p)
+        if not s.in_terminal_set(states[-1]):
+            return None
+        return codes, applied, states, self.ocp.cost_of(states, applied)
 
     def _lead_pieces(self, state: VehicleState, start_ms: int) -> tuple[np.ndarray, np.ndarray]:
         """What the vehicle applies from the measurement to the plan's start: durations (s)
@@ -187,9 +253,11 @@ class Controller:
             now = end
         return np.array(durations), np.array(inputs).reshape(-1, 3)
 
-    def _check_promise(self, cost: float, start_ms: int) -> None:
+    def _check_promise(self, cost: float, start_ms: int, c_p: np.ndarray) -> None:
         """Eq. 24 at t_{n+1}: J(t_{n+1}) - J(t_n) <= -(promise), promise from t_n's decision,
-        checked when this trigger is the one that decision scheduled."""
+        checked when this trigger is the one that decision scheduled; J of the plans as sent
+        (quantized). Where the prediction's current changed, J itself changed: the promise
+        is void (counted, not checked)."""
         d = self._prev_decision
         if d is None or self._prev is None:
             return
@@ -197,6 +265,9 @@ class Controller:
             return  # an early (event, retry) or late trigger: not the promised instant
         promise = d.promise
         if promise is None:
+            return
+        if not np.allclose(c_p, self._prev_current):
+            self.promises_voided += 1
             return
         self.lyapunov_checks += 1
         if cost - self._prev_cost > -promise + 1e-9 * max(1.0, abs(self._prev_cost)):
@@ -209,5 +280,6 @@ class Controller:
         if self._prev is not None:
             shift = (time_ms - self._prev_time_ms) // self.scenario.run.period_ms
             if 0 <= shift < n:
-                return self.ocp.warm_start(self._prev, shift)[1] if shift else self._prev.inputs
+                return (self.ocp.warm_start(self._prev, shift, current=self._prev_current)[1]
+                        if shift else self._prev.inputs)
         return np.zeros((n, 3))

@@ -15,6 +15,7 @@ from typing import Protocol
 
 import numpy as np
 
+from model.kinematics import path_error
 from model.scenario import Scenario
 from protocol import TrajectoryFlags
 
@@ -25,6 +26,7 @@ __all__ = [
     "Periodic",
     "SeedRule",
     "StructuredRule",
+    "TubeRule",
     "TriggerContext",
     "TriggerDecision",
     "TriggerPolicy",
@@ -49,6 +51,17 @@ class TriggerContext:
     cost: float
     lead_durations_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
     lead_inputs: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    # the current c_p the plan was predicted with (model.current), world frame
+    current: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    # r(lead + k dt) >= ||alpha - c_p|| at plan sample k (k = 0..N); None: alpha_bar throughout
+    residual: np.ndarray | None = None
+    soft_terminal: bool = False  # the plan's x_N is outside xi_f: no decrease can be claimed
+
+    def residual_at(self, k: int) -> float:
+        """The residual bound over [measurement, plan sample k] (r grows with time)."""
+        if self.residual is None:
+            return self.scenario.disturbance.bound
+        return float(self.residual[min(k, len(self.residual) - 1)])
 
     @property
     def lead_s(self) -> float:
@@ -84,7 +97,7 @@ class TriggerPolicy(Protocol):
 def stage_costs(ctx: TriggerContext) -> np.ndarray:
     """dt * F(x_hat_k, u_k) for k = 0..N-1, shape (N,)."""
     s = ctx.scenario
-    e = ctx.states[:-1] - np.array(s.run.target_state)
+    e = path_error(ctx.states, np.array(s.run.target_state))[:-1]
     q = np.array(s.ocp.state_weights)
     r = np.array(s.ocp.input_weights)
     return s.dt * (np.sum(q * e * e, axis=1) + np.sum(r * ctx.inputs * ctx.inputs, axis=1))
@@ -93,7 +106,7 @@ def stage_costs(ctx: TriggerContext) -> np.ndarray:
 def lq(ctx: TriggerContext, m: int) -> float:
     """L_Q(t_n + m dt) of eq. 19: min weight times the integral of ||x_hat||^2 (rectangle rule)."""
     s = ctx.scenario
-    e = ctx.states[:m] - np.array(s.run.target_state)
+    e = path_error(ctx.states, np.array(s.run.target_state))[:m]
     w = min(s.ocp.state_weights + s.ocp.input_weights)
     return float(w * s.dt * np.sum(e * e))
 
@@ -236,12 +249,13 @@ class StructuredRule:
         self.terminal_radius = min(math.sqrt(s.rho_f / float(np.max(np.diag(s.P)))),
                                    s.terminal_heading_max_rad)
 
-    def deviation_bounds(self, inputs: np.ndarray, m: int, h_s: float | None = None
-                         ) -> tuple[np.ndarray, np.ndarray]:
+    def deviation_bounds(self, inputs: np.ndarray, m: int, h_s: float | None = None,
+                         a: float | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(b_pos, b_heading) at j = 0..m pieces of h_s seconds (default one sample) after
-        the measurement, inputs piecewise constant per piece; shape (m + 1,) each."""
+        the measurement, inputs piecewise constant per piece; shape (m + 1,) each.
+        ``a``: the bound on ||alpha - c_p|| (default alpha_bar)."""
         s = self.scenario
-        a = s.disturbance.bound
+        a = s.disturbance.bound if a is None else a
         dt = s.dt if h_s is None else h_s
         speed = np.linalg.norm(inputs[:m, :2], axis=1)
         b_heading = a * dt * np.arange(m + 1)
@@ -263,14 +277,15 @@ class StructuredRule:
         inputs and then the plan's, on a substep grid when there is a lead."""
         s = self.scenario
         n = len(ctx.inputs)
+        a = ctx.residual_at(n)
         if ctx.lead_s == 0.0:
-            return self.deviation_bounds(ctx.inputs, n)
+            return self.deviation_bounds(ctx.inputs, n, a=a)
         h = s.dt / s.disturbance.substeps
         per = s.disturbance.substeps
         lead_pieces = [np.repeat(u[None, :], round(d / h), axis=0)
                        for d, u in zip(ctx.lead_durations_s, ctx.lead_inputs, strict=True)]
         fine = np.vstack([*lead_pieces, np.repeat(ctx.inputs, per, axis=0)])
-        bp, bh = self.deviation_bounds(fine, n * per, h)
+        bp, bh = self.deviation_bounds(fine, n * per, h, a=a)
         # index m: m samples after this measurement, i.e. at the next measurement (which
         # comes lead_s before plan time m dt)
         idx = np.arange(n + 1) * per
@@ -286,18 +301,28 @@ class StructuredRule:
         return np.where(ok, worst, np.nan)
 
     def decide(self, ctx: TriggerContext) -> TriggerDecision:
+        if ctx.soft_terminal:  # no decrease can be claimed from a plan outside xi_f
+            return _soft_decision(ctx)
+        # Open loop since the measurement: the lead's inputs, then the plan's.
+        b_pos, b_head = self._bounds_since_measurement(ctx)
+        return self._choose(ctx, b_pos, b_head, None, _flags(True))
+
+    def _choose(self, ctx: TriggerContext, b_pos: np.ndarray, b_head: np.ndarray,
+                beta: np.ndarray | None, flags: TrajectoryFlags) -> TriggerDecision:
+        """The largest m whose rotated candidate (section 4.4 (b)) is feasible and costs at
+        most Psi S(m') more than the plan, for every m' <= m, under deviation bounds b_pos,
+        b_head (and the joint bound beta on ||(e_pos, e_heading)||, if given) at the samples
+        since the measurement."""
         s = self.scenario
         n = len(ctx.inputs)
         lead_s = ctx.lead_s
         min_m = max(1, math.ceil(lead_s / s.dt - 1e-9))
         q = np.array(s.ocp.state_weights)
         p = np.diag(s.P)
-        e_hat = ctx.states - self._target
+        e_hat = path_error(ctx.states, self._target)
         costs = stage_costs(ctx)
         energy = np.sum(p * e_hat * e_hat, axis=1)  # E(x_hat_k)
         tail = np.concatenate([np.cumsum(costs[::-1])[::-1], [0.0]]) + energy[n]  # T_k
-        # Open loop since the measurement: the lead's inputs, then the plan's.
-        b_pos, b_head = self._bounds_since_measurement(ctx)
         speed = np.linalg.norm(ctx.inputs[:, :2], axis=1)
         run = np.concatenate([[0.0], np.cumsum(speed * s.dt)])
         plan_t = np.arange(n + 1) * s.dt
@@ -313,8 +338,12 @@ class StructuredRule:
             bh = float(b_head[m])
             lead_run = float(run[m] - np.interp(m * s.dt - lead_s, plan_t, run))
             bp = float(b_pos[m]) + bh * lead_run
+            bj = math.inf if beta is None else float(beta[m]) + bh * lead_run
+            bh = min(bh, bj)
+            bp = min(bp, bj)
             kf = np.arange(m, n + 1)
             worst = self._local_region(e_hat[kf], bp, bh)
+            worst = np.minimum(worst, np.linalg.norm(e_hat[kf], axis=1) + bj)  # NaN stays
             steps = n + m - kf
             reach = worst * self.contraction**steps <= self.terminal_radius
             rotated_ok = np.array([not np.any(speed[m:k] > planar_max + 1e-12) for k in kf])
@@ -325,7 +354,11 @@ class StructuredRule:
             w_xy = (kf - m) * s.dt * max(q[0], q[1]) + max(p[0], p[1])
             w_h = (kf - m) * s.dt * q[2] + p[2]
             extra = 2 * (bp * np.linalg.norm(g[:, :2], axis=1) + bh * np.abs(g[:, 2]))
-            extra += w_xy * bp * bp + w_h * bh * bh + (energy[kf] - tail[kf])
+            extra += w_xy * bp * bp + w_h * bh * bh
+            if beta is not None:  # the joint bound: max over ||e|| <= bj
+                joint = 2 * bj * np.linalg.norm(g, axis=1) + np.maximum(w_xy, w_h) * bj * bj
+                extra = np.minimum(extra, joint)
+            extra += energy[kf] - tail[kf]
             best = float(np.min(np.where(valid, extra, np.inf)))
             gained = float(np.sum(costs[:m]))
             if best > s.trigger.psi * gained:
@@ -335,8 +368,141 @@ class StructuredRule:
         m = max(m_ok, min_m)
         send = min(m + s.trigger.reserve_samples, n)
         # beta(j dt) for j samples since the measurement (what the vehicle can observe)
-        bound = tuple(float(math.hypot(b_pos[j], b_head[j])) for j in range(m + 1))
-        return TriggerDecision(m, send, promise, _flags(True), bound_m=bound)
+        # (with a lead, one lead past t_{n+1} too: a 'xi_f by t_{n+1}' answer keeps the plan)
+        last = min(n, m + (min_m if lead_s > 0 else 0)) + 1
+        hyp = np.hypot(b_pos[:last], b_head[:last])
+        if beta is not None:
+            hyp = np.minimum(hyp, beta[:last])
+        bound = tuple(float(v) for v in hyp)
+        return TriggerDecision(m, send, promise, flags, bound_m=bound)
+
+
+class TubeRule(StructuredRule):
+    """The sound rule for a vehicle that TRACKS its plan (vehicle_sim.tracking): the same
+    candidate and decrease condition as ``structured``, with the deviation bound of the
+    closed loop instead of the open loop (docs/theory.md section 4.5).
+
+    Per plan sample k (v = ||(mu_k, nu_k)||, r = residual bound, K_t = diag(k, k, k3)):
+      s_k  = min(1, (u_bar - ||u_k||) / g, (min(mu_bar, nu_bar) - v) / g,
+                 (omega_bar - |omega_k|) / (k3 b_h)),  g = ||(k b_p, k3 b_h)||
+             (the feedback scale the vehicle is sure to afford: it spends only the margin)
+      b_h' = |1 - s k3 dt| b_h + r dt
+      b_p' = sigma_p(s) b_p + r int_0^dt sqrt(1 + (v (dt - t))^2) dt + v k3 b_h dt^2 / 2
+             (+ v b_h dt where the rotated pair might leave the box: no rotation there)
+      beta' = max(sigma_p(s), |1 - s k3 dt|) beta + r int_0^dt sqrt(lambda(v (dt - t))) dt
+              + v k3 b_h dt^2 / 2,   lambda(D) = largest eigenvalue of [[1, D], [D, 1 + D^2]]
+    sigma_p(s) = max over the sample's turn z of ||I - s k dt [[sinc z, -c(z)], [c(z), sinc z]]||.
+    The heading error no longer feeds the position error (the rotation keeps the plan's
+    world-frame velocity); the residual adds linearly; feedback contracts where there is
+    margin. ``bound_sub`` holds the bound at every substep (for the tests)."""
+
+    name = "tube"
+    _TURN_GRID = 101
+
+    def __init__(self, scenario: Scenario) -> None:
+        super().__init__(scenario)
+        s = scenario
+        self.gain = np.array(s.trigger.track_gain, dtype=float)
+        self.substeps = s.disturbance.substeps
+        z_max = (s.limits.yaw_rate_max_radps + s.disturbance.bound) * s.dt
+        self._z = np.linspace(-z_max, z_max, self._TURN_GRID)
+        self.last_bound_sub: np.ndarray = np.zeros(0)
+
+    def _sigma_p(self, scale: float, frac: float) -> float:
+        """max_z ||I - scale k (frac dt) M(z frac)|| over the admissible turns."""
+        a = scale * self.gain[0] * self.scenario.dt * frac
+        z = self._z * frac
+        sinc = np.sinc(z / np.pi)
+        c = 0.5 * z * np.sinc(z / (2 * np.pi)) ** 2
+        return float(np.max(np.sqrt((1 - a * sinc) ** 2 + (a * c) ** 2)))
+
+    def closed_loop_bounds(self, ctx: TriggerContext, b0: tuple[float, float, float]
+                           ) -> np.ndarray:
+        """(b_pos, b_head, beta) at every substep of the plan, from b0 at its start, under
+        tracking: shape (N * substeps + 1, 3)."""
+        s = self.scenario
+        lim = s.limits
+        dt = s.dt
+        k3 = self.gain[2]
+        k = self.gain[0]
+        n = len(ctx.inputs)
+        per = self.substeps
+        planar_max = min(lim.surge_max_mps, lim.sway_max_mps)
+        fr = np.arange(1, per + 1) / per  # substep fractions of the sample
+        quad = np.linspace(0.0, 1.0, 33)
+        bp, bh, bj = b0
+        out = [(bp, bh, bj)]
+        for i in range(n):
+            u = ctx.inputs[i]
+            v = float(np.hypot(u[0], u[1]))
+            r = ctx.residual_at(i + 1)
+            g = math.hypot(k * bp, k3 * bh)
+            sc = 1.0
+            if g > 0:
+                sc = min(sc, (lim.input_norm_max - float(np.linalg.norm(u))) / g,
+                         (planar_max - v) / g)
+            if k3 * bh > 0:
+                sc = min(sc, (lim.yaw_rate_max_radps - abs(float(u[2]))) / (k3 * bh))
+            sc = max(0.0, sc)
+            rotated = v <= planar_max + 1e-12
+            # the heading feedback the vehicle may apply (any s <= 1 its own test allows)
+            dw = max(0.0, min(k3 * bh, lim.yaw_rate_max_radps - abs(float(u[2])),
+                              lim.input_norm_max - float(np.linalg.norm(u))))
+            for f in fr:
+                tau = f * dt
+                d = v * tau * (1.0 - quad)  # distance still to run inside the piece
+                lam = (2 + d * d + np.sqrt(np.maximum((2 + d * d) ** 2 - 4, 0.0))) / 2
+                res_p = r * float(np.trapezoid(np.sqrt(1 + d * d), dx=tau / (len(quad) - 1)))
+                res_j = r * float(np.trapezoid(np.sqrt(lam), dx=tau / (len(quad) - 1)))
+                # the heading feedback turns the body within the sample; the midpoint
+                # rotation cancels its first order at the sample's end (theory 4.5)
+                couple = (v * dw * tau * (dt - tau) / 2 + v * dw * dw * dt * dt * tau / 8
+                          if rotated else v * (bh + dw * tau / 2) * tau)
+                sp = self._sigma_p(sc, f)
+                sh = abs(1 - sc * k3 * tau)
+                out.append((sp * bp + res_p + couple, sh * bh + r * tau,
+                            max(sp, sh) * bj + res_j + couple))
+            bp, bh, bj = out[-1]
+        return np.array(out)
+
+    def decide(self, ctx: TriggerContext) -> TriggerDecision:
+        flags = _flags(True) | TrajectoryFlags.TRACK
+        if ctx.soft_terminal:
+            return _soft_decision(ctx, flags)
+        s = self.scenario
+        per = self.substeps
+        h = s.dt / per
+        n = len(ctx.inputs)
+        lead_sub = round(ctx.lead_s / h)
+        # over the lead (real time) the vehicle runs its current plan open loop while it
+        # waits: the open-loop bound at the plan's start, on the substep grid
+        if lead_sub:
+            pieces = [np.repeat(u[None, :], round(d / h), axis=0)
+                      for d, u in zip(ctx.lead_durations_s, ctx.lead_inputs, strict=True)]
+            fine = np.vstack(pieces)
+            bp_l, bh_l = self.deviation_bounds(fine, len(fine), h, a=ctx.residual_at(0))
+            b0 = (float(bp_l[-1]), float(bh_l[-1]), float(math.hypot(bp_l[-1], bh_l[-1])))
+        else:
+            b0 = (0.0, 0.0, 0.0)
+        sub = self.closed_loop_bounds(ctx, b0)
+        self.last_bound_sub = np.minimum(np.hypot(sub[:, 0], sub[:, 1]), sub[:, 2])
+        # index m: m samples after the measurement, i.e. plan time m dt - lead
+        idx = np.clip(np.arange(n + 1) * per - lead_sub, 0, len(sub) - 1)
+        b = sub[idx]
+        if lead_sub:
+            b[0] = (0.0, 0.0, 0.0)
+        return self._choose(ctx, b[:, 0], b[:, 1], b[:, 2], flags)
+
+
+def _soft_decision(ctx: TriggerContext, flags: TrajectoryFlags | None = None
+                   ) -> TriggerDecision:
+    """A plan that does not reach xi_f within the horizon: no decrease is claimed; the
+    controller re-plans every fixed_interval_samples (the far start is still far)."""
+    s = ctx.scenario
+    n = len(ctx.inputs)
+    m = min(s.trigger.fixed_interval_samples, n)
+    f = (_flags(True) if flags is None else flags) | TrajectoryFlags.SOFT_TERMINAL
+    return TriggerDecision(m, min(m + s.trigger.reserve_samples, n), None, f)
 
 
 class EventTriggered:
@@ -358,7 +524,7 @@ class EventTriggered:
         )
 
 
-POLICY_NAMES = ("periodic", "periodic-dual", "seed", "structured", "fixed", "event")
+POLICY_NAMES = ("periodic", "periodic-dual", "seed", "structured", "tube", "fixed", "event")
 
 
 def make_policy(name: str, scenario: Scenario, fixed_interval: int | None = None) -> TriggerPolicy:
@@ -370,6 +536,8 @@ def make_policy(name: str, scenario: Scenario, fixed_interval: int | None = None
         return SeedRule(scenario)
     if name == "structured":
         return StructuredRule(scenario)
+    if name == "tube":
+        return TubeRule(scenario)
     if name == "fixed":
         return Fixed(scenario, fixed_interval)
     if name == "event":

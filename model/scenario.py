@@ -83,12 +83,58 @@ class Limits:
 
 @dataclass(frozen=True)
 class DisturbanceConfig:
-    """Disturbance alpha of eq. 6. ``model``: bounded_random | constant | none."""
+    """Disturbance alpha of eq. 6, world frame: alpha(t) = c(t) + w(t).
+
+    c(t), the current (x m/s, y m/s, heading rad/s), by ``current`` profile:
+      ``still``    c = 0;
+      ``steady``   c = current_mps;
+      ``rotating`` c = current_mps with its planar part turned by current_turn_radps * t;
+      ``gusty``    c = current_mps + gust_mps * sin(2 pi t / gust_period_s + phase) * d,
+                   d a unit direction and phase drawn from the seed.
+    ||c_dot|| <= :attr:`current_rate_bound` (derived from the profile, in m/s^2 and rad/s^2).
+    w(t), the residual, by ``model``: ``bounded_random`` uniform in ||w|| <= residual_mps
+    (default: bound minus the current's largest norm), ``constant`` and ``none`` w = 0
+    (``none`` also requires still water). ``bound`` = alpha_bar >= max ||c|| + residual:
+    ||alpha|| <= alpha_bar always (eq. 6).
+    """
 
     model: str
     bound: float = 0.0
     substeps: int = 5
     current_mps: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    current: str = "steady"
+    current_turn_radps: float = 0.0
+    gust_mps: float = 0.0
+    gust_period_s: float = 60.0
+    residual_mps: float = -1.0  # -1: the default above
+
+    @property
+    def current_max_mps(self) -> float:
+        """max_t ||c(t)||."""
+        c = np.asarray(self.current_mps, dtype=float)
+        if self.current == "still":
+            return 0.0
+        if self.current == "gusty":
+            return float(np.linalg.norm(c)) + self.gust_mps
+        return float(np.linalg.norm(c))
+
+    @property
+    def current_rate_bound(self) -> float:
+        """A bound on ||c_dot(t)|| for the profile (exact for rotating and gusty)."""
+        if self.current == "rotating":
+            return abs(self.current_turn_radps) * float(np.hypot(*self.current_mps[:2]))
+        if self.current == "gusty":
+            return self.gust_mps * 2.0 * math.pi / self.gust_period_s
+        return 0.0
+
+    @property
+    def residual_bound(self) -> float:
+        """w_bar: ||w(t)|| <= w_bar."""
+        if self.model != "bounded_random":
+            return 0.0
+        if self.residual_mps >= 0:
+            return self.residual_mps
+        return max(0.0, self.bound - self.current_max_mps)
 
 
 @dataclass(frozen=True)
@@ -120,9 +166,12 @@ class TriggerConfig:
     fixed_interval_samples: int = 4
     event_threshold_m: float = 1.0
     reserve_samples: int = 0
+    # K_t of the vehicle's tracking feedback (1/s; k1 = k2), the `tube` rule's gain
+    track_gain: tuple[float, float, float] = (0.5, 0.5, 0.5)
 
 
 _MODELS = ("bounded_random", "constant", "none")
+_CURRENTS = ("still", "steady", "rotating", "gusty")
 _SOLVERS = ("fast", "ipopt")
 
 
@@ -188,6 +237,7 @@ class Scenario:
         """xi_f = {e^T P e <= rho_f} with |e_heading| <= omega_bar / k3 (the local law
         respects its yaw-rate limit there: Assumption 3's xi_f inside xi)."""
         e = np.asarray(x, dtype=float) - np.array(self.run.target_state)
+        e[2] = (e[2] + math.pi) % (2 * math.pi) - math.pi  # the same pose, the same error
         return bool(e @ self.P @ e <= self.rho_f and abs(e[2]) <= self.terminal_heading_max_rad)
 
     def with_overrides(self, **changes: Any) -> Scenario:
@@ -210,6 +260,7 @@ _VECTORS = {
     "ocp.input_weights": 3,
     "ocp.local_gain": 3,
     "ocp.state_box_m": 2,
+    "trigger.track_gain": 3,
 }
 
 
@@ -262,16 +313,42 @@ def _check(s: Scenario) -> None:
         raise ScenarioError("disturbance.model", f"must be one of {_MODELS}")
     if s.disturbance.bound < 0:
         raise ScenarioError("disturbance.bound", "must be >= 0")
-    if s.disturbance.model == "constant" and (
-            float(np.linalg.norm(s.disturbance.current_mps)) > s.disturbance.bound + 1e-12):
+    d = s.disturbance
+    if d.current not in _CURRENTS:
+        raise ScenarioError("disturbance.current", f"must be one of {_CURRENTS}")
+    if d.current == "still" and any(d.current_mps):
+        raise ScenarioError("disturbance.current_mps", "must be zero with current = 'still'")
+    if d.model == "none" and (d.current != "steady" and d.current != "still"
+                              or any(d.current_mps)):
+        raise ScenarioError("disturbance.model", "'none' is still water: set no current")
+    if d.current != "rotating" and d.current_turn_radps != 0:
+        raise ScenarioError("disturbance.current_turn_radps", "only with current = 'rotating'")
+    if d.current != "gusty" and d.gust_mps != 0:
+        raise ScenarioError("disturbance.gust_mps", "only with current = 'gusty'")
+    if d.gust_mps < 0:
+        raise ScenarioError("disturbance.gust_mps", "must be >= 0")
+    positive("disturbance.gust_period_s", d.gust_period_s)
+    if d.residual_mps < 0 and d.residual_mps != -1.0:
+        raise ScenarioError("disturbance.residual_mps", "must be >= 0")
+    if d.residual_mps > 0 and d.model != "bounded_random":
+        raise ScenarioError("disturbance.residual_mps", "only with model = 'bounded_random'")
+    if d.current_max_mps + d.residual_bound > d.bound + 1e-12:
         # the trigger rules and the tightening take alpha_bar = bound: it must hold
-        raise ScenarioError("disturbance.current_mps", "its norm must not exceed disturbance.bound")
+        what = "current_mps" if d.model == "constant" else "residual_mps"
+        raise ScenarioError(f"disturbance.{what}",
+                            "the current's largest norm plus the residual bound must not "
+                            f"exceed disturbance.bound ({d.current_max_mps:g} + "
+                            f"{d.residual_bound:g} > {d.bound:g})")
     positive("disturbance.substeps", s.disturbance.substeps)
     if s.run.period_ms % s.disturbance.substeps:
         raise ScenarioError("disturbance.substeps", "must divide the sample period in ms")
     positive("ocp.horizon_samples", s.ocp.horizon_samples)
-    if s.ocp.horizon_samples > 80:
-        raise ScenarioError("ocp.horizon_samples", "at most 80 (one trajectory frame)")
+    from protocol import MAX_SAMPLES_PER_FRAME
+
+    if s.ocp.horizon_samples > MAX_SAMPLES_PER_FRAME:
+        raise ScenarioError("ocp.horizon_samples",
+                            f"at most {MAX_SAMPLES_PER_FRAME} (one trajectory frame, "
+                            f"protocol.MAX_SAMPLES_PER_FRAME), got {s.ocp.horizon_samples}")
     for i, w in enumerate(s.ocp.state_weights + s.ocp.input_weights):
         positive("ocp.state_weights" if i < 3 else "ocp.input_weights", w)
     if s.ocp.input_weights[0] != s.ocp.input_weights[1]:
@@ -295,6 +372,10 @@ def _check(s: Scenario) -> None:
     positive("trigger.event_threshold_m", s.trigger.event_threshold_m)
     if s.trigger.reserve_samples < 0:
         raise ScenarioError("trigger.reserve_samples", "must be >= 0")
+    kt = s.trigger.track_gain
+    if kt[0] != kt[1] or not all(0 <= k * s.run.sample_period_s <= 1 for k in kt):
+        raise ScenarioError("trigger.track_gain",
+                            "k1 must equal k2 and each 0 <= k * dt <= 1")
     from model.link import PRESETS
 
     if s.link.preset not in PRESETS:

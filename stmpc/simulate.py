@@ -8,6 +8,7 @@ from __future__ import annotations
 import os
 import time
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -76,14 +77,18 @@ def run_inprocess(
     solver: str | None = None,
     fixed_interval: int | None = None,
     lead_ms: int = 0,
+    adversary: Any = None,
 ) -> RunResult:
     """Run one scenario, one policy, one disturbance seed, lockstep, in this process.
 
     ``lead_ms`` > 0 runs the real-time protocol (ask lead_ms before t_{n+1}, plan from the
-    predicted state) on a link that answers at once."""
+    predicted state) on a link that answers at once. ``adversary(vehicle)``, if given,
+    returns the plant's per-substep alpha function (``Plant.adversary``: tests)."""
     pol = make_policy(policy, scenario, fixed_interval) if isinstance(policy, str) else policy
     t0 = time.perf_counter()
     vehicle = Vehicle(scenario, seed, lead_ms=lead_ms)
+    if adversary is not None:
+        vehicle.plant.adversary = adversary(vehicle)
     controller = Controller(scenario, pol, solver, lead_ms=lead_ms)
     codecs = CodecPair(scenario)
     res = RunResult(scenario.name, pol.name, seed, vehicle.history, controller.records, 0, 0.0,

@@ -169,9 +169,11 @@ def test_structured_rule_under_worst_case_constant_disturbances(seed_scenario, c
     bound is built for). The bound holds, is used (not slack), and the promise is kept."""
     from dataclasses import replace
 
-    s = seed_scenario.with_overrides(disturbance=replace(
-        seed_scenario.disturbance, model="constant", current_mps=current))
-    r = run_inprocess(s, "structured", 0)
+    # The model is the seed's (||w|| <= 0.5, no current): a constant alpha is a residual
+    # the estimator cannot tell from a current, so the rule must cover it as w.
+    s = seed_scenario
+    r = run_inprocess(s, "structured", 0,
+                      adversary=lambda v: (lambda c: np.array(current, dtype=float)))
     checked, worst = _check_bounds(r, s.run.period_ms)
     assert checked > 10
     assert r.lyapunov_violations == 0 and r.lyapunov_checks >= 3
@@ -183,13 +185,9 @@ def test_structured_rule_under_worst_case_constant_disturbances(seed_scenario, c
 def test_structured_rule_with_delay_compensation(seed_scenario, current) -> None:
     """Real-time protocol in process: the vehicle asks 200 ms early, the controller plans from
     the predicted state; the bound (from the measurement on) and the promise still hold."""
-    from dataclasses import replace
-
     s = seed_scenario
-    if current is not None:
-        s = s.with_overrides(disturbance=replace(s.disturbance, model="constant",
-                                                 current_mps=current))
-    r = run_inprocess(s, "structured", 1, lead_ms=200)
+    adv = None if current is None else (lambda v: (lambda c: np.array(current, dtype=float)))
+    r = run_inprocess(s, "structured", 1, lead_ms=200, adversary=adv)
     assert r.in_terminal_set and r.lyapunov_violations == 0 and r.lyapunov_checks >= 3
     h = r.history
     for k in range(len(h.deviation_m)):
@@ -199,5 +197,5 @@ def test_structured_rule_with_delay_compensation(seed_scenario, current) -> None
         bound = r.bounds[(k - j) * s.run.period_ms]
         # plan index j is j samples + 200 ms after the measurement: take the next entry
         assert h.deviation_m[k] <= bound[min(j + 1, len(bound) - 1)] + 1e-5
-    lockstep = run_inprocess(s, "structured", 1)
+    lockstep = run_inprocess(s, "structured", 1, adversary=adv)
     assert r.solves >= lockstep.solves  # the delay costs triggers, it does not save them

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
 from model.kinematics import step_exact
 from model.scenario import Limits, Scenario
-from vehicle_sim.disturbance import disturbance_sequence
+from vehicle_sim.disturbance import current_sequence, disturbance_sequence
 
 __all__ = ["Plant", "enforce_limits"]
 
@@ -38,16 +40,22 @@ class Plant:
         self.k = 0
         self.j = 0
         self._alpha = disturbance_sequence(scenario, seed)
+        self._current = current_sequence(scenario, seed)
         self.substeps = scenario.disturbance.substeps
         self.h_s = scenario.dt / self.substeps
+        # optional: alpha chosen per substep from the current c (tests' PlanAdversary)
+        self.adversary: Callable[[np.ndarray], np.ndarray] | None = None
+        self.last_alpha = np.zeros(3)
 
     def substep(self, u: np.ndarray) -> np.ndarray:
         i = self.k * self.substeps + self.j
         if i >= len(self._alpha):
             samples = self.scenario.run.samples
             raise RuntimeError(f"plant stepped past the run's {samples} samples")
+        alpha = self._alpha[i] if self.adversary is None else self.adversary(self._current[i])
+        self.last_alpha = np.asarray(alpha, dtype=float)
         self.x = step_exact(self.x, enforce_limits(u, self.scenario.limits), self.h_s,
-                            self._alpha[i])
+                            self.last_alpha)
         self.j += 1
         if self.j == self.substeps:
             self.j = 0
