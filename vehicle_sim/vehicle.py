@@ -14,7 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from model.kinematics import local_law, rollout, rollout_pieces
+from model.current import prediction_current, rollout_current, rollout_pieces_current
+from model.kinematics import local_law, state_error, step_exact
 from model.scenario import Scenario
 from protocol import (
     InputTrajectory,
@@ -26,9 +27,15 @@ from protocol import (
     dequantize,
 )
 from vehicle_sim.buffer import TrajectoryBuffer
-from vehicle_sim.plant import Plant
+from vehicle_sim.estimator import CurrentEstimator
+from vehicle_sim.plant import Plant, enforce_limits
+from vehicle_sim.tracking import track_input
 
 __all__ = ["TRANSITIONS", "Vehicle", "VehicleHistory"]
+
+# Re-plan when the prediction's current would move by more than this (m/s and rad/s
+# together): the size of the smallest current worth a solve (see docs/theory.md 4.5).
+ESTIMATE_REPLAN = 0.05
 
 # The mode table: (mode, event) -> next mode. Events not listed leave the mode unchanged.
 TRANSITIONS: dict[tuple[Mode, str], Mode] = {
@@ -65,15 +72,17 @@ class VehicleHistory:
     modes: np.ndarray
     deviation_m: np.ndarray
     elapsed: np.ndarray
+    deviation_sub_m: np.ndarray | None = None  # (samples * substeps + 1,), NaN without a plan
 
     @classmethod
-    def empty(cls, samples: int) -> VehicleHistory:
+    def empty(cls, samples: int, substeps: int = 1) -> VehicleHistory:
         return cls(
             states=np.full((samples + 1, 3), np.nan),
             inputs=np.zeros((samples, 3)),
             modes=np.zeros(samples, dtype=np.int8),
             deviation_m=np.full(samples + 1, np.nan),
             elapsed=np.full(samples + 1, -1, dtype=np.int32),
+            deviation_sub_m=np.full(samples * substeps + 1, np.nan),
         )
 
 
@@ -107,7 +116,15 @@ class Vehicle:
         self._plan_start_k = -1
         self._plan: np.ndarray | None = None  # x_hat(t_k; t_n) for k >= n, shape (count+1, 3)
         self._sent: dict[int, np.ndarray] = {}  # time_ms -> state as published (float32)
-        self.history = VehicleHistory.empty(scenario.run.samples)
+        self.history = VehicleHistory.empty(scenario.run.samples, scenario.disturbance.substeps)
+        # the current (issue 10): estimated from every substep; the plan's prediction uses
+        # c_p of model.current, computed from the fields as sent (the controller does the same)
+        self.estimator = CurrentEstimator(scenario)
+        self._sent_current: dict[int, np.ndarray] = {}  # time_ms -> c_p of that state
+        self._plan_current = np.zeros(3)
+        self._plan_inputs: np.ndarray | None = None
+        self._nominal = np.zeros(3)  # x_hat at the current substep (for the deviation)
+        self.track_scale: list[float] = []  # s of each tracked sample (feedback share)
         self.history.states[0] = self.plant.x
         self.dry_samples = 0
         self.late = 0
@@ -152,9 +169,44 @@ class Vehicle:
             mode=self.mode,
             reason=reason,
             trajectory_id=self.trajectory_id,
+            **self._current_fields(),
         )
         self._sent[msg.time_ms] = np.array([msg.x_m, msg.y_m, msg.heading_rad])
+        self._sent_current[msg.time_ms] = prediction_current(
+            self.scenario, np.array(msg.current), msg.current_error_bound)
         return msg
+
+    def _current_fields(self) -> dict[str, int]:
+        """The estimate as sent; nothing (still water's 53 B frame) where it cannot narrow
+        the prior ||alpha|| <= alpha_bar (model.current: then c_p = 0 anyway)."""
+        c_hat, bound = self.estimator.estimate()
+        if self.estimator.count == 0 or bound > 2.5:
+            return {}
+        fields = VehicleState.current_fields(c_hat, bound)
+        sent = np.array([fields["current_x_cmps"], fields["current_y_cmps"],
+                         fields["current_heading_cradps"]]) / 100.0
+        if not np.any(prediction_current(self.scenario, sent,
+                                         fields["current_error_bound_c"] / 100.0)):
+            return {}
+        return fields
+
+    def _estimate_moved(self) -> bool:
+        """The current the plan was predicted with is off the one we would send now by more
+        than ESTIMATE_REPLAN: ask for a plan predicted with the new one (issue 10; the first
+        plan is made before anything was measured). In still water and the seed's random
+        residual the sent estimate gives c_p = 0 throughout, so this never fires there."""
+        f = self._current_fields()
+        sent = np.array([f.get("current_x_cmps", 0), f.get("current_y_cmps", 0),
+                         f.get("current_heading_cradps", 0)]) / 100.0
+        c_p = prediction_current(self.scenario, sent, f.get("current_error_bound_c", 0) / 100)
+        return float(np.linalg.norm(c_p - self._plan_current)) > ESTIMATE_REPLAN
+
+    def current_now(self) -> np.ndarray:
+        """c_p from the latest estimate (the local law's feed-forward)."""
+        c_hat, bound = self.estimator.estimate()
+        if self.estimator.count == 0:
+            return np.zeros(3)
+        return prediction_current(self.scenario, c_hat, bound)
 
     def status(self, reason: Reason) -> VehicleStatus:
         return VehicleStatus(
@@ -233,8 +285,11 @@ class Vehicle:
         assert anchor is not None
         anchor_ms, durations, prefix = anchor
         self.buffer.load(traj.start_ms, inputs)
-        start_x = rollout_pieces(self._sent[anchor_ms], durations, prefix)[-1]
-        self._plan = rollout(start_x, inputs, self.scenario.dt)
+        c_p = self._sent_current.get(anchor_ms, np.zeros(3))
+        start_x = rollout_pieces_current(self._sent[anchor_ms], durations, prefix, c_p)[-1]
+        self._plan = rollout_current(start_x, inputs, self.scenario.dt, c_p)
+        self._plan_inputs = inputs
+        self._plan_current = c_p
         self._plan_start_k = traj.start_ms // self.period_ms
         self._event("trajectory")
         return True
@@ -280,17 +335,34 @@ class Vehicle:
             return
         j = k - self._plan_start_k
         if 0 <= j < len(self._plan):
-            self.history.deviation_m[k] = float(np.linalg.norm(self.plant.x - self._plan[j]))
+            self.history.deviation_m[k] = float(np.linalg.norm(
+                state_error(self.plant.x, self._plan[j])))
             self.history.elapsed[k] = j
+
+    def _deviation_sub(self) -> None:
+        """||x - x_hat|| (heading wrapped) at this substep, x_hat the plan's nominal state."""
+        if self._plan is None or self.mode != Mode.MPC or self._plan_inputs is None:
+            return
+        j = self.k - self._plan_start_k
+        if not 0 <= j < len(self._plan_inputs):
+            return
+        tau = self.plant.j * self.plant.h_s
+        x_hat = step_exact(self._plan[j], self._plan_inputs[j], tau, self._plan_current) \
+            if self.plant.j else self._plan[j]
+        i = self.k * self.plant.substeps + self.plant.j
+        if self.history.deviation_sub_m is not None and i < len(self.history.deviation_sub_m):
+            self.history.deviation_sub_m[i] = float(np.linalg.norm(
+                state_error(self.plant.x, x_hat)))
+
 
     def _input(self) -> np.ndarray:
         if self.mode == Mode.LOCAL:
             target = np.array(self.scenario.run.target_state)
-            return local_law(self.plant.x, self.scenario.K, target)
+            return local_law(self.plant.x, self.scenario.K, target, self.current_now())
         if self.mode == Mode.MPC:
             u = self.buffer.input_at(self.time_ms)
             if u is not None:
-                return u
+                return self._tracked(u)
             if self.time_ms < self.buffer.start_ms:
                 # engaged from rest with delay compensation: the plan starts lead samples on,
                 # planned for zero velocity until then (see Controller._lead_inputs)
@@ -300,6 +372,23 @@ class Vehicle:
         elif self.mode == Mode.FAILSAFE and self.awaiting_ms is not None:
             self.dry_samples += 1
         return np.zeros(3)
+
+    def _tracked(self, u: np.ndarray) -> np.ndarray:
+        """TRACK: the plan's input rotated by the heading error, plus feedback within the
+        margin (vehicle_sim.tracking). Not while an answer is awaited over a lead: the
+        controller predicts that stretch under the plan's inputs as they are."""
+        if not self.flags & TrajectoryFlags.TRACK or self._plan is None:
+            return u
+        if self.lead_ms and self.awaiting_ms is not None:
+            return u
+        j = self.k - self._plan_start_k
+        if not 0 <= j < len(self._plan) - 1:
+            return u
+        out, scale, _ = track_input(self.plant.x, self._plan[j], u, self.scenario.limits,
+                                    np.array(self.scenario.trigger.track_gain),
+                                    self.scenario.dt)
+        self.track_scale.append(scale)
+        return out
 
     def tick(self) -> list[VehicleState | VehicleStatus]:
         """Advance one whole sample: apply the input for [t_k, t_k+1), then the checks."""
@@ -319,7 +408,11 @@ class Vehicle:
                 out.append(self._state(Reason.FAILSAFE_ENTERED))
             self.history.modes[self.k] = self.mode
             self.history.inputs[self.k] = self._u
+        before_x = self.plant.x.copy()
         self.plant.substep(self._u)
+        self.estimator.update(before_x, enforce_limits(self._u, self.scenario.limits),
+                              self.plant.x)
+        self._deviation_sub()
         if self.plant.j:
             out.extend(self._request_check())
             return out
@@ -357,10 +450,13 @@ class Vehicle:
         request = self._request_check()
         if request:
             return request
+        if (self.flags & TrajectoryFlags.TRACK and self._plan is not None
+                and self.awaiting_ms is None and self._estimate_moved()):
+            return [self._request(Reason.EVENT)]
         if self.flags & TrajectoryFlags.EVENT_CHECK and self._plan is not None:
             j = self.k - self._plan_start_k
             if 0 <= j < len(self._plan):
-                err = float(np.linalg.norm(x - self._plan[j]))
+                err = float(np.linalg.norm(state_error(x, self._plan[j])))
                 if err > self.event_threshold_m and self.awaiting_ms is None:
                     return [self._request(Reason.EVENT)]
         return []
