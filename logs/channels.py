@@ -22,10 +22,14 @@ from typing import Any
 import numpy as np
 
 from protocol import (
+    MAX_SAMPLES_PER_FRAME,
     Codec,
     InputTrajectory,
     Message,
+    Mode,
     ProtocolError,
+    Reason,
+    TrajectoryFlags,
     VehicleState,
     VehicleStatus,
     dequantize,
@@ -47,6 +51,7 @@ __all__ = [
     "direction",
     "frame_info",
     "message_kind",
+    "mirror_body",
     "mirror_json",
 ]
 
@@ -145,33 +150,33 @@ def decode_frame(frame: bytes) -> Message | None:
 
 
 # -- JSON mirror ---------------------------------------------------------------------------
+#
+# Rule: the mirror schemas are in the subset of JSON Schema that Foxglove's parser takes (each
+# `type` a single string, never a list; no `null`: a field without a value is absent, never
+# null), and strict: every field that is always there is `required`, no other field is allowed
+# (`additionalProperties: false`), and integers carry their wire bounds. tests/test_foxglove.py
+# checks every schema of a demo recording against that subset and every mirror message
+# against its schema with a real validator.
 
-def _frame_json(info: FrameInfo) -> dict[str, Any]:
-    return {
+def _frame_json(info: FrameInfo, size: int) -> dict[str, Any]:
+    head: dict[str, Any] = {
         "seq": info.seq,
         "system_id": info.system_id,
         "component_id": info.component_id,
         "msgid": info.msgid,
         "signed": info.signed,
-        "signing_timestamp": info.signing_timestamp,
-        "bytes": 0,  # filled in by mirror_json
+        "bytes": size,
     }
+    if info.signing_timestamp is not None:  # absent, not null, for an unsigned frame
+        head["signing_timestamp"] = info.signing_timestamp
+    return head
 
 
-def mirror_json(frame: bytes, box: np.ndarray | None = None) -> tuple[type, bytes] | None:
-    """(message type, JSON mirror) of one raw frame, or None if the frame does not decode.
-
-    ``box`` ([mu_bar, nu_bar, omega_bar], from the scenario) lets trajectory codes be given
-    as inputs in m/s and rad/s; without it only the codes are written.
-    """
-    message = decode_frame(frame)
-    info = frame_info(frame)
-    if message is None or info is None:
-        return None
-    head = _frame_json(info)
-    head["bytes"] = len(frame)
+def mirror_body(message: Message, box: np.ndarray | None = None) -> dict[str, Any]:
+    """The decoded fields of one message, as the mirror writes them (without ``frame``)."""
     body: dict[str, Any]
     if isinstance(message, VehicleState):
+        cx, cy, ch = message.current
         body = {
             "time_ms": message.time_ms,
             "t_s": message.time_ms / 1000,
@@ -183,6 +188,11 @@ def mirror_json(frame: bytes, box: np.ndarray | None = None) -> tuple[type, byte
             "reason": int(message.reason),
             "reason_name": message.reason.name,
             "trajectory_id": message.trajectory_id,
+            "run_id": message.run_id,
+            "request_id": message.request_id,
+            "lead_ms": message.lead_ms,
+            "current": {"x_mps": cx, "y_mps": cy, "heading_radps": ch,
+                        "error_bound": message.current_error_bound},
         }
     elif isinstance(message, InputTrajectory):
         body = {
@@ -196,6 +206,9 @@ def mirror_json(frame: bytes, box: np.ndarray | None = None) -> tuple[type, byte
             "flag_names": [f.name for f in type(message.flags) if f and f in message.flags],
             "event_threshold_cm": message.event_threshold_cm,
             "count": message.count,
+            "target_system": message.target_system,
+            "run_id": message.run_id,
+            "request_id": message.request_id,
             "codes": list(message.codes),
         }
         if box is not None and message.count:
@@ -219,79 +232,142 @@ def mirror_json(frame: bytes, box: np.ndarray | None = None) -> tuple[type, byte
             "refused_frames": message.refused_frames,
             "trajectories_accepted": message.trajectories_accepted,
             "trajectories_ignored": message.trajectories_ignored,
+            "run_id": message.run_id,
+            "failsafe_entries": message.failsafe_entries,
         }
-    body["frame"] = head
+    return body
+
+
+def mirror_json(frame: bytes, box: np.ndarray | None = None) -> tuple[type, bytes] | None:
+    """(message type, JSON mirror) of one raw frame, or None if the frame does not decode.
+
+    ``box`` ([mu_bar, nu_bar, omega_bar], from the scenario) lets trajectory codes be given
+    as inputs in m/s and rad/s; without it only the codes are written.
+    """
+    message = decode_frame(frame)
+    info = frame_info(frame)
+    if message is None or info is None:
+        return None
+    body = mirror_body(message, box)
+    body["frame"] = _frame_json(info, len(frame))
     return type(message), json.dumps(body, separators=(",", ":")).encode()
 
 
-def _schema(title: str, description: str, properties: dict[str, Any]) -> bytes:
-    frame = {
-        "type": "object",
-        "description": "MAVLink 2 header and signature block (not verified)",
-        "properties": {
-            "seq": {"type": "integer"},
-            "system_id": {"type": "integer"},
-            "component_id": {"type": "integer"},
-            "msgid": {"type": "integer"},
-            "signed": {"type": "boolean"},
-            "signing_timestamp": {"type": ["integer", "null"],
-                                  "description": "10 us units since 2015-01-01 UTC"},
-            "bytes": {"type": "integer", "description": "frame length on the wire"},
-        },
-    }
+def _int(bits: int, description: str = "", signed: bool = False) -> dict[str, Any]:
+    lo, hi = (-(2 ** (bits - 1)), 2 ** (bits - 1) - 1) if signed else (0, 2**bits - 1)
+    out: dict[str, Any] = {"type": "integer", "minimum": lo, "maximum": hi}
+    if description:
+        out["description"] = description
+    return out
+
+
+def _num(description: str = "", minimum: float | None = None) -> dict[str, Any]:
+    out: dict[str, Any] = {"type": "number"}
+    if minimum is not None:
+        out["minimum"] = minimum
+    if description:
+        out["description"] = description
+    return out
+
+
+def _obj(properties: dict[str, Any], optional: tuple[str, ...] = (),
+         description: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {"type": "object"}
+    if description:
+        out["description"] = description
+    out["properties"] = properties
+    out["required"] = [k for k in properties if k not in optional]
+    out["additionalProperties"] = False
+    return out
+
+
+def _names(enum: type, description: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {"type": "string", "enum": [m.name for m in enum]}
+    if description:
+        out["description"] = description
+    return out
+
+
+_FRAME = _obj({
+    "seq": _int(8),
+    "system_id": _int(8),
+    "component_id": _int(8),
+    "msgid": _int(24),
+    "signed": {"type": "boolean"},
+    "signing_timestamp": _int(48, "10 us units since 2015-01-01 UTC; absent if unsigned"),
+    "bytes": _int(16, "frame length on the wire"),
+}, optional=("signing_timestamp",), description="MAVLink 2 header and signature block (not verified)")
+
+_INPUT = _obj({
+    "surge_mps": _num("mu, body frame, m/s"),
+    "sway_mps": _num("nu, body frame, m/s"),
+    "yaw_rate_radps": _num("omega, rad/s"),
+})
+
+
+def _schema(title: str, description: str, body: dict[str, Any]) -> bytes:
     schema = {
         "$schema": "https://json-schema.org/draft/2020-12/schema",
         "title": title,
-        "description": description,
-        "type": "object",
-        "properties": {**properties, "frame": frame},
+        **_obj({**body["properties"], "frame": _FRAME},
+               optional=tuple(k for k in body["properties"] if k not in body["required"]),
+               description=description),
     }
     return json.dumps(schema, indent=1).encode()
 
 
-_INT = {"type": "integer"}
-_NUM = {"type": "number"}
-_STR = {"type": "string"}
-_INPUT = {
-    "type": "object",
-    "properties": {
-        "surge_mps": {"type": "number", "description": "mu, body frame, m/s"},
-        "sway_mps": {"type": "number", "description": "nu, body frame, m/s"},
-        "yaw_rate_radps": {"type": "number", "description": "omega, rad/s"},
-    },
-}
+_T_S = _num("vehicle clock, s since the run's epoch", minimum=0)
 
 MIRROR_SCHEMAS: dict[type, tuple[str, bytes]] = {
     VehicleState: ("stmpc.VehicleState", _schema(
-        "VehicleState", "Vehicle to controller: the measured state at a trigger (world frame)", {
-            "time_ms": {**_INT, "description": "vehicle clock, ms since the run's epoch"},
-            "t_s": {**_NUM, "description": "time_ms / 1000"},
-            "x_m": {**_NUM, "description": "world frame, m"},
-            "y_m": {**_NUM, "description": "world frame, m"},
-            "heading_rad": {**_NUM, "description": "world frame, rad"},
-            "mode": _INT, "mode_name": _STR, "reason": _INT, "reason_name": _STR,
-            "trajectory_id": _INT,
-        })),
+        "stmpc.VehicleState", "Vehicle to controller: the measured state at a trigger (world frame)",
+        _obj({
+            "time_ms": _int(32, "vehicle clock, ms since the run's epoch"),
+            "t_s": _T_S,
+            "x_m": _num("world frame (north), m"),
+            "y_m": _num("world frame (east), m"),
+            "heading_rad": _num("world frame, rad"),
+            "mode": _int(8), "mode_name": _names(Mode),
+            "reason": _int(8), "reason_name": _names(Reason),
+            "trajectory_id": _int(16),
+            "run_id": _int(32), "request_id": _int(16),
+            "lead_ms": _int(16, "plan from the state predicted this far ahead"),
+            "current": _obj({
+                "x_mps": _num("estimated current, world x, m/s"),
+                "y_mps": _num("estimated current, world y, m/s"),
+                "heading_radps": _num("estimated current, heading rate, rad/s"),
+                "error_bound": _num("bound on the estimate's error; 0 = no estimate", 0),
+            }),
+        }))),
     InputTrajectory: ("stmpc.InputTrajectory", _schema(
-        "InputTrajectory", "Controller to vehicle: packed inputs for [start_ms, next_trigger_ms)", {
-            "trajectory_id": _INT,
-            "start_ms": {**_INT, "description": "t_n, vehicle clock ms"},
-            "t_s": {**_NUM, "description": "start_ms / 1000"},
-            "period_ms": _INT,
-            "next_trigger_ms": {**_INT, "description": "t_{n+1}, vehicle clock ms"},
-            "interval_s": {**_NUM, "description": "t_{n+1} - t_n, s"},
-            "flags": _INT, "flag_names": {"type": "array", "items": _STR},
-            "event_threshold_cm": _INT,
-            "count": {**_INT, "description": "input samples"},
-            "codes": {"type": "array", "items": _INT, "description": "int8, sample-major"},
+        "stmpc.InputTrajectory",
+        "Controller to vehicle: packed inputs for [start_ms, next_trigger_ms)",
+        _obj({
+            "trajectory_id": _int(16),
+            "start_ms": _int(32, "t_n, vehicle clock ms"),
+            "t_s": _T_S,
+            "period_ms": _int(16),
+            "next_trigger_ms": _int(32, "t_{n+1}, vehicle clock ms"),
+            "interval_s": _num("t_{n+1} - t_n, s", 0),
+            "flags": _int(8), "flag_names": {"type": "array", "items": _names(TrajectoryFlags)},
+            "event_threshold_cm": _int(16),
+            "count": {**_int(8, "input samples"), "maximum": MAX_SAMPLES_PER_FRAME},
+            "target_system": _int(8, "the vehicle's MAVLink system id"),
+            "run_id": _int(32), "request_id": _int(16),
+            "codes": {"type": "array", "maxItems": 3 * MAX_SAMPLES_PER_FRAME,
+                      "items": {"type": "integer", "minimum": -127, "maximum": 127},
+                      "description": "int8, sample-major"},
             "inputs": {"type": "array", "items": _INPUT, "description": "codes * box / 127"},
             "first_input": _INPUT,
-        })),
+        }, optional=("inputs", "first_input")))),
     VehicleStatus: ("stmpc.VehicleStatus", _schema(
-        "VehicleStatus", "Vehicle counters, at mode changes and at the end of a run", {
-            "time_ms": _INT, "t_s": _NUM,
-            "mode": _INT, "mode_name": _STR, "reason": _INT, "reason_name": _STR,
-            "samples": _INT, "dry_samples": _INT, "refused_frames": _INT,
-            "trajectories_accepted": _INT, "trajectories_ignored": _INT,
-        })),
+        "stmpc.VehicleStatus", "Vehicle counters, at mode changes and at the end of a run",
+        _obj({
+            "time_ms": _int(32), "t_s": _T_S,
+            "mode": _int(8), "mode_name": _names(Mode),
+            "reason": _int(8), "reason_name": _names(Reason),
+            "samples": _int(32), "dry_samples": _int(32), "refused_frames": _int(32),
+            "trajectories_accepted": _int(16), "trajectories_ignored": _int(16),
+            "run_id": _int(32), "failsafe_entries": _int(16),
+        }))),
 }

@@ -62,6 +62,7 @@ class Recording:
 
     frames : raw frames of every ``mavlink2`` channel, in log-time order.
     mirrors : messages on the JSON mirror channels, per topic.
+    views : messages on the Foxglove view channels (logs.foxglove), per topic.
     metadata : the ``stmpc`` metadata record (scenario, policy, seed, versions, ...).
     statistics : the summary's Statistics record; None for a file that was not finished.
     complete : False if the file ends without a footer (its writer was killed).
@@ -70,6 +71,7 @@ class Recording:
     path: Path
     frames: list[Frame] = field(default_factory=list)
     mirrors: Counter[str] = field(default_factory=Counter)
+    views: Counter[str] = field(default_factory=Counter)
     metadata: dict[str, str] = field(default_factory=dict)
     channels: dict[str, dict[str, str]] = field(default_factory=dict)
     topics: dict[int, str] = field(default_factory=dict)  # channel id -> topic
@@ -82,7 +84,7 @@ class Recording:
         st = self.statistics
         if st is None:
             return None
-        counted = Counter(f.key for f in self.frames) + self.mirrors
+        counted = Counter(f.key for f in self.frames) + self.mirrors + self.views
         per_channel = {cid: st.channel_message_counts.get(cid, 0) for cid in self.topics}
         return (st.message_count == sum(counted.values())
                 and all(counted[self.topics[cid]] == n for cid, n in per_channel.items()))
@@ -175,5 +177,7 @@ def _add(rec: Recording, channel: Channel, message: Message) -> None:
     if channel.message_encoding == MESSAGE_ENCODING:
         rec.frames.append(Frame(channel.topic, message.log_time, message.publish_time,
                                 message.sequence, bytes(message.data)))
-    else:
+    elif channel.message_encoding == "json":
         rec.mirrors[channel.topic] += 1
+    else:
+        rec.views[channel.topic] += 1

@@ -10,6 +10,10 @@ Rules:
   :func:`logs.reader.read_recording`, which stops at the torn tail.
 * The file is always finished: :class:`McapLog` is a context manager, and :meth:`finish` is
   idempotent.
+* Beside each raw channel and its JSON mirror, the Foxglove view (:mod:`logs.foxglove`):
+  pose, plan, scene, transforms and mode log in Foxglove's well-known schemas, encoded by the
+  Foxglove SDK and written here with its schema records (the SDK's own MCAP writer cannot
+  share a file with this one).
 """
 
 from __future__ import annotations
@@ -36,6 +40,7 @@ from logs.channels import (
     message_kind,
     mirror_json,
 )
+from logs.foxglove import FoxgloveView, ViewMessage
 
 __all__ = ["METADATA_NAME", "PROFILE", "McapLog"]
 
@@ -66,6 +71,9 @@ class McapLog:
         The longest a message waits in memory before it is on disk.
     mirrors : bool
         Write the JSON mirror channels.
+    views : bool
+        Write the Foxglove view channels (:mod:`logs.foxglove`); the scenario for the plan,
+        ξ_f and the target is read from ``metadata["scenario_toml"]`` when present.
     clock : callable
         Monotonic seconds, for the flush deadline.
 
@@ -79,7 +87,8 @@ class McapLog:
 
     def __init__(self, path: str | Path, *, metadata: dict[str, str] | None = None,
                  box: np.ndarray | None = None, max_unflushed_s: float = 0.5,
-                 mirrors: bool = True, clock: Callable[[], float] = time.monotonic) -> None:
+                 mirrors: bool = True, views: bool = True,
+                 clock: Callable[[], float] = time.monotonic) -> None:
         if max_unflushed_s <= 0:
             raise ValueError("max_unflushed_s must be > 0")
         self.path = Path(path)
@@ -100,6 +109,9 @@ class McapLog:
         self._raw: dict[str, int] = {}
         self._mirror: dict[tuple[str, type], int] = {}
         self._mirror_schemas: dict[type, int] = {}
+        self._view = FoxgloveView(_scenario(metadata)) if views else None
+        self._view_channels: dict[str, int] = {}
+        self._view_schemas: dict[str, int] = {}
         self._sequence: Counter[str] = Counter()
         self.messages: Counter[str] = Counter()
         self.bytes: Counter[str] = Counter()
@@ -158,6 +170,12 @@ class McapLog:
                                          publish, sequence=seq)
             elif self._mirrors:
                 self.undecoded += 1
+            if self._view is not None:
+                for vm in self._view.feed(key, data, log_time_ns):
+                    channel = self._view_channel(vm)
+                    self._writer.add_message(channel, vm.log_time_ns, vm.data, vm.log_time_ns,
+                                             sequence=self._sequence[vm.topic])
+                    self._sequence[vm.topic] += 1
             if self._deadline is None:
                 self._deadline = self._clock() + self._max_unflushed_s
                 self._lock.notify_all()  # the flusher, among any wait_flushed callers
@@ -178,6 +196,18 @@ class McapLog:
             topic += "/" + kind.__name__
         channel = self._mirror[(key, kind)] = self._writer.register_channel(
             topic, "json", schema, {"direction": direction(key), "mirror_of": key})
+        return channel
+
+    def _view_channel(self, vm: ViewMessage) -> int:
+        channel = self._view_channels.get(vm.topic)
+        if channel is not None:
+            return channel
+        name, encoding, data = vm.schema
+        schema = self._view_schemas.get(name)
+        if schema is None:
+            schema = self._view_schemas[name] = self._writer.register_schema(name, encoding, data)
+        channel = self._view_channels[vm.topic] = self._writer.register_channel(
+            vm.topic, vm.message_encoding, schema, {"view": "foxglove", "derived_from": "stmpc/**"})
         return channel
 
     def flush(self) -> None:
@@ -251,6 +281,20 @@ class McapLog:
                 "undecoded": self.undecoded,
                 "log_span_s": span,
             }
+
+
+def _scenario(metadata: dict[str, str] | None) -> Any | None:
+    text = (metadata or {}).get("scenario_toml")
+    if not text:
+        return None
+    import tomllib
+
+    from model.scenario import ScenarioError, parse_scenario
+
+    try:
+        return parse_scenario(tomllib.loads(text))
+    except (ScenarioError, tomllib.TOMLDecodeError):
+        return None  # the view draws what needs no scenario
 
 
 def _kind_name(key: str) -> str:

@@ -129,11 +129,13 @@ def _sizes_section() -> str:
     one = wire_size(typical_trajectory(1), signed=False) - 3
     longest = typical_trajectory(MAX_SAMPLES_PER_FRAME)
     state = wire_size(typical_state(), signed=True)
-    lines += ["", f"A trajectory of n samples is {one} + 3n bytes unsigned, "
-              f"{one + SIGNATURE_LEN} + 3n signed; the longest ({MAX_SAMPLES_PER_FRAME} samples) "
-              f"is {wire_size(longest, signed=False)} / {wire_size(longest, signed=True)}. "
-              f"At 100 bit/s a signed state takes {state * 8 / 100:.1f} s and a signed "
-              f"5-sample trajectory {wire_size(typical_trajectory(5), signed=True) * 8 / 100:.1f} s."]
+    five = wire_size(typical_trajectory(5), signed=True)
+    lines += ["", (f"A trajectory of n samples is {one} + 3n bytes unsigned, "
+                   f"{one + SIGNATURE_LEN} + 3n signed; the longest ({MAX_SAMPLES_PER_FRAME} "
+                   f"samples) is {wire_size(longest, signed=False)} / "
+                   f"{wire_size(longest, signed=True)}. At 100 bit/s a signed state takes "
+                   f"{state * 8 / 100:.1f} s and a signed 5-sample trajectory "
+                   f"{five * 8 / 100:.1f} s.")]
     return "\n".join(lines)
 
 

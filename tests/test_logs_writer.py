@@ -229,4 +229,9 @@ def test_a_recording_reads_from_a_stream(tmp_path: Path) -> None:
     path = tmp_path / "run.mcap"
     _write(path, _frames(3))
     reader = make_reader(io.BytesIO(path.read_bytes()))
-    assert sum(1 for _ in reader.iter_messages()) == 2 * 7
+    messages = [ch for _, ch, _ in reader.iter_messages()]
+    assert sum(1 for ch in messages if ch.message_encoding in ("json", MESSAGE_ENCODING)) == 2 * 7
+    # the Foxglove view (logs.foxglove): a pose and a transform per state, a plan per solve
+    # when the scenario is known (not here), the scene, one log line per mode change
+    poses = sum(1 for ch in messages if ch.topic == "/auv1/pose")
+    assert poses == 3

@@ -31,7 +31,7 @@ def test_a_typed_size_is_caught() -> None:
     bad = text.replace(good, good.replace("Payload at most 28 bytes", "Payload at most 24 bytes"))
     assert bad != text and render_doc(bad) == text
     out = subprocess.run([sys.executable, "-m", "protocol.sizes", "--check-doc", str(DOC)],
-                         cwd=ROOT, capture_output=True, text=True)
+                         cwd=ROOT, capture_output=True, text=True, check=False)
     assert out.returncode == 0, out.stderr
 
 

@@ -1,0 +1,176 @@
+"""A demo recording is what Foxglove opens and draws (#12).
+
+* The mirror schemas are in the JSON-schema subset Foxglove's parser takes (one string `type`,
+  no null, `required`, `additionalProperties: false`, integer bounds), and every mirror message
+  validates against its schema (jsonschema, a real validator).
+* The well-known channels carry the Foxglove SDK's own schema records, and `@mcap/core` (npm,
+  run with node) reads them back: schema names, counts, and poses equal to the recorded states.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import foxglove.messages as fm
+import jsonschema
+import pytest
+from mcap.reader import make_reader
+
+from logs.channels import MIRROR_SCHEMAS
+from logs.reader import read_recording
+from protocol import InputTrajectory, VehicleState
+from stmpc.demo import DemoConfig, run_demo
+from tests.thirdparty import run_node
+
+TYPES = {"object", "array", "string", "number", "integer", "boolean"}
+WELL_KNOWN = {
+    "/auv1/pose": "foxglove.PoseInFrame",
+    "/auv1/plan": "foxglove.PosesInFrame",
+    "/auv1/scene": "foxglove.SceneUpdate",
+    "/tf": "foxglove.FrameTransform",
+    "/log": "foxglove.Log",
+}
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict[str, Any], Path]:
+    out = tmp_path_factory.mktemp("fox")
+    summary = run_demo(DemoConfig(out_dir=str(out)))
+    return summary, Path(summary["mcap"])
+
+
+def subset_errors(node: Any, path: str = "$") -> list[str]:
+    """Where a schema leaves the subset of JSON Schema that Foxglove documents and parses."""
+    errors: list[str] = []
+    if not isinstance(node, dict):
+        return [f"{path}: not an object"]
+    t = node.get("type")
+    if not isinstance(t, str) or t not in TYPES:
+        errors.append(f"{path}: type {t!r} is not one string of {sorted(TYPES)}")
+    if "null" in json.dumps(node.get("type")) or node.get("default", 0) is None:
+        errors.append(f"{path}: null")
+    for k in ("anyOf", "oneOf", "allOf", "$ref", "patternProperties"):
+        if k in node:
+            errors.append(f"{path}: {k}")
+    if t == "object":
+        props = node.get("properties")
+        if not isinstance(props, dict) or not props:
+            errors.append(f"{path}: object without properties")
+            props = {}
+        req = node.get("required")
+        if not isinstance(req, list) or not req or not set(req) <= set(props):
+            errors.append(f"{path}: required {req!r} is not a non-empty subset of properties")
+        if node.get("additionalProperties") is not False:
+            errors.append(f"{path}: additionalProperties is not false")
+        for name, sub in props.items():
+            errors += subset_errors(sub, f"{path}.{name}")
+    elif t == "array":
+        errors += subset_errors(node.get("items"), f"{path}[]")
+    elif t == "integer" and not ("minimum" in node and "maximum" in node):
+        errors.append(f"{path}: integer without bounds")
+    return errors
+
+
+def test_the_subset_check_can_fail() -> None:
+    """The schema the issue found Foxglove rejecting is flagged, and so is a permissive one."""
+    old = {"type": "object", "properties": {"signing_timestamp": {"type": ["integer", "null"]}}}
+    errors = subset_errors(old)
+    assert any("signing_timestamp: type" in e for e in errors)
+    assert any("additionalProperties" in e for e in errors)
+    assert any("required" in e for e in errors)
+
+
+def test_every_schema_in_a_demo_recording_is_in_the_subset(demo: tuple[dict, Path]) -> None:
+    _, path = demo
+    checked = 0
+    with path.open("rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None
+        validators = {}
+        for channel in summary.channels.values():
+            schema = summary.schemas[channel.schema_id]
+            if schema.encoding != "jsonschema":
+                continue
+            doc = json.loads(schema.data)
+            assert subset_errors(doc) == [], schema.name
+            jsonschema.Draft202012Validator.check_schema(doc)
+            validators[channel.id] = jsonschema.Draft202012Validator(doc)
+            checked += 1
+        assert checked == 3  # state, trajectory, status
+        messages = 0
+        for _, channel, message in reader.iter_messages():
+            if channel.id in validators:
+                validators[channel.id].validate(json.loads(message.data))
+                messages += 1
+    assert messages > 0
+    # every schema the package defines is in the subset, not only those this run used
+    for name, data in MIRROR_SCHEMAS.values():
+        assert subset_errors(json.loads(data)) == [], name
+
+
+def test_the_well_known_channels_are_the_sdks_own(demo: tuple[dict, Path]) -> None:
+    _, path = demo
+    with path.open("rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None
+    seen = {}
+    for channel in summary.channels.values():
+        schema = summary.schemas[channel.schema_id]
+        if channel.message_encoding != "protobuf":
+            continue
+        sdk = getattr(fm, schema.name.removeprefix("foxglove.")).get_schema()
+        assert (schema.name, schema.encoding, schema.data) == (sdk.name, sdk.encoding, sdk.data)
+        seen[channel.topic] = schema.name
+    assert seen == WELL_KNOWN
+
+
+def _heading(q: dict[str, float]) -> float:
+    assert abs(q["x"]) < 1e-12 and abs(q["y"]) < 1e-12  # a pure yaw
+    return 2 * math.atan2(q["z"], q["w"])
+
+
+def test_mcap_core_reads_poses_equal_to_the_recorded_states(demo: tuple[dict, Path]) -> None:
+    summary, path = demo
+    out = run_node("read_mcap.mjs", str(path))
+    assert out.returncode == 0, out.stderr
+    got = json.loads(out.stdout)
+    by_topic = {c["topic"]: c for c in got["channels"]}
+    for topic, name in WELL_KNOWN.items():
+        assert by_topic[topic]["schemaName"] == name
+        assert by_topic[topic]["messageEncoding"] == "protobuf"
+    rec = read_recording(path)
+    assert got["statisticsMessageCount"] == rec.statistics.message_count
+    states = [m for m in (f.decode() for f in rec.frames_on("state"))
+              if isinstance(m, VehicleState)]
+    poses = [m["msg"] for m in got["messages"] if m["topic"] == "/auv1/pose"]
+    assert len(poses) == len(states) > 3
+    for pose, s in zip(poses, states, strict=True):
+        assert pose["frame_id"] == "world"
+        assert (pose["pose"]["position"]["x"], pose["pose"]["position"]["y"]) == (s.x_m, s.y_m)
+        assert math.isclose(_heading(pose["pose"]["orientation"]), s.heading_rad, abs_tol=1e-9)
+    # transform world -> auv1 at each state, plus the fixed enu -> world
+    tfs = [m["msg"] for m in got["messages"] if m["topic"] == "/tf"]
+    assert [t["child_frame_id"] for t in tfs].count("auv1") == len(states)
+    assert tfs[0]["parent_frame_id"] == "enu" and tfs[0]["child_frame_id"] == "world"
+    # one plan per solve, each starting at the state it answers (no lead in lockstep)
+    solves = {(t.trajectory_id, t.start_ms) for t in (f.decode() for f in rec.frames_on("trajectory"))
+              if isinstance(t, InputTrajectory) and t.count}
+    plans = [m["msg"] for m in got["messages"] if m["topic"] == "/auv1/plan"]
+    assert len(plans) == len(solves) == summary["solves"]
+    by_time = {s.time_ms: s for s in states}
+    for plan, start in zip(plans, sorted(t for _, t in solves), strict=True):
+        first = plan["poses"][0]["position"]
+        assert (first["x"], first["y"]) == (by_time[start].x_m, by_time[start].y_m)
+    # a log line per mode change the vehicle made, after the line for the first state
+    logs = [m["msg"]["message"] for m in got["messages"] if m["topic"] == "/log"]
+    changes = [tuple(line.split("mode ")[1].split(" (")[0].split(" -> ")) for line in logs[1:]]
+    assert changes == [(a, b) for _, a, b, _ in summary["vehicle"]["transitions"]]
+    # the scene: the vehicle, xi_f, the target, one marker per trigger
+    ids = {e["id"] for m in got["messages"] if m["topic"] == "/auv1/scene"
+           for e in m["msg"]["entities"]}
+    assert {"auv1/vehicle", "auv1/xi_f", "auv1/target"} <= ids
+    assert len([i for i in ids if i.startswith("auv1/trigger/")]) == summary["solves"]
