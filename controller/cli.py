@@ -47,6 +47,8 @@ def add_controller_parser(sub: Any) -> argparse.ArgumentParser:
                    help="exit after S seconds with no vehicle (while the bus is connected)")
     f.add_argument("--forget-after", type=positive_float, default=30.0, metavar="S",
                    help="a vehicle gone this long is forgotten")
+    f.add_argument("--prebuild", type=positive_int, default=None, metavar="N",
+                   help="build N controllers ahead, before vehicles announce themselves")
     c.set_defaults(func=controller_main)
     return c
 

@@ -68,6 +68,7 @@ class FleetOptions:
     forget_after_s: float = 30.0
     time_scale: float = 1.0
     log_overload: bool = True
+    prebuild: int = 0  # Controllers built ahead, before vehicles announce themselves
 
 
 @dataclass
@@ -246,29 +247,61 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
         if ready is not None:
             ready.set()
 
-        def admit(vid: str) -> _Served | None:
+        building: set[str] = set()
+        build_q: queue.Queue[str] = queue.Queue()
+        spares: list[Controller] = []
+
+        def builder() -> None:
+            """Controllers are built here, not in the loop (~30 ms of CasADi each): a vehicle
+            is told a controller is there (its token) only once its Controller exists."""
+            while not closing[0]:
+                try:
+                    vid = build_q.get(timeout=0.02 if len(spares) < opts.prebuild else 0.5)
+                except queue.Empty:
+                    if len(spares) < opts.prebuild:
+                        spares.append(new_controller(opts.lead_ms or 0))
+                    continue
+                c = spares.pop() if spares else new_controller(opts.lead_ms or 0)
+                events.put(("built", vid, c, 0.0))
+
+        threading.Thread(target=builder, name="build", daemon=True).start()
+
+        def admit(vid: str) -> None:
+            """A vehicle announced itself: check its id, have its Controller built."""
+            if vid in building:
+                return
             try:
                 validate_vehicle_id(vid)
             except ValueError as exc:  # (IdentityError is one)
                 report.bad_ids.append(vid)
                 print(f"stmpc: controller --fleet: {exc}; not served", file=sys.stderr)
-                return None
+                return
             ctrl_key = f"stmpc/{vid}/alive/controller"
             if alive_elsewhere(session, ctrl_key, timeout_s=0.5):
                 report.duplicates_refused.append(vid)
                 print(f"stmpc: controller --fleet: {vid!r} already has a controller "
                       f"({ctrl_key} is alive); not served", file=sys.stderr)
-                return None
+                return
+            building.add(vid)
+            build_q.put(vid)
+
+        def serve(vid: str, controller: Controller) -> None:
+            """Its Controller is built: publisher, codec, and the token the vehicle waits for."""
+            building.discard(vid)
+            ctrl_key = f"stmpc/{vid}/alive/controller"
             key = None if fleet_key is None else derive_key(fleet_key, vid)
             codec = Codec(system_id=CONTROLLER_SYSID, key=key, clock=time.time,
                           require_signed=key is not None, limits=limits)
             pub = session.declare_publisher(f"stmpc/{vid}/trajectory", express=True,
                                             congestion_control=zenoh.CongestionControl.BLOCK)
             token = session.liveliness().declare_token(ctrl_key)
-            s = _Served(vid, new_controller(opts.lead_ms or 0), codec, pub, token)
-            served[vid] = s
+            s = _Served(vid, controller, codec, pub, token)
+            old = report.vehicles.get(vid)
+            if old is not None:  # forgotten and back: its figures go on
+                s.figures = old
+            with cv:
+                served[vid] = s
             report.vehicles[vid] = s.figures
-            return s
 
         def forget(s: _Served) -> None:
             with cv:
@@ -296,7 +329,9 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
             now = time.monotonic()
             if kind == "stop":
                 break
-            if kind == "alive":
+            if kind == "built":
+                serve(vid, value)
+            elif kind == "alive":
                 s = served.get(vid)
                 if value:
                     if s is None:
@@ -410,7 +445,8 @@ def fleet_main(a: Any) -> int:
     opts = FleetOptions(policy=a.policy, solver=a.solver, fixed_interval=a.fixed_interval,
                         lead_ms=a.lead_ms or None, key_path=a.key, unsigned=a.unsigned,
                         workers=a.workers or 0, runs=a.runs or 0, until_idle_s=a.until_idle,
-                        forget_after_s=a.forget_after, time_scale=a.time_scale)
+                        forget_after_s=a.forget_after, time_scale=a.time_scale,
+                        prebuild=a.prebuild or 0)
     report = run_fleet_controller(scenario, options_from_args(a), opts, stop)
     sys.stdout.write(report.to_json() + "\n")
     return 0

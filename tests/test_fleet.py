@@ -188,7 +188,7 @@ def test_router_killed_and_restarted_mid_run_the_run_completes(fleet) -> None:
     """Real time (x0.2): the router dies (SIGKILL) after the first plans; vehicles go to
     failsafe, the controller waits, a new router on the same port, and the run completes."""
     router = fleet.start_router()
-    ctrl = fleet.controller("--runs", "2", "--lead-ms", "200", "--time-scale", "0.2")
+    ctrl = fleet.controller("--runs", "2", "--time-scale", "0.2")  # lead: the states' own
     sim = fleet.sim("--vehicles", "2", "--realtime", "--time-scale", "0.2", "--lead-ms", "200")
     # mid-run: wait until both vehicles have a plan (their trigger requests are on the bus)
     assert _wait_states(fleet.endpoint, 4), sim.stderr()

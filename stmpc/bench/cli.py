@@ -7,7 +7,7 @@ import json
 import sys
 from typing import Any
 
-from bus.args import positive_float, positive_int, probability
+from bus.args import CliError, positive_float, positive_int, probability
 from bus.cli import link_preset, scenario_arg, scenario_name
 from controller.cli import policy_list, policy_name
 
@@ -55,6 +55,29 @@ def _codec(a: argparse.Namespace) -> int:
     return _emit(run_codec_bench(a.count, signed=not a.unsigned), a.json)
 
 
+def _fleet(a: argparse.Namespace) -> int:
+    from stmpc.bench.fleet import run_fleet_bench, run_overload
+
+    try:
+        sizes = [int(v) for v in a.vehicles.split(",") if v.strip()]
+    except ValueError:
+        sizes = []
+    if not sizes or min(sizes) < 1:
+        raise CliError(f"--vehicles {a.vehicles!r}: a comma list of positive integers")
+    if a.overload:
+        return _emit(run_overload(sizes[0], a.time_scale, a.lead_ms), a.json)
+    return _emit(run_fleet_bench(sizes, a.time_scale, a.lead_ms,
+                                 progress=lambda m: print(m, file=sys.stderr, flush=True)),
+                 a.json)
+
+
+def _channel(a: argparse.Namespace) -> int:
+    from stmpc.bench.channel import run_channel_bench
+
+    return _emit(run_channel_bench(scenario_arg(a.scenario), preset=a.preset, seeds=a.seeds,
+                                   max_vehicles=a.max_vehicles), a.json)
+
+
 def add_bench_parser(sub: Any) -> None:
     b = sub.add_parser("bench", help="benchmarks (print figures, never assert)")
     benches = b.add_subparsers(dest="bench", required=True, metavar="NAME")
@@ -91,3 +114,16 @@ def add_bench_parser(sub: Any) -> None:
     p = bench("codec", "encode/decode rates of the MAVLink codec", _codec, scenario=False)
     p.add_argument("--count", type=positive_int, default=5000)
     p.add_argument("--unsigned", action="store_true", help="bench without signing")
+
+    # #11 fleet benches (stmpc.bench.fleet, stmpc.bench.channel)
+    p = bench("fleet", "N vehicles, one fleet controller, a router, real time", _fleet)
+    p.add_argument("--vehicles", default="1,16,64,256", help="comma list of fleet sizes")
+    p.add_argument("--time-scale", type=positive_float, default=1.0)
+    p.add_argument("--lead-ms", type=positive_int, default=200)
+    p.add_argument("--overload", action="store_true",
+                   help="one size (twice the one that holds): goodput, flags, recovery")
+
+    p = bench("channel", "vehicles one TDMA acoustic channel carries to xi_f", _channel)
+    p.add_argument("--preset", default=None, help="a TDMA preset (model.tdma.PRESETS)")
+    p.add_argument("--seeds", type=positive_int, default=20)
+    p.add_argument("--max-vehicles", type=positive_int, default=32)

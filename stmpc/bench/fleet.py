@@ -1,0 +1,154 @@
+"""`stmpc bench fleet`: N vehicles (one fleet simulator process), ONE fleet controller process
+and a router, all on loopback in client mode, real time (x ``time_scale``), the seed scenario,
+disturbance seeds 0..N-1.
+
+Per N, from the processes' own reports: vehicles in xi_f at the end, late plans (accepted
+after their start), retries beyond the first START, failsafe entries, the controller's CPU
+per vehicle-run (its process time / N), the peak RSS of the three processes together, and
+the wall time of the run.
+
+``--overload``: the same at the given N (twice the N that holds), plus what shows whether the
+fleet collapses or degrades gracefully: goodput (on-time answers per second) against capacity
+(the controller's solves per second of CPU, from its own figures), vehicles converged or
+flagged in failsafe, and when the last late answer came (recovery).
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+from protocol import generate_key
+from stmpc.demo import Child, free_port, spawn_node
+
+__all__ = ["run_fleet_bench", "run_fleet_once"]
+
+
+def _vmhwm_mb(pid: int) -> float:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return 0.0
+
+
+def _result(child: Child, timeout_s: float) -> dict[str, Any]:
+    try:
+        out, _ = child.proc.communicate(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        child.proc.kill()
+        child.proc.communicate()
+        raise RuntimeError(f"{child.name} did not finish in {timeout_s} s:\n"
+                           f"{child.stderr()}") from None
+    if child.proc.returncode != 0:
+        raise RuntimeError(f"{child.name} exited {child.proc.returncode}:\n{child.stderr()}")
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def run_fleet_once(vehicles: int, time_scale: float = 1.0, lead_ms: int = 200,
+                   scenario: str = "seed", policy: str = "structured",
+                   stagger: bool = True) -> dict[str, Any]:
+    """One run; returns the processes' reports (``sim``, ``controller``) and the figures."""
+    work = Path(tempfile.mkdtemp(prefix="stmpc-fleet-"))
+    key = work / "fleet.key"
+    generate_key(str(key))
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    client = ["--mode", "client", "--connect", endpoint]
+    children: list[Child] = []
+    try:
+        router = spawn_node("router", ["router", "--listen", endpoint], work, children)
+        assert router.proc.stdout is not None
+        if not json.loads(router.proc.stdout.readline() or "{}").get("ready"):
+            raise RuntimeError(f"router did not start:\n{router.stderr()}")
+        run_s = 45 * time_scale  # the seed scenario: 45 samples of 1 s
+        ctrl = spawn_node("controller", [
+            "controller", "--fleet", "--scenario", scenario, "--policy", policy, "--key",
+            str(key), *client, "--runs", str(vehicles), "--time-scale", str(time_scale),
+            "--until-idle", "5", "--prebuild", str(vehicles)], work, children)  # the lead: each state's own
+        sim_args = ["fleet-sim", "--scenario", scenario, "--key", str(key), *client,
+                    "--vehicles", str(vehicles), "--realtime", "--time-scale", str(time_scale),
+                    "--lead-ms", str(lead_ms)]
+        if not stagger:
+            sim_args.append("--no-stagger")
+        sim = spawn_node("fleet-sim", sim_args, work, children)
+        s = _result(sim, run_s * 3 + 120)
+        c = _result(ctrl, 60)
+        router_rss = _vmhwm_mb(router.proc.pid)
+        router.proc.send_signal(signal.SIGINT)
+        router.proc.wait(timeout=20)
+    finally:
+        for ch in children:
+            if ch.proc.poll() is None:
+                ch.proc.kill()
+                ch.proc.wait()
+    t = s["totals"]
+    row = {
+        "vehicles": vehicles,
+        "time_scale": time_scale,
+        "in_terminal_set": t["in_terminal_set"],
+        "late_plans": t["late_plans"],
+        "retries": t["retries"],
+        "failsafe_entries": t["failsafe_entries"],
+        "controller_cpu_s": round(c["cpu_s"] / vehicles, 4),
+        "rss_mb_total": round(c["rss_mb"] + s["rss_mb"] + router_rss, 1),
+        "wall_s": round(s["wall_s"], 2),
+    }
+    return {"row": row, "sim": s, "controller": c,
+            "rss_mb": {"controller": c["rss_mb"], "fleet_sim": s["rss_mb"],
+                       "router": router_rss}}
+
+
+def run_fleet_bench(vehicles: list[int], time_scale: float = 1.0, lead_ms: int = 200,
+                    scenario: str = "seed", progress: Any = None) -> dict[str, Any]:
+    runs = []
+    for n in vehicles:
+        t0 = time.monotonic()
+        r = run_fleet_once(n, time_scale, lead_ms, scenario)
+        runs.append(r["row"])
+        if progress is not None:
+            progress(f"fleet: {n} vehicles x{time_scale}: {r['row']} "
+                     f"({time.monotonic() - t0:.0f} s; controller totals "
+                     f"{r['controller']['totals']})")
+    return {"runs": runs}
+
+
+def run_overload(vehicles: int, time_scale: float, lead_ms: int = 200,
+                 scenario: str = "seed") -> dict[str, Any]:
+    """Twice the N that holds: goodput against capacity, converged or flagged, recovery."""
+    r = run_fleet_once(vehicles, time_scale, lead_ms, scenario)
+    c, s = r["controller"], r["sim"]
+    tot = c["totals"]
+    solve_s = sum(sum(v["solve_ms"]) for v in c["vehicles"].values()) / 1000
+    on_time = tot["trajectories_sent"] - tot["late"]
+    wall = max(c["wall_s"], 1e-9)
+    # capacity: answers per second the workers could give if they did nothing but solve
+    # (the solves' own mean time, across the workers)
+    mean_solve_s = solve_s / max(1, tot["solves"])
+    capacity = c["workers"] / mean_solve_s if mean_solve_s else 0.0
+    demand = tot["states"] / wall
+    flagged = [vid for vid, v in s["vehicles"].items() if v["failsafe_entries"]]
+    unflagged_failed = [vid for vid, v in s["vehicles"].items()
+                        if not v["in_terminal_set"] and not v["failsafe_entries"]]
+    return {
+        "overload": {
+            **r["row"],
+            "requests": tot["states"], "answers": tot["trajectories_sent"],
+            "coalesced": tot["coalesced"], "late_answers": tot["late"],
+            "demand_per_s": round(demand, 2),
+            "goodput_per_s": round(on_time / wall, 2),
+            "capacity_per_s": round(capacity, 2),
+            "goodput_of_demand": round(on_time / max(1, tot["states"]), 3),
+            "converged": s["totals"]["in_terminal_set"],
+            "flagged_failsafe": len(flagged),
+            "neither_converged_nor_flagged": len(unflagged_failed),
+            "max_queue": c["max_queue"],
+            "rss_mb": r["rss_mb"],
+        }
+    }
