@@ -24,6 +24,7 @@ import signal
 import stat
 import sys
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any, NoReturn
 
 __all__ = [
@@ -33,6 +34,8 @@ __all__ = [
     "listen_endpoint",
     "nonneg_float",
     "nonneg_int",
+    "output_dir",
+    "output_file",
     "port",
     "positive_float",
     "positive_int",
@@ -275,3 +278,31 @@ def regular_file(what: str) -> Callable[[str], str]:
         return text
     check.__name__ = what.replace(" ", "_")
     return check
+
+
+def _writable_ancestor(path: Path, text: str) -> None:
+    ancestor = path
+    while not ancestor.exists() and ancestor != ancestor.parent:
+        ancestor = ancestor.parent
+    if not ancestor.is_dir():
+        raise Type(f"{text}: {ancestor} is not a directory")
+    if not os.access(ancestor, os.W_OK | os.X_OK):
+        raise Type(f"{text}: cannot write in {ancestor}")
+
+
+def output_dir(text: str) -> str:
+    """``type=`` for a directory to write into: existing, or creatable (nothing made yet)."""
+    path = Path(text)
+    if path.exists() and not path.is_dir():
+        raise Type(f"{text}: exists and is not a directory")
+    _writable_ancestor(path, text)
+    return text
+
+
+def output_file(text: str) -> str:
+    """``type=`` for a file to write: not a directory, its directory existing or creatable."""
+    path = Path(text)
+    if path.is_dir():
+        raise Type(f"{text}: is a directory, not a file to write")
+    _writable_ancestor(path.parent, text)
+    return text

@@ -180,7 +180,7 @@ def check_zenoh_config(path: str | None) -> None:
 
     try:
         zenoh.Config.from_file(path)
-    except Exception as exc:  # zenoh.ZError: its message carries the Rust source location
+    except zenoh.ZError as exc:  # its message carries the Rust source location: dropped
         raise CliError(f"--zenoh-config {path}: {_zenoh_reason(exc)}") from None
 
 

@@ -9,7 +9,7 @@ import threading
 from datetime import datetime
 from typing import Any
 
-from bus.args import CliError, nonneg_float, positive_float, uint16_ms
+from bus.args import CliError, nonneg_float, output_dir, output_file, positive_float, uint16_ms
 from bus.cli import check_zenoh_config, node_seed, recording_file, scenario_name, stop_on_signals
 from bus.transport import Keys, add_transport_flags, options_from_args
 from controller.cli import policy_name
@@ -110,7 +110,8 @@ def cmd_report(a: argparse.Namespace) -> int:
 
 def add_logs_parsers(sub: Any) -> None:
     r = sub.add_parser("record", help="record every sample on stmpc/** to an MCAP file")
-    r.add_argument("--out", default=None, metavar="PATH", help="the .mcap file to write")
+    r.add_argument("--out", default=None, metavar="PATH", type=output_file,
+                   help="the .mcap file to write")
     r.add_argument("--scenario", default=None, type=scenario_name,
                    help="for the metadata (and replay --verify)")
     r.add_argument("--policy", default=None, type=policy_name, help="for the metadata")
@@ -143,7 +144,8 @@ def add_logs_parsers(sub: Any) -> None:
 
     q = sub.add_parser("report", help="messages, bytes and figures from a recording")
     q.add_argument("path", metavar="RUN.mcap", type=recording_file)
-    q.add_argument("--out", default=None, metavar="DIR", help="where the PNGs go "
+    q.add_argument("--out", default=None, metavar="DIR", type=output_dir,
+                   help="where the PNGs go "
                    "(default: beside the recording, in RUN-report/)")
     q.add_argument("--no-figures", action="store_true")
     q.add_argument("--json", action="store_true")

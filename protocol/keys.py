@@ -17,7 +17,7 @@ from pathlib import Path
 from .codec import KEY_LEN
 from .errors import LocalProtocolError
 
-__all__ = ["generate_key", "load_key", "derive_key"]
+__all__ = ["derive_key", "generate_key", "load_key"]
 
 
 def generate_key(path: str | os.PathLike[str], *, overwrite: bool = False) -> Path:

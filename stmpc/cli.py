@@ -8,7 +8,7 @@ import os
 import sys
 from typing import Any
 
-from bus.args import CliError, Parser, nonneg_int, positive_int, run_main
+from bus.args import CliError, Parser, nonneg_int, output_dir, positive_int, run_main
 from bus.cli import node_seed, scenario_arg, scenario_name
 from controller.cli import add_controller_parser, policies_arg, policy_list, policy_name
 from logs.cli import add_logs_parsers
@@ -78,6 +78,8 @@ def cmd_keygen(a: argparse.Namespace) -> int:
     from protocol import generate_key
     from protocol.errors import LocalProtocolError
 
+    if os.path.isdir(a.path):
+        raise CliError(f"{a.path}: is a directory, not a key file to write")
     if not a.force and os.path.lexists(a.path):
         raise CliError(f"{a.path}: file exists; refusing to overwrite a key (--force replaces it)")
     try:
@@ -109,7 +111,7 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--scenario", default="seed", type=scenario_name)
     f.add_argument("--policy", default="structured", type=policy_name)
     f.add_argument("--seed", type=node_seed, default=0)
-    f.add_argument("--out", default="docs/figures")
+    f.add_argument("--out", default="docs/figures", type=output_dir)
     f.set_defaults(func=cmd_figures)
 
     add_bench_parser(sub)

@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from bus.args import port, positive_float, probability
+from bus.args import output_dir, port, positive_float, probability
 from bus.cli import key_file, link_preset, node_seed, scenario_name
 from controller.cli import policy_name
 
@@ -336,7 +336,7 @@ def add_demo_parser(sub: Any) -> None:
     d.add_argument("--realtime", action="store_true")
     d.add_argument("--time-scale", type=positive_float, default=1.0)
     d.add_argument("--no-record", action="store_true")
-    d.add_argument("--out", default="runs")
+    d.add_argument("--out", default="runs", type=output_dir)
     d.add_argument("--key", default=None, type=demo_key,
                    help="signing key file (made there if missing; default: a temporary one, "
                         "removed at exit)")

@@ -52,6 +52,7 @@ def d(tmp_path_factory: pytest.TempPathFactory) -> Path:
     (d / "empty.mcap").write_bytes(b"")
     (d / "text.mcap").write_text("not a recording\n")
     (d / "dir.mcap").mkdir()
+    (d / "afile").write_text("a file, not a directory\n")
     with (d / "zero.mcap").open("wb") as f:  # a finished MCAP file with no message
         w = Writer(f)
         w.start()
@@ -178,6 +179,14 @@ ROWS: list[tuple[str, list[str], str]] = [
       for cmd in ("report", "replay") for kind in ("empty", "text", "missing", "dir")],
     ("replay-fifo", ["replay", "{d}/fifo"], "FIFO"),
     ("replay-verify-0-messages", ["replay", "--verify", "{d}/zero.mcap"], "nothing to verify"),
+    # where results go
+    ("demo-out-a-file", ["demo", "--out", "{d}/afile"], "not a directory"),
+    ("figures-out-under-a-file", ["figures", "--out", "{d}/afile/sub"], "not a directory"),
+    ("bench-out-a-file", ["bench", "bandwidth", "--out", "{d}/afile"], "not a directory"),
+    ("record-out-a-directory", ["record", "--out", "{d}/dir.key"], "is a directory"),
+    ("report-out-a-file", ["report", "{d}/zero.mcap", "--out", "{d}/afile"],
+     "not a directory"),
+    ("keygen-onto-a-directory", ["keygen", "{d}/dir.key"], "is a directory"),
     # argparse's own errors, one line too
     ("unknown-flag", ["simulate", "--nosuch"], "--nosuch"),
     ("no-command", [], "command"),
@@ -189,7 +198,7 @@ ROWS: list[tuple[str, list[str], str]] = [
 def _run(argv: list[str], cwd: Path, env: dict[str, str] | None = None
          ) -> subprocess.CompletedProcess[str]:
     return subprocess.run([sys.executable, "-m", "stmpc.cli", *argv], cwd=cwd,
-                          capture_output=True, text=True, timeout=TIMEOUT_S, env=env,
+                          capture_output=True, text=True, timeout=TIMEOUT_S, env=env, check=False,
                           stdin=subprocess.DEVNULL)
 
 
@@ -224,11 +233,12 @@ def test_a_stray_exception_is_one_line_and_exit_1(tmp_path: Path) -> None:
             "f.run_fuzz = boom\n"
             "sys.exit(main(['fuzz', '--count', '1']))\n")
     cmd = [sys.executable, "-c", code]
-    out = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=TIMEOUT_S)
+    out = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=TIMEOUT_S,
+                         check=False)
     line = _one_line(out)
     assert out.returncode == 1 and line == (
         "stmpc: fuzz: internal error: RuntimeError: boom (STMPC_DEBUG=1 shows where)")
-    debug = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True,
+    debug = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, check=False,
                            timeout=TIMEOUT_S, env={**os.environ, "STMPC_DEBUG": "1"})
     assert debug.returncode == 1 and "Traceback" in debug.stderr and "boom" in debug.stderr
 
@@ -297,7 +307,8 @@ def test_demo_stopped_removes_its_key_and_children(tmp_path: Path, sig: signal.S
     _, err = demo.communicate(timeout=TIMEOUT_S)
     assert demo.returncode == 130, err
     assert list((tmp_path / "tmp").iterdir()) == []
-    ps = subprocess.run(["ps", "-eo", "args"], capture_output=True, text=True).stdout
+    ps = subprocess.run(["ps", "-eo", "args"], capture_output=True, text=True,
+                        check=False).stdout
     assert str(keys[0]) not in ps
 
 

@@ -7,7 +7,7 @@ import json
 import sys
 from typing import Any
 
-from bus.args import CliError, positive_float, positive_int, probability
+from bus.args import CliError, output_dir, positive_float, positive_int, probability
 from bus.cli import link_preset, scenario_arg, scenario_name
 from controller.cli import policy_list, policy_name
 
@@ -103,7 +103,7 @@ def add_bench_parser(sub: Any) -> None:
     p.add_argument("--link", default=None, type=link_preset,
                    help="link preset, e.g. acoustic-400")
     p.add_argument("--loss", type=probability, default=0.0)
-    p.add_argument("--out", default="runs/bench")
+    p.add_argument("--out", default="runs/bench", type=output_dir)
 
     p = bench("loss", "reaching xi_f under frame loss, real processes in real time", _loss)
     p.add_argument("--seeds", type=positive_int, default=5)
