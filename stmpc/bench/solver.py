@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 from collections.abc import Callable
 from typing import Any
@@ -187,6 +188,10 @@ def run_bench(scenario: Scenario, repeats: int = 3) -> dict:
         "solves": sum(c["solves"] for c in cases.values()),
         "build_ms": round(fast.build_ms, 1),
         "ipopt_build_ms": round(ref.build_ms, 1),
+        # the machine's load when the bench ended (a shared 2-core VM: above ~2 other jobs
+        # preempt the solves, and the p90 shows it while the best of the repeats does not)
+        "load_average_1min": round(os.getloadavg()[0], 2),
+        "cpus": os.cpu_count(),
         "cases": cases,
     }
 
