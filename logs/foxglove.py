@@ -74,7 +74,7 @@ __all__ = [
     "FoxgloveView",
     "ViewMessage",
     "heading_quaternion",
-    "view_topics",
+    "view_channels",
 ]
 
 WORLD_FRAME = "world"
@@ -117,10 +117,26 @@ def _schema_of(message: Any) -> tuple[str, str, bytes]:
     return (s.name, s.encoding, bytes(s.data))
 
 
-def view_topics(vehicle_id: str) -> list[str]:
-    """The well-known topics of one vehicle, and the shared ones."""
-    return [f"/{vehicle_id}/pose", f"/{vehicle_id}/plan", f"/{vehicle_id}/scene", TF_TOPIC,
-            LOG_TOPIC]
+def view_channels(vehicle_id: str, *, mirrors: bool = True) -> list[tuple[str, str, tuple[str, str, bytes]]]:
+    """(topic, message encoding, schema) of every channel one vehicle's frames can give, so a
+    live server can advertise them before the first frame (it has no latching: a message
+    logged before a client subscribed is not sent to it)."""
+    def sdk(cls: Any) -> tuple[str, str, bytes]:
+        s = cls.get_schema()
+        return (s.name, s.encoding, bytes(s.data))
+
+    out = [(f"/{vehicle_id}/pose", "protobuf", sdk(PoseInFrame)),
+           (f"/{vehicle_id}/plan", "protobuf", sdk(PosesInFrame)),
+           (f"/{vehicle_id}/scene", "protobuf", sdk(SceneUpdate)),
+           (TF_TOPIC, "protobuf", sdk(FrameTransform)),
+           (LOG_TOPIC, "protobuf", sdk(Log))]
+    if mirrors:
+        for suffix, kind in (("state", VehicleState), ("trajectory", InputTrajectory),
+                             ("status", VehicleStatus)):
+            name, data = MIRROR_SCHEMAS[kind]
+            out.append((f"stmpc/{vehicle_id}/{suffix}{MIRROR_SUFFIX}", "json",
+                        (name, "jsonschema", data)))
+    return out
 
 
 def _vehicle_id(key: str) -> str | None:

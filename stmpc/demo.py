@@ -29,6 +29,7 @@ from typing import Any
 from bus.args import output_dir, port, positive_float, probability
 from bus.cli import key_file, link_preset, node_seed, scenario_name
 from controller.cli import policy_name
+from stmpc.bridges.cli import mavlink_endpoint, server_port
 
 __all__ = ["DemoFailed", "add_demo_parser", "free_port", "run_demo", "spawn_node"]
 
@@ -160,6 +161,9 @@ class DemoConfig:
     extra_vehicle: list[str] = field(default_factory=list)
     extra_controller: list[str] = field(default_factory=list)
     timeout_s: float = 300.0
+    # bridges (#12): argument lists of `stmpc foxglove` / `stmpc gcs`, started before the
+    # controller and followed like the recorder (--until-vehicle-leaves)
+    bridges: list[list[str]] = field(default_factory=list)
 
 
 def _lead(cfg: DemoConfig) -> int:
@@ -216,6 +220,7 @@ def _run_demo(cfg: DemoConfig, out_dir: Path, work: Path) -> dict[str, Any]:
                     "--scenario", cfg.scenario, "--policy", cfg.policy, "--seed", str(cfg.seed),
                     "--until-vehicle-leaves", "--print-ready"], work, registry=children)
                 _await_ready(children[-1], 30.0, watch=(children[0],))  # before anyone publishes
+        bridges = _start_bridges(cfg, endpoint, work, children)
         ctrl_args = ["controller", *common, *link, "--policy", cfg.policy, "--connect", endpoint,
                      "--link-seed", str(1000 + cfg.seed)]
         if cfg.realtime:
@@ -224,6 +229,7 @@ def _run_demo(cfg: DemoConfig, out_dir: Path, work: Path) -> dict[str, Any]:
         v = _finish(children[0], cfg.timeout_s, watch=tuple(children[1:]))
         c = _finish(children[-1], 30.0)
         rec = _finish(children[1], 30.0) if mcap_path is not None else {}
+        bridged = {name: _bridge_summary(name, lines) for name, lines in bridges}
     except BaseException:  # Ctrl-C included: stop every child, with signals held meanwhile
         held = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
         try:
@@ -245,6 +251,7 @@ def _run_demo(cfg: DemoConfig, out_dir: Path, work: Path) -> dict[str, Any]:
     else:
         to_vehicle, to_controller = c.get("bytes_sent", 0), v.get("bytes_sent", 0)
     return {
+        "bridges": bridged,
         "scenario": scenario.name,
         "samples": v["samples"],
         "solves": c["solves"],
@@ -300,6 +307,10 @@ def cmd_demo(a: argparse.Namespace) -> int:
     cfg = DemoConfig(scenario=a.scenario, policy=a.policy, seed=a.seed, realtime=a.realtime,
                      time_scale=a.time_scale, record=not a.no_record, out_dir=a.out,
                      key=a.key, port=a.port, link=a.link, loss=a.loss)
+    if a.foxglove:
+        cfg.bridges.append(["foxglove", "--port", str(a.foxglove_port), "--wait-client"])
+    if a.gcs:
+        cfg.bridges.append(["gcs", *(x for e in a.gcs for x in ("--out", e))])
     signal.signal(signal.SIGTERM, _interrupt)
     try:
         summary = run_demo(cfg)
@@ -328,6 +339,37 @@ def demo_key(text: str) -> str:
     return text if not os.path.lexists(text) else key_file(text)
 
 
+def _start_bridges(cfg: DemoConfig, endpoint: str, work: Path, children: list[Child]
+                   ) -> list[tuple[str, Any]]:
+    """Start each bridge and wait for its ready line; its {"listening"} line goes to stderr."""
+    from stmpc.bridges.launch import BridgeFailed, BridgeLines
+
+    out = []
+    for args in cfg.bridges:
+        child = spawn_node(args[0], [*args, "--connect", endpoint, "--scenario", cfg.scenario,
+                                     "--until-vehicle-leaves", "--print-ready"], work,
+                           registry=children)
+        lines = BridgeLines(child.proc)
+        try:
+            lines.wait_ready(cfg.timeout_s, lambda o, n=args[0]: print(
+                f"stmpc demo: {n}: {o.get('url') or ', '.join(o.get('outs', []))}"
+                + (f" (open {o['app_url']})" if o.get("app_url") else ""),
+                file=sys.stderr, flush=True), alive=lambda: children[0].proc.poll() is None)
+        except BridgeFailed as exc:
+            raise DemoFailed(args[0], exc.code, f"{exc}\n{child.stderr()}") from None
+        out.append((args[0], lines))
+    return out
+
+
+def _bridge_summary(name: str, lines: Any) -> dict[str, Any]:
+    from stmpc.bridges.launch import BridgeFailed
+
+    try:
+        return dict(lines.summary(30.0))
+    except BridgeFailed as exc:
+        raise DemoFailed(name, exc.code, str(exc)) from None
+
+
 def add_demo_parser(sub: Any) -> None:
     d = sub.add_parser("demo", help="vehicle + controller + recorder over Zenoh on loopback")
     d.add_argument("--scenario", default="seed", type=scenario_name)
@@ -344,5 +386,11 @@ def add_demo_parser(sub: Any) -> None:
     d.add_argument("--link", default=None, type=link_preset)
     d.add_argument("--loss", type=probability, default=0.0)
     d.add_argument("--json", action="store_true")
+    d.add_argument("--foxglove", action="store_true",
+                   help="serve the run live to Foxglove (stmpc foxglove, loopback); the run "
+                        "starts once a client subscribes to the vehicle's pose")
+    d.add_argument("--foxglove-port", type=server_port, default=8765, help="0: any free port")
+    d.add_argument("--gcs", action="append", default=None, type=mavlink_endpoint,
+                   metavar="ENDPOINT", help="also serve MAVLink common there (stmpc gcs)")
     d.set_defaults(func=cmd_demo)
 

@@ -1,0 +1,260 @@
+"""The running system as the tools people use see it (#12): real third-party clients.
+
+* `stmpc demo --foxglove`: the real Foxglove WebSocket client (@foxglove/ws-protocol from npm,
+  run with node, subprotocol foxglove.sdk.v1) sees the channels advertised and receives pose
+  messages equal to the recorded states.
+* `stmpc gcs` (through `run_demo`'s bridges): an unmodified pymavlink mavutil connection with
+  the stock common dialect, and MAVProxy (PyPI, headless, non-interactive), see the vehicle's
+  HEARTBEAT and LOCAL_POSITION_NED equal to its states; the vehicle<->controller bytes are
+  the same with the bridge running as without.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import queue
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from logs.reader import read_recording
+from protocol import VehicleState
+from stmpc.bridges.gcs import wrap_pi
+from stmpc.demo import DemoConfig, run_demo
+from tests.thirdparty import mavproxy, mavproxy_env, node_modules, run_node
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink import mavutil
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _states(mcap: str) -> list[VehicleState]:
+    rec = read_recording(mcap)
+    return [m for m in (f.decode() for f in rec.frames_on("state")) if isinstance(m, VehicleState)]
+
+
+def _lines(stream: Any) -> queue.Queue[str | None]:
+    q: queue.Queue[str | None] = queue.Queue()
+
+    def read() -> None:
+        for line in stream:
+            q.put(line)
+        q.put(None)
+
+    threading.Thread(target=read, daemon=True).start()
+    return q
+
+
+def _wait_line(q: queue.Queue[str | None], needle: str, timeout_s: float) -> str:
+    deadline = time.monotonic() + timeout_s
+    seen = []
+    while time.monotonic() < deadline:
+        try:
+            line = q.get(timeout=max(0.01, deadline - time.monotonic()))
+        except queue.Empty:
+            break
+        if line is None:
+            break
+        seen.append(line)
+        if needle in line:
+            return line
+    raise AssertionError(f"{needle!r} not seen within {timeout_s} s; saw {seen[-10:]}")
+
+
+# -- Foxglove, live -------------------------------------------------------------------------
+
+def test_a_foxglove_client_sees_the_demo_live(tmp_path: Path) -> None:
+    node_modules()  # install (or skip) before the demo starts
+    demo = subprocess.Popen(
+        [sys.executable, "-m", "stmpc.cli", "demo", "--foxglove", "--foxglove-port", "0",
+         "--json", "--out", str(tmp_path)],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        err = _lines(demo.stderr)
+        line = _wait_line(err, "stmpc demo: foxglove: ws://127.0.0.1:", 60)
+        port = int(line.split("ws://127.0.0.1:")[1].split()[0])
+        client = run_node("ws_client.js", str(port), "90", timeout=120)
+        out, _ = demo.communicate(timeout=120)
+    finally:
+        if demo.poll() is None:
+            demo.kill()
+            demo.wait()
+    assert client.returncode == 0, client.stderr
+    got = json.loads(client.stdout)
+    assert demo.returncode == 0, out
+    summary = json.loads(out.splitlines()[-1])
+    assert got["end"] == "closed"  # the bridge closed the server when the vehicle left
+    assert got["errors"] == []
+    advertised = {a["topic"]: a for a in got["advertised"]}
+    for topic, name in (("/auv1/pose", "foxglove.PoseInFrame"),
+                        ("/auv1/plan", "foxglove.PosesInFrame"),
+                        ("/auv1/scene", "foxglove.SceneUpdate"), ("/tf", "foxglove.FrameTransform"),
+                        ("/log", "foxglove.Log"), ("stmpc/auv1/state/json", "stmpc.VehicleState")):
+        assert advertised[topic]["schemaName"] == name
+    # every state arrived as a pose, equal to what the recorder stored
+    states = _states(summary["mcap"])
+    poses = [m["msg"]["pose"] for m in got["messages"] if m["topic"] == "/auv1/pose"]
+    assert len(poses) == len(states) > 3
+    for p, s in zip(poses, states, strict=True):
+        assert (p["position"]["x"], p["position"]["y"]) == (s.x_m, s.y_m)
+        q = p["orientation"]
+        assert math.isclose(2 * math.atan2(q["z"], q["w"]), s.heading_rad, abs_tol=1e-9)
+    mirrors = [m["msg"] for m in got["messages"] if m["topic"] == "stmpc/auv1/state/json"]
+    assert [m["x_m"] for m in mirrors] == [s.x_m for s in states]
+    bridge = summary["bridges"]["foxglove"]
+    assert bridge["messages"]["/auv1/pose"] == len(states)
+
+
+# -- MAVLink ground stations ------------------------------------------------------------------
+
+def _udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+class Receiver:
+    """A stock pymavlink mavutil connection (common dialect) on udpin, read on a thread."""
+
+    def __init__(self, port: int) -> None:
+        self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", dialect="common")
+        self.messages: list[Any] = []
+        self.bad = 0
+        self._stop = threading.Event()
+        self._cond = threading.Condition()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            m = self.conn.recv_match(blocking=True, timeout=0.2)
+            if m is None:
+                continue
+            with self._cond:
+                if m.get_type() == "BAD_DATA":
+                    self.bad += 1
+                else:
+                    self.messages.append(m)
+                self._cond.notify_all()
+
+    def wait(self, predicate: Any, timeout_s: float) -> bool:
+        with self._cond:
+            return self._cond.wait_for(lambda: predicate(self.messages), timeout_s)
+
+    def of(self, kind: str, comp: int | None = None) -> list[Any]:
+        return [m for m in self.messages if m.get_type() == kind
+                and (comp is None or m.get_srcComponent() == comp)]
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(5)
+        self.conn.close()
+
+
+@pytest.fixture(scope="module")
+def gcs_run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
+    tmp = tmp_path_factory.mktemp("gcs")
+    direct = Receiver(_udp_port())
+    via: Receiver | None = None
+    mp: subprocess.Popen | None = None
+    skip = None
+    outs = ["--out", f"udpout:127.0.0.1:{direct.conn.port.getsockname()[1]}"]
+    try:
+        try:
+            command = mavproxy()
+        except pytest.skip.Exception as exc:
+            skip = str(exc)
+        else:
+            master, via = _udp_port(), Receiver(_udp_port())
+            mp = subprocess.Popen(
+                [*command, f"--master=udpin:127.0.0.1:{master}",
+                 f"--out=udpout:127.0.0.1:{via.conn.port.getsockname()[1]}",
+                 "--daemon", "--no-state", "--default-modules="],
+                cwd=tmp, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                stderr=subprocess.STDOUT, text=True, env=mavproxy_env())
+            mp_lines = _lines(mp.stdout)
+            _wait_line(mp_lines, "Waiting for heartbeat", 60)  # its master socket is bound
+            outs += ["--out", f"udpout:127.0.0.1:{master}"]
+        summary = run_demo(DemoConfig(out_dir=str(tmp / "with"), bridges=[["gcs", *outs]]))
+        plain = run_demo(DemoConfig(out_dir=str(tmp / "without")))
+        sent = summary["bridges"]["gcs"]["sent"]
+        direct.wait(lambda ms: len(ms) >= sum(sent.values()), 10)
+        detected = None
+        if via is not None and mp is not None:
+            n = sent["LOCAL_POSITION_NED"]
+            via.wait(lambda ms: sum(m.get_type() == "LOCAL_POSITION_NED" for m in ms) >= n, 10)
+            detected = _wait_line(mp_lines, "Detected vehicle", 10)
+        yield {"summary": summary, "plain": plain, "direct": direct, "via": via,
+               "mavproxy_skip": skip, "detected": detected}
+    finally:
+        if mp is not None:
+            mp.terminate()
+            try:
+                mp.wait(10)
+            except subprocess.TimeoutExpired:
+                mp.kill()
+                mp.wait()
+        direct.close()
+        if via is not None:
+            via.close()
+
+
+def _check_vehicle(rx: Receiver, summary: dict[str, Any]) -> None:
+    hb = rx.of("HEARTBEAT", 1)
+    assert hb and all(m.type == mavutil.mavlink.MAV_TYPE_SUBMARINE and m.get_srcSystem() == 1
+                      for m in hb)
+    ctl = rx.of("HEARTBEAT", mavutil.mavlink.MAV_COMP_ID_ONBOARD_COMPUTER)
+    assert ctl and all(m.type == mavutil.mavlink.MAV_TYPE_ONBOARD_CONTROLLER for m in ctl)
+    states = _states(summary["mcap"])
+    lp = rx.of("LOCAL_POSITION_NED")
+    # NED: x north = world x, y east = world y, z down = 0; time_boot_ms = the vehicle's clock
+    assert [(m.time_boot_ms, m.x, m.y, m.z) for m in lp] == [
+        (s.time_ms, s.x_m, s.y_m, 0.0) for s in states]
+    att = rx.of("ATTITUDE")
+    assert len(att) == len(states)
+    for m, s in zip(att, states, strict=True):
+        assert math.isclose(m.yaw, wrap_pi(s.heading_rad), abs_tol=1e-6)
+        assert m.roll == m.pitch == 0.0
+
+
+def test_pymavlink_common_sees_the_vehicle(gcs_run: dict[str, Any]) -> None:
+    rx, summary = gcs_run["direct"], gcs_run["summary"]
+    assert rx.bad == 0
+    _check_vehicle(rx, summary)
+    texts = [m.text for m in rx.of("STATUSTEXT")]
+    # one line for the first state, then one per mode change the vehicle made
+    assert len(texts) == 1 + len(summary["vehicle"]["transitions"])
+    assert "MPC->LOCAL" in texts[-1]
+    solves = [m.value for m in rx.of("NAMED_VALUE_INT") if m.name == "solves"]
+    assert solves[-1] == summary["solves"]
+    up = [m.value for m in rx.of("NAMED_VALUE_INT") if m.name == "bytes_up"]
+    assert up[-1] == summary["bytes_to_vehicle"]
+
+
+def test_mavproxy_sees_the_vehicle(gcs_run: dict[str, Any]) -> None:
+    if gcs_run["via"] is None:
+        pytest.skip(f"MAVProxy could not be installed: {gcs_run['mavproxy_skip']}")
+    assert "Detected vehicle 1:1" in gcs_run["detected"]
+    _check_vehicle(gcs_run["via"], gcs_run["summary"])
+
+
+def test_the_bridge_adds_no_byte_to_the_vehicles_link(gcs_run: dict[str, Any]) -> None:
+    with_bridge, without = gcs_run["summary"], gcs_run["plain"]
+    # the recorder hears all of stmpc/**: the bridge published nothing there
+    assert with_bridge["recorded"]["messages"] == without["recorded"]["messages"]
+    assert with_bridge["recorded"]["bytes"] == without["recorded"]["bytes"]
+    assert (with_bridge["bytes_to_vehicle"], with_bridge["bytes_to_controller"]) == (
+        without["bytes_to_vehicle"], without["bytes_to_controller"])
+    heard = with_bridge["bridges"]["gcs"]["heard"]["auv1"]
+    assert (heard["bytes_up"], heard["bytes_down"]) == (
+        with_bridge["bytes_to_vehicle"], with_bridge["bytes_to_controller"])
