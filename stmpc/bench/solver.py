@@ -229,7 +229,7 @@ def _candidates(n: int) -> dict[str, tuple[str, dict[str, Any], bool]]:
     hpipm = {
         "N": n,
         "nx": [3] * (n + 1),
-        "nu": [3] * n + [0],
+        "nu": [3] * n + [1],  # the terminal slack s is the last stage's "input"
         "ng": [1] * (n + 1),
         "inf": 1e4,
         "error_on_fail": False,
@@ -259,10 +259,15 @@ def _candidates(n: int) -> dict[str, tuple[str, dict[str, Any], bool]]:
             True,
         ),
         "sqpmethod+qrqp, eigen-clip, primal warm": ("sqpmethod", qrqp, False),
-        "sqpmethod+qrqp, eigen-clip, primal-dual warm (chosen)": ("sqpmethod", qrqp, True),
+        "sqpmethod+qrqp, eigen-clip, primal-dual warm, line search": ("sqpmethod", qrqp, True),
+        "sqpmethod+qrqp, eigen-clip, primal-dual warm, full steps (chosen)": (
+            "sqpmethod",
+            dict(qrqp, max_iter_ls=0),
+            True,
+        ),
         "same + JIT-compiled derivatives (gcc -O2)": (
             "sqpmethod",
-            dict(qrqp, jit=True, compiler="shell", jit_options={"flags": ["-O2"]}),
+            dict(qrqp, max_iter_ls=0, jit=True, compiler="shell", jit_options={"flags": ["-O2"]}),
             True,
         ),
     }
@@ -286,7 +291,11 @@ def compare_candidates(scenario: Scenario, repeats: int = 1) -> dict[str, dict[s
             nlp["g"] = nlp["g"] * ca.DM(np.where(gap_rows, -1.0, 1.0))
             opts = dict(opts, equality=[bool(b) for b in gap_rows])
         t0 = time.perf_counter()
-        solver = ca.nlpsol("candidate", plugin, nlp, opts)
+        try:
+            solver = ca.nlpsol("candidate", plugin, nlp, opts)
+        except RuntimeError as exc:  # a candidate that cannot be built is reported, not fatal
+            results[name] = {"error": str(exc).strip().splitlines()[-1][:200]}
+            continue
         build_ms = (time.perf_counter() - t0) * 1e3
         times, iters, costs, fails = [], [], [], 0
         for _ in range(repeats):
@@ -355,6 +364,9 @@ def main(argv: list[str] | None = None) -> int:
                 f" {'iter':>5s} {'build':>8s}"
             )
             for name, r in table.items():
+                if "error" in r:
+                    print(f"{name:56s} error: {r['error']}")
+                    continue
                 print(
                     f"{name:56s} {r['median_ms']:7.3f} {r['p90_ms']:7.3f} {r['failures']:4d}"
                     f" {r['max_cost_rel_diff']!s:>8s} {r['iterations_median']:5.1f}"
