@@ -94,6 +94,7 @@ class Controller:
         self._next_id = 1
         self.plans: dict[int, np.ndarray] = {}  # time_ms -> committed inputs (N, 3)
         self.bounds: dict[int, tuple[float, ...]] = {}  # time_ms -> beta(j dt) relied on
+        self.bounds_sub: dict[int, tuple[float, ...]] = {}  # time_ms -> beta per substep
 
     @property
     def solves(self) -> int:
@@ -137,7 +138,10 @@ class Controller:
         c_bound = state.current_error_bound
         c_p = prediction_current(s, c_hat, c_bound)
         x = rollout_pieces_current(measured, *lead, c_p)[-1]
-        if self.policy.dual_mode and s.in_terminal_set(x):
+        # A tracking policy plans inside xi_f too: its vehicle tracks the plan to its end
+        # and only then hands over to the local law (cheaper than the local law at once).
+        tracks = bool(getattr(self.policy, "tracks", False))
+        if self.policy.dual_mode and s.in_terminal_set(x) and not tracks:
             self._prev_decision = None
             d = TriggerDecision(1, 0, None, TrajectoryFlags.DUAL_MODE)
             return self._trajectory(start_ms, (), d, start_ms)
@@ -193,6 +197,8 @@ class Controller:
         self._prev_current = c_p
         self.plans[start_ms] = applied
         self.bounds[start_ms] = decision.bound_m
+        if decision.bound_sub:
+            self.bounds_sub[start_ms] = decision.bound_sub
         next_ms = start_ms + decision.interval_samples * period
         # Rule: the vehicle must be able to run a lead past t_{n+1} while it waits.
         send = min(max(decision.send_samples,

@@ -10,7 +10,7 @@ can check the promise at the next trigger. Derivations: docs/theory.md.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Protocol
 
 import numpy as np
@@ -85,6 +85,8 @@ class TriggerDecision:
     flags: TrajectoryFlags
     event_threshold_m: float = 0.0
     bound_m: tuple[float, ...] = ()
+    # the bound at every substep since the plan's start (tube rule, lockstep), for the checks
+    bound_sub: tuple[float, ...] = ()
 
 
 class TriggerPolicy(Protocol):
@@ -397,6 +399,7 @@ class TubeRule(StructuredRule):
     margin. ``bound_sub`` holds the bound at every substep (for the tests)."""
 
     name = "tube"
+    tracks = True  # plans inside xi_f too; the vehicle goes local at the plan's end
     _TURN_GRID = 101
 
     def __init__(self, scenario: Scenario) -> None:
@@ -491,7 +494,10 @@ class TubeRule(StructuredRule):
         b = sub[idx]
         if lead_sub:
             b[0] = (0.0, 0.0, 0.0)
-        return self._choose(ctx, b[:, 0], b[:, 1], b[:, 2], flags)
+        d = self._choose(ctx, b[:, 0], b[:, 1], b[:, 2], flags)
+        last = min(len(sub), (d.interval_samples + math.ceil(ctx.lead_s / s.dt - 1e-9)) * per
+                   + 1)
+        return replace(d, bound_sub=tuple(float(v) for v in self.last_bound_sub[:last]))
 
 
 def _soft_decision(ctx: TriggerContext, flags: TrajectoryFlags | None = None

@@ -13,7 +13,6 @@ from bus.cli import node_seed, scenario_arg, scenario_name
 from controller.cli import add_controller_parser, policies_arg, policy_list, policy_name
 from logs.cli import add_logs_parsers
 from stmpc.bench.cli import add_bench_parser
-from stmpc.bridges.cli import add_bridge_parsers
 from stmpc.demo import add_demo_parser
 from stmpc.fleet_cli import add_fleet_parsers
 from vehicle_sim.cli import add_vehicle_parser
@@ -31,7 +30,15 @@ def cmd_simulate(a: argparse.Namespace) -> int:
 
     scenario = scenario_arg(a.scenario)
     policies = policies_arg(a.policy)
-    seeds = list(range(a.seeds)) if a.seed is None else [a.seed]
+    if a.grid is not None:  # stmpc.grid: every policy over starts x disturbances
+        from stmpc.grid import run_grid
+
+        grid = run_grid(a.grid, scenario, policies, seeds=a.seeds or 3,
+                        progress=(lambda m: print(f"  {m}", file=sys.stderr, flush=True))
+                        if a.verbose else None)
+        _emit(grid) if a.json else print(json.dumps(grid, indent=1))
+        return 0
+    seeds = list(range(a.seeds or 20)) if a.seed is None else [a.seed]
 
     def progress(name: str, seed: int) -> None:
         print(f"  {name} seed {seed}", file=sys.stderr, flush=True)
@@ -99,7 +106,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--scenario", default="seed", type=scenario_name)
     s.add_argument("--policy", default="all", type=policy_list,
                    help="a policy name, a comma list, or 'all'")
-    s.add_argument("--seeds", type=positive_int, default=20, help="disturbance seeds 0..N-1")
+    s.add_argument("--seeds", type=positive_int, default=None,
+                   help="disturbance seeds 0..N-1 (default 20; 3 with --grid)")
+    s.add_argument("--grid", choices=["currents"], default=None,
+                   help="run the named grid of starts x disturbances (stmpc/grid.py)")
     s.add_argument("--seed", type=node_seed, default=None, help="one seed only")
     s.add_argument("--solver", choices=["fast", "ipopt"], default=None)
     s.add_argument("--fixed-interval", type=positive_int, default=None,
@@ -133,7 +143,6 @@ def build_parser() -> argparse.ArgumentParser:
     add_demo_parser(sub)
     add_logs_parsers(sub)
     add_fleet_parsers(sub)  # fleet-sim, router (#11)
-    add_bridge_parsers(sub)  # foxglove, gcs (#12)
     return p
 
 

@@ -31,6 +31,11 @@ def _run_json(run: RunResult, dev: float) -> dict[str, Any]:
         "max_deviation_from_periodic_m": dev,
         "lyapunov_violations": run.lyapunov_violations,
         "lyapunov_checks": run.lyapunov_checks,
+        "promises_voided": run.promises_voided,
+        "bound_checks": run.bound_checks,
+        "bound_exceedances": run.bound_exceedances,
+        "soft_terminal_plans": sum(1 for r in run.records if r.soft_terminal),
+        "candidates_sent": sum(1 for r in run.records if r.candidate_sent),
     }
 
 
@@ -71,6 +76,10 @@ def compare_policies(
                 ),
             },
             "in_terminal_set": sum(1 for r in rows if r["in_terminal_set"]),
+            "lyapunov_violations": sum(r["lyapunov_violations"] for r in rows),
+            "lyapunov_checks": sum(r["lyapunov_checks"] for r in rows),
+            "bound_exceedances": sum(r["bound_exceedances"] for r in rows),
+            "bound_checks": sum(r["bound_checks"] for r in rows),
             "runs": rows,
         }
     return out

@@ -15,16 +15,18 @@ import numpy as np
 from bus.transport import CONTROLLER_SYSID, VEHICLE_SYSID
 from controller.controller import Controller, TriggerRecord
 from controller.policies import TriggerPolicy, make_policy
+from model.kinematics import state_error
 from model.scenario import Scenario
 from protocol import Codec, ContentLimits, InputTrajectory, VehicleState
 from vehicle_sim.vehicle import Vehicle, VehicleHistory
 
-__all__ = ["CodecPair", "RunResult", "closed_loop_cost", "run_inprocess"]
+__all__ = ["CodecPair", "RunResult", "check_bounds", "closed_loop_cost", "run_inprocess"]
 
 
 def closed_loop_cost(scenario: Scenario, states: np.ndarray, inputs: np.ndarray) -> float:
-    """sum_k dt (e_k^T Q e_k + u_k^T R u_k) + e_K^T P e_K over the run, e = x - x_d."""
-    e = states - np.array(scenario.run.target_state)
+    """sum_k dt (e_k^T Q e_k + u_k^T R u_k) + e_K^T P e_K over the run, e = x - x_d with the
+    heading error wrapped (model.kinematics.state_error: one pose, one cost)."""
+    e = state_error(states, np.array(scenario.run.target_state))
     q = np.array(scenario.ocp.state_weights)
     r = np.array(scenario.ocp.input_weights)
     running = scenario.dt * (np.sum(q * e[:-1] ** 2) + np.sum(r * inputs**2))
@@ -50,8 +52,12 @@ class RunResult:
     frames_to_vehicle: int = 0
     frames_to_controller: int = 0
     bounds: dict[int, tuple[float, ...]] = field(default_factory=dict)  # plan start ms -> beta
+    bounds_sub: dict[int, tuple[float, ...]] = field(default_factory=dict)  # per substep
     dry_samples: int = 0
     wall_s: float = 0.0
+    bound_checks: int = 0  # samples (and substeps, tube) where the deviation bound was checked
+    bound_exceedances: int = 0  # of them, where the measured deviation exceeded it
+    promises_voided: int = 0  # the prediction's current changed: no eq. 24 check
 
     @property
     def final_state(self) -> list[float]:
@@ -128,6 +134,40 @@ def finish(res: RunResult, scenario: Scenario, vehicle: Vehicle, controller: Con
     res.lyapunov_checks = controller.lyapunov_checks
     res.wakeups = controller.wakeups
     res.bounds = dict(controller.bounds)
+    res.bounds_sub = dict(controller.bounds_sub)
     res.dry_samples = vehicle.dry_samples
     res.wall_s = wall_s
+    res.promises_voided = controller.promises_voided
+    res.bound_checks, res.bound_exceedances = check_bounds(
+        scenario, h, controller.bounds, controller.bounds_sub, vehicle.lead_ms)
     return res
+
+
+def check_bounds(scenario: Scenario, h: VehicleHistory, bounds: dict[int, tuple[float, ...]],
+                 bounds_sub: dict[int, tuple[float, ...]], lead_ms: int = 0,
+                 tol: float = 1e-6) -> tuple[int, int]:
+    """(checked, exceeded): the measured deviation (heading wrapped) against the bound the
+    rule relied on, at every sample of every plan with a bound, and at every substep where
+    the rule gave one (tube). With a lead the bound's index j counts from the measurement,
+    a lead before the plan's start: the sample check takes the entry a lead later."""
+    period = scenario.run.period_ms
+    shift = -(-lead_ms // period)
+    checked = exceeded = 0
+    for k in range(len(h.deviation_m)):
+        j = int(h.elapsed[k])
+        b = bounds.get((k - j) * period) if j > 0 else None
+        if not b or j + shift >= len(b):
+            continue
+        checked += 1
+        exceeded += int(h.deviation_m[k] > b[j + shift] + tol)
+    if lead_ms or h.elapsed_sub is None or h.deviation_sub_m is None:
+        return checked, exceeded
+    sub_ms = period // scenario.disturbance.substeps
+    for i in range(len(h.deviation_sub_m)):
+        j = int(h.elapsed_sub[i])
+        b = bounds_sub.get((i - j) * sub_ms) if j > 0 else None
+        if not b or j >= len(b):
+            continue
+        checked += 1
+        exceeded += int(h.deviation_sub_m[i] > b[j] + tol)
+    return checked, exceeded

@@ -73,6 +73,7 @@ class VehicleHistory:
     deviation_m: np.ndarray
     elapsed: np.ndarray
     deviation_sub_m: np.ndarray | None = None  # (samples * substeps + 1,), NaN without a plan
+    elapsed_sub: np.ndarray | None = None  # substeps since the plan's start (-1: none)
 
     @classmethod
     def empty(cls, samples: int, substeps: int = 1) -> VehicleHistory:
@@ -83,6 +84,7 @@ class VehicleHistory:
             deviation_m=np.full(samples + 1, np.nan),
             elapsed=np.full(samples + 1, -1, dtype=np.int32),
             deviation_sub_m=np.full(samples * substeps + 1, np.nan),
+            elapsed_sub=np.full(samples * substeps + 1, -1, dtype=np.int32),
         )
 
 
@@ -350,9 +352,11 @@ class Vehicle:
         x_hat = step_exact(self._plan[j], self._plan_inputs[j], tau, self._plan_current) \
             if self.plant.j else self._plan[j]
         i = self.k * self.plant.substeps + self.plant.j
-        if self.history.deviation_sub_m is not None and i < len(self.history.deviation_sub_m):
-            self.history.deviation_sub_m[i] = float(np.linalg.norm(
-                state_error(self.plant.x, x_hat)))
+        h = self.history
+        if h.deviation_sub_m is not None and h.elapsed_sub is not None and i < len(
+                h.deviation_sub_m):
+            h.deviation_sub_m[i] = float(np.linalg.norm(state_error(self.plant.x, x_hat)))
+            h.elapsed_sub[i] = i - self._plan_start_k * self.plant.substeps
 
 
     def _input(self) -> np.ndarray:
@@ -372,6 +376,15 @@ class Vehicle:
         elif self.mode == Mode.FAILSAFE and self.awaiting_ms is not None:
             self.dry_samples += 1
         return np.zeros(3)
+
+    def _hand_over(self) -> bool:
+        """In xi_f with dual mode: go local now? At once, unless the plan is TRACKed: then
+        at its trigger time or its end (the plan, tracked, costs less than the local law)."""
+        if not self.flags & TrajectoryFlags.TRACK:
+            return True
+        due = self.next_trigger_ms is not None and (
+            self.time_ms + self.lead_ms >= self.next_trigger_ms)
+        return due or self.buffer.input_at(self.time_ms) is None or self._estimate_moved()
 
     def _tracked(self, u: np.ndarray) -> np.ndarray:
         """TRACK: the plan's input rotated by the heading error, plus feedback within the
@@ -437,7 +450,7 @@ class Vehicle:
         s = self.scenario
         x = self.plant.x
         dual = bool(self.flags & TrajectoryFlags.DUAL_MODE)
-        if self.mode == Mode.MPC and dual and s.in_terminal_set(x):
+        if self.mode == Mode.MPC and dual and s.in_terminal_set(x) and self._hand_over():
             self._event("terminal_set")
             self.buffer.clear()
             self._plan = None

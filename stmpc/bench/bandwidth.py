@@ -34,7 +34,7 @@ from model.scenario import Scenario, load_scenario
 
 __all__ = ["DEFAULT_POLICIES", "RunFigures", "bar_chart", "run_bandwidth_bench"]
 
-DEFAULT_POLICIES = ("periodic", "periodic-dual", "seed", "structured", "fixed", "event")
+DEFAULT_POLICIES = ("periodic", "periodic-dual", "seed", "structured", "tube", "fixed", "event")
 BASELINE = "periodic"
 
 
