@@ -294,6 +294,9 @@ class Ocp:
             self._get(solver_name)
         self.build_ms = (time.perf_counter() - t0) * 1e3
         self._last_multipliers: tuple[np.ndarray, np.ndarray] | None = None
+        # the two warm-start repairs of docs/solver.md, switchable for its ablation bench only
+        self._translate_warm = True
+        self._fix_x0_multiplier = True
 
     # -- building blocks ----------------------------------------------------------------------
     def _get(self, name: str) -> ca.Function:
@@ -442,7 +445,7 @@ class Ocp:
         inputs0 = np.array(guess[1], dtype=float)
         # bring the guess into the NLP's frame too, whatever turn it was expressed in
         states0[:, 2] += 2 * math.pi * round((x0n[2] - states0[0, 2]) / (2 * math.pi))
-        if warm is not None and np.all(np.isfinite(states0[0])):
+        if warm is not None and self._translate_warm and np.all(np.isfinite(states0[0])):
             # the candidate of docs/theory.md 4.4(b): translate the guess by the deviation e
             # and rotate its planar inputs by -e_heading. It stays an exact trajectory of the
             # model (R(h + e) Rot(-e) = R(h)), so the SQP starts primal feasible in the gaps.
@@ -485,8 +488,9 @@ class Ocp:
         mult = getattr(guess, "multipliers", None)
         if mult is not None and len(mult[0]) == len(lbx) and len(mult[1]) == len(lbg):
             lam_x = np.array(mult[0], dtype=float)
-            grad = self._x0_gradient(args["x0"], c, mult[1])
-            lam_x[:3] = -np.asarray(grad, dtype=float).ravel()
+            if self._fix_x0_multiplier:
+                grad = self._x0_gradient(args["x0"], c, mult[1])
+                lam_x[:3] = -np.asarray(grad, dtype=float).ravel()
             args["lam_x0"], args["lam_g0"] = lam_x, mult[1]
         return args
 

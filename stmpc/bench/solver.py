@@ -13,6 +13,7 @@ no previous solution; it is solved cold and left out of the timing.
 
     python -m stmpc.bench.solver --json      (stmpc bench solver --json calls run_bench)
     python -m stmpc.bench.solver --candidates   (the table in docs/solver.md)
+    python -m stmpc.bench.solver --ablation     (the warm-start repairs, docs/solver.md)
 """
 
 from __future__ import annotations
@@ -31,7 +32,16 @@ from controller.ocp import Ocp, OcpSolution
 from model.kinematics import step_exact
 from model.scenario import Scenario, load_scenario
 
-__all__ = ["CASES", "closed_loop_states", "compare_candidates", "main", "run_bench", "run_case"]
+__all__ = [
+    "ABLATION",
+    "CASES",
+    "closed_loop_states",
+    "compare_candidates",
+    "main",
+    "run_ablation",
+    "run_bench",
+    "run_case",
+]
 
 CURRENT = (0.3, -0.3, 0.2828)  # m/s, m/s, rad/s in the world frame: ||c|| = 0.49999
 CASES = ("still", "disturbance", "current")
@@ -196,6 +206,53 @@ def run_bench(scenario: Scenario, repeats: int = 3) -> dict:
     }
 
 
+ABLATION = {
+    # name: (multiplier of x_0 repaired, guess translated, full steps when warm)
+    "before #10 (shifted multipliers as they are, line search)": (False, False, False),
+    "x_0 multiplier repaired, line search": (True, False, False),
+    "x_0 multiplier repaired, full steps": (True, False, True),
+    "repaired, translated guess, line search": (True, True, False),
+    "repaired, translated guess, full steps (chosen)": (True, True, True),
+}
+
+
+def run_ablation(scenario: Scenario, repeats: int = 1) -> dict[str, dict[str, Any]]:
+    """The warm-start repairs of docs/solver.md one by one, on the still-water and the
+    disturbance cases (IPOPT fallbacks counted; the reference IPOPT is not timed here)."""
+    out: dict[str, dict[str, Any]] = {}
+    for name, (fix, translate, full) in ABLATION.items():
+        fast = Ocp(scenario, "fast")
+        fast._fix_x0_multiplier, fast._translate_warm = fix, translate
+        if not full:
+            fast._solvers["sqpwarm"] = fast._get("sqpmethod")
+        row = {}
+        for case in ("still", "disturbance"):
+            _, current = _case(scenario, case)
+            states = closed_loop_states(scenario, fast, case=case)
+            times, fallbacks, near = [], 0, []
+            for _ in range(repeats):
+                prev: OcpSolution | None = None
+                for i, x in enumerate(states):
+                    sol = fast.solve(x, None if prev is None else fast.warm_start(prev, 1),
+                                     current=current)
+                    prev = sol if sol.success else None
+                    if i == 0:
+                        continue
+                    times.append(sol.solve_ms)
+                    fallbacks += "ipopt after" in sol.status
+                    if np.hypot(*(x[:2] - scenario.run.target_state[:2])) < 1.0:
+                        near.append(sol.solve_ms)
+            row[case] = {
+                "median_ms": round(float(np.median(times)), 3),
+                "p90_ms": round(float(np.percentile(times, 90)), 3),
+                "fallbacks": fallbacks,
+                "solves": len(times),
+                "near_target_p90_ms": round(float(np.percentile(near, 90)), 3) if near else None,
+            }
+        out[name] = row
+    return out
+
+
 _QUIET_QRQP = {
     "print_iter": False,
     "print_header": False,
@@ -352,8 +409,16 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="compare every candidate setup instead (slow: compiles one)",
     )
+    parser.add_argument(
+        "--ablation",
+        action="store_true",
+        help="the warm-start repairs one by one (the table in docs/solver.md)",
+    )
     args = parser.parse_args(argv)
     t0 = time.perf_counter()
+    if args.ablation:
+        print(json.dumps(run_ablation(load_scenario(args.scenario), args.repeats)))
+        return 0
     if args.candidates:
         table = compare_candidates(load_scenario(args.scenario), args.repeats)
         if args.json:
