@@ -258,3 +258,56 @@ def test_the_bridge_adds_no_byte_to_the_vehicles_link(gcs_run: dict[str, Any]) -
     heard = with_bridge["bridges"]["gcs"]["heard"]["auv1"]
     assert (heard["bytes_up"], heard["bytes_down"]) == (
         with_bridge["bytes_to_vehicle"], with_bridge["bytes_to_controller"])
+
+
+# -- the frame mapping and the system ids, without processes -----------------------------------
+
+def _frames_for(vid: str, heading: float, sysid: int = 1) -> tuple[bytes, bytes]:
+    from protocol import Codec, InputTrajectory, Mode, Reason, TrajectoryFlags, VehicleState
+    from protocol.packing import quantize
+    from protocol.samples import SEED_BOX, SEED_NORM_MAX
+
+    vehicle = Codec(system_id=sysid, key=None, clock=lambda: 1.7e9, require_signed=False)
+    controller = Codec(system_id=255, key=None, clock=lambda: 1.7e9, require_signed=False)
+    plan = controller.encode(InputTrajectory(
+        trajectory_id=1, start_ms=0, period_ms=1000, next_trigger_ms=3000,
+        flags=TrajectoryFlags.DUAL_MODE, event_threshold_cm=0,
+        codes=quantize([[1.0, 0.0, 0.0]] * 3, SEED_BOX, SEED_NORM_MAX), target_system=sysid))
+    state = vehicle.encode(VehicleState(time_ms=3000, x_m=10.0, y_m=-4.0, heading_rad=heading,
+                                        mode=Mode.MPC, reason=Reason.TRIGGER, trajectory_id=1))
+    return plan, state
+
+
+def test_world_is_ned_heading_east_moves_east() -> None:
+    """World x = north, y = east, heading = yaw clockwise from north: a vehicle heading east
+    (pi/2) that surges forward moves east by the kinematics, and the GCS shows yaw +90 deg
+    and a velocity east."""
+    import numpy as np
+
+    from model.kinematics import step_exact
+    from model.scenario import load_scenario
+    from stmpc.bridges.gcs import GcsView
+
+    x = step_exact(np.array([0.0, 0.0, math.pi / 2]), np.array([1.0, 0.0, 0.0]), 1.0)
+    assert abs(x[0]) < 1e-12 and math.isclose(x[1], 1.0)  # +y = east
+    view = GcsView(load_scenario("seed"))
+    plan, state = _frames_for("auv1", 3 * math.pi / 2)  # heading 270 deg = west
+    view.frame("stmpc/auv1/trajectory", plan, 0.0)
+    out = {m.get_type(): m for _, _, m in view.frame("stmpc/auv1/state", state, 0.0)}
+    lp, att = out["LOCAL_POSITION_NED"], out["ATTITUDE"]
+    assert (lp.x, lp.y, lp.z) == (10.0, -4.0, 0.0)
+    assert math.isclose(att.yaw, -math.pi / 2, abs_tol=1e-6)  # wrapped to [-pi, pi)
+    surge = 64 * 2.0 / 127  # 1 m/s quantized: code round(1 / 2 * 127) = 64, box 2 m/s
+    assert math.isclose(lp.vy, -surge, rel_tol=1e-6) and abs(lp.vx) < 1e-6  # heading west
+
+
+def test_each_vehicle_gets_its_own_system_id() -> None:
+    from stmpc.bridges.gcs import GcsView
+
+    view = GcsView(sysids={"auv3": 7})
+    for vid in ("auv1", "auv2", "auv3"):
+        _, state = _frames_for(vid, 0.0, sysid=1)  # all three send as system 1
+        view.frame(f"stmpc/{vid}/state", state, 0.0)
+    assert {v: s.sysid for v, s in view.systems.items()} == {"auv1": 1, "auv2": 2, "auv3": 7}
+    beats = view.tick(0.0)
+    assert sorted({s for s, _, _ in beats}) == [1, 2, 7]

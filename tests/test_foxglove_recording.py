@@ -174,3 +174,48 @@ def test_mcap_core_reads_poses_equal_to_the_recorded_states(demo: tuple[dict, Pa
            for e in m["msg"]["entities"]}
     assert {"auv1/vehicle", "auv1/xi_f", "auv1/target"} <= ids
     assert len([i for i in ids if i.startswith("auv1/trigger/")]) == summary["solves"]
+
+
+# -- the layout -------------------------------------------------------------------------------
+
+def test_the_layout_file_is_generated(tmp_path: Path) -> None:
+    from logs.layout import foxglove_layout
+
+    doc = Path(__file__).resolve().parents[1] / "docs" / "foxglove_layout.json"
+    assert json.loads(doc.read_text()) == foxglove_layout(), "run: python -m logs.layout --write docs/foxglove_layout.json"
+
+
+def test_every_topic_and_field_the_layout_names_is_in_a_demo_recording(
+        demo: tuple[dict, Path]) -> None:
+    from logs.layout import foxglove_layout, layout_paths
+
+    layout = foxglove_layout()
+    _, path = demo
+    with path.open("rb") as f:
+        reader = make_reader(f)
+        topics = {c.topic for c in reader.get_summary().channels.values()}
+        first = {}
+        for _, channel, message in reader.iter_messages():
+            if channel.message_encoding == "json" and channel.topic not in first:
+                first[channel.topic] = json.loads(message.data)
+    assert set(layout["configById"]["3D!view"]["topics"]) <= topics
+    assert layout["configById"]["RosOut!log"]["topicToRender"] in topics
+    paths = layout_paths(layout)
+    assert len(paths) == 8
+    for p in paths:
+        assert p.startswith('"')
+        topic, field = p[1:].split('".')
+        assert topic in topics, p
+        assert isinstance(first[topic][field], (int, float)), p
+    # the panels the mosaic names are the ones configured
+    names: list[str] = []
+
+    def walk(node: Any) -> None:
+        if isinstance(node, str):
+            names.append(node)
+        else:
+            walk(node["first"])
+            walk(node["second"])
+
+    walk(layout["layout"])
+    assert sorted(names) == sorted(layout["configById"])
