@@ -77,6 +77,26 @@ def test_reachable_problems_are_not_soft(scenario, ocp):
     assert sol.cost == pytest.approx(hard.cost, rel=1e-8)  # the exact penalty changes nothing
 
 
+def test_soft_terminal_equals_hard_where_reachable(scenario, ocp):
+    """The exact penalty: on reachable problems (input margins too) the soft OCP is the hard
+    one, and says so (no soft flag)."""
+    hard = Ocp(scenario, "fast", terminal="hard")
+    rng = np.random.default_rng(7)
+    starts = np.column_stack([rng.uniform(-40, 40, 8), rng.uniform(-40, 40, 8),
+                              rng.uniform(-3, 3, 8)])
+    checked = 0
+    for m in (0.0, 0.5):
+        for x in starts:
+            h = hard.solve(x, input_margin=m)
+            if not h.success:
+                continue
+            s = ocp.solve(x, input_margin=m)
+            assert s.success and not s.soft_terminal
+            assert s.cost == pytest.approx(h.cost, rel=1e-9)
+            checked += 1
+    assert checked >= 12
+
+
 class _Raising:
     """A stand-in nlpsol whose call and stats both raise, as CasADi does on a hard start."""
 
