@@ -440,6 +440,9 @@ class Ocp:
         shift = self._heading_shift(x0)
         x0n = np.array(x0, dtype=float)
         x0n[2] += shift
+        if warm is not None and not (np.all(np.isfinite(np.asarray(warm[0], dtype=float)))
+                                     and np.all(np.isfinite(np.asarray(warm[1], dtype=float)))):
+            warm = None  # a guess with NaN in it (a failed solve's arrays): start cold instead
         guess = self.initial_guess(x0n, c) if warm is None else warm
         states0 = np.array(guess[0], dtype=float)
         inputs0 = np.array(guess[1], dtype=float)

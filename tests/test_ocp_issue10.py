@@ -131,6 +131,14 @@ def test_an_injected_solver_exception_is_a_failed_solve(scenario, fake):
     assert math.isinf(sol.cost) or not sol.success
 
 
+def test_a_failed_solution_as_warm_start_means_a_cold_start(scenario, ocp):
+    x0 = np.array(scenario.run.initial_state)
+    failed = ocp.solve(np.array([np.nan, 0.0, 0.0]))
+    assert not failed.success and np.isnan(failed.states).all()
+    sol = ocp.solve(x0, (failed.states, failed.inputs))
+    assert sol.success and sol.cost == pytest.approx(ocp.solve(x0).cost, rel=1e-8)
+
+
 def test_non_finite_or_out_of_range_current_is_a_failed_solve(ocp, scenario):
     x0 = np.array(scenario.run.initial_state)
     assert not ocp.solve(x0, current=(np.nan, 0.0, 0.0)).success
