@@ -139,11 +139,34 @@ def _sizes_section() -> str:
     return "\n".join(lines)
 
 
+def _readme_section() -> str:
+    def both(m: Message) -> tuple[int, int]:
+        return wire_size(m, signed=False), wire_size(m, signed=True)
+
+    counts = (1, 3, 5, 10, 30)
+    traj = [both(typical_trajectory(n)) for n in counts]
+    one = wire_size(typical_trajectory(1), signed=True) - 3
+    rows = [
+        ("state, still water / with a current estimate",
+         f"{both(_still_water_state())[0]} / {both(typical_state())[0]}",
+         f"{both(_still_water_state())[1]} / {both(typical_state())[1]}"),
+        ("status", *map(str, both(typical_status()))),
+        (f"trajectory, {' / '.join(map(str, counts))} samples",
+         " / ".join(str(u) for u, _ in traj), " / ".join(str(g) for _, g in traj)),
+    ]
+    lines = [f"Signed frame sizes (`python -m protocol.sizes`; a trajectory is {one} + 3n bytes "
+             f"signed, at most {MAX_SAMPLES_PER_FRAME} samples a frame):", "",
+             "| message | unsigned | signed |", "|---|---:|---:|"]
+    lines += [f"| {a} | {b} | {c} |" for a, b, c in rows]
+    return "\n".join(lines)
+
+
 def doc_sections() -> dict[str, str]:
-    """Every generated section of docs/protocol.md, by name."""
+    """Every generated section of docs/protocol.md and README.md, by name."""
     out = {f"fields:{name}": _fields_section(name) for name in MESSAGES}
     out["limits:trajectory"] = _limits_section()
     out["sizes"] = _sizes_section()
+    out["sizes:readme"] = _readme_section()
     return out
 
 

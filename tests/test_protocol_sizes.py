@@ -16,11 +16,15 @@ ROOT = Path(__file__).resolve().parents[1]
 DOC = ROOT / "docs" / "protocol.md"
 
 
-def test_the_doc_is_what_the_dialect_gives() -> None:
-    text = DOC.read_text()
-    assert render_doc(text) == text, "run: python -m protocol.sizes --write-doc docs/protocol.md"
+README = ROOT / "README.md"
+
+
+def test_the_docs_are_what_the_dialect_gives() -> None:
+    texts = {path: path.read_text() for path in (DOC, README)}
+    for path, text in texts.items():
+        assert render_doc(text) == text, f"run: python -m protocol.sizes --write-doc {path}"
     for name in doc_sections():
-        assert f"<!-- generated: {name} -->" in text, f"section {name} missing from the doc"
+        assert any(f"<!-- generated: {name} -->" in t for t in texts.values()), name
 
 
 def test_a_typed_size_is_caught() -> None:

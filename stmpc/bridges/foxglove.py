@@ -51,6 +51,7 @@ class FoxgloveBridge:
 
         self.server = foxglove.start_server(name=name, host=host, port=port, context=self.ctx,
                                             server_listener=Listener())
+        self._port = int(self.server.port)  # the property reads 0 once the server stopped
         self.view = FoxgloveView(scenario, mirrors=True)
         self.channels: dict[str, Any] = {}
         self.vehicles: set[str] = set()
@@ -61,7 +62,7 @@ class FoxgloveBridge:
 
     @property
     def port(self) -> int:
-        return int(self.server.port)
+        return self._port
 
     def url(self) -> str:
         return f"ws://127.0.0.1:{self.port}"
