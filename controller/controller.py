@@ -67,7 +67,7 @@ class TriggerRecord:
 
 class Controller:
     def __init__(self, scenario: Scenario, policy: TriggerPolicy, solver: str | None = None,
-                 lead_ms: int = 0):
+                 lead_ms: int = 0, ocp: Ocp | None = None):
         self.scenario = scenario
         # Delay compensation (real time): the vehicle measures lead_ms before t_{n+1}; plan
         # from the state predicted to t_{n+1} under the inputs the vehicle applies meanwhile.
@@ -77,7 +77,9 @@ class Controller:
         # with one request in flight, the next cannot leave before this plan has started
         self.min_interval = max(1, -(-lead_ms // period))
         self.policy = policy
-        self.ocp = Ocp(scenario, solver)
+        # #11 hook: a fleet controller passes a copy of one built Ocp (its CasADi functions
+        # shared, its warm-start state its own) instead of building one per vehicle
+        self.ocp = Ocp(scenario, solver) if ocp is None else ocp
         self.records: list[TriggerRecord] = []
         self.lyapunov_violations = 0
         self.lyapunov_checks = 0

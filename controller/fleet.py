@@ -24,6 +24,7 @@ around it does not). See docs and /README "Fleet".
 
 from __future__ import annotations
 
+import copy
 import heapq
 import json
 import os
@@ -38,6 +39,7 @@ from typing import Any
 from bus.identity import alive_elsewhere, validate_vehicle_id
 from bus.transport import CONTROLLER_SYSID, TransportOptions, zenoh_config
 from controller.controller import Controller
+from controller.ocp import Ocp
 from controller.policies import make_policy
 from model.scenario import Scenario
 from protocol import (
@@ -51,7 +53,7 @@ from protocol import (
     load_key,
 )
 
-__all__ = ["FleetOptions", "FleetReport", "run_fleet_controller", "set_lead"]
+__all__ = ["FleetOptions", "FleetReport", "bind_ocp", "run_fleet_controller", "set_lead"]
 
 
 @dataclass(frozen=True)
@@ -104,6 +106,15 @@ class FleetReport:
 
     def to_json(self) -> str:
         return json.dumps(asdict(self))
+
+
+def bind_ocp(ocp: Ocp, proto: Ocp) -> None:
+    """Point ``ocp`` (a copy) at ``proto``'s CasADi functions (built once, per thread)."""
+    import casadi as ca
+
+    for name, value in vars(proto).items():
+        if isinstance(value, ca.Function) or name == "_solvers":
+            setattr(ocp, name, value)
 
 
 def set_lead(controller: Controller, lead_ms: int) -> None:
@@ -172,7 +183,8 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
         start_ms = -(-(state.time_ms + lead_ms) // period) * period
         return arrival + (start_ms - state.time_ms) / 1000.0 * opts.time_scale
 
-    def worker() -> None:
+    def worker(index: int) -> None:
+        proto = protos[index]
         while True:
             with cv:
                 while not heap and not closing[0]:
@@ -190,6 +202,7 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
                 s.queued = False
                 s.busy = True
             try:
+                bind_ocp(s.controller.ocp, proto)
                 _serve(s, state, due)
             finally:
                 with cv:
@@ -225,16 +238,22 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
         if (opts.lead_ms is not None or state.lead_ms) and time.monotonic() > due:
             s.figures.late += 1
 
+    # One Ocp built per worker (CasADi functions are not safe to call from two threads at
+    # once: measured, a segfault); each vehicle's Controller holds a shallow copy (its own
+    # warm-start state) and is bound to the functions of the worker that solves for it.
+    protos = [Ocp(scenario, opts.solver) for _ in range(workers)]
+
     def new_controller(lead_ms: int) -> Controller:
         policy = make_policy(opts.policy, scenario, opts.fixed_interval)
-        return Controller(scenario, policy, opts.solver, lead_ms=lead_ms)
+        return Controller(scenario, policy, opts.solver, lead_ms=lead_ms,
+                          ocp=copy.copy(protos[0]))
 
     ended_runs = 0
     with zenoh.open(zenoh_config(transport)) as session:
         session.declare_subscriber("stmpc/*/state", on_state)
         session.declare_subscriber("stmpc/*/status", on_status)
         session.liveliness().declare_subscriber("stmpc/*/alive/vehicle", on_alive, history=True)
-        threads = [threading.Thread(target=worker, name=f"solve{i}", daemon=True)
+        threads = [threading.Thread(target=worker, args=(i,), name=f"solve{i}", daemon=True)
                    for i in range(workers)]
         for t in threads:
             t.start()

@@ -1,0 +1,43 @@
+"""A trigger policy on a TDMA channel: the inner rule's next trigger snapped to the vehicle's
+slot (``model.tdma.snap_interval``): a whole number of cycles, at least one, and no longer
+than one slot's frame can carry.
+
+Rule: where the snap changes the interval, the inner rule's promise (eq. 24) was made for
+another instant, so none is claimed (``promise=None``: nothing is checked, nothing pretended).
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+from controller.policies import TriggerContext, TriggerDecision, TriggerPolicy
+from model.tdma import snap_interval
+
+__all__ = ["SlotPolicy"]
+
+
+class SlotPolicy:
+    def __init__(self, inner: TriggerPolicy, period_s: float, cycle_s: float,
+                 lead_samples: int, samples_cap: int) -> None:
+        self.inner = inner
+        self.name = inner.name
+        self.dual_mode = inner.dual_mode
+        self.period_s = period_s
+        self.cycle_s = cycle_s
+        self.lead_samples = lead_samples
+        self.samples_cap = samples_cap
+        self.snapped = 0  # decisions whose interval the snap changed
+
+    def decide(self, ctx: TriggerContext) -> TriggerDecision:
+        d = self.inner.decide(ctx)
+        m = snap_interval(d.interval_samples, self.period_s, self.cycle_s, self.lead_samples,
+                          self.samples_cap)
+        if m == 0:  # not one cycle fits a slot: the plan cannot be carried; say so by size
+            m = round(self.cycle_s / self.period_s)
+        if m == d.interval_samples:
+            return replace(d, send_samples=min(max(d.send_samples, m + self.lead_samples),
+                                               self.samples_cap))
+        self.snapped += 1
+        return replace(d, interval_samples=m, promise=None,
+                       send_samples=min(max(d.send_samples, m + self.lead_samples),
+                                        self.samples_cap))
