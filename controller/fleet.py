@@ -230,6 +230,8 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
             frame = s.codec.encode(reply)
         s.pub.put(frame)
         s.figures.trajectories_sent += 1
+        if s.figures.trajectories_sent == 2:
+            print(f"fleet: {s.id} under way (second plan sent)", file=sys.stderr, flush=True)
         if c.solves > before:
             s.figures.solves += 1
             rec = c.records[-1]

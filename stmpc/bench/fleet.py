@@ -115,7 +115,8 @@ def run_fleet_bench(vehicles: list[int], time_scale: float = 1.0, lead_ms: int =
         if progress is not None:
             progress(f"fleet: {n} vehicles x{time_scale}: {r['row']} "
                      f"({time.monotonic() - t0:.0f} s; controller totals "
-                     f"{r['controller']['totals']})")
+                     f"{r['controller']['totals']}; max queue {r['controller']['max_queue']}; "
+                     f"rss MB {r['rss_mb']}; sim cpu {r['sim']['cpu_s']:.1f} s)")
     return {"runs": runs}
 
 
