@@ -249,7 +249,11 @@ class Controller:
         """What the vehicle applies from the measurement to the plan's start: durations (s)
         and inputs of each piece, cut at the sample boundaries — its current plan, or zero."""
         period = self.scenario.run.period_ms
-        plan = self.plans.get(self._prev_time_ms) if state.mode == Mode.MPC else None
+        # WAITING with an answer of ours still to start (a retry crossed it in flight): the
+        # vehicle will apply that plan from its start, as it does when it receives it.
+        in_flight = state.mode == Mode.WAITING and self._prev_time_ms > state.time_ms
+        plan = self.plans.get(self._prev_time_ms) if (
+            state.mode == Mode.MPC or in_flight) else None
         durations, inputs = [], []
         now = state.time_ms
         while now < start_ms:

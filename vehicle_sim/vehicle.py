@@ -127,6 +127,7 @@ class Vehicle:
         self._plan_inputs: np.ndarray | None = None
         self._nominal = np.zeros(3)  # x_hat at the current substep (for the deviation)
         self.track_scale: list[float] = []  # s of each tracked sample (feedback share)
+        self._start_pending = False
         self.history.states[0] = self.plant.x
         self.dry_samples = 0
         self.late = 0
@@ -227,7 +228,16 @@ class Vehicle:
         return self._state(reason)
 
     def begin(self) -> list[VehicleState]:
-        """At t = 0: publish the initial state and ask for the first trajectory."""
+        """At t = 0: publish the initial state and ask for the first trajectory.
+
+        Real time (issue 10): where asking one substep later still gets the plan started at
+        the same sample (the lead's rounding leaves room), the vehicle first measures the
+        current over that substep, so that the first plan is predicted with it."""
+        if self.lead_ms and self.mode == Mode.WAITING and (
+                -(-(self.lead_ms + self.substep_ms) // self.period_ms)
+                == -(-self.lead_ms // self.period_ms)):
+            self._start_pending = True
+            return []
         return [self._request(Reason.START)]
 
     def retry(self) -> list[VehicleState]:
@@ -439,9 +449,15 @@ class Vehicle:
 
     def _request_check(self) -> list[VehicleState | VehicleStatus]:
         """Ask for the next plan lead_ms before the trigger time t_{n+1} (eq. 10)."""
+        if self._start_pending:  # the first request, one substep in (see begin)
+            self._start_pending = False
+            return [self._request(Reason.START)]
         if self.mode == Mode.MPC and self.awaiting_ms is None and (
                 self.next_trigger_ms is not None
                 and self.time_ms + self.lead_ms >= self.next_trigger_ms):
+            if (self.flags & TrajectoryFlags.TRACK and self.flags & TrajectoryFlags.DUAL_MODE
+                    and self.scenario.in_terminal_set(self.plant.x)):
+                return []  # tracked into xi_f: the sample's check hands over (_hand_over)
             return [self._request(Reason.TRIGGER)]
         return []
 
