@@ -7,7 +7,9 @@ on an explicit loopback endpoint and the others connect to it, multicast scoutin
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -18,7 +20,12 @@ __all__ = [
     "Keys",
     "TransportOptions",
     "add_transport_flags",
+    "close_quietly",
+    "config_source",
+    "controllers_alive",
     "options_from_args",
+    "quiet_session",
+    "stream_age_window_s",
     "zenoh_config",
 ]
 
@@ -58,23 +65,47 @@ class Keys:
 
 @dataclass(frozen=True)
 class TransportOptions:
-    mode: str = "peer"
+    """``mode`` None: the config file's mode (else peer). ``use_env``: with no config file,
+    read the one ``$ZENOH_CONFIG`` names, as Zenoh's own ``Config.from_env`` does."""
+
+    mode: str | None = None
     connect: tuple[str, ...] = ()
     listen: tuple[str, ...] = ()
     config_file: str | None = None
+    use_env: bool = True
+
+
+# Rule: every listener on loopback unless an endpoint is given. A peer's Zenoh default is
+# tcp/[::]:0 (all interfaces) even when it only connects, and a router's tcp/[::]:7447.
+LOOPBACK_LISTEN = {"peer": "tcp/127.0.0.1:0", "router": "tcp/127.0.0.1:7447"}
+
+
+def config_source(opts: TransportOptions) -> str | None:
+    """The config file in force: --zenoh-config, else $ZENOH_CONFIG (if use_env), else None."""
+    if opts.config_file:
+        return opts.config_file
+    env = os.environ.get("ZENOH_CONFIG") if opts.use_env else None
+    return env or None
 
 
 def zenoh_config(opts: TransportOptions):
-    """A zenoh.Config: the JSON5 file if given, then the flags on top of it."""
+    """A zenoh.Config: the JSON5 file if given (or named by $ZENOH_CONFIG), then the flags on
+    top of it. The file's mode is kept unless ``opts.mode`` is set; a peer or router that
+    would listen on Zenoh's all-interfaces default listens on loopback instead."""
     import zenoh
 
-    if opts.config_file:
-        conf = zenoh.Config.from_file(str(Path(opts.config_file)))
+    source = config_source(opts)
+    if source:
+        conf = zenoh.Config.from_file(str(Path(source)))
     else:
         conf = zenoh.Config()
         conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("mode", json.dumps(opts.mode))
-    if opts.mode == "client" and not opts.config_file:
+        # a frozen peer's reconnect attempt does not hold close() for 10 s (docs/zenoh)
+        conf.insert_json5("transport/unicast/open_timeout", "2000")
+    if opts.mode is not None or not source:
+        conf.insert_json5("mode", json.dumps(opts.mode or "peer"))
+    mode = json.loads(conf.get_json("mode") or '"peer"') or "peer"
+    if opts.mode == "client" and not source:
         # #11 (routers): a client waits for its router at open, and after an outage comes
         # back within ~0.5 s of the router (default backoff: 1 s .. 4 s)
         conf.insert_json5("connect/timeout_ms", "-1")
@@ -84,12 +115,63 @@ def zenoh_config(opts: TransportOptions):
         conf.insert_json5("connect/endpoints", json.dumps(list(opts.connect)))
     if opts.listen:
         conf.insert_json5("listen/endpoints", json.dumps(list(opts.listen)))
+    elif mode in LOOPBACK_LISTEN and _listen_unset(conf):
+        conf.insert_json5("listen/endpoints", json.dumps([LOOPBACK_LISTEN[mode]]))
     return conf
+
+
+def _listen_unset(conf) -> bool:
+    """True if ``conf`` listens where Zenoh's defaults would (nobody chose an endpoint)."""
+    import zenoh
+
+    return conf.get_json("listen/endpoints") == zenoh.Config().get_json("listen/endpoints")
+
+
+def close_quietly(session, log=None) -> None:
+    """Close a Zenoh session; never raise. Zenoh's close has a hard-coded 10 s timeout and
+    raises ``ZError: close operation timed out!`` (e.g. a peer frozen with full buffers); the
+    session is closed anyway, and a node must still write its report."""
+    import sys
+
+    try:
+        session.close()
+    except Exception as exc:  # noqa: BLE001 - zenoh.ZError, or anything else at teardown
+        print(f"stmpc: zenoh close: {exc}", file=log or sys.stderr)
+
+
+def stream_age_window_s(link, time_scale: float = 1.0, skew_s: float = 1.0) -> float:
+    """How old (wall s) the first signed frame of a new stream may be (Codec's
+    ``new_stream_max_age_s``): the link's round trip (a ``model.link.LinkProfile``) three
+    times over, plus ``skew_s`` for the two hosts' clocks. Not 60 s: a frame recorded a
+    minute ago, replayed to a freshly started node, must not open a stream."""
+    return skew_s + 3 * link.round_trip_s() * time_scale
+
+
+@contextlib.contextmanager
+def quiet_session(conf):
+    """``with quiet_session(conf) as session``: zenoh.open, and a close that never raises."""
+    import zenoh
+
+    session = zenoh.open(conf)
+    try:
+        yield session
+    finally:
+        close_quietly(session)
+
+
+def controllers_alive(session, keys: Keys, timeout_s: float = 0.5) -> bool:
+    """Whether any controller liveliness token for this vehicle is still on the bus."""
+    try:
+        replies = session.liveliness().get(keys.controller_alive, timeout=timeout_s)
+        return any(r.ok is not None for r in replies)
+    except Exception:  # noqa: BLE001 - a session closing under us: nobody is proven alive
+        return False
 
 
 def add_transport_flags(p: argparse.ArgumentParser, *, listens: bool) -> None:
     """The Zenoh examples' flags. ``listens``: the default role (vehicle listens)."""
-    p.add_argument("--mode", choices=["peer", "client", "router"], default="peer")
+    p.add_argument("--mode", choices=["peer", "client", "router"], default=None,
+                   help="default: the config file's mode, else peer")
     # every value checked when parsed (bus.args): one line and exit 2, never a traceback
     from bus.args import connect_endpoint, listen_endpoint, regular_file, vehicle_id
 
@@ -106,7 +188,7 @@ def add_transport_flags(p: argparse.ArgumentParser, *, listens: bool) -> None:
 def options_from_args(a: argparse.Namespace) -> TransportOptions:
     connect = tuple(a.connect or ())
     listen = tuple(a.listen or ())
-    if not connect and not listen and not a.zenoh_config:
+    if not connect and not listen and not a.zenoh_config and not os.environ.get("ZENOH_CONFIG"):
         if a._listens:
             listen = (DEFAULT_ENDPOINT,)
         else:

@@ -3,26 +3,61 @@
 It blocks on one queue fed by Zenoh's callbacks: no polling loop, no periodic timer. Every
 return from that blocking get is a wake-up and is counted; per trigger it logs one JSON line
 on stderr with the solve time and the interval chosen.
+
+Rules (#13, #11):
+
+* Nothing a peer sends can stop this process: every decoded state is range-checked before use
+  (:func:`plausible`), and a state the controller cannot answer (an exception anywhere in the
+  solve or the encoding) is counted in ``refused`` and dropped.
+* Each answer names the vehicle (``target_system``), the run and the request it answers. The
+  controller follows one run at a time: a state naming a new run_id (the vehicle restarted)
+  gets a fresh :class:`Controller`.
+* The lead comes from each state (``lead_ms``), unless ``--lead-ms`` overrides it.
+* Load is shed explicitly: states queued while the controller solved are coalesced and only
+  the newest is answered (``coalesced`` counts the rest; one ``overload`` line on stderr).
+* The vehicle is gone when its token goes away after its END status, or when no token has
+  come back within ``vehicle_grace_s`` (a frozen or cut-off vehicle may return).
+* The session's close never raises (a frozen peer makes Zenoh's close time out).
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
+import math
 import queue
 import sys
 import threading
 import time
-from dataclasses import asdict, dataclass, field
+from collections import Counter
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
-from bus.transport import CONTROLLER_SYSID, Keys, TransportOptions, zenoh_config
+from bus.identity import vehicle_sysid
+from bus.transport import (
+    CONTROLLER_SYSID,
+    Keys,
+    TransportOptions,
+    close_quietly,
+    stream_age_window_s,
+    zenoh_config,
+)
 from controller.controller import Controller
 from controller.policies import make_policy
 from model.link import EmulatedSender, LinkProfile
 from model.scenario import Scenario
-from protocol import Codec, ContentLimits, ProtocolError, VehicleState, load_key
+from protocol import (
+    Codec,
+    ContentLimits,
+    ProtocolError,
+    Reason,
+    VehicleState,
+    VehicleStatus,
+    derive_key,
+    load_key,
+)
 
-__all__ = ["ControllerOptions", "ControllerReport", "run_controller"]
+__all__ = ["ControllerOptions", "ControllerReport", "plausible", "run_controller"]
 
 
 @dataclass(frozen=True)
@@ -38,6 +73,7 @@ class ControllerOptions:
     link: LinkProfile = field(default_factory=LinkProfile)
     link_seed: int = 1
     time_scale: float = 1.0  # of the link emulator, to match a time-scaled real-time vehicle
+    vehicle_grace_s: float = 30.0  # wait this long for a vanished vehicle (no END) to return
 
 
 @dataclass
@@ -56,9 +92,38 @@ class ControllerReport:
     lyapunov_checks: int = 0
     link_dropped: int = 0
     ended: bool = False
+    coalesced: int = 0
+    runs: int = 0
+    status_wakeups: int = 0  # wake-ups for a status frame only (LOCAL_ENTERED, END), apart
 
     def to_json(self) -> str:
         return json.dumps(asdict(self))
+
+
+# A state outside these is not from a vehicle running this scenario: refused, never solved.
+MAX_LEAD_PERIODS = 10
+
+
+def plausible(state: VehicleState, scenario: Scenario) -> str | None:
+    """None if ``state`` can be planned from, else why not (a reason for ``refused``)."""
+    period = scenario.run.period_ms
+    if state.time_ms > 2 * scenario.run.samples * period:
+        return "time_range"
+    if state.lead_ms > MAX_LEAD_PERIODS * period:
+        return "lead_range"
+    reach = 1e4 + float(max(abs(v) for v in scenario.run.initial_state))
+    values = (state.x_m, state.y_m, state.heading_rad)
+    if not all(math.isfinite(v) for v in values) or max(abs(state.x_m), abs(state.y_m)) > reach:
+        return "state_range"
+    if abs(state.heading_rad) > 1e3:
+        return "state_range"
+    return None
+
+
+def set_lead(controller: Controller, lead_ms: int, period_ms: int) -> None:
+    """Plan from the state predicted ``lead_ms`` ahead (what Controller(lead_ms=) sets)."""
+    controller.lead_ms = lead_ms
+    controller.min_interval = max(1, -(-lead_ms // period_ms))
 
 
 def run_controller(scenario: Scenario, transport: TransportOptions, keys: Keys,
@@ -67,32 +132,94 @@ def run_controller(scenario: Scenario, transport: TransportOptions, keys: Keys,
     import zenoh
 
     stop = stop or threading.Event()
-    key = None if opts.unsigned else load_key(opts.key_path) if opts.key_path else None
-    if key is None and not opts.unsigned:
+    fleet_key = None if opts.unsigned else load_key(opts.key_path) if opts.key_path else None
+    if fleet_key is None and not opts.unsigned:
         raise SystemExit("controller: a signing key is required (--key FILE, or --unsigned)")
+    key = derive_key(fleet_key, keys.vehicle_id) if fleet_key is not None else None
     limits = ContentLimits.from_limits(scenario.limits, scenario.ocp.horizon_samples)
     codec = Codec(system_id=CONTROLLER_SYSID, key=key, clock=time.time,
-                  require_signed=key is not None, limits=limits)
+                  require_signed=key is not None, limits=limits,
+                  new_stream_max_age_s=stream_age_window_s(opts.link, opts.time_scale))
+    # statuses on a codec of their own: the vehicle sends them through another emulated
+    # link, so they may overtake states, and one replay window would refuse the later one
+    status_codec = Codec(system_id=CONTROLLER_SYSID, key=key, clock=time.time,
+                         require_signed=key is not None, limits=limits,
+                         new_stream_max_age_s=codec.new_stream_max_age_s)
     policy = make_policy(opts.policy, scenario, opts.fixed_interval)
-    controller = Controller(scenario, policy, opts.solver, lead_ms=opts.lead_ms)
+    period = scenario.run.period_ms
+
+    def new_controller() -> Controller:
+        return Controller(scenario, policy, opts.solver, lead_ms=opts.lead_ms)
+
+    controller = new_controller()
+    target = vehicle_sysid(keys.vehicle_id)
+    run_id = 0
     report = ControllerReport(policy=policy.name)
+    refused: Counter[str] = Counter()
+    records: list[Any] = []  # of the controllers of earlier runs
     inbox: queue.Queue[tuple[str, Any]] = queue.Queue()
 
     def on_frame(sample: Any) -> None:
-        inbox.put(("frame", sample.payload.to_bytes()))
+        # One subscriber for state and status: they share the vehicle's signing stream, and
+        # two subscribers' callbacks may interleave them out of order (refused as replays).
+        key = str(sample.key_expr)
+        if key == keys.state:
+            inbox.put(("frame", sample.payload.to_bytes()))
+        elif key == keys.status:
+            inbox.put(("status", sample.payload.to_bytes()))
 
     def on_vehicle(sample: Any) -> None:
         inbox.put(("vehicle", sample.kind == zenoh.SampleKind.PUT))
 
-    with zenoh.open(zenoh_config(transport)) as session:
+    def answer(state: VehicleState) -> None:
+        nonlocal controller, run_id
+        why = plausible(state, scenario)
+        if why is not None:
+            refused[why] += 1
+            return
+        if state.run_id != run_id:
+            if run_id:  # the vehicle started a new run: plan it from scratch
+                records.append(controller)
+                controller = new_controller()
+            run_id = state.run_id
+            report.runs += 1
+        lead = opts.lead_ms or state.lead_ms
+        if lead != controller.lead_ms:
+            set_lead(controller, lead, period)
+        before = controller.solves
+        try:
+            reply = controller.on_state(state)
+            if reply is None:
+                return
+            reply = replace(reply, target_system=target, run_id=state.run_id,
+                            request_id=state.request_id)
+            out = codec.encode(reply)
+        except Exception as exc:  # noqa: BLE001 - no state may stop the controller
+            refused["unanswerable"] += 1
+            print(json.dumps({"refused_state": type(exc).__name__, "detail": str(exc)[:200]}),
+                  file=sys.stderr, flush=True)
+            return
+        report.trajectories_sent += 1
+        report.bytes_sent += len(out)
+        sender.send(out)
+        if opts.log_triggers and controller.records:
+            rec = controller.records[-1]
+            line = {"t_s": rec.time_ms / 1000, "solved": controller.solves > before,
+                    "solve_ms": round(rec.solve_ms, 3), "interval_samples":
+                    rec.interval_samples, "cost": round(rec.cost, 3)}
+            print(json.dumps(line), file=sys.stderr, flush=True)
+
+    session = zenoh.open(zenoh_config(transport))
+    try:
         pub = session.declare_publisher(
             keys.trajectory, express=True, congestion_control=zenoh.CongestionControl.BLOCK)
         sender = EmulatedSender(lambda b: pub.put(b, timestamp=session.new_timestamp()),
                                 opts.link, seed=opts.link_seed, time_scale=opts.time_scale)
-        session.declare_subscriber(keys.state, on_frame)
+        session.declare_subscriber(f"stmpc/{keys.vehicle_id}/*", on_frame)
         session.liveliness().declare_subscriber(keys.vehicle_alive, on_vehicle, history=True)
         # Declared after the subscribers: a vehicle that sees this token can be heard.
         token = session.liveliness().declare_token(keys.controller_alive)
+
         def wake_on_stop() -> None:
             stop.wait()
             inbox.put(("stop", None))
@@ -101,46 +228,75 @@ def run_controller(scenario: Scenario, transport: TransportOptions, keys: Keys,
         stopper.start()
         if ready is not None:
             ready.set()
+        ended = False  # the vehicle's END status was seen
+        gone_since: float | None = None
         while True:
-            kind, frame = inbox.get()  # the only place the controller waits
-            report.wakeups += 1
-            if kind == "stop":
-                break
-            if kind == "vehicle":
-                report.wakeups -= 1 if frame else 0  # the vehicle's arrival is not a wake-up
-                if not frame and opts.exit_on_end:
-                    report.ended = True  # the vehicle finished (or died): shut down
-                    break
-                continue
-            report.bytes_received += len(frame)
+            timeout = None
+            if gone_since is not None:
+                timeout = max(0.0, gone_since + opts.vehicle_grace_s - time.monotonic())
             try:
-                msg = codec.decode(frame)
-            except ProtocolError:
-                continue
-            if not isinstance(msg, VehicleState):
-                continue
-            before = controller.solves
-            reply = controller.on_state(msg)
-            if reply is None:
-                continue
-            out = codec.encode(reply)
-            report.trajectories_sent += 1
-            report.bytes_sent += len(out)
-            sender.send(out)
-            if opts.log_triggers and controller.records:
-                rec = controller.records[-1]
-                line = {"t_s": rec.time_ms / 1000, "solved": controller.solves > before,
-                        "solve_ms": round(rec.solve_ms, 3), "interval_samples":
-                        rec.interval_samples, "cost": round(rec.cost, 3)}
-                print(json.dumps(line), file=sys.stderr, flush=True)
+                items = [inbox.get(timeout=timeout)]  # the only place the controller waits
+            except queue.Empty:
+                report.ended = True  # the vehicle did not come back
+                break
+            while True:  # and whatever queued meanwhile: answer only the newest state
+                try:
+                    items.append(inbox.get_nowait())
+                except queue.Empty:
+                    break
+            if all(kind == "status" for kind, _ in items):
+                report.status_wakeups += 1
+            else:
+                report.wakeups += 1
+            states: list[VehicleState] = []
+            stop_now = False
+            for kind, value in items:
+                if kind == "stop":
+                    stop_now = True
+                elif kind == "vehicle":
+                    if value:
+                        gone_since = None
+                    elif opts.exit_on_end:
+                        gone_since = time.monotonic()
+                        if ended:
+                            report.ended = stop_now = True
+                    if value and len(items) == 1:
+                        report.wakeups -= 1  # the vehicle's arrival is not a wake-up
+                else:
+                    report.bytes_received += len(value)
+                    try:
+                        msg = (status_codec if kind == "status" else codec).decode(value)
+                    except ProtocolError:
+                        continue
+                    if kind == "status":
+                        if isinstance(msg, VehicleStatus) and msg.reason == Reason.END:
+                            ended = True
+                            if gone_since is not None and opts.exit_on_end:
+                                report.ended = stop_now = True
+                    elif isinstance(msg, VehicleState):
+                        states.append(msg)
+            if stop_now:
+                break
+            if len(states) > 1:
+                report.coalesced += len(states) - 1
+                print(json.dumps({"overload": {"coalesced": len(states) - 1,
+                                               "coalesced_total": report.coalesced}}),
+                      file=sys.stderr, flush=True)
+            if states:
+                answer(states[-1])
         sender.close(flush_s=(opts.link.delay_s + opts.link.jitter_s) * opts.time_scale + 0.5)
         report.link_dropped = sender.dropped
-        token.undeclare()
-    report.solves = controller.solves
-    report.refused = dict(codec.refused)
-    report.trigger_times_s = [r.time_ms / 1000 for r in controller.records if r.solved]
-    report.solve_ms = [r.solve_ms for r in controller.records]
-    report.intervals = [r.interval_samples for r in controller.records]
-    report.lyapunov_violations = controller.lyapunov_violations
-    report.lyapunov_checks = controller.lyapunov_checks
+        with contextlib.suppress(Exception):  # a session in trouble: close says why
+            token.undeclare()
+    finally:
+        close_quietly(session)
+    runs = [*records, controller]
+    report.solves = sum(c.solves for c in runs)
+    report.refused = dict(codec.refused + status_codec.refused + refused)
+    report.trigger_times_s = [r.time_ms / 1000 for c in runs for r in c.records if r.solved]
+    report.solve_ms = [r.solve_ms for c in runs for r in c.records]
+    report.intervals = [r.interval_samples for c in runs for r in c.records]
+    report.lyapunov_violations = sum(c.lyapunov_violations for c in runs)
+    report.lyapunov_checks = sum(c.lyapunov_checks for c in runs)
     return report
+

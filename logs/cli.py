@@ -9,7 +9,15 @@ import threading
 from datetime import datetime
 from typing import Any
 
-from bus.args import CliError, nonneg_float, output_dir, output_file, positive_float, uint16_ms
+from bus.args import (
+    CliError,
+    nonneg_float,
+    output_dir,
+    output_file,
+    positive_float,
+    regular_file,
+    uint16_ms,
+)
 from bus.cli import check_zenoh_config, node_seed, recording_file, scenario_name, stop_on_signals
 from bus.transport import Keys, add_transport_flags, options_from_args
 from controller.cli import policy_name
@@ -41,7 +49,7 @@ def cmd_record(a: argparse.Namespace) -> int:
         threading.Thread(target=announce, daemon=True).start()
     summary = run_recorder(out, options_from_args(a), keys, meta=meta,
                            until_vehicle_leaves=a.until_vehicle_leaves, stop=stop, ready=ready,
-                           max_unflushed_s=a.max_unflushed_s)
+                           max_unflushed_s=a.max_unflushed_s, key_path=a.key)
     sys.stdout.write(json.dumps(summary) + "\n")
     sys.stdout.flush()
     return 0
@@ -84,7 +92,13 @@ def cmd_replay(a: argparse.Namespace) -> int:
     check_zenoh_config(a.zenoh_config)
     stop = stop_on_signals()
     speed = None if a.fast else a.speed
-    out = replay(rec, options_from_args(a), speed=speed, wait_subscribers_s=a.wait_s, stop=stop)
+    from logs.replay import AbsurdTimes
+
+    try:  # #13 (H-SEC): log times from the recorder's clock only, and sane ones
+        out = replay(rec, options_from_args(a), speed=speed, wait_subscribers_s=a.wait_s,
+                     stop=stop)
+    except AbsurdTimes as exc:
+        raise CliError(str(exc)) from None
     if a.json:
         sys.stdout.write(json.dumps(out) + "\n")
     else:
@@ -125,6 +139,9 @@ def add_logs_parsers(sub: Any) -> None:
                    help="for the metadata: the controller's delay compensation (for --verify)")
     r.add_argument("--max-unflushed-s", type=positive_float, default=0.5,
                    help="longest a message waits in memory before it is on disk")
+    r.add_argument("--key", default=None, metavar="FILE", type=regular_file("key"),
+                   help="fleet key: verify every frame (refused ones are recorded apart and "
+                        "never counted by report); the key is never written to the file")
     add_transport_flags(r, listens=False)
     r.set_defaults(func=cmd_record)
 

@@ -10,8 +10,13 @@ too (it leaves when the vehicle does, after its last trajectory), or ``linger_s`
 then, once no sample has come for ``quiet_s``. Frames from the two nodes come over different
 links, and a token's removal may overtake data on its own link (see :func:`_wait`).
 
-Rule: the recorder holds no signing key. It decodes frames for the JSON mirror without
-verifying them, so no key can reach a log.
+Rule: no key ever reaches a log. Given the fleet key (``key_path``), the recorder verifies
+every frame with the vehicle's own key (:mod:`logs.verdict`) and records a refused one on
+``<key>/refused/<reason>``, so `stmpc report` counts only verified frames; the metadata says
+whether it did (``verified``). Without a key nothing is verified, and the report says so.
+
+Rules (#13): the session's close never raises (a frozen peer makes Zenoh's close time out);
+the recorder outlives a vehicle that freezes (its token comes back, the recording goes on).
 """
 
 from __future__ import annotations
@@ -19,6 +24,7 @@ from __future__ import annotations
 import json
 import platform
 import queue
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -30,7 +36,8 @@ from typing import Any
 
 import numpy as np
 
-from bus.transport import Keys, TransportOptions, zenoh_config
+from bus.transport import Keys, TransportOptions, close_quietly, zenoh_config
+from logs.verdict import Judge, refused_key
 from logs.writer import McapLog
 
 __all__ = ["SUBSCRIBE_KEY", "recorder_alive_key", "recording_metadata", "run_recorder"]
@@ -119,8 +126,8 @@ def publish_time_ns(sample: Any) -> int | None:
 def run_recorder(path: str | Path, transport: TransportOptions, keys: Keys, *,
                  meta: dict[str, str], until_vehicle_leaves: bool = False,
                  stop: threading.Event | None = None, ready: threading.Event | None = None,
-                 max_unflushed_s: float = 0.5, linger_s: float = 2.0, quiet_s: float = 0.2
-                 ) -> dict[str, Any]:
+                 max_unflushed_s: float = 0.5, linger_s: float = 2.0, quiet_s: float = 0.2,
+                 key_path: str | None = None, grace_s: float = 30.0) -> dict[str, Any]:
     """Record until ``stop`` is set (`stmpc record` sets it on SIGINT and SIGTERM), or the
     vehicle leaves, or KeyboardInterrupt; the file is finished in every case.
 
@@ -128,9 +135,14 @@ def run_recorder(path: str | Path, transport: TransportOptions, keys: Keys, *,
     """
     import zenoh
 
+    from protocol import load_key
+
     stop = stop or threading.Event()
     inbox: queue.Queue[tuple[str, bool]] = queue.Queue()
     last_sample = [time.monotonic()]
+    judge = Judge(load_key(key_path)) if key_path else None
+    judge_lock = threading.Lock()  # Zenoh calls back from several threads; a codec is not
+    meta = {**meta, "verified": "signatures" if judge else ""}
 
     with McapLog(path, metadata=meta, box=_box(meta), max_unflushed_s=max_unflushed_s) as log:
 
@@ -138,16 +150,24 @@ def run_recorder(path: str | Path, transport: TransportOptions, keys: Keys, *,
             log_time = time.time_ns()
             if sample.kind != zenoh.SampleKind.PUT:
                 return
-            log.write(str(sample.key_expr), sample.payload.to_bytes(), log_time,
-                      publish_time_ns(sample))
+            key, data = str(sample.key_expr), sample.payload.to_bytes()
+            if judge is not None:
+                with judge_lock:
+                    why = judge.verdict(key, data)
+                if why is not None:
+                    key = refused_key(key, why)
+            log.write(key, data, log_time, publish_time_ns(sample))
             last_sample[0] = time.monotonic()
+            if until_vehicle_leaves and key == keys.status and _is_end(data):
+                inbox.put(("end", True))
 
         def on_alive(who: str) -> Any:
             def callback(sample: Any) -> None:
                 inbox.put((who, sample.kind == zenoh.SampleKind.PUT))
             return callback
 
-        with zenoh.open(zenoh_config(transport)) as session:
+        session = zenoh.open(zenoh_config(transport))
+        try:
             session.declare_subscriber(SUBSCRIBE_KEY, on_sample)
             if until_vehicle_leaves:
                 live = session.liveliness()
@@ -164,27 +184,49 @@ def run_recorder(path: str | Path, transport: TransportOptions, keys: Keys, *,
             if not until_vehicle_leaves:
                 ready.set()
             try:
-                interrupted = _wait(inbox, linger_s, ready, lambda: last_sample[0], quiet_s)
+                interrupted = _wait(inbox, linger_s, ready, lambda: last_sample[0], quiet_s,
+                                    grace_s)
             except KeyboardInterrupt:  # SIGINT in a caller that keeps Python's default
                 interrupted = True
-            token.undeclare()  # type: ignore[no-untyped-call]
+            try:
+                token.undeclare()  # type: ignore[no-untyped-call]
+            except Exception as exc:  # noqa: BLE001 - a session in trouble: close says why
+                print(f"stmpc record: {exc}", file=sys.stderr)
+        finally:
+            close_quietly(session)
         log.finish()
-        return {**log.stats(), "interrupted": interrupted}
+        out = {**log.stats(), "interrupted": interrupted}
+        if judge is not None:
+            out["verified"] = judge.verified
+            out["refused"] = dict(judge.refused)
+        return out
+
+
+def _is_end(frame: bytes) -> bool:
+    from logs.channels import decode_frame
+    from protocol import Reason, VehicleStatus
+
+    msg = decode_frame(frame)
+    return isinstance(msg, VehicleStatus) and msg.reason == Reason.END
 
 
 def _wait(inbox: queue.Queue[tuple[str, bool]], linger_s: float, ready: threading.Event,
-          last_sample_at: Callable[[], float], quiet_s: float) -> bool:
+          last_sample_at: Callable[[], float], quiet_s: float, grace_s: float = 30.0) -> bool:
     """Block until told to stop (returns True), or until the vehicle has come and gone
     (see module doc; returns False).
 
     ``ready`` is set when the vehicle is first seen: then this session is connected to it, and
     its subscriber is declared there, before the vehicle can publish anything.
 
+    Rule: a vehicle whose token goes away before its END status (frozen, cut off) may come
+    back: while the controller waits for it, wait too, up to ``grace_s`` (not ``linger_s``).
+
     Rule: once both nodes are gone, wait until no sample has arrived for ``quiet_s``: the
     removal of a token can overtake data published before it on the same link (seen with
     zenoh 1.10: a few of 200 frames put just before ``undeclare`` arrive after the DELETE).
     """
     vehicle_seen = False
+    ended = False
     controller_alive = False
     left_at: float | None = None
     done = False
@@ -195,7 +237,7 @@ def _wait(inbox: queue.Queue[tuple[str, bool]], linger_s: float, ready: threadin
             if timeout <= 0:
                 return False
         elif left_at is not None:
-            timeout = max(0.0, left_at + linger_s - time.monotonic())
+            timeout = max(0.0, left_at + (linger_s if ended else grace_s) - time.monotonic())
         else:
             timeout = None
         try:
@@ -205,6 +247,8 @@ def _wait(inbox: queue.Queue[tuple[str, bool]], linger_s: float, ready: threadin
             continue
         if who == "stop":
             return True
+        if who == "end":
+            ended = True
         if who == "vehicle":
             if alive:
                 vehicle_seen, left_at = True, None
@@ -214,4 +258,4 @@ def _wait(inbox: queue.Queue[tuple[str, bool]], linger_s: float, ready: threadin
         elif who == "controller":
             controller_alive = alive
         if left_at is not None and not controller_alive:
-            done = True
+            done = True  # both gone (a controller waits for a vehicle that may come back)

@@ -1,9 +1,13 @@
 """Replay a recording onto the bus, or verify the controller against it.
 
 :func:`replay` re-publishes every raw frame on its key, byte for byte, in the order and with
-the spacing of the publishers' timestamps (``publish_time``), scaled by ``speed``, or as fast
-as possible. Zenoh timestamps come from hybrid logical clocks, so that order is causal even
-across hosts (log-time order at the recorder is not: two links, two latencies).
+the spacing of the recorder's clock (``log_time``), scaled by ``speed``, or as fast as
+possible. Rule (#13): only the recorder's own clock is trusted for timing. ``publish_time``
+is whatever Zenoh timestamp the publisher attached (any peer may attach one from 1970), so a
+single sample could make a replay wait for decades; and a file whose log times are absurd
+(before 2015, in the future, or spanning more than :data:`MAX_SPAN_S`) is refused with
+:class:`AbsurdTimes` before anything is published. Frames the recorder refused
+(``<key>/refused/<reason>``) are not replayed.
 
 :func:`verify_recording` needs no network. It re-runs a fresh :class:`controller.Controller`
 (scenario and policy from the metadata record) on the recorded states, in order, and compares
@@ -23,13 +27,38 @@ from collections import Counter
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
-from bus.transport import TransportOptions, zenoh_config
+from bus.transport import TransportOptions, quiet_session, zenoh_config
 from logs.reader import Recording
 from protocol import InputTrajectory, VehicleState
 
-__all__ = ["CODE_TOLERANCE", "Difference", "VerifyResult", "replay", "verify_recording"]
+__all__ = ["CODE_TOLERANCE", "AbsurdTimes", "Difference", "VerifyResult", "check_log_times",
+           "replay", "verify_recording"]
 
 CODE_TOLERANCE = 1  # codes: one quantization step
+MAX_SPAN_S = 7 * 86400.0  # a week of recording, at most
+_EPOCH_2015_NS = 1_420_070_400 * 10**9
+
+
+class AbsurdTimes(ValueError):
+    """The recording's log times cannot be replayed (one line says why)."""
+
+
+def check_log_times(rec: Recording, now_ns: int | None = None) -> None:
+    """Raise :class:`AbsurdTimes` unless every log time is after 2015, at most a day ahead
+    of this host's clock, and the whole span at most :data:`MAX_SPAN_S`."""
+    if not rec.frames:
+        return
+    now_ns = time.time_ns() if now_ns is None else now_ns
+    times = [f.log_time_ns for f in rec.frames]
+    first, last = min(times), max(times)
+    if first < _EPOCH_2015_NS:
+        raise AbsurdTimes(f"{rec.path}: a log time is before 2015 ({first} ns); not replayed")
+    if last > now_ns + 86400 * 10**9:
+        raise AbsurdTimes(f"{rec.path}: a log time is more than a day in the future; "
+                          "not replayed")
+    if (last - first) / 1e9 > MAX_SPAN_S:
+        raise AbsurdTimes(f"{rec.path}: log times span {(last - first) / 86400e9:.1f} days "
+                          f"(at most {MAX_SPAN_S / 86400:g}); not replayed")
 
 
 # -- replay onto the bus -------------------------------------------------------------------
@@ -48,10 +77,14 @@ def replay(rec: Recording, transport: TransportOptions, *, speed: float | None =
     if speed is not None and speed <= 0:
         raise ValueError("speed must be > 0 (or None for as fast as possible)")
     stop = stop or threading.Event()
-    frames = sorted(rec.frames, key=lambda f: (f.publish_time_ns, f.log_time_ns))
+    check_log_times(rec)
+    from logs.verdict import split_refused
+
+    frames = sorted((f for f in rec.frames if split_refused(f.key) is None),
+                    key=lambda f: (f.log_time_ns, f.sequence))
     keys = sorted({f.key for f in frames})
     published = 0
-    with zenoh.open(zenoh_config(transport)) as session:
+    with quiet_session(zenoh_config(transport)) as session:
         matched = threading.Event()
         pubs: dict[str, Any] = {}
         listeners = []
@@ -65,10 +98,10 @@ def replay(rec: Recording, transport: TransportOptions, *, speed: float | None =
                 matched.set()
         matched.wait(wait_subscribers_s)
         t0 = time.monotonic()
-        base = frames[0].publish_time_ns if frames else 0
+        base = frames[0].log_time_ns if frames else 0
         for f in frames:
             if speed is not None:
-                due = t0 + (f.publish_time_ns - base) / 1e9 / speed
+                due = t0 + (f.log_time_ns - base) / 1e9 / speed
                 if stop.wait(max(0.0, due - time.monotonic())):
                     break  # told to stop while waiting for this frame's time
             elif stop.is_set():
@@ -212,7 +245,15 @@ def verify_recording(rec: Recording) -> VerifyResult:
                           0, 0, rec.complete, notes=notes)
     if not rec.complete:
         notes.append("note: the recording was not finished (its recorder was killed)")
+    from controller.node import set_lead
+
+    fixed = bool(rec.metadata.get("lead_ms"))
     for state in states:
+        # dialect v2: each state carries the lead it was sent with, and the controller plans
+        # over it (unless the recording names a fixed --lead-ms)
+        want = lead if fixed or not state.lead_ms else state.lead_ms
+        if want != ctl.lead_ms:
+            set_lead(ctl, want, scenario.run.period_ms)
         new = ctl.on_state(state)
         if new is None:
             continue
@@ -232,6 +273,11 @@ def verify_recording(rec: Recording) -> VerifyResult:
         extra = recorded[result.trajectories_recomputed]
         result.difference = Difference(extra.start_ms, result.trajectories_recomputed,
                                        "trajectory", _summary(extra), None)
+    if not fixed:
+        leads = sorted({st.lead_ms for st in states if st.lead_ms})
+        if leads:
+            result.lead_ms = ctl.lead_ms  # the last one planned over
+            notes.append(f"note: lead_ms from each state (dialect v2): {leads}")
     result.ok = result.difference is None
     return result
 

@@ -12,8 +12,10 @@ would be meaningless there.
 
 from __future__ import annotations
 
+import re
 import tomllib
 from collections import Counter
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -21,19 +23,31 @@ import numpy as np
 
 from logs.channels import OTHER, TO_CONTROLLER, TO_VEHICLE, direction
 from logs.reader import Recording, read_recording
+from logs.verdict import split_refused
 from protocol import InputTrajectory, Reason, VehicleState, VehicleStatus, dequantize
 
 __all__ = ["print_report", "recording_series", "report_recording"]
 
 
 def _scenario(rec: Recording) -> Any:
-    from model.scenario import load_scenario, parse_scenario
+    """The scenario embedded in the recording, else a preset of that name, else None.
+
+    Rule: a recording's metadata never makes the report read a file: a scenario named by a
+    path (or anything that is not a preset) is ignored when no TOML is embedded (#13)."""
+    from model.scenario import ScenarioError, load_scenario, parse_scenario
 
     text = rec.scenario_toml()
-    if text:
-        return parse_scenario(tomllib.loads(text))
-    name = rec.metadata.get("scenario")
-    return load_scenario(name) if name else None
+    try:
+        if text:
+            return parse_scenario(tomllib.loads(text))
+        name = rec.metadata.get("scenario") or ""
+        if not re.fullmatch(r"[A-Za-z0-9_-]{1,64}", name):
+            return None
+        if not resources.files("model.scenarios").joinpath(f"{name}.toml").is_file():
+            return None
+        return load_scenario(name)
+    except (ScenarioError, tomllib.TOMLDecodeError, ValueError, TypeError, KeyError):
+        return None  # a recording with a broken scenario still reports its traffic
 
 
 def _duration(rec: Recording, scenario: Any) -> tuple[float, str, int | None]:
@@ -77,13 +91,26 @@ def vehicle_of(key: str) -> str:
     return parts[1] if len(parts) > 2 else ""
 
 
-def _per_vehicle(rec: Recording) -> dict[str, dict[str, Any]]:
-    """Solves, trajectories, frames, states and trigger times of each vehicle in the file."""
+def _per_vehicle(rec: Recording, refused: Counter[str] | None = None
+                 ) -> dict[str, dict[str, Any]]:
+    """Solves, trajectories, frames, states and trigger times of each vehicle in the file.
+
+    A trajectory naming a run none of the vehicle's recorded states names (a replay from
+    another run) is not counted; it is named in ``refused`` as ``"<key> wrong_run"``."""
     out: dict[str, dict[str, Any]] = {}
     by: dict[str, list[InputTrajectory]] = {}
+    runs: dict[str, set[int]] = {}
+    for f in rec.frames_on("state"):
+        m = f.decode()
+        if isinstance(m, VehicleState):
+            runs.setdefault(vehicle_of(f.key), set()).add(m.run_id)
     for f in rec.frames_on("trajectory"):
         m = f.decode()
         if isinstance(m, InputTrajectory):
+            if m.run_id not in runs.get(vehicle_of(f.key), {0}):
+                if refused is not None:
+                    refused[f"{f.key} wrong_run"] += 1
+                continue
             by.setdefault(vehicle_of(f.key), []).append(m)
     states: Counter[str] = Counter(vehicle_of(f.key) for f in rec.frames_on("state"))
     for vid in sorted(set(by) | set(states)):
@@ -123,7 +150,15 @@ def report_recording(path: str | Path, *, out_dir: str | Path | None = None,
         k["bytes_per_s"] = _per_s(k["bytes"], duration_s)
     trajectories = [m for m in (f.decode() for f in rec.frames_on("trajectory"))
                     if isinstance(m, InputTrajectory)]
-    vehicles = _per_vehicle(rec)
+    # Only verified frames count (#13): the recorder verified signatures with the key and put
+    # refused frames on <key>/refused/<reason>; named here, never counted as solves.
+    verified = rec.metadata.get("verified") == "signatures"
+    refused: Counter[str] = Counter()
+    for f in rec.frames:
+        split = split_refused(f.key)
+        if split is not None:
+            refused[f"{split[0]} {split[1]}"] += 1
+    vehicles = _per_vehicle(rec, refused)
     solves_n = sum(v["solves"] for v in vehicles.values())
     distinct_n = sum(v["trajectories"] for v in vehicles.values())
     single = len(vehicles) <= 1
@@ -154,6 +189,8 @@ def report_recording(path: str | Path, *, out_dir: str | Path | None = None,
         "states": len(rec.frames_on("state")),
         "trigger_times_s": triggers,
         "vehicles": vehicles,
+        "verified": verified,
+        "refused": dict(sorted(refused.items())),
         "statistics_match": rec.statistics_match(),
         "undecoded": sum(1 for f in rec.frames if f.decode() is None),
         "figures": [],
@@ -241,6 +278,12 @@ def print_report(r: dict[str, Any]) -> None:
                   f"{v['trajectory_frames']:>8}{v['states']:>8}")
         print(f"  {'(' + str(len(r['vehicles'])) + ' vehicles)':<16}{r['solves']:>7}"
               f"{r['trajectories']:>13}{r['trajectory_frames']:>8}{r['states']:>8}")
+    if r.get("verified"):
+        print("  signatures verified by the recorder: only verified frames are counted")
+    else:
+        print("  UNVERIFIED: the recorder held no key; frames are counted as recorded")
+    for what, n in r.get("refused", {}).items():
+        print(f"  not counted: {n} x {what}")
     print(f"  summary statistics match the messages: {r['statistics_match']}")
     for p in r["figures"]:
         print(f"  {p}")

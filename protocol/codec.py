@@ -13,8 +13,10 @@ Signing rules (docs/protocol.md compares them with pymavlink 2.4.50):
   Per stream ``(system_id, component_id, link_id)`` the last timestamp is recorded only after the
   signature verified, so a forged frame cannot move it; a timestamp not greater than the last is
   a replay. A stream not seen before is refused if its first timestamp is more than
-  :data:`NEW_STREAM_MAX_AGE_S` behind the receiver's clock (a frame recorded earlier and
-  replayed to a freshly started receiver). Timestamps ahead of the clock are accepted.
+  ``new_stream_max_age_s`` behind the receiver's clock (a frame recorded earlier and
+  replayed to a freshly started receiver); the nodes size it from the link's round trip and
+  the clock skew (a few seconds), :data:`NEW_STREAM_MAX_AGE_S` is only the default for
+  offline use. Timestamps ahead of the clock are accepted.
 * No callback can accept a frame: an unsigned frame is accepted only when ``require_signed`` is
   False, and a badly signed frame never.
 * Without a key (``key=None``, which needs ``require_signed=False``) nothing is authenticated:
@@ -107,6 +109,8 @@ class Codec:
         Refuse unsigned frames. Needs a key.
     limits : ContentLimits or None
         Input box, norm and length limits that received trajectories must respect.
+    new_stream_max_age_s : float
+        How far behind the clock (s) the first timestamp of a stream not seen before may be.
 
     Attributes
     ----------
@@ -130,6 +134,7 @@ class Codec:
         clock: Callable[[], float],
         require_signed: bool = True,
         limits: ContentLimits | None = None,
+        new_stream_max_age_s: float = NEW_STREAM_MAX_AGE_S,
     ) -> None:
         self.system_id = _byte("system_id", system_id, minimum=1)
         self.component_id = _byte("component_id", component_id)
@@ -142,6 +147,11 @@ class Codec:
             raise LocalProtocolError("clock must be a callable returning seconds since the epoch")
         if limits is not None and not isinstance(limits, ContentLimits):
             raise LocalProtocolError("limits must be a ContentLimits")
+        age = new_stream_max_age_s
+        if isinstance(age, bool) or not isinstance(age, (int, float)) or not (
+                math.isfinite(age) and age >= 0):
+            raise LocalProtocolError(f"new_stream_max_age_s must be >= 0 s, got {age!r}")
+        self.new_stream_max_age_s = float(age)
         self._key = key
         self._clock = clock
         self.require_signed = require_signed
@@ -365,10 +375,10 @@ class Codec:
             if ts <= last:
                 raise Replayed(f"timestamp {ts} is not after {last} on stream {stream}")
         else:
-            oldest = self._now_ticks() - round(NEW_STREAM_MAX_AGE_S * _TICKS_PER_S)
+            oldest = self._now_ticks() - round(self.new_stream_max_age_s * _TICKS_PER_S)
             if ts < oldest:
                 raise Replayed(
-                    f"new stream {stream} starts {NEW_STREAM_MAX_AGE_S:g}+ s in the past"
+                    f"new stream {stream} starts {self.new_stream_max_age_s:g}+ s in the past"
                 )
         # Rule: the stream's timestamp moves only here, after the signature verified.
         self._streams[stream] = ts

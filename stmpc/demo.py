@@ -164,6 +164,8 @@ class DemoConfig:
     # bridges (#12): argument lists of `stmpc foxglove` / `stmpc gcs`, started before the
     # controller and followed like the recorder (--until-vehicle-leaves)
     bridges: list[list[str]] = field(default_factory=list)
+    # #13 (H-SEC): mutual TLS with certificates made for this run, an ACL on every role
+    secure: bool = False
 
 
 def _lead(cfg: DemoConfig) -> int:
@@ -195,6 +197,13 @@ def _run_demo(cfg: DemoConfig, out_dir: Path, work: Path) -> dict[str, Any]:
     if not key.exists():
         generate_key(str(key))
     endpoint = f"tcp/127.0.0.1:{cfg.port or free_port()}"
+    zconf: dict[str, list[str]] = {}
+    if cfg.secure:  # bus.tls: a CA and a certificate per role, in the directory removed after
+        from bus.tls import write_secure_deployment
+
+        endpoint = "tls" + endpoint[3:]
+        deploy = write_secure_deployment(work / "tls", endpoint)
+        zconf = {role: ["--zenoh-config", str(path)] for role, path in deploy.items()}
     common = ["--scenario", cfg.scenario, "--key", str(key)]
     link = ["--link", cfg.link] if cfg.link else []
     link += ["--loss", str(cfg.loss)] if cfg.loss else []
@@ -204,8 +213,10 @@ def _run_demo(cfg: DemoConfig, out_dir: Path, work: Path) -> dict[str, Any]:
         vehicle_args = ["vehicle", *common, *link, "--seed", str(cfg.seed), "--listen", endpoint]
         lead = _lead(cfg)
         if cfg.realtime:
-            vehicle_args += ["--realtime", "--time-scale", str(cfg.time_scale),
-                             "--lead-ms", str(lead)]
+            # no --lead-ms: the vehicle starts from the link's lead and sizes it to the
+            # measured round trip; the controller plans over each state's lead (#11, #13)
+            vehicle_args += ["--realtime", "--time-scale", str(cfg.time_scale)]
+        vehicle_args += zconf.get("vehicle", [])
         spawn_node("vehicle", vehicle_args + cfg.extra_vehicle, work, registry=children)
         if cfg.record:
             try:
@@ -218,13 +229,16 @@ def _run_demo(cfg: DemoConfig, out_dir: Path, work: Path) -> dict[str, Any]:
                 spawn_node("recorder", [
                     "record", "--connect", endpoint, "--out", str(mcap_path),
                     "--scenario", cfg.scenario, "--policy", cfg.policy, "--seed", str(cfg.seed),
-                    "--until-vehicle-leaves", "--print-ready"], work, registry=children)
+                    "--until-vehicle-leaves", "--print-ready",
+                    "--key", str(key),  # verifies every frame; never written to the file
+                    *zconf.get("recorder", [])], work, registry=children)
                 _await_ready(children[-1], 30.0, watch=(children[0],))  # before anyone publishes
         bridges = _start_bridges(cfg, endpoint, work, children)
         ctrl_args = ["controller", *common, *link, "--policy", cfg.policy, "--connect", endpoint,
                      "--link-seed", str(1000 + cfg.seed)]
         if cfg.realtime:
-            ctrl_args += ["--lead-ms", str(lead), "--time-scale", str(cfg.time_scale)]
+            ctrl_args += ["--time-scale", str(cfg.time_scale)]
+        ctrl_args += zconf.get("controller", [])
         spawn_node("controller", ctrl_args + cfg.extra_controller, work, registry=children)
         v = _finish(children[0], cfg.timeout_s, watch=tuple(children[1:]))
         c = _finish(children[-1], 30.0)
@@ -267,7 +281,7 @@ def _run_demo(cfg: DemoConfig, out_dir: Path, work: Path) -> dict[str, Any]:
         "dry_samples": v["dry_samples"],
         "link_dropped": c.get("link_dropped", 0) + v.get("link_dropped", 0),
         "realtime": cfg.realtime,
-        "lead_ms": lead if cfg.realtime else 0,
+        "lead_ms": v.get("lead_ms", lead) if cfg.realtime else 0,
         "cost": cost,
         "lyapunov_violations": c["lyapunov_violations"],
         "published_to_vehicle": c["trajectories_sent"] - c.get("link_dropped", 0),
@@ -306,7 +320,8 @@ def cmd_demo(a: argparse.Namespace) -> int:
     process starts); 130 interrupted."""
     cfg = DemoConfig(scenario=a.scenario, policy=a.policy, seed=a.seed, realtime=a.realtime,
                      time_scale=a.time_scale, record=not a.no_record, out_dir=a.out,
-                     key=a.key, port=a.port, link=a.link, loss=a.loss)
+                     key=a.key, port=a.port, link=a.link, loss=a.loss,
+                     secure=getattr(a, "secure", False))
     if a.foxglove:
         cfg.bridges.append(["foxglove", "--port", str(a.foxglove_port), "--wait-client"])
     if a.gcs:
@@ -386,6 +401,8 @@ def add_demo_parser(sub: Any) -> None:
     d.add_argument("--link", default=None, type=link_preset)
     d.add_argument("--loss", type=probability, default=0.0)
     d.add_argument("--json", action="store_true")
+    d.add_argument("--secure", action="store_true",
+                   help="mutual TLS (certificates made for the run) and an ACL on every role")
     d.add_argument("--foxglove", action="store_true",
                    help="serve the run live to Foxglove (stmpc foxglove, loopback); the run "
                         "starts once a client subscribes to the vehicle's pose")

@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from bus.transport import Keys, TransportOptions, zenoh_config
-from protocol import Codec, generate_key
+from protocol import Codec, derive_key, generate_key
 from stmpc.demo import Child, free_port, spawn_node
 
 __all__ = ["Listener", "Nodes", "free_port", "listen_bus"]
@@ -82,7 +82,8 @@ def listen_bus(endpoint: str, key_path: Path, keys: Keys | None = None) -> Itera
 
     keys = keys or Keys()
 
-    listener = Listener(key_path.read_bytes())
+    # the nodes sign with the vehicle's own key, derived from the fleet key file (#13)
+    listener = Listener(derive_key(key_path.read_bytes(), keys.vehicle_id))
     conf = zenoh_config(TransportOptions(connect=(endpoint,)))
     with zenoh.open(conf) as session:
         session.declare_subscriber(

@@ -30,7 +30,7 @@ from controller.node import CONTROLLER_SYSID
 from protocol import Codec, InputTrajectory, Mode, Reason, TrajectoryFlags, VehicleState
 from stmpc.simulate import run_inprocess
 from tests.procs import Nodes
-from tests.test_security_e2e import PlayedController
+from tests.test_security_e2e import PlayedController, vehicle_key
 
 KEYS = Keys()
 WILDCARD_KEYS = ("stmpc/auv1/*", "stmpc/*/trajectory", "stmpc/**")  # also match the vehicle's
@@ -84,11 +84,13 @@ class Intruder:
         """A plausible answer to ``state``: full surge for 5 samples, then ask again."""
         for key in (KEYS.trajectory, *WILDCARD_KEYS):
             self._next_id += 1
+            # an insider: it holds the key and names the vehicle, run and request it answers
             traj = InputTrajectory(trajectory_id=self._next_id, start_ms=state.time_ms,
                                    period_ms=period_ms,
                                    next_trigger_ms=state.time_ms + 5 * period_ms,
                                    flags=TrajectoryFlags.NONE, event_threshold_cm=0,
-                                   codes=(127, 0, 0) * 5)
+                                   codes=(127, 0, 0) * 5, target_system=1,
+                                   run_id=state.run_id, request_id=state.request_id)
             frame = self.codec.encode(traj)
             if key == KEYS.trajectory:
                 self.pub.put(frame)
@@ -153,7 +155,7 @@ def test_trajectory_under_another_identity_never_reaches_the_vehicle(seed_scenar
     paths = write_access_configs(nodes.tmp / "zenoh", nodes.endpoint, access_control=acl)
     v = nodes.vehicle("--seed", "0", "--zenoh-config", str(paths["vehicle"]),
                       "--answer-timeout-s", "1")
-    key = nodes.key.read_bytes()
+    key = vehicle_key(nodes)
     intruder = Intruder(zopen(paths["intruder"]), key)
     # Not authenticated at all: peer mode, so it opens, but it never gets a transport.
     anonymous = Intruder(zopen(session_config(connect=[nodes.endpoint])), key)
@@ -196,12 +198,12 @@ def test_lockstep_run_with_access_control_completes_despite_an_intruder(seed_sce
                                                                        acl) -> None:
     paths = write_access_configs(nodes.tmp / "zenoh", nodes.endpoint, access_control=acl)
     v = nodes.vehicle("--seed", "3", "--zenoh-config", str(paths["vehicle"]))
-    intruder = Intruder(zopen(paths["intruder"]), nodes.key.read_bytes())
+    intruder = Intruder(zopen(paths["intruder"]), vehicle_key(nodes))
     heard: queue.Queue[bytes] = queue.Queue()
     intruder.session.declare_subscriber(KEYS.state, lambda s: heard.put(s.payload.to_bytes()))
     wait_matched(intruder.pub)
     c = nodes.controller("--policy", "periodic", "--zenoh-config", str(paths["controller"]))
-    listener = Codec(system_id=200, key=nodes.key.read_bytes(), clock=time.time)
+    listener = Codec(system_id=200, key=vehicle_key(nodes), clock=time.time)
     try:
         while v.proc.poll() is None:  # answer every state the intruder hears, racing
             try:
@@ -258,7 +260,7 @@ def test_controller_killed_with_access_control_on_failsafe_within_1s(nodes) -> N
     heard: queue.Queue[tuple[float, bytes]] = queue.Queue()
     observer.declare_subscriber(KEYS.state,
                                 lambda s: heard.put((time.monotonic(), s.payload.to_bytes())))
-    codec = Codec(system_id=200, key=nodes.key.read_bytes(), clock=time.time)
+    codec = Codec(system_id=200, key=vehicle_key(nodes), clock=time.time)
     c = nodes.controller("--lead-ms", "200", "--zenoh-config", str(paths["controller"]))
 
     def expect(reason: Reason, timeout_s: float) -> tuple[float, VehicleState]:

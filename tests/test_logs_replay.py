@@ -18,7 +18,7 @@ from logs.reader import Frame, read_recording
 from logs.replay import replay, verify_recording
 from logs.report import report_recording
 from logs.writer import McapLog
-from protocol import Codec, InputTrajectory, generate_key, load_key
+from protocol import Codec, InputTrajectory, VehicleState, derive_key, generate_key, load_key
 from stmpc.cli import main
 from stmpc.demo import DemoConfig, free_port, run_demo
 
@@ -48,7 +48,8 @@ def rewrite(src: str | Path, dst: Path, transform: Callable[[Frame], bytes | Non
 
 def alter_trajectory(demo: dict[str, Any], dst: Path, rank: int, **changes: Any) -> Path:
     """Re-sign trajectory number ``rank`` with some fields changed, as the controller would."""
-    codec = Codec(system_id=255, key=load_key(demo["key_path"]), clock=time.time)
+    codec = Codec(system_id=255, key=derive_key(load_key(demo["key_path"]), "auv1"),
+                  clock=time.time)
     seen = [0]
 
     def transform(f: Frame) -> bytes | None:
@@ -220,9 +221,13 @@ def test_verify_passes_for_every_policy(policy: str, tmp_path: Path) -> None:
 def test_verify_passes_on_a_real_time_recording_with_delay_compensation(tmp_path: Path
                                                                          ) -> None:
     # Real time on a scaled clock (0.05 wall s per simulated s): the controller plans from
-    # the state predicted over its lead; verify infers the lead from the trigger times.
+    # the state predicted over its lead; each state carries that lead (dialect v2: the
+    # vehicle sizes it to the measured round trip), and verify plans over it.
     summary = run_demo(DemoConfig(policy="structured", seed=1, record=True, realtime=True,
                                   time_scale=0.05, out_dir=str(tmp_path)))
-    result = verify_recording(read_recording(summary["mcap"]))
+    rec = read_recording(summary["mcap"])
+    result = verify_recording(rec)
     assert result.ok, result.describe()
-    assert result.lead_ms == summary.get("lead_ms", result.lead_ms) and result.lead_ms > 0
+    leads = [m.lead_ms for m in (f.decode() for f in rec.frames_on("state"))
+             if isinstance(m, VehicleState)]
+    assert result.lead_ms == leads[-1] and min(leads) > 0

@@ -25,7 +25,7 @@ from controller.controller import Controller
 from controller.node import CONTROLLER_SYSID
 from controller.policies import make_policy
 from model.scenario import Scenario
-from protocol import Codec, ContentLimits, InputTrajectory, VehicleState
+from protocol import Codec, ContentLimits, InputTrajectory, VehicleState, derive_key
 from stmpc.simulate import run_inprocess
 from tests.procs import Nodes
 
@@ -86,6 +86,7 @@ class PlayedController:
         """What the real controller answers to ``state``, signed and published."""
         reply = self.controller.on_state(state)
         if reply is not None:
+            reply = bind(reply, state)
             frame = self.codec.encode(reply)
             self.pub.put(frame)
             self.answers.append((reply, frame))
@@ -107,6 +108,13 @@ class PlayedController:
             state = self.next_state(max(0.1, deadline - time.monotonic()))
 
 
+def bind(traj: InputTrajectory, state: VehicleState, target_system: int = 1
+         ) -> InputTrajectory:
+    """``traj`` as the controller node sends it: naming the vehicle, run and request."""
+    return dataclasses.replace(traj, target_system=target_system, run_id=state.run_id,
+                               request_id=state.request_id)
+
+
 def other_codec(key: bytes | None, *, link_id: int = 0, clock: Callable[[], float] = time.time,
                 system_id: int = CONTROLLER_SYSID) -> Codec:
     """A sender on the controller's system id: another link, another key, another clock."""
@@ -119,6 +127,11 @@ def nodes(tmp_path: Path):
     n = Nodes(tmp_path)
     yield n
     n.close()
+
+
+def vehicle_key(nodes: Nodes, vehicle_id: str = "auv1") -> bytes:
+    """The key the nodes sign with: the vehicle's own, derived from the fleet key file."""
+    return derive_key(nodes.key.read_bytes(), vehicle_id)
 
 
 def plain_config(nodes: Nodes) -> Any:
@@ -135,7 +148,7 @@ def assert_unchanged(report: dict[str, Any], scenario: Scenario, seed: int) -> N
 
 def test_duplicated_and_reordered_trajectories_are_ignored_by_id(seed_scenario, nodes) -> None:
     v = nodes.vehicle("--seed", "0")
-    pc = PlayedController(seed_scenario, nodes.key.read_bytes(), plain_config(nodes))
+    pc = PlayedController(seed_scenario, vehicle_key(nodes), plain_config(nodes))
     relay = other_codec(pc.key, link_id=1)  # a second path: frames re-signed, so not replays
     fresh_ids = iter(range(60000, 60010))
 
@@ -166,7 +179,7 @@ def test_duplicated_and_reordered_trajectories_are_ignored_by_id(seed_scenario, 
 
 def test_forged_replayed_and_unsigned_frames_are_refused(seed_scenario, nodes) -> None:
     v = nodes.vehicle("--seed", "0")
-    pc = PlayedController(seed_scenario, nodes.key.read_bytes(), plain_config(nodes))
+    pc = PlayedController(seed_scenario, vehicle_key(nodes), plain_config(nodes))
     forger = other_codec(b"\x07" * 32)  # the controller's stream, the wrong key
     unsigned = other_codec(None)
 
@@ -198,7 +211,7 @@ def test_forged_replayed_and_unsigned_frames_are_refused(seed_scenario, nodes) -
 def test_forged_far_future_frame_does_not_block_the_next_genuine_one(seed_scenario,
                                                                       nodes) -> None:
     v = nodes.vehicle("--seed", "0")
-    pc = PlayedController(seed_scenario, nodes.key.read_bytes(), plain_config(nodes))
+    pc = PlayedController(seed_scenario, vehicle_key(nodes), plain_config(nodes))
     # The controller's own stream (system 255, component 1, link 0), ten years ahead, forged:
     # had its timestamp been recorded, every genuine frame after it would look like a replay.
     forger = other_codec(b"\x07" * 32, clock=lambda: time.time() + TEN_YEARS_S)
@@ -207,6 +220,7 @@ def test_forged_far_future_frame_does_not_block_the_next_genuine_one(seed_scenar
         assert start is not None and start.time_ms == 0
         genuine = pc.controller.on_state(start)
         assert genuine is not None
+        genuine = bind(genuine, start)
         pc.inject(forger.encode(dataclasses.replace(genuine, trajectory_id=62000)))
         frame = pc.codec.encode(genuine)
         pc.pub.put(frame)

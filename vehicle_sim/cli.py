@@ -42,9 +42,12 @@ def vehicle_main(a: argparse.Namespace) -> int:
     if a.key is None and not a.unsigned:
         raise CliError("a signing key is required (--key FILE, or --unsigned)")
     substep_ms = scenario.run.period_ms // scenario.disturbance.substeps
-    lead = a.lead_ms if a.lead_ms is not None else (substep_ms if a.realtime else 0)
-    check_lead(lead, scenario)
     link = link_from_args(a, scenario)
+    # #11/#13 (H-SEC): without --lead-ms the lead starts from the link profile and adapts to
+    # the measured round trip (vehicle_sim.runner); --lead-ms fixes it
+    lead = a.lead_ms if a.lead_ms is not None else (
+        link.lead_ms(substep_ms) if a.realtime else 0)
+    check_lead(lead, scenario)
     check_zenoh_config(a.zenoh_config)
     from vehicle_sim.node import VehicleOptions, main_vehicle
 
@@ -52,5 +55,6 @@ def vehicle_main(a: argparse.Namespace) -> int:
     opts = VehicleOptions(seed=a.seed, realtime=a.realtime, lead_ms=lead, key_path=a.key,
                           unsigned=a.unsigned, wait_controller_s=a.wait_controller_s,
                           answer_timeout_s=a.answer_timeout_s,
-                          link=link, time_scale=a.time_scale)
+                          link=link, time_scale=a.time_scale,
+                          adapt_lead=a.lead_ms is None)
     return main_vehicle(scenario, options_from_args(a), Keys(a.vehicle_id), opts, stop)

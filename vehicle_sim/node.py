@@ -12,21 +12,24 @@ import threading
 import time
 from typing import Any
 
-from bus.transport import Keys, TransportOptions, zenoh_config
+from bus.args import CliError
+from bus.identity import IdentityError, refuse_duplicate, vehicle_sysid
+from bus.transport import Keys, TransportOptions, close_quietly, controllers_alive, zenoh_config
 from model.link import EmulatedSender
 from model.scenario import Scenario
-from protocol import Message, VehicleState, VehicleStatus, load_key
-from vehicle_sim.runner import UNTRUSTED_AFTER, VehicleOptions, VehicleReport, VehicleRunner
+from protocol import Message, VehicleState, VehicleStatus, derive_key, load_key
+from vehicle_sim.runner import VehicleOptions, VehicleReport, VehicleRunner
 
-__all__ = ["UNTRUSTED_AFTER", "VehicleOptions", "VehicleReport", "main_vehicle", "run_vehicle"]
+__all__ = ["VehicleOptions", "VehicleReport", "main_vehicle", "run_vehicle"]
 
 
-def _key(opts: VehicleOptions) -> bytes | None:
+def _key(opts: VehicleOptions, keys: Keys) -> bytes | None:
+    """The vehicle's own signing key: derived from the fleet key file and its id (#13)."""
     if opts.unsigned:
         return None
     if opts.key_path is None:
         raise SystemExit("vehicle: a signing key is required (--key FILE, or --unsigned)")
-    return load_key(opts.key_path)
+    return derive_key(load_key(opts.key_path), keys.vehicle_id)
 
 
 def run_vehicle(scenario: Scenario, transport: TransportOptions, keys: Keys,
@@ -34,7 +37,7 @@ def run_vehicle(scenario: Scenario, transport: TransportOptions, keys: Keys,
     import zenoh
 
     stop = stop or threading.Event()
-    key = _key(opts)
+    key = _key(opts, keys)
     inbox: queue.Queue[tuple[str, Any]] = queue.Queue()
     controller_up = threading.Event()
 
@@ -47,7 +50,8 @@ def run_vehicle(scenario: Scenario, transport: TransportOptions, keys: Keys,
             controller_up.set()
         inbox.put(("alive", alive))
 
-    with zenoh.open(zenoh_config(transport)) as session:
+    session = zenoh.open(zenoh_config(transport))
+    try:
         pubs = {
             # BLOCK: under CPU load the default DROP gives up on a frame after 1 ms queued
             VehicleState: session.declare_publisher(
@@ -68,16 +72,25 @@ def run_vehicle(scenario: Scenario, transport: TransportOptions, keys: Keys,
         def send(msg: Message, frame: bytes) -> None:
             senders[type(msg)].send(frame)
 
-        runner = VehicleRunner(scenario, opts, send, key=key)
+        runner = VehicleRunner(scenario, opts, send, key=key,
+                               system_id=vehicle_sysid(keys.vehicle_id))  # #11: per vehicle
         session.declare_subscriber(keys.trajectory, on_frame)
         session.liveliness().declare_subscriber(keys.controller_alive, on_liveliness,
                                                 history=True)
+        try:  # #11: a second vehicle with this id is refused before it says it is alive
+            refuse_duplicate(session, keys.vehicle_alive, keys.vehicle_id)
+        except IdentityError as exc:
+            raise CliError(str(exc)) from None
         token = session.liveliness().declare_token(keys.vehicle_alive)
 
         def handle(item: tuple[str, Any]) -> None:
             kind, value = item
             if kind == "alive":
-                runner.controller_alive(value)
+                # Rule: the controller is gone only when no controller token is left (a
+                # stranger's token going away proves nothing, and one staying proves nothing
+                # either: the plan in the buffer runs on until it is dry).
+                if value or not controllers_alive(session, keys):
+                    runner.controller_alive(value)
             else:
                 runner.frame(value)
 
@@ -105,9 +118,12 @@ def run_vehicle(scenario: Scenario, transport: TransportOptions, keys: Keys,
             runner.poll()
         wall_s = time.perf_counter() - t0
         for s in senders.values():
-            s.close(flush_s=(opts.link.delay_s + opts.link.jitter_s) * opts.time_scale + 1.0)
+            s.close(flush_s=(opts.link.delay_s + opts.link.jitter_s) * opts.time_scale
+                    + 1.0)
             runner.report.link_dropped += s.dropped
         token.undeclare()
+    finally:
+        close_quietly(session)
     report = runner.finish(wall_s)
     if runner.vehicle.unmatched:
         print(f"vehicle: {runner.vehicle.unmatched} trajectories answered no request of ours; "

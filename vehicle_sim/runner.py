@@ -11,11 +11,31 @@ Lockstep (simulated time): at a trigger the vehicle publishes its state and wait
 answer; on a timeout it publishes again (``retries`` times), then goes on without one, which
 means its buffer runs dry and the failsafe acts. Real time: one substep per substep of wall
 clock (times ``time_scale``); it never waits.
+
+Rules (#13, #11):
+
+* Safety comes from the vehicle's own state, never from the link's noise: a refused frame
+  changes nothing but a counter (no "untrusted link" failsafe: garbage from a keyless peer
+  must not stop the mission). Failsafe only when the buffer runs dry, or when the host says
+  the controller is gone (no controller token left on the bus).
+* A frame is bound to its context: a trajectory must name this vehicle (``target_system``),
+  this run (``run_id``) and a state this run sent (``request_id``), else it is refused and
+  counted in ``refused`` by reason (``wrong_vehicle``, ``wrong_run``, ``unknown_request``).
+* While a request is outstanding, or in failsafe, the vehicle keeps asking: real time retries
+  back off exponentially with jitter (seeded), from the measured retransmission timeout
+  (before any measurement ``lead + period / 2``) up to 4 periods.
+* Real time, unless ``opts.adapt_lead`` is off (an explicit ``--lead-ms``): the vehicle
+  measures each request's round trip (state sent -> answer accepted, wall clock) and sizes its
+  lead to ``srtt + 2 rttvar`` (the RFC 6298 estimators; 2, not the RTO's 4, since a lead too
+  long costs prediction error and a lower trigger rate), in whole substeps of simulated time;
+  the state carries the lead, and the controller plans over it.
 """
 
 from __future__ import annotations
 
 import json
+import math
+import random
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -23,7 +43,7 @@ from typing import Any
 
 import numpy as np
 
-from bus.transport import VEHICLE_SYSID
+from bus.transport import VEHICLE_SYSID, stream_age_window_s
 from model.link import LinkProfile
 from model.scenario import Scenario
 from protocol import (
@@ -31,18 +51,20 @@ from protocol import (
     ContentLimits,
     InputTrajectory,
     Message,
+    Mode,
     ProtocolError,
     VehicleState,
 )
 from vehicle_sim.vehicle import Vehicle
 
-__all__ = ["UNTRUSTED_AFTER", "VehicleOptions", "VehicleReport", "VehicleRunner"]
+__all__ = ["MAX_BACKOFF_PERIODS", "VehicleOptions", "VehicleReport", "VehicleRunner"]
 
-# Rule: this many refused frames in a row, with no verified one between, means the link can
-# no longer be trusted (a single forgery must not stop the vehicle).
-UNTRUSTED_AFTER = 3
+# the longest wait between two requests of a vehicle that gets no answer, in sample periods
+MAX_BACKOFF_PERIODS = 4
+MAX_LEAD_PERIODS = 5  # the adaptive lead never exceeds this (then plans are late: counted)
 
 _REQUESTS = ("START", "TRIGGER", "EVENT", "RETRY", "TERMINAL_LEFT")
+_ASKS = (*_REQUESTS, "FAILSAFE_ENTERED")  # every state the vehicle wants an answer to
 
 
 @dataclass(frozen=True)
@@ -57,6 +79,7 @@ class VehicleOptions:
     retries: int = 3
     link: LinkProfile = field(default_factory=LinkProfile)
     time_scale: float = 1.0  # real time only: wall seconds per simulated second
+    adapt_lead: bool = True  # real time: size the lead from measured round trips
 
 
 @dataclass
@@ -83,6 +106,9 @@ class VehicleReport:
     inputs: list[list[float]] = field(default_factory=list)
     link_dropped: int = 0
     transitions: list[list[Any]] = field(default_factory=list)
+    run_id: int = 0
+    lead_ms: int = 0  # at the end of the run (adaptive in real time)
+    round_trip_ms: list[float] = field(default_factory=list)  # wall ms, per answered request
 
     def to_json(self) -> str:
         return json.dumps(asdict(self))
@@ -115,12 +141,19 @@ class VehicleRunner:
         self._clock = clock
         limits = ContentLimits.from_limits(scenario.limits, scenario.ocp.horizon_samples)
         self.codec = Codec(system_id=system_id, key=key, clock=time.time,
-                           require_signed=key is not None, limits=limits)
+                           require_signed=key is not None, limits=limits,
+                           new_stream_max_age_s=stream_age_window_s(opts.link, opts.time_scale))
+        self.system_id = system_id
         self.vehicle = Vehicle(scenario, opts.seed, lead_ms=opts.lead_ms)
         self.report = VehicleReport()
         self.stopped = False
-        self._refused_in_row = 0
         self._lost = False
+        self._rng = random.Random(opts.seed * 7919 + 13)  # retry jitter, seeded
+        self._attempt = 0  # retries since the last fresh request
+        self._retry_at_ms: int | None = None  # vehicle time of the next retry
+        self._sent_wall: dict[int, float] = {}  # request_id -> clock() when sent
+        self._srtt: float | None = None
+        self._rttvar = 0.0
         self._started_at: float | None = None
         # lockstep: when the wait for the outstanding answer ends, and retries used so far
         self._wait_until: float | None = None
@@ -129,9 +162,6 @@ class VehicleRunner:
         substeps = scenario.disturbance.substeps
         self._substeps = substeps
         self._h = scenario.dt / substeps * opts.time_scale
-        # The answer is due within the lead (sized to the link's round trip); half a sample
-        # past that, it or the request was lost: ask again.
-        self._patience_ms = opts.lead_ms + self.vehicle.period_ms // 2
         # an answer over an emulated link takes its round trip (wall clock) in lockstep too
         self._timeout_s = max(opts.answer_timeout_s, 1.5 * opts.link.round_trip_s() + 0.5)
 
@@ -144,17 +174,50 @@ class VehicleRunner:
     def publish(self, messages: list[Any]) -> None:
         vehicle, report = self.vehicle, self.report
         for msg in messages:
-            vehicle.refused_frames = sum(self.codec.refused.values())
+            vehicle.refused_frames = (sum(self.codec.refused.values())
+                                      + sum(vehicle.refused_context.values()))
             frame = self.codec.encode(msg)
             report.frames_sent += 1
             report.bytes_sent += len(frame)
-            if isinstance(msg, VehicleState) and msg.reason.name in _REQUESTS:
-                report.solves_requested += 1
+            if isinstance(msg, VehicleState):
+                if msg.reason.name in _REQUESTS:
+                    report.solves_requested += 1
+                if msg.reason.name in _ASKS:
+                    self._asked(msg)
             self._send(msg, frame)
+
+    def _asked(self, msg: VehicleState) -> None:
+        """A state that wants an answer left: time it, and set when to ask again."""
+        if len(self._sent_wall) > 256:
+            self._sent_wall.clear()
+        self._sent_wall[msg.request_id] = self._clock()
+        if msg.reason.name != "RETRY":
+            self._attempt = 0  # a fresh request starts the backoff again
+        self._retry_at_ms = msg.time_ms + self._backoff_ms(self._attempt)
+
+    def _backoff_ms(self, attempt: int) -> int:
+        """Wait before asking again (vehicle ms): once the round trip has been measured, the
+        retransmission timeout srtt + 4 rttvar (RFC 6298) in simulated time, at least one
+        substep; before that, the lead plus half a sample. Doubled per retry up to
+        MAX_BACKOFF_PERIODS, times a seeded jitter in [1, 1.25) so vehicles that lost the same
+        frame do not ask in step."""
+        period = self.vehicle.period_ms
+        if self._srtt is not None and self.opts.realtime:
+            rto_ms = (self._srtt + 4 * self._rttvar) / self.opts.time_scale * 1000
+            base = max(self.vehicle.substep_ms, int(rto_ms))
+        else:
+            base = self.vehicle.lead_ms + period // 2
+        wait = min(MAX_BACKOFF_PERIODS * period, base * 2 ** min(attempt, 16))
+        return int(wait * (1.0 + 0.25 * self._rng.random()))
 
     # -- in --------------------------------------------------------------------------------
     def controller_alive(self, alive: bool) -> None:
-        """The controller's liveliness token appeared (True) or went away (False)."""
+        """The controller's liveliness token appeared (True), or no controller token is left
+        on the bus (False: the host checks, e.g. with a liveliness get, that none remains).
+
+        Rule: liveliness never makes a peer the controller (anyone may declare the token);
+        only a signed answer naming our run and request is used. The token's return only
+        makes the vehicle ask at once."""
         vehicle = self.vehicle
         if not alive:
             self._lost = True
@@ -172,13 +235,45 @@ class VehicleRunner:
         try:
             msg = self.codec.decode(data)
         except ProtocolError:
-            self._refused_in_row += 1
-            if self._refused_in_row >= UNTRUSTED_AFTER:
-                self.publish(self.vehicle.link_untrusted())
+            return  # counted by the codec; the plan in the buffer stays in force
+        if not isinstance(msg, InputTrajectory):
             return
-        self._refused_in_row = 0
-        if isinstance(msg, InputTrajectory):
-            self.vehicle.receive(msg)
+        v = self.vehicle
+        why = self._context_error(msg)
+        if why is not None:
+            v.refused_context[why] += 1
+            return
+        if v.receive(msg):
+            sent = self._sent_wall.pop(msg.request_id, None)
+            if sent is not None:
+                self._measured(self._clock() - sent)
+            if v.awaiting_ms is None:
+                self._retry_at_ms, self._attempt = None, 0
+
+    def _context_error(self, msg: InputTrajectory) -> str | None:
+        if msg.target_system != self.system_id:
+            return "wrong_vehicle"
+        if msg.run_id != self.vehicle.run_id:
+            return "wrong_run"
+        if self.vehicle.sent_request(msg.request_id) is None:
+            return "unknown_request"
+        return None
+
+    def _measured(self, rtt_s: float) -> None:
+        """One round trip (wall s): update the estimators, and the lead if it adapts."""
+        self.report.round_trip_ms.append(round(rtt_s * 1000, 3))
+        if self._srtt is None:
+            self._srtt, self._rttvar = rtt_s, rtt_s / 4
+        else:
+            self._rttvar = 0.75 * self._rttvar + 0.25 * abs(self._srtt - rtt_s)
+            self._srtt = 0.875 * self._srtt + 0.125 * rtt_s
+        if not (self.opts.realtime and self.opts.adapt_lead):
+            return
+        v = self.vehicle
+        step = v.substep_ms
+        need_ms = (self._srtt + 2 * self._rttvar) / self.opts.time_scale * 1000
+        lead = step * max(1, math.ceil(need_ms / step - 1e-9))
+        v.lead_ms = min(lead, (MAX_LEAD_PERIODS * v.period_ms) // step * step)
 
     # -- the clock -------------------------------------------------------------------------
     def start(self, now: float | None = None) -> None:
@@ -230,7 +325,14 @@ class VehicleRunner:
         v = self.vehicle
         while not v.done and now >= self.deadline():
             self.publish(v.substep())
-            if v.awaiting_ms is not None and v.time_ms - v.awaiting_ms >= self._patience_ms:
+            if v.done:
+                break
+            asking = v.awaiting_ms is not None or v.mode == Mode.FAILSAFE
+            if not asking:
+                self._retry_at_ms, self._attempt = None, 0
+            elif self._retry_at_ms is None or v.time_ms >= self._retry_at_ms:
+                # nothing outstanding in failsafe (it ran dry): ask at once; else back off
+                self._attempt += 1
                 self.report.retries += 1
                 self.publish(v.retry())
 
@@ -243,13 +345,15 @@ class VehicleRunner:
         report.wall_s = wall_s or 0.0
         h = vehicle.history
         report.samples = vehicle.k
-        report.refused = dict(self.codec.refused)
+        report.refused = dict(self.codec.refused + vehicle.refused_context)
         report.accepted = vehicle.accepted
         report.ignored = vehicle.ignored
         report.dry_samples = vehicle.dry_samples
         report.late_trajectories = vehicle.late
         report.unmatched_trajectories = vehicle.unmatched
-        report.failsafe_entries = sum(1 for t in vehicle.transitions if t[2].name == "FAILSAFE")
+        report.failsafe_entries = vehicle.failsafe_entries
+        report.run_id = vehicle.run_id
+        report.lead_ms = vehicle.lead_ms
         report.final_state = [float(v) for v in h.states[vehicle.k]]
         report.in_terminal_set = scenario.in_terminal_set(h.states[vehicle.k])
         report.modes = [int(m) for m in h.modes[: vehicle.k]]

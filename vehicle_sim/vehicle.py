@@ -10,6 +10,8 @@ the disturbance. It latches until a fresh trajectory (newer than any seen) is ac
 
 from __future__ import annotations
 
+import secrets
+from collections import Counter
 from dataclasses import dataclass
 
 import numpy as np
@@ -25,6 +27,7 @@ from protocol import (
     VehicleState,
     VehicleStatus,
     dequantize,
+    saturate,
 )
 from vehicle_sim.buffer import TrajectoryBuffer
 from vehicle_sim.estimator import CurrentEstimator
@@ -95,7 +98,8 @@ class Vehicle:
     waiting); in real time it calls ``tick()`` once per sample period whatever has arrived.
     """
 
-    def __init__(self, scenario: Scenario, seed: int, lead_ms: int = 0) -> None:
+    def __init__(self, scenario: Scenario, seed: int, lead_ms: int = 0,
+                 run_id: int | None = None) -> None:
         self.scenario = scenario
         self.period_ms = scenario.run.period_ms
         self.substep_ms = self.period_ms // scenario.disturbance.substeps
@@ -118,6 +122,13 @@ class Vehicle:
         self._plan_start_k = -1
         self._plan: np.ndarray | None = None  # x_hat(t_k; t_n) for k >= n, shape (count+1, 3)
         self._sent: dict[int, np.ndarray] = {}  # time_ms -> state as published (float32)
+        # Context (dialect v2): every state names this run and its own request id; an answer
+        # must name both (checked by the runner, which also checks target_system), and it is
+        # anchored to the state it names, planned over that state's lead.
+        self.run_id = run_id if run_id is not None else (secrets.randbits(32) or 1)
+        self.request_id = 0  # of the last state sent; 1..65535, wraps
+        self._requests: dict[int, tuple[int, int]] = {}  # request_id -> (time_ms, lead_ms)
+        self.refused_context: Counter[str] = Counter()  # set by the runner
         self.history = VehicleHistory.empty(scenario.run.samples, scenario.disturbance.substeps)
         # the current (issue 10): estimated from every substep; the plan's prediction uses
         # c_p of model.current, computed from the fields as sent (the controller does the same)
@@ -172,11 +183,15 @@ class Vehicle:
             mode=self.mode,
             reason=reason,
             trajectory_id=self.trajectory_id,
+            run_id=self.run_id,
+            request_id=self._next_request_id(),
+            lead_ms=self.lead_ms,
             **self._current_fields(),
         )
         self._sent[msg.time_ms] = np.array([msg.x_m, msg.y_m, msg.heading_rad])
         self._sent_current[msg.time_ms] = prediction_current(
             self.scenario, np.array(msg.current), msg.current_error_bound)
+        self._requests[msg.request_id] = (msg.time_ms, msg.lead_ms)
         return msg
 
     def _current_fields(self) -> dict[str, int]:
@@ -211,17 +226,35 @@ class Vehicle:
             return np.zeros(3)
         return prediction_current(self.scenario, c_hat, bound)
 
+    def _next_request_id(self) -> int:
+        self.request_id = self.request_id % 65535 + 1
+        if len(self._requests) >= 1024:  # remember the last 1024 states sent (ids wrap)
+            for rid in list(self._requests)[:256]:
+                del self._requests[rid]
+        self._requests.pop(self.request_id, None)
+        return self.request_id
+
+    def sent_request(self, request_id: int) -> tuple[int, int] | None:
+        """(time_ms, lead_ms) of the state this run sent with ``request_id``, or None."""
+        return self._requests.get(request_id) if request_id else None
+
     def status(self, reason: Reason) -> VehicleStatus:
         return VehicleStatus(
             time_ms=self.time_ms,
             mode=self.mode,
             reason=reason,
-            samples=self.k,
-            dry_samples=self.dry_samples,
-            refused_frames=self.refused_frames,
-            trajectories_accepted=self.accepted,
-            trajectories_ignored=self.ignored,
+            samples=saturate(self.k, 2**32 - 1),
+            dry_samples=saturate(self.dry_samples, 2**32 - 1),
+            refused_frames=saturate(self.refused_frames, 2**32 - 1),
+            trajectories_accepted=saturate(self.accepted),
+            trajectories_ignored=saturate(self.ignored),
+            run_id=self.run_id,
+            failsafe_entries=saturate(self.failsafe_entries),
         )
+
+    @property
+    def failsafe_entries(self) -> int:
+        return sum(1 for t in self.transitions if t[2] == Mode.FAILSAFE)
 
     def _request(self, reason: Reason) -> VehicleState:
         self.awaiting_ms = self.time_ms
@@ -250,15 +283,19 @@ class Vehicle:
 
         Rule: start times never go back, and at one start time an id is taken once, so a
         duplicated or reordered frame is recognised by (start, id) and ignored (ids may wrap).
+        Rule: an answer that names a state of ours (request_id) is used wherever it is valid,
+        even when a later request superseded it: it covers t >= now and is anchored to the
+        state it names (a superseded answer dropped as stale is what made retries storm, #11).
         """
+        bound = self.sent_request(traj.request_id) is not None
         stale = (
             traj.start_ms < self._last_start_ms
             or (traj.start_ms == self._last_start_ms and traj.trajectory_id in self._seen_ids)
-            or (self.awaiting_ms is not None and traj.start_ms < self.awaiting_ms)
+            or (not bound and self.awaiting_ms is not None and traj.start_ms < self.awaiting_ms)
             or traj.start_ms > self.time_ms + self.period_ms * 1000  # absurdly far ahead
             or (self.mode == Mode.LOCAL and self.awaiting_ms is None)  # xi_f: nothing asked
         )
-        anchor = self._anchor(traj.start_ms)
+        anchor = self._anchor(traj.start_ms, traj.request_id)
         if anchor is None:
             stale = True  # not an answer to any state we published
             if traj.start_ms >= self._last_start_ms:
@@ -306,17 +343,29 @@ class Vehicle:
         self._event("trajectory")
         return True
 
-    def _anchor(self, start_ms: int) -> tuple[int, np.ndarray, np.ndarray] | None:
+    def _anchor(self, start_ms: int, request_id: int = 0
+                ) -> tuple[int, np.ndarray, np.ndarray] | None:
         """The published state a trajectory was planned from, and the pieces of input the
-        vehicle applies between that state and the trajectory's start (the lead), or None."""
-        if start_ms in self._sent:
+        vehicle applies between that state and the trajectory's start (the lead), or None.
+
+        With a request id, the state is the one it names, and the start must be where the
+        controller puts it: the first sample boundary >= its time + its lead."""
+        sent = self.sent_request(request_id)
+        if sent is not None:
+            t, lead = sent
+            if start_ms != -(-(t + lead) // self.period_ms) * self.period_ms:
+                return None
+            if t == start_ms:
+                return start_ms, np.zeros(0), np.zeros((0, 3))
+        elif start_ms in self._sent:
             return start_ms, np.zeros(0), np.zeros((0, 3))
-        # the controller starts the plan at the first sample boundary >= t + lead_ms
-        earlier = [t for t in self._sent
-                   if start_ms - self.lead_ms - self.period_ms < t <= start_ms - self.lead_ms]
-        if not self.lead_ms or not earlier:
-            return None
-        t = max(earlier)
+        else:
+            # the controller starts the plan at the first sample boundary >= t + lead_ms
+            earlier = [t for t in self._sent
+                       if start_ms - self.lead_ms - self.period_ms < t <= start_ms - self.lead_ms]
+            if not self.lead_ms or not earlier:
+                return None
+            t = max(earlier)
         durations, prefix = [], []
         now = t
         while now < start_ms:
@@ -337,7 +386,8 @@ class Vehicle:
         before = self.mode
         if self._event(event) and before != self.mode:
             self.buffer.clear()
-            return [self._state(Reason.FAILSAFE_ENTERED)]
+            # a request: the runner keeps asking (backoff) until a fresh plan arrives
+            return [self._request(Reason.FAILSAFE_ENTERED)]
         return []
 
     # -- the sample ------------------------------------------------------------------------
@@ -367,7 +417,6 @@ class Vehicle:
                 h.deviation_sub_m):
             h.deviation_sub_m[i] = float(np.linalg.norm(state_error(self.plant.x, x_hat)))
             h.elapsed_sub[i] = i - self._plan_start_k * self.plant.substeps
-
 
     def _input(self) -> np.ndarray:
         if self.mode == Mode.LOCAL:

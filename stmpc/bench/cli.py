@@ -49,6 +49,20 @@ def _loss(a: argparse.Namespace) -> int:
     return _emit(out, a.json)
 
 
+def _attack(a: argparse.Namespace) -> int:
+    from stmpc.bench.attack import ATTACKS, run_attack_bench
+
+    names = tuple(n.strip() for n in a.attacks.split(",") if n.strip()) if a.attacks else ATTACKS
+    unknown = [n for n in names if n not in ATTACKS]
+    if unknown or not names:
+        raise CliError(f"unknown attack {unknown[0] if unknown else a.attacks!r} "
+                       f"(known: {', '.join(ATTACKS)})")
+    out = run_attack_bench(seeds=a.seeds, time_scale=a.time_scale, attacks=names,
+                           freeze_s=a.freeze_s,
+                           progress=lambda m: print(f"attack: {m}", file=sys.stderr, flush=True))
+    return _emit(out, a.json)
+
+
 def _codec(a: argparse.Namespace) -> int:
     from stmpc.bench.codec import run_codec_bench
 
@@ -110,6 +124,16 @@ def add_bench_parser(sub: Any) -> None:
     p.add_argument("--policy", default="structured", type=policy_name)
     p.add_argument("--time-scale", type=positive_float, default=0.05,
                    help="wall seconds per simulated second")
+
+    # #13 (H-SEC): the attacks of issue 13 against the real processes
+    p = bench("attack", "issue-13 attacks against real processes in scaled real time", _attack,
+              scenario=False)
+    p.add_argument("--seeds", type=positive_int, default=3)
+    p.add_argument("--time-scale", type=positive_float, default=0.1,
+                   help="wall seconds per simulated second")
+    p.add_argument("--attacks", default=None, help="a comma list (default: all)")
+    p.add_argument("--freeze-s", type=positive_float, default=20.0,
+                   help="frozen_peer: wall seconds the vehicle is stopped")
 
     p = bench("codec", "encode/decode rates of the MAVLink codec", _codec, scenario=False)
     p.add_argument("--count", type=positive_int, default=5000)

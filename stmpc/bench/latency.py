@@ -28,6 +28,7 @@ from protocol import (
     Reason,
     VehicleState,
     dequantize,
+    derive_key,
     generate_key,
     load_key,
 )
@@ -53,7 +54,9 @@ def run_latency_bench(scenario: Scenario, count: int = 200, policy: str = "perio
     keys = Keys("bench")
     states = run_inprocess(scenario, "periodic", 0).history.states[:-1]
     period = scenario.run.period_ms
-    codec = Codec(system_id=VEHICLE_SYSID, key=load_key(str(key_path)), clock=time.time,
+    # the controller signs with the vehicle's own key, derived from the fleet key (#13)
+    codec = Codec(system_id=VEHICLE_SYSID, key=derive_key(load_key(str(key_path)),
+                                                          keys.vehicle_id), clock=time.time,
                   limits=ContentLimits.from_limits(scenario.limits, scenario.ocp.horizon_samples))
     answers: queue.Queue[tuple[float, bytes]] = queue.Queue()
     up: queue.Queue[bool] = queue.Queue()
