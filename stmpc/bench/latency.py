@@ -18,7 +18,8 @@ from typing import Any
 
 import numpy as np
 
-from bus.transport import VEHICLE_SYSID, Keys, TransportOptions, zenoh_config
+from bus.identity import vehicle_sysid
+from bus.transport import Keys, TransportOptions, zenoh_config
 from model.scenario import Scenario
 from protocol import (
     Codec,
@@ -55,13 +56,15 @@ def run_latency_bench(scenario: Scenario, count: int = 200, policy: str = "perio
     states = run_inprocess(scenario, "periodic", 0).history.states[:-1]
     period = scenario.run.period_ms
     # the controller signs with the vehicle's own key, derived from the fleet key (#13)
-    codec = Codec(system_id=VEHICLE_SYSID, key=derive_key(load_key(str(key_path)),
+    codec = Codec(system_id=vehicle_sysid(keys.vehicle_id), key=derive_key(load_key(str(key_path)),
                                                           keys.vehicle_id), clock=time.time,
                   limits=ContentLimits.from_limits(scenario.limits, scenario.ocp.horizon_samples))
     answers: queue.Queue[tuple[float, bytes]] = queue.Queue()
     up: queue.Queue[bool] = queue.Queue()
     buffer = TrajectoryBuffer(period)
-    rtt_ms: list[float] = []
+    rtt_ms: list[float] = []  # triggers
+    start_ms: list[float] = []  # the first state of each run
+    wire_ms: list[float] = []  # publish -> answer's sample in our callback (no decode, load)
     with zenoh.open(zenoh_config(TransportOptions(listen=(endpoint,)))) as session:
         pub = session.declare_publisher(
             keys.state, express=True, congestion_control=zenoh.CongestionControl.BLOCK)
@@ -78,11 +81,19 @@ def run_latency_bench(scenario: Scenario, count: int = 200, policy: str = "perio
         try:
             if not up.get(timeout=60):
                 raise RuntimeError("controller did not come up")
+            # Runs of the scenario one after another, each its own run_id from t = 0: the
+            # first state of a run is its START (a fresh Controller is built for it), timed
+            # apart; the round trip is over the triggers that follow. (Cycling one run's
+            # states would jump from xi_f back to x0: a cold 12 ms solve every 45 states,
+            # 2 % of them, which was the whole of the old p99.)
             for i in range(count):
-                x = states[i % len(states)]
-                msg = VehicleState(time_ms=i * period, x_m=float(x[0]), y_m=float(x[1]),
+                k = i % len(states)
+                run_id = i // len(states) + 1
+                x = states[k]
+                msg = VehicleState(time_ms=k * period, x_m=float(x[0]), y_m=float(x[1]),
                                    heading_rad=float(x[2]), mode=Mode.MPC,
-                                   reason=Reason.TRIGGER, trajectory_id=i)
+                                   reason=Reason.START if k == 0 else Reason.TRIGGER,
+                                   trajectory_id=k, run_id=run_id, request_id=k + 1)
                 frame = codec.encode(msg)
                 t0 = time.perf_counter()
                 pub.put(frame)
@@ -90,7 +101,9 @@ def run_latency_bench(scenario: Scenario, count: int = 200, policy: str = "perio
                 traj = codec.decode(data)
                 assert isinstance(traj, InputTrajectory)
                 buffer.load(traj.start_ms, dequantize(traj.codes, scenario.limits.box))
-                rtt_ms.append((time.perf_counter() - t0) * 1e3)
+                (start_ms if k == 0 else rtt_ms).append((time.perf_counter() - t0) * 1e3)
+                if k:
+                    wire_ms.append((t1 - t0) * 1e3)
         finally:
             ctrl.proc.send_signal(signal.SIGINT)
             out, _ = ctrl.proc.communicate(timeout=30)
@@ -98,14 +111,21 @@ def run_latency_bench(scenario: Scenario, count: int = 200, policy: str = "perio
     import json
 
     report = json.loads(out.strip().splitlines()[-1])
-    solve = report["solve_ms"]
+    solve_all = report["solve_ms"]
+    # one record per answered state, in order; drop each run's START
+    solve = [ms for i, ms in enumerate(solve_all) if i % len(states)]
     p50 = statistics.median(rtt_ms)
-    solve_p50 = statistics.median(solve)
     overhead = [r - s for r, s in zip(rtt_ms, solve, strict=False)]
     return {
         "p50_ms": round(p50, 3),
         "p99_ms": round(_percentile(rtt_ms, 99), 3),
-        "solve_p50_ms": round(solve_p50, 3),
+        "max_ms": round(max(rtt_ms), 3),
+        "solve_p50_ms": round(statistics.median(solve), 3),
+        "solve_p99_ms": round(_percentile(solve, 99), 3),
         "overhead_p50_ms": round(statistics.median(overhead), 3),
+        "overhead_p99_ms": round(_percentile(overhead, 99), 3),
+        "wire_p50_ms": round(statistics.median(wire_ms), 3),
+        "start_p50_ms": round(statistics.median(start_ms), 3),
+        "starts": len(start_ms),
         "count": count,
     }
