@@ -272,6 +272,25 @@ def test_near_target_loop_has_no_fallback_in_still_water(scenario, ocp):
     assert np.linalg.norm(x) < 1e-3
 
 
+@pytest.mark.parametrize("shift", [4, 12])
+def test_full_steps_from_long_shifts_under_the_disturbance(scenario, ocp, shift):
+    """Self-triggered intervals: the warm start is shifted by several samples and the plant
+    disturbed meanwhile; the full-step SQP still converges (no IPOPT fallback)."""
+    rng = np.random.default_rng(3)
+    h = scenario.dt / 5
+    for start in (scenario.run.initial_state, FAR):
+        x = np.array(start, dtype=float)
+        prev = ocp.solve(x)
+        assert prev.success
+        for _ in range(48 // shift):
+            for j in range(shift):
+                for _ in range(5):
+                    d = rng.normal(size=3)
+                    x = step_exact(x, prev.inputs[j], h, 0.5 * d / np.linalg.norm(d))
+            prev = ocp.solve(x, ocp.warm_start(prev, shift))
+            assert prev.success and "ipopt after" not in prev.status, prev.status
+
+
 # -- the horizon limit --------------------------------------------------------------------------
 def test_a_horizon_longer_than_one_frame_is_a_clear_error(scenario):
     long = replace(scenario, ocp=replace(scenario.ocp, horizon_samples=MAX_SAMPLES_PER_FRAME + 3))
