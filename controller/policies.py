@@ -15,6 +15,7 @@ from typing import Protocol
 
 import numpy as np
 
+from model.feedback import scales
 from model.kinematics import path_error
 from model.scenario import Scenario
 from protocol import TrajectoryFlags
@@ -365,6 +366,8 @@ class StructuredRule:
             gained = float(np.sum(costs[:m]))
             if best > s.trigger.psi * gained:
                 break
+            if abs(float(e_hat[m, 2])) + bh >= math.pi:
+                break  # the heading error may re-wrap by t_{n+1}: J* may jump (theory 6)
             m_ok = m
             promise = gained - best
         m = max(m_ok, min_m)
@@ -438,32 +441,33 @@ class TubeRule(StructuredRule):
         for i in range(n):
             u = ctx.inputs[i]
             v = float(np.hypot(u[0], u[1]))
+            w = abs(float(u[2]))
             r = ctx.residual_at(i + 1)
-            g = math.hypot(k * bp, k3 * bh)
-            sc = 1.0
-            if g > 0:
-                sc = min(sc, (lim.input_norm_max - float(np.linalg.norm(u))) / g,
-                         (planar_max - v) / g)
-            if k3 * bh > 0:
-                sc = min(sc, (lim.yaw_rate_max_radps - abs(float(u[2]))) / (k3 * bh))
-            sc = max(0.0, sc)
-            rotated = v <= planar_max + 1e-12
-            # the heading feedback the vehicle may apply (any s <= 1 its own test allows)
-            dw = max(0.0, min(k3 * bh, lim.yaw_rate_max_radps - abs(float(u[2])),
-                              lim.input_norm_max - float(np.linalg.norm(u))))
+            rotated = v <= planar_max + 1e-12 and float(np.linalg.norm(u)) <= (
+                lim.input_norm_max + 1e-12)
+            if rotated:
+                s_p, s_h = scales(u, k * bp, k3 * bh, lim)
+            else:
+                s_p = s_h = 0.0
+            a_h = s_h * k3 * bh  # yaw feedback the vehicle is sure to apply (at |e| = b_h)
+            # the most yaw feedback it may apply (its own share at a smaller error)
+            cap = max(0.0, min(lim.yaw_rate_max_radps,
+                               math.sqrt(max(lim.input_norm_max**2 - v * v, 0.0))) - w)
+            dw = min(k3 * bh, cap) if rotated else 0.0
             for f in fr:
                 tau = f * dt
                 d = v * tau * (1.0 - quad)  # distance still to run inside the piece
                 lam = (2 + d * d + np.sqrt(np.maximum((2 + d * d) ** 2 - 4, 0.0))) / 2
                 res_p = r * float(np.trapezoid(np.sqrt(1 + d * d), dx=tau / (len(quad) - 1)))
                 res_j = r * float(np.trapezoid(np.sqrt(lam), dx=tau / (len(quad) - 1)))
-                # the heading feedback turns the body within the sample; the midpoint
-                # rotation cancels its first order at the sample's end (theory 4.5)
+                # the yaw feedback turns the body within the sample; the midpoint rotation
+                # cancels its first order at the sample's end (theory 4.5)
                 couple = (v * dw * tau * (dt - tau) / 2 + v * dw * dw * dt * dt * tau / 8
-                          if rotated else v * (bh + dw * tau / 2) * tau)
-                sp = self._sigma_p(sc, f)
-                sh = abs(1 - sc * k3 * tau)
-                out.append((sp * bp + res_p + couple, sh * bh + r * tau,
+                          if rotated else v * bh * tau)
+                sp = self._sigma_p(s_p, f)
+                nh = bh - a_h * tau + r * tau
+                sh = (bh - a_h * tau) / bh if bh > 0 else 1.0
+                out.append((sp * bp + res_p + couple, nh,
                             max(sp, sh) * bj + res_j + couple))
             bp, bh, bj = out[-1]
         return np.array(out)

@@ -167,10 +167,37 @@ def test_tracking_keeps_the_world_velocity() -> None:
     u = np.array([1.6, 1.2, 0.0])  # ||u|| = 2: no margin
     x_hat = np.array([3.0, -2.0, 0.4])
     x = x_hat + np.array([0.0, 0.0, 0.7])
-    v, scale, rotated = track_input(x, x_hat, u, s.limits, np.array(s.trigger.track_gain), s.dt)
-    assert rotated and scale == 0.0
+    v, _, rotated = track_input(x, x_hat, u, s.limits, np.array(s.trigger.track_gain), s.dt)
+    assert rotated and v[2] == 0.0  # no yaw feedback: the plan leaves no margin for it
     np.testing.assert_allclose(rotation(x[2]) @ v, rotation(x_hat[2]) @ u, atol=1e-12)
     assert np.linalg.norm(v) <= s.limits.input_norm_max + 1e-12
+
+
+def test_feedback_shares_keep_the_limits() -> None:
+    """Whatever the rotation, plan input plus the shared feedback stays in the box and the
+    norm, and a smaller error never gets a smaller share (what the rule relies on)."""
+    from model.feedback import scales
+    from model.scenario import load_scenario
+
+    lim = load_scenario("seed").limits
+    rng = np.random.default_rng(4)
+    for _ in range(2000):
+        u = rng.uniform(-1, 1, 3) * rng.uniform(0, 2)
+        u = np.clip(u, -lim.box, lim.box)  # a plan's input is inside U
+        if np.linalg.norm(u) > lim.input_norm_max:
+            u *= lim.input_norm_max / np.linalg.norm(u)
+        g_xy, g_h = rng.uniform(0, 3, 2)
+        s_p, s_h = scales(u, g_xy, g_h, lim)
+        a = rng.uniform(-np.pi, np.pi)
+        d = rng.normal(size=2)
+        d *= g_xy / np.linalg.norm(d)
+        c, si = np.cos(a), np.sin(a)
+        out = np.array([c * u[0] - si * u[1] + s_p * d[0], si * u[0] + c * u[1] + s_p * d[1],
+                        u[2] + np.sign(rng.normal()) * s_h * g_h])
+        assert np.all(np.abs(out) <= lim.box + 1e-9)
+        assert np.linalg.norm(out) <= lim.input_norm_max + 1e-9
+        s_p2, s_h2 = scales(u, 0.5 * g_xy, 0.5 * g_h, lim)
+        assert s_p2 >= s_p - 1e-12 and s_h2 >= s_h - 1e-12
 
 
 def test_adversary_never_breaks_the_tube(seed_scenario) -> None:
