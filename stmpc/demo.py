@@ -350,8 +350,13 @@ def cmd_demo(a: argparse.Namespace) -> int:
 
 def demo_key(text: str) -> str:
     """``type=`` for demo --key: a path that does not exist yet (the demo writes a key there,
-    and leaves it: the user named it), or an existing valid key file."""
-    return text if not os.path.lexists(text) else key_file(text)
+    and leaves it: the user named it) in an existing directory, or an existing valid key file."""
+    if os.path.lexists(text):
+        return key_file(text)
+    parent = Path(text).parent
+    if not parent.is_dir():
+        raise argparse.ArgumentTypeError(f"{text}: no directory {parent} to write the key in")
+    return text
 
 
 def _start_bridges(cfg: DemoConfig, endpoint: str, work: Path, children: list[Child]

@@ -174,6 +174,7 @@ ROWS: list[tuple[str, list[str], str]] = [
     ("demo-key-short", ["demo", "--key", "{d}/short.key"], "16 bytes"),
     ("demo-key-world-readable", ["demo", "--key", "{d}/world.key"], "0644"),
     ("demo-key-fifo", ["demo", "--key", "{d}/fifo"], "FIFO"),
+    ("demo-key-no-directory", ["demo", "--key", "{d}/nodir/k.key"], "no directory"),
     # recordings
     *[(f"{cmd}-{kind}", [cmd, f"{{d}}/{kind}.mcap"], f"{kind}.mcap")
       for cmd in ("report", "replay") for kind in ("empty", "text", "missing", "dir")],
