@@ -267,15 +267,6 @@ class Ocp:
         cost += terminal_cost + self.terminal_penalty * slack
         g.append(terminal_cost - slack)
         self._nlp = {"x": ca.vertcat(*w), "p": c, "f": cost, "g": ca.vertcat(*g)}
-        # d/dx_0 of the Lagrangian f + lam_g^T g: the multiplier of the fixed x_0 (its equal
-        # bounds) is minus this at a KKT point. A shifted warm start carries the multiplier of
-        # the old x_1 (a free variable, ~0) there instead, which is all of its dual error.
-        lam_g = ca.SX.sym("lam_g", self._nlp["g"].shape[0])
-        lagr = cost + ca.dot(lam_g, self._nlp["g"])
-        self._x0_gradient = ca.Function(
-            "x0_gradient", [self._nlp["x"], c, lam_g], [ca.gradient(lagr, xs[0])]
-        )
-
         inf = np.inf
         self._lbx = np.tile(np.r_[-inf, -inf, -inf, -self._box], n)
         self._lbx = np.r_[self._lbx, -inf, -inf, -inf, 0.0]
@@ -419,6 +410,34 @@ class Ocp:
             raise ValueError("input_margin must be finite and >= 0")
         return m
 
+    def x0_gradient(
+        self, x0: np.ndarray, u0: np.ndarray, current: np.ndarray, lam_gap0: np.ndarray
+    ) -> np.ndarray:
+        """d/dx_0 of the Lagrangian f + lam_g^T g at (x_0, u_0), shape (3,), in the NLP's frame.
+
+        At a KKT point the multiplier of the fixed x_0 (its equal bounds) is minus this. A
+        shifted warm start carries the multiplier of the old x_1 (a free variable, ~0) there
+        instead, which is all of its dual error (docs/solver.md). Only stage 0 involves x_0:
+        2 dt Q e_0 + J^T lam, J = dF_c/dx_0 = [[1, 0, a], [0, 1, b], [0, 0, 1]] with (a, b) the
+        derivative of the rotated displacement by the heading; lam = the stage's gap multipliers.
+        """
+        e0 = np.asarray(x0, dtype=float) - self.target
+        c = np.asarray(current, dtype=float)
+        u = np.asarray(u0, dtype=float)
+        z = (u[2] + c[2]) * self.dt
+        big_s = self.dt * np.sinc(z / np.pi)
+        half = np.sinc(z / (2 * np.pi))
+        big_c = self.dt * 0.5 * z * half * half
+        bx = big_s * u[0] - big_c * u[1]
+        by = big_c * u[0] + big_s * u[1]
+        co, si = math.cos(float(x0[2])), math.sin(float(x0[2]))
+        lam = np.asarray(lam_gap0, dtype=float)
+        grad = 2.0 * self.dt * np.asarray(self.scenario.ocp.state_weights) * e0
+        grad[0] += lam[0]
+        grad[1] += lam[1]
+        grad[2] += (-si * bx - co * by) * lam[0] + (co * bx - si * by) * lam[1] + lam[2]
+        return grad
+
     def _current_of(self, current: object) -> np.ndarray:
         c = np.zeros(3) if current is None else np.asarray(current, dtype=float).reshape(-1)
         if c.shape != (3,):
@@ -492,8 +511,7 @@ class Ocp:
         if mult is not None and len(mult[0]) == len(lbx) and len(mult[1]) == len(lbg):
             lam_x = np.array(mult[0], dtype=float)
             if self._fix_x0_multiplier:
-                grad = self._x0_gradient(args["x0"], c, mult[1])
-                lam_x[:3] = -np.asarray(grad, dtype=float).ravel()
+                lam_x[:3] = -self.x0_gradient(states0[0], inputs0[0], c, mult[1][:3])
             args["lam_x0"], args["lam_g0"] = lam_x, mult[1]
         return args
 

@@ -272,6 +272,24 @@ def test_near_target_loop_has_no_fallback_in_still_water(scenario, ocp):
     assert np.linalg.norm(x) < 1e-3
 
 
+def test_x0_gradient_is_the_lagrangian_gradient(scenario, ocp):
+    """The repaired multiplier of the fixed x_0 equals -dL/dx_0 of the NLP (CasADi AD)."""
+    import casadi as ca
+
+    nlp = ocp.nlp
+    lam = ca.SX.sym("lam", nlp["g"].shape[0])
+    lagr = nlp["f"] + ca.dot(lam, nlp["g"])
+    grad = ca.Function("g", [nlp["x"], nlp["p"], lam], [ca.gradient(lagr, nlp["x"])[:3]])
+    rng = np.random.default_rng(11)
+    for _ in range(5):
+        w = 0.5 * rng.normal(size=nlp["x"].shape[0])
+        c = rng.normal(size=3) * 0.3
+        lam_g = rng.normal(size=nlp["g"].shape[0])
+        want = np.asarray(grad(w, c, lam_g)).ravel()
+        got = ocp.x0_gradient(w[:3], w[3:6], c, lam_g[:3])
+        np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-10)
+
+
 @pytest.mark.parametrize("shift", [4, 12])
 def test_full_steps_from_long_shifts_under_the_disturbance(scenario, ocp, shift):
     """Self-triggered intervals: the warm start is shifted by several samples and the plant
