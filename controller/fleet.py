@@ -103,6 +103,7 @@ class FleetReport:
     rss_mb: float = 0.0
     wall_s: float = 0.0
     outages: int = 0
+    late_at_s: list[float] = field(default_factory=list)  # when each late answer went out
 
     def to_json(self) -> str:
         return json.dumps(asdict(self))
@@ -239,6 +240,7 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
             s.figures.solve_ms.append(round(rec.solve_ms, 3))
         if (opts.lead_ms is not None or state.lead_ms) and time.monotonic() > due:
             s.figures.late += 1
+            report.late_at_s.append(round(time.monotonic() - t_start, 3))
 
     # One Ocp built per worker (CasADi functions are not safe to call from two threads at
     # once: measured, a segfault); each vehicle's Controller holds a shallow copy (its own

@@ -222,6 +222,7 @@ def run_fleet_sim(scenario: Scenario, transport: TransportOptions, opts: FleetSi
             "unmatched_trajectories": r.unmatched_trajectories,
             "solves_requested": r.solves_requested, "refused": r.refused,
             "ended_in_failsafe": bool(r.modes) and r.modes[-1] == 3,
+            "recovered": sum(1 for t in r.transitions if t[1] == "FAILSAFE" and t[2] == "MPC"),
         }
         if opts.full:
             entry["states"] = r.states

@@ -122,33 +122,42 @@ def run_fleet_bench(vehicles: list[int], time_scale: float = 1.0, lead_ms: int =
 
 def run_overload(vehicles: int, time_scale: float, lead_ms: int = 200,
                  scenario: str = "seed") -> dict[str, Any]:
-    """Twice the N that holds: goodput against capacity, converged or flagged, recovery."""
+    """Twice the N that holds: goodput against capacity, converged or flagged, recovery.
+
+    capacity: answers per second the controller could give with every worker busy, at the
+    CPU cost per answer of this very run (an upper bound: the Python around the solve holds
+    the GIL); demand: states per second over the run; goodput: on-time answers per second."""
     r = run_fleet_once(vehicles, time_scale, lead_ms, scenario)
     c, s = r["controller"], r["sim"]
     tot = c["totals"]
-    solve_s = sum(sum(v["solve_ms"]) for v in c["vehicles"].values()) / 1000
-    on_time = tot["trajectories_sent"] - tot["late"]
-    wall = max(c["wall_s"], 1e-9)
-    # capacity: answers per second the workers could give if they did nothing but solve
-    # (the solves' own mean time, across the workers)
-    mean_solve_s = solve_s / max(1, tot["solves"])
-    capacity = c["workers"] / mean_solve_s if mean_solve_s else 0.0
-    demand = tot["states"] / wall
-    flagged = [vid for vid, v in s["vehicles"].items() if v["failsafe_entries"]]
-    unflagged_failed = [vid for vid, v in s["vehicles"].items()
-                        if not v["in_terminal_set"] and not v["failsafe_entries"]]
+    answers = tot["trajectories_sent"]
+    on_time = answers - tot["late"]
+    run_s = max(s["wall_s"], 1e-9)
+    capacity = c["workers"] * answers / c["cpu_s"] if c["cpu_s"] else 0.0
+    demand = tot["states"] / run_s
+    goodput = on_time / run_s
+    flagged = [v for v in s["vehicles"].values() if v["failsafe_entries"]]
+    neither = [vid for vid, v in s["vehicles"].items()
+               if not v["in_terminal_set"] and not v["failsafe_entries"]]
+    late_at = c["late_at_s"]
     return {
         "overload": {
             **r["row"],
-            "requests": tot["states"], "answers": tot["trajectories_sent"],
-            "coalesced": tot["coalesced"], "late_answers": tot["late"],
+            "requests": tot["states"], "answers": answers, "coalesced": tot["coalesced"],
+            "late_answers": tot["late"],
             "demand_per_s": round(demand, 2),
-            "goodput_per_s": round(on_time / wall, 2),
             "capacity_per_s": round(capacity, 2),
+            "goodput_per_s": round(goodput, 2),
+            "goodput_of_capacity": round(goodput / capacity, 3) if capacity else None,
             "goodput_of_demand": round(on_time / max(1, tot["states"]), 3),
             "converged": s["totals"]["in_terminal_set"],
             "flagged_failsafe": len(flagged),
-            "neither_converged_nor_flagged": len(unflagged_failed),
+            "neither_converged_nor_flagged": len(neither),
+            "recovered_from_failsafe": sum(v.get("recovered", 0) for v in s["vehicles"].values()),
+            "ended_in_failsafe": sum(1 for v in s["vehicles"].values()
+                                     if v.get("ended_in_failsafe")),
+            "last_late_answer_s": max(late_at) if late_at else None,
+            "controller_wall_s": round(c["wall_s"], 2),
             "max_queue": c["max_queue"],
             "rss_mb": r["rss_mb"],
         }
