@@ -173,10 +173,6 @@ def run_controller(scenario: Scenario, transport: TransportOptions, keys: Keys,
 
     def answer(state: VehicleState) -> None:
         nonlocal controller, run_id
-        why = plausible(state, scenario)
-        if why is not None:
-            refused[why] += 1
-            return
         if state.run_id != run_id:
             if run_id:  # the vehicle started a new run: plan it from scratch
                 records.append(controller)
@@ -274,7 +270,11 @@ def run_controller(scenario: Scenario, transport: TransportOptions, keys: Keys,
                             if gone_since is not None and opts.exit_on_end:
                                 report.ended = stop_now = True
                     elif isinstance(msg, VehicleState):
-                        states.append(msg)
+                        why = plausible(msg, scenario)
+                        if why is None:
+                            states.append(msg)
+                        else:  # counted, never planned from, never coalesced with
+                            refused[why] += 1
             if stop_now:
                 break
             if len(states) > 1:

@@ -36,7 +36,6 @@ import tempfile
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -111,13 +110,13 @@ class Attacker:
         r = self.rng.random()
         if r < 1 / 3:
             return bytes(self.rng.getrandbits(8) for _ in range(self.rng.randint(1, 280)))
-        traj = InputTrajectory(trajectory_id=self.rng.randint(1, 65535),
-                               start_ms=self.rng.randint(0, 45000), period_ms=1000,
-                               next_trigger_ms=0, flags=TrajectoryFlags.NONE,
-                               event_threshold_cm=0, codes=(), target_system=1,
+        start = self.rng.randint(0, 45) * 1000
+        traj = InputTrajectory(trajectory_id=self.rng.randint(1, 65535), start_ms=start,
+                               period_ms=1000, next_trigger_ms=start + 3000,
+                               flags=TrajectoryFlags.NONE, event_threshold_cm=0,
+                               codes=(127, 0, 0) * 3, target_system=1,
                                run_id=self.rng.getrandbits(32),
                                request_id=self.rng.randint(1, 65535))
-        traj = replace(traj, next_trigger_ms=traj.start_ms)
         return (self.wrong if r < 2 / 3 else self.unsigned).encode(traj)
 
 
@@ -126,7 +125,9 @@ def _every(stop: threading.Event, interval_s: float, act: Callable[[], None]) ->
         while not stop.wait(interval_s):
             try:
                 act()
-            except Exception:  # noqa: BLE001 - the session closing under us at the end
+            except Exception as exc:
+                if not stop.is_set():
+                    raise RuntimeError(f"attacker failed: {exc!r}") from exc
                 return
     t = threading.Thread(target=loop, daemon=True)
     t.start()

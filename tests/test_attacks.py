@@ -1,0 +1,321 @@
+"""The attacks of issue 13, each through Zenoh against real processes, each one fixed.
+
+Evidence comes from what the processes report (their stdout at exit), what they publish on the
+bus, and the recordings; every attack is also witnessed to have arrived (refusal counters that
+move), so no test passes because the attack never reached its target.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import queue
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from bus.transport import CONTROLLER_SYSID, Keys, TransportOptions, quiet_session, zenoh_config
+from logs.reader import read_recording
+from logs.report import report_recording
+from logs.writer import McapLog
+from protocol import Codec, InputTrajectory, Mode, Reason, VehicleState, VehicleStatus, derive_key
+from stmpc.bench.attack import Attacker, _donor, _one_run
+from stmpc.demo import Child, spawn_node
+from stmpc.simulate import run_inprocess
+from tests.procs import Nodes, listen_bus
+from tests.test_access_control import wait_matched
+from tests.test_security_e2e import PlayedController, plain_config, vehicle_key
+
+KEYS = Keys()
+
+
+@pytest.fixture
+def nodes(tmp_path: Path):
+    n = Nodes(tmp_path)
+    yield n
+    n.close()
+
+
+def _no_traceback(*children: Child) -> None:
+    for c in children:
+        assert "Traceback" not in c.stderr(), c.stderr()
+
+
+# -- noise, replay takeover: the bench's own harness (real vehicle, recorder, controller) ------
+
+def test_keyless_noise_at_10_per_second_neither_stops_nor_crashes_anything(tmp_path) -> None:
+    from protocol import generate_key
+
+    key = tmp_path / "fleet.key"
+    generate_key(str(key))
+    r = _one_run("noise", 0, tmp_path, key, 0.1, [], 0.0, 0)
+    v, c = r["vehicle"], r["controller"]
+    assert r["crashes"] == 0
+    assert sum(v["refused"].values()) >= 100  # ~450 garbage frames sent on each key
+    assert sum(c["refused"].values()) >= 100
+    assert v["in_terminal_set"] and v["failsafe_entries"] == 0
+
+
+def test_replay_takeover_from_another_run_is_refused(tmp_path) -> None:
+    from protocol import generate_key
+
+    key = tmp_path / "fleet.key"
+    generate_key(str(key))
+    donor = _donor(tmp_path, key, 0.1)
+    assert len(donor) >= 5
+    r = _one_run("replay_takeover", 1, tmp_path, key, 0.1, donor, 0.0, 0)
+    v, c = r["vehicle"], r["controller"]
+    assert r["crashes"] == 0
+    refused = sum(v["refused"].values())
+    assert refused >= 5  # the recorded answers arrived, and were refused
+    # every accepted trajectory was the genuine controller's (it sent at least as many)
+    assert v["accepted"] <= c["trajectories_sent"]
+    assert v["in_terminal_set"]
+
+
+# -- context binding, deterministic (lockstep, the test plays the controller) -----------------
+
+def test_answers_for_another_vehicle_run_or_request_are_refused_and_counted(seed_scenario,
+                                                                           nodes) -> None:
+    v = nodes.vehicle("--seed", "0")
+    pc = PlayedController(seed_scenario, vehicle_key(nodes), plain_config(nodes))
+    relay = Codec(system_id=CONTROLLER_SYSID, key=vehicle_key(nodes), link_id=3,
+                  clock=time.time)  # another link: each copy is fresh, never a codec replay
+
+    def after_answer(n: int) -> None:
+        if n != 2:
+            return
+        traj, _ = pc.answers[-1]
+        fake = dataclasses.replace(traj, trajectory_id=63000)
+        pc.inject(relay.encode(dataclasses.replace(fake, run_id=traj.run_id ^ 1)))
+        pc.inject(relay.encode(dataclasses.replace(fake, target_system=2)))
+        pc.inject(relay.encode(dataclasses.replace(fake, request_id=traj.request_id + 500)))
+
+    try:
+        pc.run(after_answer)
+    finally:
+        pc.close()
+    r = nodes.report(v)
+    assert r["refused"] == {"wrong_run": 1, "wrong_vehicle": 1, "unknown_request": 1}
+    assert r["accepted"] == len(pc.answers) and r["ignored"] == 0
+    ref = run_inprocess(seed_scenario, "structured", 0)
+    np.testing.assert_allclose(np.array(r["states"]), ref.history.states, atol=1e-6, rtol=0)
+    assert r["failsafe_entries"] == 0
+
+
+# -- the failsafe latch: a vehicle in failsafe keeps asking, backing off, until answered -------
+
+def test_failsafe_keeps_asking_with_backoff_until_a_fresh_plan(seed_scenario, nodes) -> None:
+    v = nodes.vehicle("--realtime", "--time-scale", "0.1", "--seed", "0")
+    pc = PlayedController(seed_scenario, vehicle_key(nodes), plain_config(nodes))
+    try:
+        start = pc.next_state(30)
+        assert start is not None
+        pc.answer(start)  # one plan, then silence: the buffer runs dry
+        retries: list[VehicleState] = []
+        failsafe = None
+        while len(retries) < 4:
+            s = pc.next_state(20)
+            assert s is not None, "the vehicle stopped asking"
+            if s.reason == Reason.FAILSAFE_ENTERED:
+                failsafe = s
+            elif failsafe is not None and s.reason == Reason.RETRY:
+                retries.append(s)
+        assert failsafe is not None and failsafe.mode == Mode.FAILSAFE
+        gaps = np.diff([failsafe.time_ms, *(s.time_ms for s in retries)])
+        assert all(g > 0 for g in gaps)
+        assert gaps[2] > gaps[0]  # it backs off...
+        assert max(gaps) <= 4 * 1000 * 1.25 + 200  # ...up to 4 periods (+ jitter, a substep)
+        pc.answer(retries[-1])  # a fresh plan for the latest request: the vehicle re-engages
+        pc.run(timeout_s=30)
+    finally:
+        pc.close()
+    r = nodes.report(v)
+    assert ["FAILSAFE", "MPC", "trajectory"] in [t[1:] for t in r["transitions"]]
+
+
+# -- overflow states: signed by an insider, range-checked, never crash the controller ---------
+
+def test_overflowing_signed_states_are_refused_and_the_controller_lives(seed_scenario,
+                                                                        nodes) -> None:
+    v = nodes.vehicle("--seed", "0")
+    insider = Codec(system_id=1, key=vehicle_key(nodes), link_id=7, clock=time.time)
+    bad = [VehicleState(2**32 - 1, 0.0, 0.0, 0.0, Mode.MPC, Reason.TRIGGER, 1, run_id=1,
+                        request_id=1),
+           VehicleState(1000, 3e38, -3e38, 1e30, Mode.MPC, Reason.TRIGGER, 1, run_id=1,
+                        request_id=2),
+           VehicleState(2000, 0.0, 0.0, 0.0, Mode.MPC, Reason.TRIGGER, 1, run_id=1,
+                        request_id=3, lead_ms=65535)]
+    import zenoh
+
+    conf = zenoh_config(TransportOptions(connect=(nodes.endpoint,)))
+    with quiet_session(conf) as s:
+        pub = s.declare_publisher(KEYS.state, congestion_control=zenoh.CongestionControl.BLOCK)
+        c = nodes.controller()
+        wait_matched(pub, 30)  # the controller's subscriber is known here: it will hear these
+        for msg in bad:
+            pub.put(insider.encode(msg))
+        vr = nodes.report(v)
+    cr = nodes.report(c)
+    _no_traceback(v, c)
+    assert cr["refused"] == {"time_range": 1, "state_range": 1, "lead_range": 1}
+    ref = run_inprocess(seed_scenario, "structured", 0)
+    assert cr["trigger_times_s"] == ref.trigger_times_s
+    np.testing.assert_allclose(np.array(vr["states"]), ref.history.states, atol=1e-6, rtol=0)
+
+
+# -- counters: more than 65 535 ignored trajectories, the END status still goes out ----------
+
+def test_more_than_65535_ignored_trajectories_saturate_the_status(seed_scenario, nodes) -> None:
+    copies = 65_600
+    v = nodes.vehicle("--seed", "0", "--answer-timeout-s", "60")
+    pc = PlayedController(seed_scenario, vehicle_key(nodes), plain_config(nodes))
+    relay = Codec(system_id=CONTROLLER_SYSID, key=vehicle_key(nodes), link_id=1,
+                  clock=time.time)
+    statuses: queue.Queue[VehicleStatus] = queue.Queue()
+    listener = Codec(system_id=200, key=vehicle_key(nodes), clock=time.time)
+    pc.session.declare_subscriber(
+        KEYS.status, lambda smp: statuses.put(listener.decode(smp.payload.to_bytes())))
+
+    def after_answer(n: int) -> None:
+        if n == 1:  # duplicates of the first answer: each a fresh signature, each ignored
+            traj, _ = pc.answers[-1]
+            for _ in range(copies):
+                pc.pub.put(relay.encode(traj))
+            pc.injected += copies
+
+    try:
+        pc.run(after_answer, timeout_s=120)
+    finally:
+        pc.close()
+    r = nodes.report(v)
+    assert r["ignored"] == copies and r["samples"] == seed_scenario.run.samples
+    end = None
+    while end is None or end.reason != Reason.END:
+        end = statuses.get(timeout=10)
+    assert end.trajectories_ignored == 65535 and end.failsafe_entries == 0
+
+
+# -- a frozen vehicle: controller and recorder survive it ---------------------------------------
+
+def test_a_frozen_vehicle_is_survived_by_controller_and_recorder(tmp_path, nodes) -> None:
+    # a short lease on every node (2 s instead of 10 s), so the freeze is noticed quickly
+    conf = tmp_path / "lease.json5"
+    conf.write_text(json.dumps({"mode": "peer", "scouting": {"multicast": {"enabled": False}},
+                                "transport": {"link": {"tx": {"lease": 2000}}}}))
+    zc = ["--zenoh-config", str(conf)]
+    v = nodes.vehicle("--realtime", "--time-scale", "0.1", *zc)
+    mcap = tmp_path / "frozen.mcap"
+    rec = spawn_node("recorder", ["record", "--connect", nodes.endpoint, "--out", str(mcap),
+                                  "--key", str(nodes.key), "--until-vehicle-leaves", *zc],
+                     tmp_path)
+    nodes.children.append(rec)
+    c = nodes.controller(*zc)
+    import zenoh
+
+    gone, back = threading.Event(), threading.Event()
+    with listen_bus(nodes.endpoint, nodes.key) as bus:
+        bus.expect(lambda m: isinstance(m, InputTrajectory), 30)
+        with quiet_session(zenoh_config(TransportOptions(connect=(nodes.endpoint,)))) as s:
+            def seen(smp: Any) -> None:
+                (gone if smp.kind == zenoh.SampleKind.DELETE else back).set()
+            s.liveliness().declare_subscriber(KEYS.vehicle_alive, seen)
+            os.kill(v.proc.pid, signal.SIGSTOP)
+            try:
+                assert gone.wait(20), "the frozen vehicle's lease never expired"
+            finally:
+                os.kill(v.proc.pid, signal.SIGCONT)
+        vr = nodes.report(v, timeout_s=60)
+    cr, rr = nodes.report(c, timeout_s=60), nodes.report(rec, timeout_s=60)
+    _no_traceback(v, c, rec)
+    assert vr["samples"] == 45 and cr["ended"] and not rr["interrupted"]
+    assert read_recording(mcap).complete
+
+
+# -- recorder injection: forged frames recorded apart, never counted --------------------------
+
+def test_injected_frames_are_recorded_apart_and_not_counted(tmp_path, nodes) -> None:
+    v = nodes.vehicle("--seed", "2")
+    mcap = tmp_path / "injected.mcap"
+    rec = spawn_node("recorder", ["record", "--connect", nodes.endpoint, "--out", str(mcap),
+                                  "--scenario", "seed", "--key", str(nodes.key),
+                                  "--until-vehicle-leaves", "--print-ready"], tmp_path)
+    nodes.children.append(rec)
+    assert rec.proc.stdout is not None and rec.proc.stdout.readline()  # recording
+    conf = zenoh_config(TransportOptions(connect=(nodes.endpoint,)))
+    with quiet_session(conf) as s:
+        atk = Attacker(s, nodes.key.read_bytes(), seed=5)
+        atk.on_state = lambda st: [atk.put(KEYS.trajectory, atk.garbage()) for _ in range(3)]
+        c = nodes.controller()
+        vr = nodes.report(v)
+        cr = nodes.report(c)
+    rr = nodes.report(rec)
+    r = report_recording(mcap, figures=False)
+    assert r["verified"] and rr["refused"]
+    assert sum(r["refused"].values()) == sum(rr["refused"].values()) >= 3
+    assert r["solves"] == cr["solves"]  # the forged ones are named, never counted
+    assert vr["in_terminal_set"]
+
+
+# -- replay: the recorder's clock only, and absurd times refused ------------------------------
+
+def _recording(path: Path, log_times_ns: list[int], publish_times_ns: list[int]) -> Path:
+    codec = Codec(system_id=1, key=derive_key(b"\x01" * 32, "auv1"), clock=time.time)
+    with McapLog(path, metadata={"scenario": "seed"}) as log:
+        for i, (lt, pt) in enumerate(zip(log_times_ns, publish_times_ns, strict=True)):
+            st = VehicleState(i * 1000, 0.0, 0.0, 0.0, Mode.MPC, Reason.TRIGGER, 0)
+            log.write(KEYS.state, codec.encode(st), lt, pt)
+        log.finish()
+    return path
+
+
+def test_replay_times_by_the_recorder_clock_not_a_1970_publish_time(tmp_path) -> None:
+    from logs.replay import replay
+
+    now = time.time_ns()
+    path = _recording(tmp_path / "r.mcap", [now + i * 10**7 for i in range(5)],
+                      [now, now, 0, now, now])  # one sample stamped 1970 by its publisher
+    out = replay(read_recording(path), TransportOptions(listen=("tcp/127.0.0.1:0",)),
+                 speed=1.0, wait_subscribers_s=0.0)
+    assert out["published"] == 5  # (with publish times it would wait 56 years)
+
+
+def test_replay_refuses_absurd_log_times_in_one_line(tmp_path) -> None:
+    now = time.time_ns()
+    for name, times in (("old", [10**9, 2 * 10**9]), ("future", [now, now + 400 * 86400 * 10**9]),
+                        ("span", [now - 30 * 86400 * 10**9, now])):
+        path = _recording(tmp_path / f"{name}.mcap", times, times)
+        p = subprocess.run([sys.executable, "-m", "stmpc.cli", "replay", str(path), "--fast"],
+                           capture_output=True, text=True, timeout=60, check=False)
+        assert p.returncode == 2, p.stderr
+        lines = p.stderr.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("stmpc: ") and "Traceback" not in p.stderr
+
+
+def test_report_reads_no_file_a_recording_names(tmp_path) -> None:
+    secret = tmp_path / "secret.toml"
+    secret.write_text("this is not for the report to read\n")
+    path = tmp_path / "named.mcap"
+    with McapLog(path, metadata={"scenario": str(secret)}) as log:
+        log.finish()
+    opened: list[str] = []
+    real_open = Path.open
+
+    def spy(self: Path, *a: Any, **k: Any) -> Any:
+        opened.append(str(self))
+        return real_open(self, *a, **k)
+
+    Path.open = spy  # type: ignore[method-assign]
+    try:
+        r = report_recording(path, figures=False)
+    finally:
+        Path.open = real_open  # type: ignore[method-assign]
+    assert str(secret) not in opened and r["samples"] is None
