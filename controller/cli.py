@@ -49,6 +49,9 @@ def add_controller_parser(sub: Any) -> argparse.ArgumentParser:
                    help="a vehicle gone this long is forgotten")
     f.add_argument("--prebuild", type=positive_int, default=None, metavar="N",
                    help="build N controllers ahead, before vehicles announce themselves")
+    f.add_argument("--processes", action="store_true",
+                   help="solve in one process per worker (the Python around a solve holds "
+                        "the GIL; threads share one core for it)")
     c.set_defaults(func=controller_main)
     return c
 

@@ -71,6 +71,7 @@ class FleetOptions:
     time_scale: float = 1.0
     log_overload: bool = True
     prebuild: int = 0  # Controllers built ahead, before vehicles announce themselves
+    processes: bool = False  # solve in one process per worker (no GIL between them)
 
 
 @dataclass
@@ -109,6 +110,16 @@ class FleetReport:
         return json.dumps(asdict(self))
 
 
+def _vmhwm_mb(pid: int) -> float:
+    try:
+        for line in open(f"/proc/{pid}/status").read().splitlines():  # noqa: SIM115
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return 0.0
+
+
 def bind_ocp(ocp: Ocp, proto: Ocp) -> None:
     """Point ``ocp`` (a copy) at ``proto``'s CasADi functions (built once, per thread)."""
     import casadi as ca
@@ -125,10 +136,67 @@ def set_lead(controller: Controller, lead_ms: int) -> None:
     controller.min_interval = max(1, -(-lead_ms // period))
 
 
+def _shard_main(conn: Any, scenario: Scenario, policy: str, solver: str | None,
+                fixed_interval: int | None) -> None:
+    """A solver process: the Controllers of its vehicles, one state at a time."""
+    proto = Ocp(scenario, solver)
+    controllers: dict[str, tuple[int, Controller]] = {}
+    totals: dict[str, list[int]] = {}  # vehicle -> [violations, checks] of its past runs
+    while True:
+        msg = conn.recv()
+        if msg[0] == "stop":
+            return
+        _, vid, state, lead = msg
+        run, c = controllers.get(vid, (None, None))
+        if c is None or (state.run_id and run != state.run_id):
+            if c is not None:
+                t = totals.setdefault(vid, [0, 0])
+                t[0] += c.lyapunov_violations
+                t[1] += c.lyapunov_checks
+            c = Controller(scenario, make_policy(policy, scenario, fixed_interval), solver,
+                           lead_ms=lead, ocp=copy.copy(proto))
+            controllers[vid] = (state.run_id, c)
+        if lead != c.lead_ms:
+            set_lead(c, lead)
+        before = c.solves
+        try:
+            reply = c.on_state(state)
+        except Exception as exc:  # noqa: BLE001 - a state we cannot answer is dropped, said
+            conn.send((None, None, 0, 0, f"{type(exc).__name__}: {exc}"))
+            continue
+        rec = (c.records[-1].time_ms, c.records[-1].solve_ms) if c.solves > before else None
+        t = totals.get(vid, [0, 0])
+        conn.send((reply, rec, t[0] + c.lyapunov_violations, t[1] + c.lyapunov_checks, None))
+
+
+class _Shard:
+    """The main process's end of one solver process (used by one worker thread only)."""
+
+    def __init__(self, ctx: Any, scenario: Scenario, opts: FleetOptions) -> None:
+        self.conn, child = ctx.Pipe()
+        self.proc = ctx.Process(target=_shard_main, args=(child, scenario, opts.policy,
+                                                          opts.solver, opts.fixed_interval),
+                                daemon=True, name="stmpc-solver")
+        self.proc.start()
+
+    def solve(self, vid: str, state: VehicleState, lead: int) -> tuple[Any, ...]:
+        self.conn.send(("state", vid, state, lead))
+        return self.conn.recv()
+
+    def close(self) -> None:
+        try:
+            self.conn.send(("stop",))
+        except OSError:
+            pass
+        self.proc.join(timeout=10)
+        if self.proc.is_alive():
+            self.proc.kill()
+
+
 class _Served:
     """One vehicle being served: its Controller, codec, publisher and token."""
 
-    def __init__(self, vehicle_id: str, controller: Controller, codec: Codec, pub: Any,
+    def __init__(self, vehicle_id: str, controller: Controller | None, codec: Codec, pub: Any,
                  token: Any) -> None:
         self.id = vehicle_id
         self.controller = controller
@@ -142,6 +210,9 @@ class _Served:
         self.present = True
         self.absent_since = 0.0
         self.run_id = 0
+        self.lead = 0
+        self.shard = 0
+        self.ctrl_run = 0  # the run its Controller serves (thread mode)
         self.figures = VehicleFigures(vehicle_id)
 
 
@@ -160,8 +231,17 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
     report = FleetReport(workers=workers)
     served: dict[str, _Served] = {}
     events: queue.Queue[tuple[str, str, Any, float]] = queue.Queue()
-    heap: list[tuple[float, int, str]] = []
+    # one EDF heap per worker: a vehicle is served by one worker (its shard), so its
+    # Controller lives in one thread's (or one process's) hands
+    heaps: list[list[tuple[float, int, str]]] = [[] for _ in range(workers)]
     cv = threading.Condition()
+    shards: list[_Shard] = []
+    if opts.processes:  # started before the Zenoh session exists (fork)
+        import multiprocessing
+
+        ctx = multiprocessing.get_context("fork")
+        shards = [_Shard(ctx, scenario, opts) for _ in range(workers)]
+    admitted = [0]
     seq = [0]
     closing = [False]
     t_start = time.monotonic()
@@ -185,7 +265,7 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
         return arrival + (start_ms - state.time_ms) / 1000.0 * opts.time_scale
 
     def worker(index: int) -> None:
-        proto = protos[index]
+        heap = heaps[index]
         while True:
             with cv:
                 while not heap and not closing[0]:
@@ -203,7 +283,6 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
                 s.queued = False
                 s.busy = True
             try:
-                bind_ocp(s.controller.ocp, proto)
                 _serve(s, state, due)
             finally:
                 with cv:
@@ -214,15 +293,37 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
     def _push(s: _Served) -> None:  # under cv
         assert s.pending is not None
         seq[0] += 1
-        heapq.heappush(heap, (s.pending[2], seq[0], s.id))
+        heapq.heappush(heaps[s.shard], (s.pending[2], seq[0], s.id))
         s.queued = True
-        report.max_queue = max(report.max_queue, len(heap))
-        cv.notify()
+        report.max_queue = max(report.max_queue, sum(len(h) for h in heaps))
+        cv.notify_all()
 
-    def _serve(s: _Served, state: VehicleState, due: float) -> None:
+    def _solve(s: _Served, state: VehicleState) -> tuple[Any, Any]:
+        """(reply or None, (time_ms, solve_ms) of a solve or None), here or in the shard."""
+        if shards:
+            reply, rec, viol, checks, err = shards[s.shard].solve(s.id, state, s.lead)
+            if err is not None:
+                s.figures.refused["solve_error"] = s.figures.refused.get("solve_error", 0) + 1
+            s.figures.lyapunov_violations, s.figures.lyapunov_checks = viol, checks
+            return reply, rec
+        if s.controller is None or (state.run_id and s.ctrl_run != state.run_id):
+            if s.controller is not None and s.ctrl_run:  # a new run: a fresh Controller
+                s.figures.lyapunov_violations += s.controller.lyapunov_violations
+                s.figures.lyapunov_checks += s.controller.lyapunov_checks
+                s.controller = new_controller(s.lead)
+            s.ctrl_run = state.run_id
         c = s.controller
+        assert c is not None
+        if c.lead_ms != s.lead:
+            set_lead(c, s.lead)
+        bind_ocp(c.ocp, protos[s.shard])
         before = c.solves
         reply = c.on_state(state)
+        rec = (c.records[-1].time_ms, c.records[-1].solve_ms) if c.solves > before else None
+        return reply, rec
+
+    def _serve(s: _Served, state: VehicleState, due: float) -> None:
+        reply, rec = _solve(s, state)
         if reply is None:
             return
         reply = replace(reply, target_system=s.figures.sysid, run_id=state.run_id,
@@ -233,11 +334,10 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
         s.figures.trajectories_sent += 1
         if s.figures.trajectories_sent == 2:
             print(f"fleet: {s.id} under way (second plan sent)", file=sys.stderr, flush=True)
-        if c.solves > before:
+        if rec is not None:
             s.figures.solves += 1
-            rec = c.records[-1]
-            s.figures.trigger_times_s.append(rec.time_ms / 1000)
-            s.figures.solve_ms.append(round(rec.solve_ms, 3))
+            s.figures.trigger_times_s.append(rec[0] / 1000)
+            s.figures.solve_ms.append(round(rec[1], 3))
         if (opts.lead_ms is not None or state.lead_ms) and time.monotonic() > due:
             s.figures.late += 1
             report.late_at_s.append(round(time.monotonic() - t_start, 3))
@@ -245,9 +345,11 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
     # One Ocp built per worker (CasADi functions are not safe to call from two threads at
     # once: measured, a segfault); each vehicle's Controller holds a shallow copy (its own
     # warm-start state) and is bound to the functions of the worker that solves for it.
-    protos = [Ocp(scenario, opts.solver) for _ in range(workers)]
+    protos = [] if shards else [Ocp(scenario, opts.solver) for _ in range(workers)]
 
-    def new_controller(lead_ms: int) -> Controller:
+    def new_controller(lead_ms: int) -> Controller | None:
+        if shards:
+            return None  # built in its shard, on its first state
         policy = make_policy(opts.policy, scenario, opts.fixed_interval)
         return Controller(scenario, policy, opts.solver, lead_ms=lead_ms,
                           ocp=copy.copy(protos[0]))
@@ -281,8 +383,10 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
                 try:
                     vid = build_q.get(timeout=0.02 if len(spares) < opts.prebuild else 0.5)
                 except queue.Empty:
-                    if len(spares) < opts.prebuild:
-                        spares.append(new_controller(opts.lead_ms or 0))
+                    if len(spares) < opts.prebuild and not shards:
+                        c0 = new_controller(opts.lead_ms or 0)
+                        assert c0 is not None
+                        spares.append(c0)
                     continue
                 c = spares.pop() if spares else new_controller(opts.lead_ms or 0)
                 events.put(("built", vid, c, 0.0))
@@ -319,6 +423,8 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
                                             congestion_control=zenoh.CongestionControl.BLOCK)
             token = session.liveliness().declare_token(ctrl_key)
             s = _Served(vid, controller, codec, pub, token)
+            s.shard = admitted[0] % workers  # round robin: its worker (and process) for good
+            admitted[0] += 1
             old = report.vehicles.get(vid)
             if old is not None:  # forgotten and back: its figures go on
                 s.figures = old
@@ -331,9 +437,10 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
                 served.pop(s.id, None)
             s.token.undeclare()
             s.pub.undeclare()
-            s.figures.refused = dict(s.codec.refused)
-            s.figures.lyapunov_violations += s.controller.lyapunov_violations
-            s.figures.lyapunov_checks += s.controller.lyapunov_checks
+            s.figures.refused = {**s.figures.refused, **s.codec.refused}
+            if s.controller is not None:  # (in process mode the shard's figures are kept)
+                s.figures.lyapunov_violations += s.controller.lyapunov_violations
+                s.figures.lyapunov_checks += s.controller.lyapunov_checks
 
         def connected() -> bool:
             if transport.mode != "client":
@@ -382,19 +489,15 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
                         s.figures.sysid = value[5]  # MAVLink 2 header: the sender's system id
                     with cv:
                         if msg.run_id and msg.run_id != s.run_id:
-                            if s.run_id:  # a new run on this id: a fresh controller
-                                s.figures.lyapunov_violations += s.controller.lyapunov_violations
-                                s.figures.lyapunov_checks += s.controller.lyapunov_checks
-                                s.controller = new_controller(opts.lead_ms or 0)
+                            if s.run_id:  # a new run on this id (its solver resets it)
                                 s.figures.ended = False
                             s.run_id = msg.run_id
                             s.figures.runs += 1
                         lead = opts.lead_ms if opts.lead_ms is not None else msg.lead_ms
-                        if lead != s.controller.lead_ms and not s.busy:
-                            set_lead(s.controller, lead)
                         if s.pending is not None:
                             s.figures.coalesced += 1  # superseded before it was served
                         s.pending = (msg, arrival, deadline(msg, arrival, lead))
+                        s.lead = lead
                         if not s.busy and not s.queued:
                             _push(s)
             for s in list(served.values()):
@@ -430,15 +533,22 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
                     break
         with cv:
             closing[0] = True
-            heap.clear()
+            for h in heaps:
+                h.clear()
             cv.notify_all()
         for t in threads:
             t.join(timeout=10.0)
         for s in list(served.values()):
             forget(s)
+    shard_rss = sum(_vmhwm_mb(sh.proc.pid) for sh in shards)
+    for sh in shards:
+        sh.close()
     report.wall_s = time.monotonic() - t_start
-    report.cpu_s = time.process_time() - cpu0
-    report.rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    # this process and its solver processes (children's CPU counts once they are joined)
+    report.cpu_s = time.process_time() - cpu0 + (
+        resource.getrusage(resource.RUSAGE_CHILDREN).ru_utime
+        + resource.getrusage(resource.RUSAGE_CHILDREN).ru_stime if shards else 0.0)
+    report.rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 + shard_rss
     figs = list(report.vehicles.values())
     report.totals = {
         "vehicles": len(figs),
@@ -469,7 +579,7 @@ def fleet_main(a: Any) -> int:
                         lead_ms=a.lead_ms or None, key_path=a.key, unsigned=a.unsigned,
                         workers=a.workers or 0, runs=a.runs or 0, until_idle_s=a.until_idle,
                         forget_after_s=a.forget_after, time_scale=a.time_scale,
-                        prebuild=a.prebuild or 0)
+                        prebuild=a.prebuild or 0, processes=a.processes)
     report = run_fleet_controller(scenario, options_from_args(a), opts, stop)
     sys.stdout.write(report.to_json() + "\n")
     return 0

@@ -30,6 +30,9 @@ def add_fleet_sim_parser(sub: Any) -> None:
     p.add_argument("--time-scale", type=float, default=1.0)
     p.add_argument("--lead-ms", type=int, default=200)
     p.add_argument("--no-stagger", action="store_true")
+    p.add_argument("--launch-window", type=float, default=None, metavar="S",
+                   help="start the vehicles one after another over S simulated seconds "
+                        "(default: one sample period)")
     p.add_argument("--full", action="store_true", help="states and inputs per vehicle")
     add_transport_flags(p, listens=True)
     p.set_defaults(func=fleet_sim_main)
@@ -55,6 +58,7 @@ def fleet_sim_main(a: Any) -> int:
     opts = FleetSimOptions(vehicles=a.vehicles, prefix=a.prefix, first_seed=a.first_seed,
                            realtime=a.realtime, time_scale=a.time_scale, lead_ms=a.lead_ms,
                            key_path=a.key, unsigned=a.unsigned, stagger=not a.no_stagger,
+                           launch_window_s=a.launch_window,
                            full=a.full)
     try:
         out = run_fleet_sim(scenario, options_from_args(a), opts, stop)

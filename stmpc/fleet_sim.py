@@ -7,8 +7,9 @@ seed ``first_seed + i - 1``. One wildcard subscriber per key kind routes frames 
 the key; one heap of the runners' deadlines drives them all.
 
 Start: a vehicle begins when its controller's token is up. In real time the starts are
-staggered over one sample period (vehicle i at (i - 1) / N of a period after the first
-controller appeared), as vehicles launched one after another would be; ``--no-stagger``
+staggered over the launch window, one sample period unless ``launch_window_s`` says more
+(vehicle i at (i - 1) / N of it after the first controller appeared, simulated seconds), as
+vehicles launched one after another would be; ``--no-stagger``
 starts them together (the worst case for the controller: every request at the same instant).
 
 Refused loudly at start-up (one line, exit 2): an id of ours already alive on the bus.
@@ -44,6 +45,7 @@ class FleetSimOptions:
     key_path: str | None = None  # the fleet key
     unsigned: bool = False
     stagger: bool = True
+    launch_window_s: float | None = None  # simulated seconds; None: one sample period
     wait_controller_s: float = 30.0
     retries: int = 3
     full: bool = False  # per-vehicle states and inputs in the report
@@ -144,7 +146,8 @@ def run_fleet_sim(scenario: Scenario, transport: TransportOptions, opts: FleetSi
         # after our tokens: a controller that sees them can be heard
         session.liveliness().declare_subscriber("stmpc/*/alive/controller", on_alive,
                                                 history=True)
-        period_s = scenario.dt * (opts.time_scale if opts.realtime else 0.0)
+        window = scenario.dt if opts.launch_window_s is None else opts.launch_window_s
+        period_s = window * (opts.time_scale if opts.realtime else 0.0)
         first_up: float | None = None
         give_up = time.monotonic() + opts.wait_controller_s
         t0 = time.monotonic()

@@ -118,8 +118,9 @@ def test_a_distinct_sysid_per_vehicle() -> None:
 
 # -- the fleet through a router --------------------------------------------------------------
 
+@pytest.mark.parametrize("mode", ["threads", "processes"])
 def test_fleet_controller_serves_3_vehicles_equal_to_their_single_runs(fleet, seed_scenario,
-                                                                       tmp_path) -> None:
+                                                                       tmp_path, mode) -> None:
     """Lockstep, through a router: each vehicle's run equals run_inprocess with its seed; the
     recording of the whole fleet reports per vehicle (the de-duplication bug: two vehicles'
     plans share trajectory_id and start_ms)."""
@@ -130,7 +131,7 @@ def test_fleet_controller_serves_3_vehicles_equal_to_their_single_runs(fleet, se
     rec = fleet._spawn("recorder", ["record", *fleet.client(), "--out", str(mcap),
                                     "--scenario", "seed", "--print-ready"])
     assert rec.proc.stdout is not None and json.loads(rec.proc.stdout.readline())["ready"]
-    ctrl = fleet.controller("--runs", "3")
+    ctrl = fleet.controller("--runs", "3", *(["--processes"] if mode == "processes" else []))
     sim = fleet.sim("--vehicles", "3", "--full")
     s, c = fleet.result(sim), fleet.result(ctrl)
     rec.proc.send_signal(signal.SIGINT)

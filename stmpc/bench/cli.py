@@ -79,9 +79,12 @@ def _fleet(a: argparse.Namespace) -> int:
     if not sizes or min(sizes) < 1:
         raise CliError(f"--vehicles {a.vehicles!r}: a comma list of positive integers")
     if a.overload:
-        return _emit(run_overload(sizes[0], a.time_scale, a.lead_ms), a.json)
+        return _emit(run_overload(sizes[0], a.time_scale, a.lead_ms,
+                                  launch_window_s=a.launch_window,
+                                  processes=not a.threads), a.json)
     return _emit(run_fleet_bench(sizes, a.time_scale, a.lead_ms,
-                                 progress=lambda m: print(m, file=sys.stderr, flush=True)),
+                                 progress=lambda m: print(m, file=sys.stderr, flush=True),
+                                 launch_window_s=a.launch_window, processes=not a.threads),
                  a.json)
 
 
@@ -144,6 +147,11 @@ def add_bench_parser(sub: Any) -> None:
     p.add_argument("--vehicles", default="1,16,64,256", help="comma list of fleet sizes")
     p.add_argument("--time-scale", type=positive_float, default=1.0)
     p.add_argument("--lead-ms", type=positive_int, default=200)
+    p.add_argument("--launch-window", type=positive_float, default=None, metavar="S",
+                   help="vehicles start one after another over S simulated seconds "
+                        "(default: one sample period)")
+    p.add_argument("--threads", action="store_true",
+                   help="the fleet controller solves in threads (default: one process each)")
     p.add_argument("--overload", action="store_true",
                    help="one size (twice the one that holds): goodput, flags, recovery")
 

@@ -54,7 +54,8 @@ def _result(child: Child, timeout_s: float) -> dict[str, Any]:
 
 def run_fleet_once(vehicles: int, time_scale: float = 1.0, lead_ms: int = 200,
                    scenario: str = "seed", policy: str = "structured",
-                   stagger: bool = True) -> dict[str, Any]:
+                   stagger: bool = True, launch_window_s: float | None = None,
+                   processes: bool = True) -> dict[str, Any]:
     """One run; returns the processes' reports (``sim``, ``controller``) and the figures."""
     work = Path(tempfile.mkdtemp(prefix="stmpc-fleet-"))
     key = work / "fleet.key"
@@ -67,16 +68,19 @@ def run_fleet_once(vehicles: int, time_scale: float = 1.0, lead_ms: int = 200,
         assert router.proc.stdout is not None
         if not json.loads(router.proc.stdout.readline() or "{}").get("ready"):
             raise RuntimeError(f"router did not start:\n{router.stderr()}")
-        run_s = 45 * time_scale  # the seed scenario: 45 samples of 1 s
+        run_s = (45 + (launch_window_s or 0)) * time_scale  # seed: 45 samples of 1 s
         ctrl = spawn_node("controller", [
             "controller", "--fleet", "--scenario", scenario, "--policy", policy, "--key",
             str(key), *client, "--runs", str(vehicles), "--time-scale", str(time_scale),
-            "--until-idle", "5", "--prebuild", str(vehicles)], work, children)  # the lead: each state's own
+            "--until-idle", "5", "--prebuild", str(vehicles),
+            *(["--processes"] if processes else [])], work, children)  # the lead: each state's own
         sim_args = ["fleet-sim", "--scenario", scenario, "--key", str(key), *client,
                     "--vehicles", str(vehicles), "--realtime", "--time-scale", str(time_scale),
                     "--lead-ms", str(lead_ms)]
         if not stagger:
             sim_args.append("--no-stagger")
+        if launch_window_s is not None:
+            sim_args += ["--launch-window", str(launch_window_s)]
         sim = spawn_node("fleet-sim", sim_args, work, children)
         s = _result(sim, run_s * 3 + 120)
         c = _result(ctrl, 60)
@@ -106,11 +110,14 @@ def run_fleet_once(vehicles: int, time_scale: float = 1.0, lead_ms: int = 200,
 
 
 def run_fleet_bench(vehicles: list[int], time_scale: float = 1.0, lead_ms: int = 200,
-                    scenario: str = "seed", progress: Any = None) -> dict[str, Any]:
+                    scenario: str = "seed", progress: Any = None,
+                    launch_window_s: float | None = None,
+                    processes: bool = True) -> dict[str, Any]:
     runs = []
     for n in vehicles:
         t0 = time.monotonic()
-        r = run_fleet_once(n, time_scale, lead_ms, scenario)
+        r = run_fleet_once(n, time_scale, lead_ms, scenario,
+                           launch_window_s=launch_window_s, processes=processes)
         runs.append(r["row"])
         if progress is not None:
             progress(f"fleet: {n} vehicles x{time_scale}: {r['row']} "
@@ -121,13 +128,15 @@ def run_fleet_bench(vehicles: list[int], time_scale: float = 1.0, lead_ms: int =
 
 
 def run_overload(vehicles: int, time_scale: float, lead_ms: int = 200,
-                 scenario: str = "seed") -> dict[str, Any]:
+                 scenario: str = "seed", launch_window_s: float | None = None,
+                 processes: bool = True) -> dict[str, Any]:
     """Twice the N that holds: goodput against capacity, converged or flagged, recovery.
 
     capacity: answers per second the controller could give with every worker busy, at the
     CPU cost per answer of this very run (an upper bound: the Python around the solve holds
     the GIL); demand: states per second over the run; goodput: on-time answers per second."""
-    r = run_fleet_once(vehicles, time_scale, lead_ms, scenario)
+    r = run_fleet_once(vehicles, time_scale, lead_ms, scenario,
+                       launch_window_s=launch_window_s, processes=processes)
     c, s = r["controller"], r["sim"]
     tot = c["totals"]
     answers = tot["trajectories_sent"]
