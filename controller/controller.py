@@ -174,7 +174,9 @@ class Controller:
         candidate_sent = False
         if cand is not None and (cand[3] < cost or fallback):
             codes, applied, states, cost = cand
-            candidate_sent, soft = True, False
+            candidate_sent = True
+            # quantized, the candidate may end a hair outside xi_f: then it is a soft plan
+            soft = not s.in_terminal_set(states[-1])
         tau = self.lead_ms / 1000.0 + np.arange(len(applied) + 1) * s.dt
         residual = residual_bound(s, c_hat, c_bound, tau)
         ctx = TriggerContext(s, states, applied, cost, *lead, current=c_p, residual=residual,
@@ -211,7 +213,7 @@ class Controller:
                              ) -> tuple[tuple[int, ...], np.ndarray, np.ndarray, float] | None:
         """At the trigger a promise scheduled: the committed plan's rest with (mu, nu) rotated
         by -e_heading, then the local law (current fed forward), quantized and rolled out
-        from x; None elsewhere or when it misses xi_f. (codes, inputs, states, cost)."""
+        from x; None elsewhere. (codes, inputs, states, cost)."""
         s = self.scenario
         d = self._prev_decision
         if d is None or d.promise is None or self._prev is None:
@@ -224,7 +226,8 @@ class Controller:
         n = s.ocp.horizon_samples
         e_h = float(wrap_angle(x[2] - self._prev.states[m, 2]))
         co, si = np.cos(-e_h), np.sin(-e_h)
-        rest = self._prev.inputs[m:].copy()
+        kf = d.switch_sample if d.switch_sample is not None else len(self._prev.inputs)
+        rest = self._prev.inputs[m:kf].copy()
         rest[:, :2] = np.column_stack([co * rest[:, 0] - si * rest[:, 1],
                                        si * rest[:, 0] + co * rest[:, 1]])
         if np.any(np.abs(rest) > s.limits.box + 1e-9):
@@ -241,8 +244,6 @@ class Controller:
         codes = quantize(inputs, s.limits.box, s.limits.input_norm_max)
         applied = dequantize(codes, s.limits.box)
         states = rollout_current(x, applied, s.dt, c_p)
-        if not s.in_terminal_set(states[-1]):
-            return None
         return codes, applied, states, self.ocp.cost_of(states, applied)
 
     def _lead_pieces(self, state: VehicleState, start_ms: int) -> tuple[np.ndarray, np.ndarray]:

@@ -27,10 +27,10 @@ __all__ = [
     "Periodic",
     "SeedRule",
     "StructuredRule",
-    "TubeRule",
     "TriggerContext",
     "TriggerDecision",
     "TriggerPolicy",
+    "TubeRule",
     "make_policy",
     "seed_constants",
     "stage_costs",
@@ -88,6 +88,8 @@ class TriggerDecision:
     bound_m: tuple[float, ...] = ()
     # the bound at every substep since the plan's start (tube rule, lockstep), for the checks
     bound_sub: tuple[float, ...] = ()
+    # the promise's candidate: the plan rotated up to this plan sample, then the local law
+    switch_sample: int | None = None
 
 
 class TriggerPolicy(Protocol):
@@ -334,6 +336,11 @@ class StructuredRule:
         prefix = np.vstack([np.zeros((1, 3)), np.cumsum(weighted, axis=0)])  # sum_{k<j}
         m_ok = 0
         promise = None
+        switch = None
+        c = np.asarray(ctx.current, dtype=float)
+        r_w = np.array(s.ocp.input_weights)
+        ff_cc = float(c @ (r_w * c))  # c^T R c (R rotation-invariant: r1 = r2)
+        ff_rc = float(np.max(s.ocp.local_gain)) * float(np.linalg.norm(r_w * c))
         for m in range(min_m, n + 1):
             # The next measurement comes m samples after this one, lead_s before plan time
             # m dt; from it the next plan is predicted over the lead with these same
@@ -362,7 +369,18 @@ class StructuredRule:
                 joint = 2 * bj * np.linalg.norm(g, axis=1) + np.maximum(w_xy, w_h) * bj * bj
                 extra = np.minimum(extra, joint)
             extra += energy[kf] - tail[kf]
-            best = float(np.min(np.where(valid, extra, np.inf)))
+            # with a current fed forward the local law pays for it every sample: u = R^T
+            # (-K e - c) adds dt (2 e^T K R c + c^T R c) to each stage beyond Assumption 2's
+            # decrease (theory 4.5); ||e|| <= worst contraction^j along the tail
+            if ff_cc > 0:
+                js = np.arange(n)[None, :]
+                live = js < steps[:, None]
+                geo = np.where(live, self.contraction ** js, 0.0).sum(axis=1)
+                extra += s.dt * (2 * ff_rc * np.nan_to_num(worst, nan=0.0) * geo
+                                 + ff_cc * live.sum(axis=1))
+            masked = np.where(valid, extra, np.inf)
+            best = float(np.min(masked))
+            best_kf = int(kf[int(np.argmin(masked))])
             gained = float(np.sum(costs[:m]))
             if best > s.trigger.psi * gained:
                 break
@@ -370,6 +388,7 @@ class StructuredRule:
                 break  # the heading error may re-wrap by t_{n+1}: J* may jump (theory 6)
             m_ok = m
             promise = gained - best
+            switch = best_kf
         m = max(m_ok, min_m)
         send = min(m + s.trigger.reserve_samples, n)
         # beta(j dt) for j samples since the measurement (what the vehicle can observe)
@@ -379,7 +398,8 @@ class StructuredRule:
         if beta is not None:
             hyp = np.minimum(hyp, beta[:last])
         bound = tuple(float(v) for v in hyp)
-        return TriggerDecision(m, send, promise, flags, bound_m=bound)
+        return TriggerDecision(m, send, promise, flags, bound_m=bound,
+                               switch_sample=switch if promise is not None else None)
 
 
 class TubeRule(StructuredRule):

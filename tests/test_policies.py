@@ -167,8 +167,6 @@ def _check_bounds(r: RunResult, period_ms: int) -> tuple[int, float]:
 def test_structured_rule_under_worst_case_constant_disturbances(seed_scenario, current) -> None:
     """Adversarial: a constant alpha of the full norm (heading drift 0.5 rad/s is the case the
     bound is built for). The bound holds, is used (not slack), and the promise is kept."""
-    from dataclasses import replace
-
     # The model is the seed's (||w|| <= 0.5, no current): a constant alpha is a residual
     # the estimator cannot tell from a current, so the rule must cover it as w.
     s = seed_scenario

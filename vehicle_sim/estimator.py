@@ -12,13 +12,14 @@ bound to ``error_bound``). The estimate is the mean of the last ``window`` subst
 
 (the window's mean residual is at most w_bar, whatever w does; c drifts at most c_rate per
 second and the window's mean age is h (W + 1) / 2). The window is chosen by measurement
-(docs/theory.md section 6): W = 1 when the model has no residual (w_bar = 0: the last substep
-is exact up to the drift), otherwise W = 25 (5 s), which shrinks the actual error of the mean
-of a random residual by ~1/sqrt(W) while the drift term stays small.
+(docs/theory.md section 7, :func:`default_window`): W = 1 when the model has no residual
+(w_bar = 0: the last substep is exact up to the drift), otherwise the W that balances the
+residual's 1/sqrt(W) against the drift's W.
 """
 
 from __future__ import annotations
 
+import math
 from collections import deque
 
 import numpy as np
@@ -29,8 +30,20 @@ from model.scenario import Scenario
 __all__ = ["CurrentEstimator", "default_window", "measured_alpha"]
 
 
-def default_window(scenario: Scenario) -> int:
-    return 1 if scenario.disturbance.residual_bound == 0.0 else 25
+def default_window(scenario: Scenario, w_max: int = 50) -> int:
+    """W minimising the expected error of the mean: a residual uniform in its ball leaves
+    sqrt(3/5) w_bar / sqrt(W) (rms), the drift c_rate h W / 2; W* = (sqrt(0.6) w_bar /
+    (c_rate h))^(2/3), 1 without a residual, at most w_max (10 s) without a drift.
+    Measured (docs/theory.md 7): gusty preset W = 5 rms 0.045 m/s (W = 1: 0.079, 25: 0.106);
+    the seed's residual W = 25: 0.090, 100: 0.068; rotating (no residual) W = 1: 0.005."""
+    d = scenario.disturbance
+    if d.residual_bound == 0.0:
+        return 1
+    h = scenario.dt / d.substeps
+    if d.current_rate_bound == 0.0:
+        return w_max
+    w = (math.sqrt(0.6) * d.residual_bound / (d.current_rate_bound * h)) ** (2.0 / 3.0)
+    return int(min(w_max, max(1, round(w))))
 
 
 def measured_alpha(x0: np.ndarray, u: np.ndarray, x1: np.ndarray, h_s: float) -> np.ndarray:
