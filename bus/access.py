@@ -3,9 +3,14 @@
 Two layers, both in the Zenoh 1.x session configuration (JSON5), written here per role:
 
 * **Authentication** (``transport/auth/usrpwd``): every session presents a user and password.
-  The vehicle, controller and recorder carry the dictionary file (``user:password`` per line) and
-  accept a transport only from a user in it; a session without credentials, or with a wrong
-  password, gets no transport at all.
+  A node that accepts transports carries a dictionary (``user:password`` per line) of exactly
+  the users who connect *to it*, and accepts a transport only from them; a session without
+  credentials, or with a wrong password, gets no transport at all. Per role (#13: no file
+  holds a password its role does not need): the vehicle's dictionary lists the controller, the
+  recorder and the intruder account; the controller's lists the recorder (the recorder opens
+  the gossip link to it); the recorder and the intruder accept nobody and hold only their own
+  password. ``usrpwd`` checks only the opener, so an acceptor must hold its openers'
+  passwords; for identities checked both ways use ``--secure`` (mutual TLS, :mod:`bus.tls`).
 * **Access control list** (``access_control``), on the vehicle's session: default deny; any
   authenticated identity may subscribe under ``stmpc/**`` and receive what the vehicle
   publishes; only the controller's username may publish into the vehicle, and only on
@@ -63,7 +68,8 @@ _PUBLISH = ("put", "liveliness_token")
 # recorder: an observer. intruder: an authenticated identity that is not the controller (what
 # a stolen or misused account looks like; for tests and demonstrations of the ACL).
 ROLES = ("vehicle", "controller", "recorder", "intruder")
-_ACCEPTORS = ("vehicle", "controller", "recorder")  # accept only users in the dictionary
+# who may open a transport to whom: each acceptor's dictionary holds exactly these users
+_ACCEPTS = {"vehicle": ("controller", "recorder", "intruder"), "controller": ("recorder",)}
 
 
 @dataclass(frozen=True)
@@ -159,7 +165,8 @@ def write_access_configs(directory: str | Path, endpoint: str = DEFAULT_ENDPOINT
                          identities: dict[str, Identity] | None = None) -> dict[str, Path]:
     """Write one Zenoh JSON5 config per role, and the dictionary, into ``directory``.
 
-    Returns {role: path} for :data:`ROLES`, plus ``"dictionary"``. The vehicle listens on
+    Returns {role: path} for :data:`ROLES`, plus ``"dictionary"`` (the vehicle's) and
+    ``"<role>-dictionary"`` per accepting role (see the module doc). The vehicle listens on
     ``endpoint``; the others connect to it (and listen on the same host, any port, so gossip
     can join them). Passwords are random unless ``identities`` gives them. Every file is mode
     0600. ``access_control=False`` keeps authentication and drops the ACLs (a control case:
@@ -170,9 +177,13 @@ def write_access_configs(directory: str | Path, endpoint: str = DEFAULT_ENDPOINT
     keys = Keys(vehicle_id)
     ids = {role: Identity(role, secrets.token_urlsafe(18)) for role in ROLES}
     ids.update(identities or {})
-    dictionary = out / "credentials.txt"
-    _write_private(dictionary, "".join(f"{i.user}:{i.password}\n" for i in ids.values()))
-    paths: dict[str, Path] = {"dictionary": dictionary}
+    paths: dict[str, Path] = {}
+    dictionaries: dict[str, Path] = {}
+    for role, users in _ACCEPTS.items():
+        path = out / f"{role}-credentials.txt"
+        _write_private(path, "".join(f"{ids[u].user}:{ids[u].password}\n" for u in users))
+        dictionaries[role] = paths[f"{role}-dictionary"] = path
+    paths["dictionary"] = dictionaries["vehicle"]
     for role in ROLES:
         acl = (vehicle_acl(keys, ids["controller"].user, interfaces=interfaces)
                if role == "vehicle" and access_control else None)
@@ -180,7 +191,7 @@ def write_access_configs(directory: str | Path, endpoint: str = DEFAULT_ENDPOINT
             listen=[endpoint] if role == "vehicle" else [_any_port(endpoint)],
             connect=[] if role == "vehicle" else [endpoint],
             identity=ids[role],
-            dictionary_file=dictionary.resolve() if role in _ACCEPTORS else None,
+            dictionary_file=dictionaries[role].resolve() if role in dictionaries else None,
             access_control=acl)
         path = out / f"{role}.json5"
         _write_private(path, f"// bus.access: Zenoh session config for the {role} "

@@ -29,7 +29,8 @@ def add_controller_parser(sub: Any) -> argparse.ArgumentParser:
     c.add_argument("--solver", choices=["fast", "ipopt"], default=None)
     c.add_argument("--fixed-interval", type=positive_int, default=None)
     c.add_argument("--lead-ms", type=uint16_ms, default=0,
-                   help="plan from the state predicted this far ahead (= the vehicle's lead)")
+                   help="plan over this lead when a state carries none (a state names its "
+                        "own lead_ms, which the vehicle sizes to the round trip)")
     c.add_argument("--stay", action="store_true", help="keep serving after the vehicle leaves")
     c.add_argument("--link-seed", type=node_seed, default=1,
                    help="seed of the link emulator's loss")

@@ -12,7 +12,8 @@ Rules (#13, #11):
 * Each answer names the vehicle (``target_system``), the run and the request it answers. The
   controller follows one run at a time: a state naming a new run_id (the vehicle restarted)
   gets a fresh :class:`Controller`.
-* The lead comes from each state (``lead_ms``), unless ``--lead-ms`` overrides it.
+* The lead comes from each state (``lead_ms``: the vehicle sized it, or was told with its own
+  ``--lead-ms``); the controller's ``--lead-ms`` applies only to a state that carries none.
 * Load is shed explicitly: states queued while the controller solved are coalesced and only
   the newest is answered (``coalesced`` counts the rest; one ``overload`` line on stderr).
 * The vehicle is gone when its token goes away after its END status, or when no token has
@@ -179,7 +180,7 @@ def run_controller(scenario: Scenario, transport: TransportOptions, keys: Keys,
                 controller = new_controller()
             run_id = state.run_id
             report.runs += 1
-        lead = opts.lead_ms or state.lead_ms
+        lead = state.lead_ms or opts.lead_ms  # the state's own lead; --lead-ms for v1 states
         if lead != controller.lead_ms:
             set_lead(controller, lead, period)
         before = controller.solves

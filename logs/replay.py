@@ -247,11 +247,10 @@ def verify_recording(rec: Recording) -> VerifyResult:
         notes.append("note: the recording was not finished (its recorder was killed)")
     from controller.node import set_lead
 
-    fixed = bool(rec.metadata.get("lead_ms"))
     for state in states:
         # dialect v2: each state carries the lead it was sent with, and the controller plans
-        # over it (unless the recording names a fixed --lead-ms)
-        want = lead if fixed or not state.lead_ms else state.lead_ms
+        # over it (the recorded or inferred lead is for states that carry none)
+        want = state.lead_ms or lead
         if want != ctl.lead_ms:
             set_lead(ctl, want, scenario.run.period_ms)
         new = ctl.on_state(state)
@@ -273,11 +272,10 @@ def verify_recording(rec: Recording) -> VerifyResult:
         extra = recorded[result.trajectories_recomputed]
         result.difference = Difference(extra.start_ms, result.trajectories_recomputed,
                                        "trajectory", _summary(extra), None)
-    if not fixed:
-        leads = sorted({st.lead_ms for st in states if st.lead_ms})
-        if leads:
-            result.lead_ms = ctl.lead_ms  # the last one planned over
-            notes.append(f"note: lead_ms from each state (dialect v2): {leads}")
+    leads = sorted({st.lead_ms for st in states if st.lead_ms})
+    if leads:
+        result.lead_ms = ctl.lead_ms  # the last one planned over
+        notes.append(f"note: lead_ms from each state (dialect v2): {leads}")
     result.ok = result.difference is None
     return result
 

@@ -103,13 +103,23 @@ def test_configs_are_valid_zenoh_configs_and_private(tmp_path: Path) -> None:
     import zenoh
 
     paths = write_access_configs(tmp_path, "tcp/127.0.0.1:7447")
-    assert set(paths) == {*ROLES, "dictionary"}
+    assert set(paths) == {*ROLES, "dictionary", "vehicle-dictionary", "controller-dictionary"}
     for path in paths.values():
         assert stat.S_IMODE(os.stat(path).st_mode) == 0o600  # they hold passwords
     for role in ROLES:
         zenoh.Config.from_file(str(paths[role]))  # Zenoh itself accepts every file
-    users = [ln.split(":")[0] for ln in paths["dictionary"].read_text().splitlines()]
-    assert users == list(ROLES)
+    def users(p: Path) -> list[str]:
+        return [ln.split(":")[0] for ln in p.read_text().splitlines()]
+
+    # #13: each acceptor knows only who connects to it; no file holds another role's password
+    # that its role does not need (the recorder's and the intruder's hold only their own)
+    assert users(paths["dictionary"]) == ["controller", "recorder", "intruder"]
+    assert users(paths["controller-dictionary"]) == ["recorder"]
+    pw = {u: _password(paths["dictionary"], u) for u in ("controller", "recorder", "intruder")}
+    for role in ("recorder", "intruder"):
+        text = paths[role].read_text()
+        assert "dictionary_file" not in text
+        assert [u for u, p in pw.items() if p in text] == [role]
     acl = vehicle_acl(KEYS)
     writers = [p for p in acl["policies"] if "controller-publishes" in p["rules"]]
     assert acl["default_permission"] == "deny" and writers == [

@@ -156,10 +156,13 @@ def test_overflowing_signed_states_are_refused_and_the_controller_lives(seed_sce
                         request_id=3, lead_ms=65535)]
     import zenoh
 
-    conf = zenoh_config(TransportOptions(connect=(nodes.endpoint,)))
+    from tests.procs import free_port
+
+    here = f"tcp/127.0.0.1:{free_port()}"  # the controller connects here too: a direct link
+    conf = zenoh_config(TransportOptions(connect=(nodes.endpoint,), listen=(here,)))
     with quiet_session(conf) as s:
         pub = s.declare_publisher(KEYS.state, congestion_control=zenoh.CongestionControl.BLOCK)
-        c = nodes.controller()
+        c = nodes.controller("--connect", here)
         wait_matched(pub, 30)  # the controller's subscriber is known here: it will hear these
         for msg in bad:
             pub.put(insider.encode(msg))

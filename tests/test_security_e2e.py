@@ -188,7 +188,7 @@ def test_forged_replayed_and_unsigned_frames_are_refused(seed_scenario, nodes) -
         return dataclasses.replace(traj, trajectory_id=61000 + len(pc.answers))
 
     def after_answer(n: int) -> None:
-        # One refused frame at a time: UNTRUSTED_AFTER in a row would (rightly) stop the vehicle.
+        # One refused frame at a time (any number would do now: refusals never stop the vehicle).
         if n == 1:
             pc.inject(forger.encode(bogus()))
         elif n == 2:
