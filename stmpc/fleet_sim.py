@@ -71,6 +71,7 @@ class _Hosted:
         self.started = False
         self.start_at: float | None = None
         self.start_retries = 0
+        self.retries = 0  # RETRY states sent after the first plan was accepted
         self.scheduled = float("inf")
 
 
@@ -133,9 +134,11 @@ def run_fleet_sim(scenario: Scenario, transport: TransportOptions, opts: FleetSi
 
             def send(msg: Message, frame: bytes, box: list[_Hosted] = box) -> None:
                 h = box[0]
-                if (isinstance(msg, VehicleState) and msg.reason == Reason.RETRY
-                        and h.runner.vehicle.accepted == 0):
-                    h.start_retries += 1  # the first request asked again: not a storm
+                if isinstance(msg, VehicleState) and msg.reason == Reason.RETRY:
+                    if h.runner.vehicle.accepted == 0:
+                        h.start_retries += 1  # the first request asked again: not a storm
+                    else:
+                        h.retries += 1  # a request after the first plan, asked again
                 h.pubs[type(msg)].put(frame)
 
             key = None if fleet_key is None else derive_key(fleet_key, vid)
@@ -219,7 +222,8 @@ def run_fleet_sim(scenario: Scenario, transport: TransportOptions, opts: FleetSi
             "started": True, "seed": opts.first_seed + i, "sysid": fleet_sysid(i),
             "samples": r.samples, "in_terminal_set": r.in_terminal_set,
             "final_state": r.final_state, "late_trajectories": r.late_trajectories,
-            "retries": r.retries - h.start_retries, "start_retries": h.start_retries,
+            "retries": h.retries, "start_retries": h.start_retries,
+            "runner_retries": r.retries,
             "failsafe_entries": r.failsafe_entries, "dry_samples": r.dry_samples,
             "accepted": r.accepted, "ignored": r.ignored,
             "unmatched_trajectories": r.unmatched_trajectories,
