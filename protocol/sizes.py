@@ -154,8 +154,8 @@ def _readme_section() -> str:
         (f"trajectory, {' / '.join(map(str, counts))} samples",
          " / ".join(str(u) for u, _ in traj), " / ".join(str(g) for _, g in traj)),
     ]
-    lines = [f"Signed frame sizes (`python -m protocol.sizes`; a trajectory is {one} + 3n bytes "
-             f"signed, at most {MAX_SAMPLES_PER_FRAME} samples a frame):", "",
+    lines = [(f"Signed frame sizes (`python -m protocol.sizes`; a trajectory is {one} + 3n bytes "
+              f"signed, at most {MAX_SAMPLES_PER_FRAME} samples a frame):"), "",
              "| message | unsigned | signed |", "|---|---:|---:|"]
     lines += [f"| {a} | {b} | {c} |" for a, b, c in rows]
     return "\n".join(lines)
