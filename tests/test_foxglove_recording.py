@@ -43,7 +43,15 @@ def demo(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict[str, Any], Path
 
 
 def subset_errors(node: Any, path: str = "$") -> list[str]:
-    """Where a schema leaves the subset of JSON Schema that Foxglove documents and parses."""
+    """Where a schema leaves the subset of JSON Schema that Foxglove documents and parses.
+
+    The rules are those of the parser Foxglove and Lichtblick run on a `jsonschema` channel
+    (packages/mcap-support/src/parseJsonSchema.ts, read, not copied): every object has
+    `properties`; each field's `type` is one of boolean, string, number, integer, object,
+    array (a list of types, or "null", throws and drops the topic); array items are one of
+    those but not an array; a string's only `contentEncoding` is base64. Stricter here: no
+    oneOf/anyOf/allOf/$ref at all, `required` and `additionalProperties: false` on every
+    object, bounds on every integer."""
     errors: list[str] = []
     if not isinstance(node, dict):
         return [f"{path}: not an object"]
@@ -68,7 +76,12 @@ def subset_errors(node: Any, path: str = "$") -> list[str]:
         for name, sub in props.items():
             errors += subset_errors(sub, f"{path}.{name}")
     elif t == "array":
-        errors += subset_errors(node.get("items"), f"{path}[]")
+        items = node.get("items")
+        if isinstance(items, dict) and items.get("type") == "array":
+            errors.append(f"{path}: an array of arrays")
+        errors += subset_errors(items, f"{path}[]")
+    elif t == "string" and node.get("contentEncoding", "base64") != "base64":
+        errors.append(f"{path}: contentEncoding {node['contentEncoding']!r}")
     elif t == "integer" and not ("minimum" in node and "maximum" in node):
         errors.append(f"{path}: integer without bounds")
     return errors
@@ -76,9 +89,12 @@ def subset_errors(node: Any, path: str = "$") -> list[str]:
 
 def test_the_subset_check_can_fail() -> None:
     """The schema the issue found Foxglove rejecting is flagged, and so is a permissive one."""
-    old = {"type": "object", "properties": {"signing_timestamp": {"type": ["integer", "null"]}}}
+    old = {"type": "object", "properties": {"signing_timestamp": {"type": ["integer", "null"]},
+                                            "grid": {"type": "array", "items": {
+                                                "type": "array", "items": {"type": "number"}}}}}
     errors = subset_errors(old)
     assert any("signing_timestamp: type" in e for e in errors)
+    assert any("grid: an array of arrays" in e for e in errors)
     assert any("additionalProperties" in e for e in errors)
     assert any("required" in e for e in errors)
 
