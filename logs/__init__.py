@@ -15,6 +15,8 @@ Modules:
 * :mod:`logs.replay` — `stmpc replay` (onto the bus, or ``--verify`` the controller).
 * :mod:`logs.report` — `stmpc report` (imports matplotlib).
 * :mod:`logs.plots` — Figures 1-4 drawn from series (imports matplotlib).
+* :mod:`logs.foxglove` — the Foxglove view (well-known schemas, the Foxglove SDK's encoder).
+* :mod:`logs.layout` — docs/foxglove_layout.json (``python -m logs.layout``).
 """
 
 from typing import Any

@@ -117,7 +117,8 @@ def _schema_of(message: Any) -> tuple[str, str, bytes]:
     return (s.name, s.encoding, bytes(s.data))
 
 
-def view_channels(vehicle_id: str, *, mirrors: bool = True) -> list[tuple[str, str, tuple[str, str, bytes]]]:
+def view_channels(vehicle_id: str, *, mirrors: bool = True
+                  ) -> list[tuple[str, str, tuple[str, str, bytes]]]:
     """(topic, message encoding, schema) of every channel one vehicle's frames can give, so a
     live server can advertise them before the first frame (it has no latching: a message
     logged before a client subscribed is not sent to it)."""
