@@ -165,11 +165,17 @@ class FoxgloveView:
         transforms, trigger markers and log lines are written.
     mirrors : also emit the JSON mirror of each frame (the live bridge; the MCAP writer writes
         its mirrors itself).
+    repeat_static : send the fixed scene (ξ_f, target, vehicle) and ``enu`` -> ``world`` again
+        with every state, not only once: a live server keeps no history, and a client that
+        joins late would otherwise never get them (the bridge sets it; a recording does not
+        need it).
     """
 
-    def __init__(self, scenario: Any | None = None, *, mirrors: bool = False) -> None:
+    def __init__(self, scenario: Any | None = None, *, mirrors: bool = False,
+                 repeat_static: bool = False) -> None:
         self.scenario = scenario
         self._mirrors = mirrors
+        self._repeat = repeat_static
         self._box = scenario.limits.box if scenario is not None else None
         self._vehicles: dict[str, _Vehicle] = {}
         self._enu_sent = False
@@ -194,8 +200,8 @@ class FoxgloveView:
         v = self._vehicles.get(vid)
         if v is None:
             v = self._vehicles[vid] = _Vehicle(anchor_ns=log_time_ns - t_ms * 1_000_000)
-        if not v.scene_sent:
-            out += self._static_scene(vid, v)
+        if not v.scene_sent or (self._repeat and isinstance(message, VehicleState)):
+            out += self._static_scene(vid, v, t_ms)
         if isinstance(message, VehicleState):
             out += self._state(vid, v, message)
         elif isinstance(message, VehicleStatus):
@@ -212,11 +218,11 @@ class FoxgloveView:
     def _t(self, v: _Vehicle, t_ms: int) -> int:
         return v.anchor_ns + t_ms * 1_000_000
 
-    def _static_scene(self, vid: str, v: _Vehicle) -> list[ViewMessage]:
+    def _static_scene(self, vid: str, v: _Vehicle, t_ms: int) -> list[ViewMessage]:
         v.scene_sent = True
-        t = self._t(v, 0)
+        t = self._t(v, t_ms)
         out: list[ViewMessage] = []
-        if not self._enu_sent:
+        if not self._enu_sent or self._repeat:
             self._enu_sent = True
             out.append(self._msg(TF_TOPIC, FrameTransform(
                 timestamp=_stamp(t), parent_frame_id=ENU_FRAME, child_frame_id=WORLD_FRAME,

@@ -113,6 +113,13 @@ def test_a_foxglove_client_sees_the_demo_live(tmp_path: Path) -> None:
     assert [m["x_m"] for m in mirrors] == [s.x_m for s in states]
     bridge = summary["bridges"]["foxglove"]
     assert bridge["messages"]["/auv1/pose"] == len(states)
+    # no history on a live server: the fixed scene and enu -> world come again with each state,
+    # so a client that joins late still draws xi_f and the target
+    xi_f = [m for m in got["messages"] if m["topic"] == "/auv1/scene"
+            and any(e["id"] == "auv1/xi_f" for e in m["msg"]["entities"])]
+    enu = [m for m in got["messages"] if m["topic"] == "/tf"
+           and m["msg"]["parentFrameId"] == "enu"]  # camelCase: protobufjs fromDescriptor
+    assert len(xi_f) == len(enu) >= len(states)  # with the first frame and each state
 
 
 # -- MAVLink ground stations ------------------------------------------------------------------

@@ -52,7 +52,7 @@ class FoxgloveBridge:
         self.server = foxglove.start_server(name=name, host=host, port=port, context=self.ctx,
                                             server_listener=Listener())
         self._port = int(self.server.port)  # the property reads 0 once the server stopped
-        self.view = FoxgloveView(scenario, mirrors=True)
+        self.view = FoxgloveView(scenario, mirrors=True, repeat_static=True)
         self.channels: dict[str, Any] = {}
         self.vehicles: set[str] = set()
         self.messages: Counter[str] = Counter()

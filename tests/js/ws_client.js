@@ -19,8 +19,8 @@ function finish(reason) {
   if (done) return;
   done = true;
   out.end = reason;
-  process.stdout.write(JSON.stringify(out) + "\n");
-  process.exit(0);
+  // exit only once the pipe has taken everything (stdout to a pipe is asynchronous)
+  process.stdout.write(JSON.stringify(out) + "\n", () => process.exit(0));
 }
 setTimeout(() => finish("timeout"), Number(seconds) * 1000);
 
