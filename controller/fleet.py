@@ -105,6 +105,7 @@ class FleetReport:
     wall_s: float = 0.0
     outages: int = 0
     late_at_s: list[float] = field(default_factory=list)  # when each late answer went out
+    answered_at_s: list[float] = field(default_factory=list)  # when each answer went out
 
     def to_json(self) -> str:
         return json.dumps(asdict(self))
@@ -332,6 +333,7 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
             frame = s.codec.encode(reply)
         s.pub.put(frame)
         s.figures.trajectories_sent += 1
+        report.answered_at_s.append(round(time.monotonic() - t_start, 3))
         if s.figures.trajectories_sent == 2:
             print(f"fleet: {s.id} under way (second plan sent)", file=sys.stderr, flush=True)
         if rec is not None:

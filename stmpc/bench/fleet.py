@@ -132,9 +132,9 @@ def run_overload(vehicles: int, time_scale: float, lead_ms: int = 200,
                  processes: bool = True) -> dict[str, Any]:
     """Twice the N that holds: goodput against capacity, converged or flagged, recovery.
 
-    capacity: answers per second the controller could give with every worker busy, at the
-    CPU cost per answer of this very run (an upper bound: the Python around the solve holds
-    the GIL); demand: states per second over the run; goodput: on-time answers per second."""
+    capacity: the answers per second the controller gave in its busiest 5 s window (5 s of
+    the vehicles' clock), its queue full; goodput_of_capacity: the on-time share of those;
+    demand: states per second over the run; goodput: on-time answers per second over it."""
     r = run_fleet_once(vehicles, time_scale, lead_ms, scenario,
                        launch_window_s=launch_window_s, processes=processes)
     c, s = r["controller"], r["sim"]
@@ -142,7 +142,20 @@ def run_overload(vehicles: int, time_scale: float, lead_ms: int = 200,
     answers = tot["trajectories_sent"]
     on_time = answers - tot["late"]
     run_s = max(s["wall_s"], 1e-9)
-    capacity = c["workers"] * answers / c["cpu_s"] if c["cpu_s"] else 0.0
+    # capacity: the most answers the controller gave in any 5 s window (at its busiest,
+    # with its queue full); goodput: the on-time share of the answers in that window
+    ans, late = sorted(c["answered_at_s"]), sorted(c["late_at_s"])
+    window = 5.0 * time_scale
+    best, best_t = 0, 0.0
+    j = 0
+    for i, t in enumerate(ans):
+        while ans[j] < t - window:
+            j += 1
+        if i - j + 1 > best:
+            best, best_t = i - j + 1, t
+    late_in = sum(1 for t in late if best_t - window <= t <= best_t)
+    capacity = best / window
+    goodput_busy = (best - late_in) / window
     demand = tot["states"] / run_s
     goodput = on_time / run_s
     flagged = [v for v in s["vehicles"].values() if v["failsafe_entries"]]
@@ -157,7 +170,9 @@ def run_overload(vehicles: int, time_scale: float, lead_ms: int = 200,
             "demand_per_s": round(demand, 2),
             "capacity_per_s": round(capacity, 2),
             "goodput_per_s": round(goodput, 2),
-            "goodput_of_capacity": round(goodput / capacity, 3) if capacity else None,
+            "goodput_at_capacity_per_s": round(goodput_busy, 2),
+            "goodput_of_capacity": round(goodput_busy / capacity, 3) if capacity else None,
+            "busiest_window_ends_s": best_t,
             "goodput_of_demand": round(on_time / max(1, tot["states"]), 3),
             "converged": s["totals"]["in_terminal_set"],
             "flagged_failsafe": len(flagged),
