@@ -318,3 +318,51 @@ def test_each_vehicle_gets_its_own_system_id() -> None:
     assert {v: s.sysid for v, s in view.systems.items()} == {"auv1": 1, "auv2": 2, "auv3": 7}
     beats = view.tick(0.0)
     assert sorted({s for s, _, _ in beats}) == [1, 2, 7]
+
+
+# -- a fleet: one MAVLink system per vehicle ---------------------------------------------------
+
+def test_a_ground_station_sees_each_vehicle_of_a_fleet(tmp_path: Path) -> None:
+    """Three vehicles (stmpc fleet-sim) and the fleet controller through a router; `stmpc gcs`
+    on the router: pymavlink sees three systems, each a submarine whose LOCAL_POSITION_NED
+    follows that vehicle's recorded states."""
+    import signal
+
+    from tests.test_fleet import Fleet
+
+    fleet = Fleet(tmp_path)
+    rx = Receiver(_udp_port())
+    try:
+        fleet.start_router()
+        gcs = fleet._spawn("gcs", ["gcs", *fleet.client(), "--print-ready", "--out",
+                                   f"udpout:127.0.0.1:{rx.conn.port.getsockname()[1]}"])
+        lines = _lines(gcs.proc.stdout)
+        _wait_line(lines, '"ready"', 60)
+        mcap = tmp_path / "fleet.mcap"
+        rec = fleet._spawn("recorder", ["record", *fleet.client(), "--out", str(mcap),
+                                        "--scenario", "seed", "--print-ready"])
+        assert rec.proc.stdout is not None and json.loads(rec.proc.stdout.readline())["ready"]
+        ctrl = fleet.controller("--runs", "3")
+        sim = fleet.sim("--vehicles", "3")
+        fleet.result(sim)
+        fleet.result(ctrl)
+        for child in (rec, gcs):
+            child.proc.send_signal(signal.SIGINT)
+        fleet.result(rec, 30)
+        gcs.proc.wait(30)
+        summary = json.loads(_wait_line(lines, '"systems"', 10))
+        assert summary["systems"] == {"auv1": 1, "auv2": 2, "auv3": 3}
+        rx.wait(lambda ms: len(ms) >= sum(summary["sent"].values()), 10)
+        recording = read_recording(mcap)
+        for vid, sysid in summary["systems"].items():
+            hb = [m for m in rx.of("HEARTBEAT", 1) if m.get_srcSystem() == sysid]
+            assert hb and all(m.type == mavutil.mavlink.MAV_TYPE_SUBMARINE for m in hb)
+            states = [m for m in (f.decode() for f in recording.frames
+                                  if f.key == f"stmpc/{vid}/state")
+                      if isinstance(m, VehicleState)]
+            lp = [(m.time_boot_ms, m.x, m.y) for m in rx.of("LOCAL_POSITION_NED")
+                  if m.get_srcSystem() == sysid]
+            assert lp == [(s.time_ms, s.x_m, s.y_m) for s in states] and len(lp) > 3
+    finally:
+        rx.close()
+        fleet.close()
