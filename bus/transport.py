@@ -102,6 +102,10 @@ def zenoh_config(opts: TransportOptions):
         conf.insert_json5("scouting/multicast/enabled", "false")
         # a frozen peer's reconnect attempt does not hold close() for 10 s (docs/zenoh)
         conf.insert_json5("transport/unicast/open_timeout", "2000")
+        # a peer whose link broke (its peer was frozen, restarted) is back within ~1 s, not
+        # Zenoh's 1..4 s backoff: the vehicle drifts in failsafe meanwhile (#13)
+        conf.insert_json5("connect/retry", "{period_init_ms: 100, period_max_ms: 1000, "
+                                           "period_increase_factor: 2}")
     if opts.mode is not None or not source:
         conf.insert_json5("mode", json.dumps(opts.mode or "peer"))
     mode = json.loads(conf.get_json("mode") or '"peer"') or "peer"

@@ -96,6 +96,7 @@ class ControllerReport:
     coalesced: int = 0
     runs: int = 0
     status_wakeups: int = 0  # wake-ups for a status frame only (LOCAL_ENTERED, END), apart
+    repeats: int = 0  # copies of a request already answered (the vehicle repeats retries)
 
     def to_json(self) -> str:
         return json.dumps(asdict(self))
@@ -199,6 +200,13 @@ def run_controller(scenario: Scenario, transport: TransportOptions, keys: Keys,
         report.trajectories_sent += 1
         report.bytes_sent += len(out)
         sender.send(out)
+        if state.reason in (Reason.RETRY, Reason.FAILSAFE_ENTERED):
+            # the vehicle lost an answer or a request: the answer goes out twice (a fresh
+            # signature each, so the second is no replay); a clean link never pays for it
+            again = codec.encode(reply)
+            report.trajectories_sent += 1
+            report.bytes_sent += len(again)
+            sender.send(again)
         if opts.log_triggers and controller.records:
             rec = controller.records[-1]
             line = {"t_s": rec.time_ms / 1000, "solved": controller.solves > before,
@@ -226,6 +234,7 @@ def run_controller(scenario: Scenario, transport: TransportOptions, keys: Keys,
         if ready is not None:
             ready.set()
         ended = False  # the vehicle's END status was seen
+        answered: list[tuple[int, int]] = []  # (run_id, request_id) of the last answers
         gone_since: float | None = None
         while True:
             timeout = None
@@ -272,7 +281,10 @@ def run_controller(scenario: Scenario, transport: TransportOptions, keys: Keys,
                                 report.ended = stop_now = True
                     elif isinstance(msg, VehicleState):
                         why = plausible(msg, scenario)
-                        if why is None:
+                        ask = (msg.run_id, msg.request_id)
+                        if why is None and msg.request_id and ask in answered:
+                            report.repeats += 1  # a copy of a request: answered already
+                        elif why is None:
                             states.append(msg)
                         else:  # counted, never planned from, never coalesced with
                             refused[why] += 1
@@ -285,6 +297,8 @@ def run_controller(scenario: Scenario, transport: TransportOptions, keys: Keys,
                       file=sys.stderr, flush=True)
             if states:
                 answer(states[-1])
+                answered.append((states[-1].run_id, states[-1].request_id))
+                del answered[:-8]
         sender.close(flush_s=(opts.link.delay_s + opts.link.jitter_s) * opts.time_scale + 0.5)
         report.link_dropped = sender.dropped
         with contextlib.suppress(Exception):  # a session in trouble: close says why

@@ -128,12 +128,13 @@ def test_failsafe_keeps_asking_with_backoff_until_a_fresh_plan(seed_scenario, no
             if s.reason == Reason.FAILSAFE_ENTERED:
                 failsafe = s
             elif failsafe is not None and s.reason == Reason.RETRY:
-                retries.append(s)
+                if not retries or retries[-1].request_id != s.request_id:
+                    retries.append(s)  # (each retry goes out twice: one copy counted)
         assert failsafe is not None and failsafe.mode == Mode.FAILSAFE
         gaps = np.diff([failsafe.time_ms, *(s.time_ms for s in retries)])
         assert all(g > 0 for g in gaps)
         assert gaps[2] > gaps[0]  # it backs off...
-        assert max(gaps) <= 4 * 1000 * 1.25 + 200  # ...up to 4 periods (+ jitter, a substep)
+        assert max(gaps) <= 3 * 1000 * 1.25 + 200  # ...up to 3 periods (+ jitter, a substep)
         pc.answer(retries[-1])  # a fresh plan for the latest request: the vehicle re-engages
         pc.run(timeout_s=30)
     finally:
@@ -213,7 +214,9 @@ def test_a_frozen_vehicle_is_survived_by_controller_and_recorder(tmp_path, nodes
     # a short lease on every node (2 s instead of 10 s), so the freeze is noticed quickly
     conf = tmp_path / "lease.json5"
     conf.write_text(json.dumps({"mode": "peer", "scouting": {"multicast": {"enabled": False}},
-                                "transport": {"link": {"tx": {"lease": 2000}}}}))
+                                "transport": {"link": {"tx": {"lease": 2000}}},
+                                "connect": {"retry": {"period_init_ms": 100,
+                                                      "period_max_ms": 1000}}}))
     zc = ["--zenoh-config", str(conf)]
     v = nodes.vehicle("--realtime", "--time-scale", "0.1", *zc)
     mcap = tmp_path / "frozen.mcap"
@@ -240,6 +243,7 @@ def test_a_frozen_vehicle_is_survived_by_controller_and_recorder(tmp_path, nodes
     cr, rr = nodes.report(c, timeout_s=60), nodes.report(rec, timeout_s=60)
     _no_traceback(v, c, rec)
     assert vr["samples"] == 45 and cr["ended"] and not rr["interrupted"]
+    assert vr["paused_s"] > 1.0  # simulated time paused while the process was stopped
     assert read_recording(mcap).complete
 
 

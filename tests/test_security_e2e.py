@@ -54,6 +54,7 @@ class PlayedController:
         self.answers: list[tuple[InputTrajectory, bytes]] = []
         self.states: list[VehicleState] = []
         self.injected = 0
+        self._answered: set[tuple[int, int]] = set()
         self.session = zenoh.open(session_config)
         s = self.session
         s.declare_subscriber(KEYS.state, lambda smp: self.inbox.put(smp.payload.to_bytes()))
@@ -84,6 +85,10 @@ class PlayedController:
 
     def answer(self, state: VehicleState) -> InputTrajectory | None:
         """What the real controller answers to ``state``, signed and published."""
+        ask = (state.run_id, state.request_id)
+        if ask in self._answered:
+            return None  # a copy of a request (retries go out twice): answered already
+        self._answered.add(ask)
         reply = self.controller.on_state(state)
         if reply is not None:
             reply = bind(reply, state)

@@ -110,7 +110,11 @@ def run_vehicle(scenario: Scenario, transport: TransportOptions, keys: Keys,
                     handle(inbox.get(timeout=min(remaining, 0.5)))  # 0.5: hear stop
                 except queue.Empty:
                     pass
-            while True:  # everything else that arrived meanwhile, before the clock moves
+            # everything else that arrived meanwhile, before the clock moves; but a flood must
+            # not stop the clock: in real time the drain ends when the next substep is due
+            for _ in range(10_000):
+                if opts.realtime and time.monotonic() >= runner.deadline():
+                    break
                 try:
                     handle(inbox.get_nowait())
                 except queue.Empty:

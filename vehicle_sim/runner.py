@@ -23,7 +23,10 @@ Rules (#13, #11):
   counted in ``refused`` by reason (``wrong_vehicle``, ``wrong_run``, ``unknown_request``).
 * While a request is outstanding, or in failsafe, the vehicle keeps asking: real time retries
   back off exponentially with jitter (seeded), from the measured retransmission timeout
-  (before any measurement ``lead + period / 2``) up to 4 periods.
+  (before any measurement ``lead + period / 2``) up to 3 periods. A retry (and the failsafe
+  state) goes out ``repeat_retries`` (2) times, each copy signed anew: after a loss, one answer
+  per round trip is what counts (the first request of each trigger goes out once, so a clean
+  link pays nothing).
 * Real time, unless ``opts.adapt_lead`` is off (an explicit ``--lead-ms``): the vehicle
   measures each request's round trip (state sent -> answer accepted, wall clock) and sizes its
   lead to ``srtt + 2 rttvar`` (the RFC 6298 estimators; 2, not the RTO's 4, since a lead too
@@ -60,11 +63,12 @@ from vehicle_sim.vehicle import Vehicle
 __all__ = ["MAX_BACKOFF_PERIODS", "VehicleOptions", "VehicleReport", "VehicleRunner"]
 
 # the longest wait between two requests of a vehicle that gets no answer, in sample periods
-MAX_BACKOFF_PERIODS = 4
+MAX_BACKOFF_PERIODS = 3
 MAX_LEAD_PERIODS = 5  # the adaptive lead never exceeds this (then plans are late: counted)
 
 _REQUESTS = ("START", "TRIGGER", "EVENT", "RETRY", "TERMINAL_LEFT")
 _ASKS = (*_REQUESTS, "FAILSAFE_ENTERED")  # every state the vehicle wants an answer to
+_REPEATED = ("RETRY", "FAILSAFE_ENTERED")  # sent repeat_retries times (a loss happened)
 
 
 @dataclass(frozen=True)
@@ -80,6 +84,7 @@ class VehicleOptions:
     link: LinkProfile = field(default_factory=LinkProfile)
     time_scale: float = 1.0  # real time only: wall seconds per simulated second
     adapt_lead: bool = True  # real time: size the lead from measured round trips
+    repeat_retries: int = 2  # frames per retry (and failsafe) request: a lossy link's answer
 
 
 @dataclass
@@ -109,6 +114,7 @@ class VehicleReport:
     run_id: int = 0
     lead_ms: int = 0  # at the end of the run (adaptive in real time)
     round_trip_ms: list[float] = field(default_factory=list)  # wall ms, per answered request
+    paused_s: float = 0.0  # real time: wall seconds the process was stopped (not simulated)
 
     def to_json(self) -> str:
         return json.dumps(asdict(self))
@@ -164,6 +170,8 @@ class VehicleRunner:
         self._h = scenario.dt / substeps * opts.time_scale
         # an answer over an emulated link takes its round trip (wall clock) in lockstep too
         self._timeout_s = max(opts.answer_timeout_s, 1.5 * opts.link.round_trip_s() + 0.5)
+        # real time: a wall-clock gap this long behind the schedule is a pause, not a lag
+        self._pause_after_s = max(1.0, 2 * scenario.dt * opts.time_scale)
 
     # -- state -----------------------------------------------------------------------------
     @property
@@ -185,6 +193,15 @@ class VehicleRunner:
                 if msg.reason.name in _ASKS:
                     self._asked(msg)
             self._send(msg, frame)
+            if isinstance(msg, VehicleState) and msg.reason.name in _REPEATED:
+                # A request that follows a lost one goes out more than once (each copy signed
+                # anew, so none is a replay): one answer in a lossy link's round trip is all
+                # it needs. The controller answers the copies from its cache, without a solve.
+                for _ in range(self.opts.repeat_retries - 1):
+                    copy = self.codec.encode(msg)
+                    report.frames_sent += 1
+                    report.bytes_sent += len(copy)
+                    self._send(msg, copy)
 
     def _asked(self, msg: VehicleState) -> None:
         """A state that wants an answer left: time it, and set when to ask again."""
@@ -323,6 +340,13 @@ class VehicleRunner:
 
     def _poll_realtime(self, now: float) -> None:
         v = self.vehicle
+        lag = now - self.deadline()
+        if lag > self._pause_after_s and self._started_at is not None:
+            # Rule: the plant is simulated in this process, so while the process was stopped
+            # (SIGSTOP, a debugger) it did not move either: simulated time pauses, and the
+            # pause is reported (paused_s), never caught up in one burst of substeps.
+            self._started_at += lag
+            self.report.paused_s = round(self.report.paused_s + lag, 3)
         while not v.done and now >= self.deadline():
             self.publish(v.substep())
             if v.done:
