@@ -222,3 +222,23 @@ def _wait_states(endpoint: str, n: int, timeout_s: float = 60.0) -> bool:
     with zenoh.open(conf) as session:
         session.declare_subscriber("stmpc/*/state", on)
         return done.wait(timeout_s)
+
+
+def test_two_routers_carry_a_fleet_between_sites(fleet, seed_scenario) -> None:
+    """Site A's router and site B's (B --connect A): the vehicles on A, the controller on B;
+    lockstep runs equal their in-process runs."""
+    fleet.start_router("router-a")
+    b_endpoint = f"tcp/127.0.0.1:{free_port()}"
+    b = fleet._spawn("router-b", ["router", "--listen", b_endpoint, "--connect",
+                                  fleet.endpoint])
+    assert b.proc.stdout is not None and json.loads(b.proc.stdout.readline())["ready"]
+    ctrl = fleet._spawn("controller", ["controller", "--fleet", "--key", str(fleet.key),
+                                       "--mode", "client", "--connect", b_endpoint,
+                                       "--runs", "2"])
+    sim = fleet.sim("--vehicles", "2", "--full")  # on router A
+    s, c = fleet.result(sim), fleet.result(ctrl)
+    for i in range(2):
+        ref = run_inprocess(seed_scenario, "structured", i)
+        v = s["vehicles"][f"auv{i + 1}"]
+        np.testing.assert_allclose(np.array(v["states"]), ref.history.states, atol=1e-6, rtol=0)
+        assert c["vehicles"][f"auv{i + 1}"]["trigger_times_s"] == ref.trigger_times_s
