@@ -33,6 +33,7 @@ class BridgeLines:
         self.proc = proc
         self.lines: list[dict[str, Any]] = []
         self._queue: queue.Queue[dict[str, Any] | None] = queue.Queue()
+        self._eof = threading.Event()
         threading.Thread(target=self._read, daemon=True, name="bridge-stdout").start()
 
     def _read(self) -> None:
@@ -45,6 +46,7 @@ class BridgeLines:
             if isinstance(obj, dict):
                 self.lines.append(obj)
                 self._queue.put(obj)
+        self._eof.set()
         self._queue.put(None)
 
     def wait_ready(self, timeout_s: float, on_line: Callable[[dict[str, Any]], None],
@@ -78,11 +80,5 @@ class BridgeLines:
             raise BridgeFailed(-9, f"(did not finish within {timeout_s} s)") from None
         if code != 0:
             raise BridgeFailed(code, "")
-        deadline = time.monotonic() + 5.0
-        while self._queue.qsize() or (not self.lines and time.monotonic() < deadline):
-            try:
-                if self._queue.get(timeout=0.2) is None:
-                    break
-            except queue.Empty:
-                continue
+        self._eof.wait(5.0)  # the reader has taken the last line (the summary)
         return self.lines[-1] if self.lines else {}
