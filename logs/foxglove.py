@@ -150,6 +150,7 @@ class _Vehicle:
     anchor_ns: int
     states: list[VehicleState] = field(default_factory=list)
     plan: tuple[int, int, np.ndarray] | None = None  # (start_ms, period_ms, inputs) in force
+    rollouts: list[np.ndarray] = field(default_factory=list)  # each plan drawn, as states
     seen: set[tuple[int, int, int]] = field(default_factory=set)
     mode: Mode | None = None
     triggers: int = 0
@@ -179,6 +180,11 @@ class FoxgloveView:
         self._box = scenario.limits.box if scenario is not None else None
         self._vehicles: dict[str, _Vehicle] = {}
         self._enu_sent = False
+
+    def rollouts(self, vehicle_id: str) -> list[np.ndarray]:
+        """The plans drawn so far for one vehicle, as arrays of states (x, y, heading)."""
+        v = self._vehicles.get(vehicle_id)
+        return list(v.rollouts) if v is not None else []
 
     # -- input -----------------------------------------------------------------------------
 
@@ -314,6 +320,7 @@ class FoxgloveView:
         inputs = dequantize(m.codes, self._box)
         if answered is not None:
             xs = self._plan(v, answered, m, inputs)
+            v.rollouts.append(xs)
             out.append(self._msg(f"/{vid}/plan", PosesInFrame(
                 timestamp=_stamp(t), frame_id=WORLD_FRAME,
                 poses=[_pose(x[0], x[1], x[2]) for x in xs]), t))

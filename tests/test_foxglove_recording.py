@@ -235,3 +235,51 @@ def test_every_topic_and_field_the_layout_names_is_in_a_demo_recording(
 
     walk(layout["layout"])
     assert sorted(names) == sorted(layout["configById"])
+
+
+def test_a_plan_with_a_lead_starts_from_the_state_advanced_by_the_plan_in_force() -> None:
+    """Delay compensation: the answer to a state sent lead_ms before t_{n+1} starts at t_{n+1};
+    the view rolls it out from that state advanced over the lead with the previous plan's
+    input, as the controller predicted it."""
+    import numpy as np
+
+    from logs.foxglove import FoxgloveView
+    from model.kinematics import step_exact
+    from model.scenario import load_scenario
+    from protocol import Codec, Mode, Reason, TrajectoryFlags, dequantize
+    from protocol.packing import quantize
+
+    s = load_scenario("seed")
+    box = s.limits.box
+    enc = Codec(system_id=1, key=None, clock=lambda: 1.7e9, require_signed=False)
+
+    def plan(tid: int, start: int, request: int, u: list[list[float]]) -> bytes:
+        return enc.encode(InputTrajectory(
+            trajectory_id=tid, start_ms=start, period_ms=1000, next_trigger_ms=start + 3000,
+            flags=TrajectoryFlags.DUAL_MODE, event_threshold_cm=0,
+            codes=quantize(u, box, s.limits.input_norm_max), run_id=7, request_id=request))
+
+    def state(t: int, x: float, y: float, h: float, request: int, lead: int) -> bytes:
+        return enc.encode(VehicleState(time_ms=t, x_m=x, y_m=y, heading_rad=h, mode=Mode.MPC,
+                                       reason=Reason.TRIGGER, trajectory_id=1, run_id=7,
+                                       request_id=request, lead_ms=lead))
+
+    view = FoxgloveView(s)
+    u1 = [[1.0, 0.2, 0.1], [1.2, 0.0, -0.1], [0.8, -0.3, 0.2]]
+    feed = [("state", state(0, -40.0, 10.0, 0.3, 1, 0)), ("trajectory", plan(1, 0, 1, u1)),
+            ("state", state(2800, -37.5, 10.5, 0.35, 2, 200)),
+            ("trajectory", plan(2, 3000, 2, [[0.5, 0.0, 0.0]] * 3))]
+    plans = []
+    for kind, frame in feed:
+        for vm in view.feed(f"stmpc/auv1/{kind}", frame, 10**18):
+            if vm.topic == "/auv1/plan":
+                plans.append(vm)
+    assert len(plans) == 2
+    from foxglove.messages import PosesInFrame
+
+    assert plans[1].schema[0] == PosesInFrame.get_schema().name
+    x2 = step_exact(np.array([-37.5, 10.5, np.float32(0.35)]),
+                    dequantize(quantize(u1, box, s.limits.input_norm_max), box)[2], 0.2)
+    first = view.rollouts("auv1")[1][0]
+    np.testing.assert_allclose(first, x2, atol=1e-12)
+    assert not np.allclose(first[:2], [-37.5, 10.5])  # it did move over the lead
