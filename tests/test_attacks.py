@@ -127,9 +127,9 @@ def test_failsafe_keeps_asking_with_backoff_until_a_fresh_plan(seed_scenario, no
             assert s is not None, "the vehicle stopped asking"
             if s.reason == Reason.FAILSAFE_ENTERED:
                 failsafe = s
-            elif failsafe is not None and s.reason == Reason.RETRY:
-                if not retries or retries[-1].request_id != s.request_id:
-                    retries.append(s)  # (each retry goes out twice: one copy counted)
+            elif failsafe is not None and s.reason == Reason.RETRY and (
+                    not retries or retries[-1].request_id != s.request_id):
+                retries.append(s)  # (each retry goes out twice: one copy counted)
         assert failsafe is not None and failsafe.mode == Mode.FAILSAFE
         gaps = np.diff([failsafe.time_ms, *(s.time_ms for s in retries)])
         assert all(g > 0 for g in gaps)
