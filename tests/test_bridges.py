@@ -366,3 +366,21 @@ def test_a_ground_station_sees_each_vehicle_of_a_fleet(tmp_path: Path) -> None:
     finally:
         rx.close()
         fleet.close()
+
+
+# -- bad input: one line, exit 2, nothing started -----------------------------------------------
+
+@pytest.mark.parametrize("args, says", [
+    (["gcs", "--out", "udp:127.0.0.1:14550"], "argument --out: expected udpout:HOST:PORT"),
+    (["gcs", "--out", "udpout:127.0.0.1:0"], "a UDP port is 1..65535"),
+    (["gcs", "--sysid", "auv1=255"], "a MAVLink system id is 1..254"),
+    (["gcs", "--sysid", "auv1=3", "--sysid", "auv2=3"], "two vehicles given the same system id"),
+    (["foxglove", "--port", "65536"], "a TCP port is 0..65535"),
+    (["demo", "--gcs", "udpout:nohost:1"], "HOST must be an IPv4 address"),
+])
+def test_bad_bridge_arguments_are_one_line(args: list[str], says: str) -> None:
+    out = subprocess.run([sys.executable, "-m", "stmpc.cli", *args], cwd=ROOT,
+                         capture_output=True, text=True, timeout=60, check=False)
+    assert out.returncode == 2
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"stmpc: {args[0]}: ") and says in lines[0]
