@@ -15,6 +15,30 @@ def add_fleet_parsers(sub: Any) -> None:
 
     add_fleet_sim_parser(sub)
     add_router_parser(sub)
+    _add_demo_vehicles(sub)
+
+
+def _add_demo_vehicles(sub: Any) -> None:
+    """`stmpc demo --vehicles N`: N > 1 runs stmpc.fleet_demo (the one-vehicle demo is
+    untouched; registered here so that stmpc.demo and stmpc.fleet_demo import no circle)."""
+    from bus.args import positive_int
+
+    demo = sub.choices.get("demo")
+    if demo is None:
+        return
+    demo.add_argument("--vehicles", type=positive_int, default=1,
+                      help="N > 1: a router, one fleet controller, N vehicles in one fleet "
+                           "simulator, and the recorder")
+    one = demo.get_default("func")
+
+    def func(a: Any) -> int:
+        if a.vehicles > 1:
+            from stmpc.fleet_demo import cmd_fleet_demo
+
+            return cmd_fleet_demo(a)
+        return int(one(a) or 0)
+
+    demo.set_defaults(func=func)
 
 
 def add_fleet_sim_parser(sub: Any) -> None:
