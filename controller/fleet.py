@@ -5,7 +5,8 @@ itself (a liveliness token on ``stmpc/<id>/alive/vehicle``) served by its own sa
 Scheduling (rules, stated once):
 - Earliest deadline first. A request's deadline is the wall-clock instant of the plan's start
   t_{n+1} (the state's time plus the lead, onto the sample grid, scaled by ``time_scale``);
-  in lockstep it is the arrival. Workers (threads, one per core) take the vehicle whose
+  in lockstep it is the arrival. Requests that can no longer be on time wait behind those that
+  still can (no domino of late answers under overload). Workers (threads, one per core) take the vehicle whose
   request is due first. One solve per vehicle at a time: its Controller is not shared.
 - Load is shed explicitly: a vehicle's requests queued while it waits are coalesced, and only
   the newest is answered (the older ones are superseded: counted as ``coalesced``). An answer
@@ -273,7 +274,7 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
                     cv.wait()
                 if not heap:
                     return
-                _, _, vid = heapq.heappop(heap)
+                vid = _pop(heap)
                 s = served.get(vid)
                 if s is None or s.pending is None or s.busy:
                     if s is not None:
@@ -291,12 +292,28 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
                     if s.pending is not None and not s.queued:
                         _push(s)
 
+    def _pop(heap: list[tuple[float, int, str]]) -> str:  # under cv
+        """Earliest deadline first, among the requests that can still be on time; when none
+        can, the earliest overdue one. (Plain EDF under overload serves the overdue first
+        and makes every answer after them late too: the domino effect.)"""
+        now = time.monotonic()
+        if heap[0][0] >= now:
+            return heapq.heappop(heap)[2]
+        overdue = []
+        while heap and heap[0][0] < now:
+            overdue.append(heapq.heappop(heap))
+        item = heapq.heappop(heap) if heap else overdue.pop(0)
+        for e in overdue:
+            heapq.heappush(heap, e)
+        return item[2]
+
     def _push(s: _Served) -> None:  # under cv
         assert s.pending is not None
         seq[0] += 1
         heapq.heappush(heaps[s.shard], (s.pending[2], seq[0], s.id))
         s.queued = True
-        report.max_queue = max(report.max_queue, sum(len(h) for h in heaps))
+        waiting = sum(1 for v in served.values() if v.pending is not None)
+        report.max_queue = max(report.max_queue, waiting)  # vehicles with a request waiting
         cv.notify_all()
 
     def _solve(s: _Served, state: VehicleState) -> tuple[Any, Any]:
@@ -500,8 +517,8 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
                             s.figures.coalesced += 1  # superseded before it was served
                         s.pending = (msg, arrival, deadline(msg, arrival, lead))
                         s.lead = lead
-                        if not s.busy and not s.queued:
-                            _push(s)
+                        if not s.busy:  # (queued already: again, under the new deadline;
+                            _push(s)    # the older entry finds nothing pending)
             for s in list(served.values()):
                 if not s.present and now - s.absent_since > opts.forget_after_s and not s.busy:
                     forget(s)
