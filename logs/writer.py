@@ -207,7 +207,8 @@ class McapLog:
         if schema is None:
             schema = self._view_schemas[name] = self._writer.register_schema(name, encoding, data)
         channel = self._view_channels[vm.topic] = self._writer.register_channel(
-            vm.topic, vm.message_encoding, schema, {"view": "foxglove", "derived_from": "stmpc/**"})
+            vm.topic, vm.message_encoding, schema,
+            {"view": "foxglove", "derived_from": "stmpc/**", "encoder": _SDK})
         return channel
 
     def flush(self) -> None:
@@ -281,6 +282,18 @@ class McapLog:
                 "undecoded": self.undecoded,
                 "log_span_s": span,
             }
+
+
+def _sdk_version() -> str:
+    from importlib import metadata as importlib_metadata
+
+    try:
+        return "foxglove-sdk " + importlib_metadata.version("foxglove-sdk")
+    except importlib_metadata.PackageNotFoundError:
+        return "foxglove-sdk"
+
+
+_SDK = _sdk_version()
 
 
 def _scenario(metadata: dict[str, str] | None) -> Any | None:
