@@ -131,13 +131,15 @@ def secure_acl(role: str, keys: Keys) -> dict[str, Any]:
     (an extra identity, e.g. an observer account) is an observer: it publishes nothing and
     nobody publishes into it."""
     v = f"stmpc/{keys.vehicle_id}"
-    own = {"vehicle": [keys.state, keys.status, keys.vehicle_alive],
+    own = {"vehicle": [keys.state, keys.status, keys.vehicle_alive, keys.vehicle_ended],
            "controller": [keys.trajectory, keys.controller_alive],
            "recorder": [f"{v}/alive/recorder"]}.get(role, [f"{v}/alive/{role}"])
     writers: dict[str, list[str]] = {
         "vehicle": {"controller": [keys.trajectory, keys.controller_alive]},
-        "controller": {"vehicle": [keys.state, keys.status, keys.vehicle_alive]},
-        "recorder": {"vehicle": [keys.state, keys.status, keys.vehicle_alive],
+        "controller": {"vehicle": [keys.state, keys.status, keys.vehicle_alive,
+                                   keys.vehicle_ended]},
+        "recorder": {"vehicle": [keys.state, keys.status, keys.vehicle_alive,
+                                 keys.vehicle_ended],
                      "controller": [keys.trajectory, keys.controller_alive]},
     }.get(role, {})
     rules = [_rule("observe", ["ingress", "egress"], _OBSERVE, ["stmpc/**"]),

@@ -62,6 +62,13 @@ class Keys:
     def controller_alive(self) -> str:
         return f"stmpc/{self.vehicle_id}/alive/controller"
 
+    @property
+    def vehicle_ended(self) -> str:
+        """A liveliness token the vehicle declares when its run is over, just before its
+        ``vehicle_alive`` token goes: liveliness is not subject to the link emulator's loss
+        (the END status is), so the others can tell a finished run from a frozen vehicle."""
+        return f"stmpc/{self.vehicle_id}/ended"
+
 
 @dataclass(frozen=True)
 class TransportOptions:

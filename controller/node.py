@@ -16,8 +16,9 @@ Rules (#13, #11):
   ``--lead-ms``); the controller's ``--lead-ms`` applies only to a state that carries none.
 * Load is shed explicitly: states queued while the controller solved are coalesced and only
   the newest is answered (``coalesced`` counts the rest; one ``overload`` line on stderr).
-* The vehicle is gone when its token goes away after its END status, or when no token has
-  come back within ``vehicle_grace_s`` (a frozen or cut-off vehicle may return).
+* The vehicle is gone when its token goes away after its END status or its ``ended`` token
+  (liveliness: never lost to the emulated link), or when no token has come back within
+  ``vehicle_grace_s`` (a frozen or cut-off vehicle may return).
 * The session's close never raises (a frozen peer makes Zenoh's close time out).
 """
 
@@ -222,6 +223,8 @@ def run_controller(scenario: Scenario, transport: TransportOptions, keys: Keys,
                                 opts.link, seed=opts.link_seed, time_scale=opts.time_scale)
         session.declare_subscriber(f"stmpc/{keys.vehicle_id}/*", on_frame)
         session.liveliness().declare_subscriber(keys.vehicle_alive, on_vehicle, history=True)
+        session.liveliness().declare_subscriber(
+            keys.vehicle_ended, lambda smp: inbox.put(("ended", smp.kind == zenoh.SampleKind.PUT)))
         # Declared after the subscribers: a vehicle that sees this token can be heard.
         token = session.liveliness().declare_token(keys.controller_alive)
 
@@ -250,7 +253,7 @@ def run_controller(scenario: Scenario, transport: TransportOptions, keys: Keys,
                     items.append(inbox.get_nowait())
                 except queue.Empty:
                     break
-            if all(kind == "status" for kind, _ in items):
+            if all(kind in ("status", "ended") for kind, _ in items):
                 report.status_wakeups += 1
             else:
                 report.wakeups += 1
@@ -259,6 +262,11 @@ def run_controller(scenario: Scenario, transport: TransportOptions, keys: Keys,
             for kind, value in items:
                 if kind == "stop":
                     stop_now = True
+                elif kind == "ended":
+                    if value:  # the vehicle's run is over (its END status may have been lost)
+                        ended = True
+                        if gone_since is not None and opts.exit_on_end:
+                            report.ended = stop_now = True
                 elif kind == "vehicle":
                     if value:
                         gone_since = None

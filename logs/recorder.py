@@ -174,6 +174,8 @@ def run_recorder(path: str | Path, transport: TransportOptions, keys: Keys, *,
                 live.declare_subscriber(keys.vehicle_alive, on_alive("vehicle"), history=True)
                 live.declare_subscriber(keys.controller_alive, on_alive("controller"),
                                         history=True)
+                live.declare_subscriber(keys.vehicle_ended, lambda smp: inbox.put(
+                    ("end", True)) if smp.kind == zenoh.SampleKind.PUT else None)
             token = session.liveliness().declare_token(recorder_alive_key(keys))
             def relay_stop() -> None:
                 stop.wait()

@@ -125,6 +125,8 @@ def run_vehicle(scenario: Scenario, transport: TransportOptions, keys: Keys,
             s.close(flush_s=(opts.link.delay_s + opts.link.jitter_s) * opts.time_scale
                     + 1.0)
             runner.report.link_dropped += s.dropped
+        if runner.vehicle.done:  # the run is over (not interrupted): say so, then leave
+            session.liveliness().declare_token(keys.vehicle_ended)
         token.undeclare()
     finally:
         close_quietly(session)
