@@ -9,7 +9,8 @@ not served: Foxglove has no decoder for them.
 
 The server listens on 127.0.0.1 by default (``--host`` to change it). The SDK server keeps no
 history: a client sees what is logged after it subscribed, so a vehicle's channels are
-advertised as soon as it is seen (``--vehicle-id`` at once), and ``--wait-client`` holds the
+advertised as soon as it is seen (``--vehicle-id`` at once, any other vehicle when its
+liveliness token appears, before its first frame), and ``--wait-client`` holds the
 ready line until a client subscribes to the vehicle's pose (``stmpc demo --foxglove`` starts
 the run only then).
 """
@@ -135,7 +136,11 @@ def run_foxglove_bridge(transport: TransportOptions, keys: Keys, *, scenario: An
                 on_ready()
 
         threading.Thread(target=announce, daemon=True, name="foxglove-ready").start()
-        interrupted = follow(transport, keys, bridge.frame, stop=stop,
+        def on_alive(vid: str, role: str, alive: bool) -> None:
+            if alive and role == "vehicle":  # a fleet: advertise before its first frame
+                bridge.advertise(vid)
+
+        interrupted = follow(transport, keys, bridge.frame, on_alive=on_alive, stop=stop,
                              until_vehicle_leaves=until_vehicle_leaves, subscribed=subscribed,
                              vehicle_seen=seen)
     finally:
