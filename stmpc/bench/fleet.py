@@ -177,6 +177,9 @@ def run_overload(vehicles: int, time_scale: float, lead_ms: int = 200,
             "converged": s["totals"]["in_terminal_set"],
             "flagged_failsafe": len(flagged),
             "neither_converged_nor_flagged": len(neither),
+            "neither_detail": [{k: s["vehicles"][vid].get(k) for k in
+                                ("accepted", "samples", "dry_samples", "late_trajectories",
+                                 "start_retries", "retries")} for vid in neither[:10]],
             "recovered_from_failsafe": sum(v.get("recovered", 0) for v in s["vehicles"].values()),
             "ended_in_failsafe": sum(1 for v in s["vehicles"].values()
                                      if v.get("ended_in_failsafe")),
