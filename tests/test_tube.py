@@ -200,7 +200,8 @@ def test_feedback_shares_keep_the_limits() -> None:
         assert s_p2 >= s_p - 1e-12 and s_h2 >= s_h - 1e-12
 
 
-def test_adversary_never_breaks_the_tube(seed_scenario) -> None:
+@pytest.mark.parametrize("heading_share", [0.0, 0.7, 1.0])
+def test_adversary_never_breaks_the_tube(seed_scenario, heading_share) -> None:
     """An adversary that sees the plan pushes with the whole residual bound, perpendicular to
     the planned motion and at full heading rate, against the error: the closed-loop bound
     holds at every sample and substep, and every promise is kept."""
@@ -223,11 +224,11 @@ def test_adversary_never_breaks_the_tube(seed_scenario) -> None:
                 return None
             return state_error(vehicle.plant.x, vehicle._plan[j])
 
-        return PlanAdversary(s, plan_velocity, error)
+        return PlanAdversary(s, plan_velocity, error, heading_share)
 
     r = run_inprocess(s, "tube", 0, adversary=make)
     assert r.bound_exceedances == 0 and r.bound_checks > 100
-    assert r.lyapunov_violations == 0
+    assert r.lyapunov_violations == 0 and r.lyapunov_checks >= 1 and r.in_terminal_set
     # the push is real: somewhere the deviation uses a good share of the bound
     h = r.history
     sub_ms = s.run.period_ms // s.disturbance.substeps
