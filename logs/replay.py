@@ -172,6 +172,10 @@ class VerifyResult:
 
 
 def _scenario_of(rec: Recording) -> Any:
+    """The embedded scenario, else a preset by name; never a file the recording names (#13)."""
+    import re
+    from importlib import resources
+
     from model.scenario import load_scenario, parse_scenario
 
     text = rec.scenario_toml()
@@ -180,6 +184,10 @@ def _scenario_of(rec: Recording) -> Any:
     name = rec.metadata.get("scenario")
     if not name:
         raise ValueError(f"{rec.path}: no scenario in the metadata record; cannot verify")
+    if not (re.fullmatch(r"[A-Za-z0-9_-]{1,64}", name)
+            and resources.files("model.scenarios").joinpath(f"{name}.toml").is_file()):
+        raise ValueError(f"{rec.path}: the recording names scenario {name!r}, which is not a "
+                         "preset and not embedded; a recording never makes us read a file")
     return load_scenario(name)
 
 

@@ -320,9 +320,13 @@ def test_report_reads_no_file_a_recording_names(tmp_path) -> None:
         opened.append(str(self))
         return real_open(self, *a, **k)
 
+    from logs.replay import verify_recording
+
     Path.open = spy  # type: ignore[method-assign]
     try:
         r = report_recording(path, figures=False)
+        with pytest.raises(ValueError, match="not a preset"):
+            verify_recording(read_recording(path))
     finally:
         Path.open = real_open  # type: ignore[method-assign]
     assert str(secret) not in opened and r["samples"] is None
