@@ -54,7 +54,8 @@ from protocol import (
     load_key,
 )
 
-__all__ = ["FleetOptions", "FleetReport", "bind_ocp", "run_fleet_controller", "set_lead"]
+__all__ = ["FleetOptions", "FleetReport", "bind_ocp", "pop_feasible_first", "run_fleet_controller",
+           "set_lead"]
 
 
 @dataclass(frozen=True)
@@ -110,6 +111,22 @@ class FleetReport:
 
     def to_json(self) -> str:
         return json.dumps(asdict(self))
+
+
+def pop_feasible_first(heap: list[tuple[float, int, str]], now: float) -> str:
+    """Pop from an EDF heap of (deadline, seq, vehicle): the earliest deadline among the
+    requests that can still be on time (deadline >= now); when none can, the earliest overdue
+    one. Rule: plain EDF under overload serves the overdue first and makes every answer after
+    them late too (the domino effect); an overdue request's vehicle asks again anyway."""
+    if heap[0][0] >= now:
+        return heapq.heappop(heap)[2]
+    overdue = []
+    while heap and heap[0][0] < now:
+        overdue.append(heapq.heappop(heap))
+    item = heapq.heappop(heap) if heap else overdue.pop(0)
+    for e in overdue:
+        heapq.heappush(heap, e)
+    return item[2]
 
 
 def _vmhwm_mb(pid: int) -> float:
@@ -293,19 +310,7 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
                         _push(s)
 
     def _pop(heap: list[tuple[float, int, str]]) -> str:  # under cv
-        """Earliest deadline first, among the requests that can still be on time; when none
-        can, the earliest overdue one. (Plain EDF under overload serves the overdue first
-        and makes every answer after them late too: the domino effect.)"""
-        now = time.monotonic()
-        if heap[0][0] >= now:
-            return heapq.heappop(heap)[2]
-        overdue = []
-        while heap and heap[0][0] < now:
-            overdue.append(heapq.heappop(heap))
-        item = heapq.heappop(heap) if heap else overdue.pop(0)
-        for e in overdue:
-            heapq.heappush(heap, e)
-        return item[2]
+        return pop_feasible_first(heap, time.monotonic())
 
     def _push(s: _Served) -> None:  # under cv
         assert s.pending is not None

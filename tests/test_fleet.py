@@ -242,3 +242,18 @@ def test_two_routers_carry_a_fleet_between_sites(fleet, seed_scenario) -> None:
         v = s["vehicles"][f"auv{i + 1}"]
         np.testing.assert_allclose(np.array(v["states"]), ref.history.states, atol=1e-6, rtol=0)
         assert c["vehicles"][f"auv{i + 1}"]["trigger_times_s"] == ref.trigger_times_s
+
+
+def test_edf_serves_what_can_still_be_on_time_before_the_overdue() -> None:
+    import heapq
+
+    from controller.fleet import pop_feasible_first
+
+    heap: list[tuple[float, int, str]] = []
+    for deadline, vid in ((1.0, "late1"), (2.0, "late2"), (5.0, "soon"), (9.0, "later")):
+        heapq.heappush(heap, (deadline, len(heap), vid))
+    now = 3.0  # late1 and late2 are overdue
+    assert [pop_feasible_first(heap, now) for _ in range(4)] == ["soon", "later", "late1",
+                                                                "late2"]
+    heapq.heappush(heap, (4.0, 9, "x"))
+    assert pop_feasible_first(heap, 3.0) == "x"  # plain EDF when nothing is overdue
