@@ -257,3 +257,24 @@ def test_edf_serves_what_can_still_be_on_time_before_the_overdue() -> None:
                                                                 "late2"]
     heapq.heappush(heap, (4.0, 9, "x"))
     assert pop_feasible_first(heap, 3.0) == "x"  # plain EDF when nothing is overdue
+
+
+def test_a_vehicle_leaving_ends_its_state_not_the_process(fleet, seed_scenario) -> None:
+    """auv1 runs (seed 0) and leaves; the controller stays; auv1 comes back as a new run
+    (seed 1, a new run_id): a fresh Controller, equal to its in-process run; then the
+    controller exits on --until-idle, only once no vehicle is left (5 s after)."""
+    fleet.start_router()
+    ctrl = fleet.controller("--until-idle", "5")  # (the second run starts well within 5 s)
+    first = fleet.result(fleet.sim("--vehicles", "1", "--full", name="first"))
+    assert ctrl.proc.poll() is None  # the vehicle left; the controller did not
+    second = fleet.result(fleet.sim("--vehicles", "1", "--first-seed", "1", "--full",
+                                    name="second"))
+    c = fleet.result(ctrl, 60)
+    for out, seed in ((first, 0), (second, 1)):
+        ref = run_inprocess(seed_scenario, "structured", seed)
+        np.testing.assert_allclose(np.array(out["vehicles"]["auv1"]["states"]),
+                                   ref.history.states, atol=1e-6, rtol=0)
+    v = c["vehicles"]["auv1"]
+    assert v["runs"] == 2
+    refs = [run_inprocess(seed_scenario, "structured", s) for s in (0, 1)]
+    assert v["trigger_times_s"] == refs[0].trigger_times_s + refs[1].trigger_times_s
