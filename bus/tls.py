@@ -128,8 +128,9 @@ def _rule(rid: str, flows: list[str], messages: Sequence[str], keys: list[str]
 
 def secure_acl(role: str, keys: Keys) -> dict[str, Any]:
     """The ``access_control`` section of ``role`` (see the module doc). Any other role name
-    (an extra identity, e.g. an observer account) is an observer: it publishes nothing and
-    nobody publishes into it."""
+    (an extra identity: a bridge, an operator's console, a test's intruder) is an observer:
+    it hears the vehicle and the controller, as the recorder does, and publishes nothing but
+    its own liveliness token."""
     v = f"stmpc/{keys.vehicle_id}"
     own = {"vehicle": [keys.state, keys.status, keys.vehicle_alive, keys.vehicle_ended],
            "controller": [keys.trajectory, keys.controller_alive],
@@ -141,7 +142,8 @@ def secure_acl(role: str, keys: Keys) -> dict[str, Any]:
         "recorder": {"vehicle": [keys.state, keys.status, keys.vehicle_alive,
                                  keys.vehicle_ended],
                      "controller": [keys.trajectory, keys.controller_alive]},
-    }.get(role, {})
+    }.get(role, {"vehicle": [keys.state, keys.status, keys.vehicle_alive, keys.vehicle_ended],
+                 "controller": [keys.trajectory, keys.controller_alive]})
     rules = [_rule("observe", ["ingress", "egress"], _OBSERVE, ["stmpc/**"]),
              _rule("own-publishes", ["egress"], _PUBLISH, own)]
     subjects: list[dict[str, Any]] = [{"id": "anyone"}]

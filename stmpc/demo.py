@@ -202,7 +202,8 @@ def _run_demo(cfg: DemoConfig, out_dir: Path, work: Path) -> dict[str, Any]:
         from bus.tls import write_secure_deployment
 
         endpoint = "tls" + endpoint[3:]
-        deploy = write_secure_deployment(work / "tls", endpoint)
+        deploy = write_secure_deployment(work / "tls", endpoint,
+                                         extra_identities=[b[0] for b in cfg.bridges])
         zconf = {role: ["--zenoh-config", str(path)] for role, path in deploy.items()}
     common = ["--scenario", cfg.scenario, "--key", str(key)]
     link = ["--link", cfg.link] if cfg.link else []
@@ -233,7 +234,7 @@ def _run_demo(cfg: DemoConfig, out_dir: Path, work: Path) -> dict[str, Any]:
                     "--key", str(key),  # verifies every frame; never written to the file
                     *zconf.get("recorder", [])], work, registry=children)
                 _await_ready(children[-1], 30.0, watch=(children[0],))  # before anyone publishes
-        bridges = _start_bridges(cfg, endpoint, work, children)
+        bridges = _start_bridges(cfg, endpoint, work, children, zconf)
         ctrl_args = ["controller", *common, *link, "--policy", cfg.policy, "--connect", endpoint,
                      "--link-seed", str(1000 + cfg.seed)]
         if cfg.realtime:
@@ -359,15 +360,16 @@ def demo_key(text: str) -> str:
     return text
 
 
-def _start_bridges(cfg: DemoConfig, endpoint: str, work: Path, children: list[Child]
-                   ) -> list[tuple[str, Any]]:
+def _start_bridges(cfg: DemoConfig, endpoint: str, work: Path, children: list[Child],
+                   zconf: dict[str, list[str]] | None = None) -> list[tuple[str, Any]]:
     """Start each bridge and wait for its ready line; its {"listening"} line goes to stderr."""
     from stmpc.bridges.launch import BridgeFailed, BridgeLines
 
     out = []
     for args in cfg.bridges:
         child = spawn_node(args[0], [*args, "--connect", endpoint, "--scenario", cfg.scenario,
-                                     "--until-vehicle-leaves", "--print-ready"], work,
+                                     "--until-vehicle-leaves", "--print-ready",
+                                     *(zconf or {}).get(args[0], [])], work,  # --secure: TLS
                            registry=children)
         lines = BridgeLines(child.proc)
         try:

@@ -113,13 +113,18 @@ def _demo(tmp: Path, *extra: str) -> dict:
 
 def test_a_tls_run_equals_the_plain_run(tmp_path: Path) -> None:
     pytest.importorskip("cryptography")
+    from tests.procs import free_port
+
     plain = _demo(tmp_path / "plain")
-    tls = _demo(tmp_path / "tls", "--secure")
+    # with a bridge: under --secure it is an observer identity of its own (bus.tls)
+    tls = _demo(tmp_path / "tls", "--secure", "--gcs", f"udpout:127.0.0.1:{free_port()}")
     for k in ("samples", "solves", "trigger_times_s", "final_state", "in_terminal_set",
               "bytes_to_vehicle", "bytes_to_controller", "dry_samples"):
         assert tls[k] == plain[k], k
     assert tls["recorded"]["verified"] == plain["recorded"]["verified"] > 0
     assert tls["recorded"]["refused"] == {} and tls["in_terminal_set"]
+    heard = tls["bridges"]["gcs"]["heard"]["auv1"]
+    assert heard["frames"] == tls["recorded"]["verified"]  # the bridge heard every frame
 
 
 def test_secure_acl_keeps_an_insider_account_out(tmp_path: Path) -> None:
