@@ -196,7 +196,8 @@ class VehicleRunner:
             if isinstance(msg, VehicleState) and msg.reason.name in _REPEATED:
                 # A request that follows a lost one goes out more than once (each copy signed
                 # anew, so none is a replay): one answer in a lossy link's round trip is all
-                # it needs. The controller answers the copies from its cache, without a solve.
+                # it needs. The controller answers a request once (twice over the link) and
+                # counts the copies it skips as ``repeats``.
                 for _ in range(self.opts.repeat_retries - 1):
                     copy = self.codec.encode(msg)
                     report.frames_sent += 1
