@@ -278,3 +278,21 @@ def test_a_vehicle_leaving_ends_its_state_not_the_process(fleet, seed_scenario) 
     assert v["runs"] == 2
     refs = [run_inprocess(seed_scenario, "structured", s) for s in (0, 1)]
     assert v["trigger_times_s"] == refs[0].trigger_times_s + refs[1].trigger_times_s
+
+
+def test_one_vehicle_and_its_controller_wait_out_a_router_outage(fleet) -> None:
+    """The one-vehicle processes in client mode (real time x0.2): the router dies mid-run and
+    a new one comes up on the same port; the vehicle goes to failsafe, both wait, the run
+    completes in xi_f and the controller exits only then."""
+    router = fleet.start_router()
+    c = fleet._spawn("controller", ["controller", "--key", str(fleet.key), *fleet.client(),
+                                    "--time-scale", "0.2"])
+    v = fleet._spawn("vehicle", ["vehicle", "--key", str(fleet.key), *fleet.client(),
+                                 "--realtime", "--time-scale", "0.2"])
+    assert _wait_states(fleet.endpoint, 3), v.stderr()
+    os.kill(router.proc.pid, signal.SIGKILL)
+    router.proc.wait(timeout=10)
+    fleet.start_router("router2")
+    vr, cr = fleet.result(v, 60), fleet.result(c, 60)
+    assert vr["samples"] == 45 and vr["failsafe_entries"] >= 1 and vr["in_terminal_set"]
+    assert cr["ended"] and cr["solves"] >= 2
