@@ -85,6 +85,8 @@ class VehicleOptions:
     time_scale: float = 1.0  # real time only: wall seconds per simulated second
     adapt_lead: bool = True  # real time: size the lead from measured round trips
     repeat_retries: int = 2  # frames per retry (and failsafe) request: a lossy link's answer
+    pause_after_s: float | None = None  # real time: a stall this long is a pause (None: the
+    # larger of 1 s and two sample periods of wall clock; 0: never, always catch up)
 
 
 @dataclass
@@ -171,7 +173,9 @@ class VehicleRunner:
         # an answer over an emulated link takes its round trip (wall clock) in lockstep too
         self._timeout_s = max(opts.answer_timeout_s, 1.5 * opts.link.round_trip_s() + 0.5)
         # real time: a wall-clock gap this long behind the schedule is a pause, not a lag
-        self._pause_after_s = max(1.0, 2 * scenario.dt * opts.time_scale)
+        self._pause_after_s = (max(1.0, 2 * scenario.dt * opts.time_scale)
+                               if opts.pause_after_s is None else
+                               opts.pause_after_s or float("inf"))
 
     # -- state -----------------------------------------------------------------------------
     @property
