@@ -13,6 +13,7 @@ from bus.cli import node_seed, scenario_arg, scenario_name
 from controller.cli import add_controller_parser, policies_arg, policy_list, policy_name
 from logs.cli import add_logs_parsers
 from stmpc.bench.cli import add_bench_parser
+from stmpc.bridges.cli import add_bridge_parsers
 from stmpc.demo import add_demo_parser
 from stmpc.fleet_cli import add_fleet_parsers
 from vehicle_sim.cli import add_vehicle_parser
@@ -143,6 +144,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_demo_parser(sub)
     add_logs_parsers(sub)
     add_fleet_parsers(sub)  # fleet-sim, router (#11)
+    add_bridge_parsers(sub)  # foxglove, gcs (#12)
     return p
 
 
