@@ -330,3 +330,34 @@ def test_report_reads_no_file_a_recording_names(tmp_path) -> None:
     finally:
         Path.open = real_open  # type: ignore[method-assign]
     assert str(secret) not in opened and r["samples"] is None
+
+
+# -- a freshly started controller: a state recorded earlier does not open a stream -----------
+
+def test_fresh_controller_refuses_a_state_recorded_earlier(nodes) -> None:
+    import zenoh
+
+    from tests.procs import free_port
+
+    here = f"tcp/127.0.0.1:{free_port()}"
+    key = vehicle_key(nodes)
+    earlier = Codec(system_id=1, key=key, clock=lambda: time.time() - 10.0)  # 10 s ago
+    now = Codec(system_id=1, key=key, link_id=2, clock=time.time)
+    state = VehicleState(0, -45.0, 15.0, -0.5, Mode.WAITING, Reason.START, 0, run_id=7,
+                         request_id=1)
+    answers: queue.Queue[bytes] = queue.Queue()
+    conf = zenoh_config(TransportOptions(listen=(here,)))
+    with quiet_session(conf) as s:
+        s.declare_subscriber(KEYS.trajectory, lambda smp: answers.put(smp.payload.to_bytes()))
+        pub = s.declare_publisher(KEYS.state, congestion_control=zenoh.CongestionControl.BLOCK)
+        c = spawn_node("controller", ["controller", "--key", str(nodes.key), "--connect", here],
+                       nodes.tmp)
+        nodes.children.append(c)
+        wait_matched(pub, 30)
+        pub.put(earlier.encode(state))  # replayed to a fresh controller: refused
+        pub.put(now.encode(dataclasses.replace(state, request_id=2)))  # fresh: answered
+        reply = Codec(system_id=200, key=key, clock=time.time).decode(answers.get(timeout=30))
+        assert isinstance(reply, InputTrajectory) and reply.request_id == 2
+        c.proc.send_signal(signal.SIGINT)
+        cr = nodes.report(c)
+    assert cr["refused"] == {"replay": 1} and cr["trajectories_sent"] == 1
