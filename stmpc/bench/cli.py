@@ -81,10 +81,11 @@ def _fleet(a: argparse.Namespace) -> int:
     if a.overload:
         return _emit(run_overload(sizes[0], a.time_scale, a.lead_ms,
                                   launch_window_s=a.launch_window,
-                                  processes=not a.threads), a.json)
+                                  processes=not a.threads, policy=a.policy), a.json)
     return _emit(run_fleet_bench(sizes, a.time_scale, a.lead_ms,
                                  progress=lambda m: print(m, file=sys.stderr, flush=True),
-                                 launch_window_s=a.launch_window, processes=not a.threads),
+                                 launch_window_s=a.launch_window, processes=not a.threads,
+                                 policy=a.policy),
                  a.json)
 
 
@@ -145,6 +146,8 @@ def add_bench_parser(sub: Any) -> None:
     # #11 fleet benches (stmpc.bench.fleet, stmpc.bench.channel)
     p = bench("fleet", "N vehicles, one fleet controller, a router, real time", _fleet)
     p.add_argument("--vehicles", default="1,16,64,256", help="comma list of fleet sizes")
+    p.add_argument("--policy", default="structured", type=policy_name,
+                   help="the fleet controller's trigger policy")
     p.add_argument("--time-scale", type=positive_float, default=1.0)
     p.add_argument("--lead-ms", type=positive_int, default=200)
     p.add_argument("--launch-window", type=positive_float, default=None, metavar="S",

@@ -112,11 +112,11 @@ def run_fleet_once(vehicles: int, time_scale: float = 1.0, lead_ms: int = 200,
 def run_fleet_bench(vehicles: list[int], time_scale: float = 1.0, lead_ms: int = 200,
                     scenario: str = "seed", progress: Any = None,
                     launch_window_s: float | None = None,
-                    processes: bool = True) -> dict[str, Any]:
+                    processes: bool = True, policy: str = "structured") -> dict[str, Any]:
     runs = []
     for n in vehicles:
         t0 = time.monotonic()
-        r = run_fleet_once(n, time_scale, lead_ms, scenario,
+        r = run_fleet_once(n, time_scale, lead_ms, scenario, policy,
                            launch_window_s=launch_window_s, processes=processes)
         runs.append(r["row"])
         if progress is not None:
@@ -129,13 +129,13 @@ def run_fleet_bench(vehicles: list[int], time_scale: float = 1.0, lead_ms: int =
 
 def run_overload(vehicles: int, time_scale: float, lead_ms: int = 200,
                  scenario: str = "seed", launch_window_s: float | None = None,
-                 processes: bool = True) -> dict[str, Any]:
+                 processes: bool = True, policy: str = "structured") -> dict[str, Any]:
     """Twice the N that holds: goodput against capacity, converged or flagged, recovery.
 
     capacity: the answers per second the controller gave in its busiest 5 s window (5 s of
     the vehicles' clock), its queue full; goodput_of_capacity: the on-time share of those;
     demand: states per second over the run; goodput: on-time answers per second over it."""
-    r = run_fleet_once(vehicles, time_scale, lead_ms, scenario,
+    r = run_fleet_once(vehicles, time_scale, lead_ms, scenario, policy,
                        launch_window_s=launch_window_s, processes=processes)
     c, s = r["controller"], r["sim"]
     tot = c["totals"]
