@@ -13,7 +13,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/stmpc demo
+	$(BIN)/stmpc demo --policy tube
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
