@@ -238,6 +238,8 @@ class Ocp:
         self._u_bar = scenario.limits.input_norm_max
         self._norm2 = self._u_bar**2
         self._P = scenario.P
+        self._q = np.array(scenario.ocp.state_weights)  # cost_of's weights, built once
+        self._r = np.array(scenario.ocp.input_weights)
         self._rho_f = scenario.rho_f
         self._h_max = scenario.terminal_heading_max_rad
         z_max = (scenario.limits.yaw_rate_max_radps + CURRENT_HEADING_MAX) * dt
@@ -322,10 +324,8 @@ class Ocp:
         continuously). The terminal slack's penalty is not part of it."""
         e = path_error(states, self.target)
         u = np.asarray(inputs, dtype=float)
-        q = np.array(self.scenario.ocp.state_weights)
-        r = np.array(self.scenario.ocp.input_weights)
         n = len(u)
-        running = self.dt * (np.sum(e[:n] ** 2 * q) + np.sum(u**2 * r))
+        running = self.dt * (np.sum(e[:n] ** 2 * self._q) + np.sum(u**2 * self._r))
         return float(running + e[n] @ self._P @ e[n])
 
     def initial_guess(self, x0: np.ndarray, current: np.ndarray | None = None) -> WarmStart:
@@ -380,7 +380,7 @@ class Ocp:
         n = self.N
         blocks = v[: width * n].reshape(n, width)
         moved = np.vstack([blocks[shift:], np.repeat(blocks[-1:], shift, axis=0)])
-        return np.r_[moved.ravel(), v[width * n :]]
+        return np.concatenate([moved.ravel(), v[width * n :]])  # np.r_'s result, cheaper
 
     # -- the NLP, for solve and for benchmarks ------------------------------------------------
     @property

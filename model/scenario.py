@@ -13,6 +13,7 @@ from __future__ import annotations
 import math
 import tomllib
 from dataclasses import MISSING, dataclass, field, fields, replace
+from functools import cached_property
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -236,9 +237,18 @@ class Scenario:
     def in_terminal_set(self, x: np.ndarray) -> bool:
         """xi_f = {e^T P e <= rho_f} with |e_heading| <= omega_bar / k3 (the local law
         respects its yaw-rate limit there: Assumption 3's xi_f inside xi)."""
-        e = np.asarray(x, dtype=float) - np.array(self.run.target_state)
+        target, p, rho_f, heading_max = self._terminal_test
+        e = np.asarray(x, dtype=float) - target
         e[2] = (e[2] + math.pi) % (2 * math.pi) - math.pi  # the same pose, the same error
-        return bool(e @ self.P @ e <= self.rho_f and abs(e[2]) <= self.terminal_heading_max_rad)
+        return bool(e @ p @ e <= rho_f and abs(e[2]) <= heading_max)
+
+    @cached_property
+    def _terminal_test(self) -> tuple[np.ndarray, np.ndarray, float, float]:
+        """(target, P, rho_f, heading bound) of :meth:`in_terminal_set`, built once per
+        scenario (it is frozen) instead of per call: the test runs on the controller's hot
+        path and at every vehicle sample (#11 latency). Private copies, never handed out."""
+        return (np.array(self.run.target_state), self.P, self.rho_f,
+                self.terminal_heading_max_rad)
 
     def with_overrides(self, **changes: Any) -> Scenario:
         return replace(self, **changes)

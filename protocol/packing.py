@@ -92,7 +92,7 @@ def quantize(inputs: np.ndarray, box: np.ndarray, norm_max: float) -> tuple[int,
     over = np.flatnonzero(sample_norms(code_values(codes, b)) > norm_max)
     if over.size:
         codes[over] = _pull_inside(codes[over], exact[over], b, norm_max)
-    return tuple(int(c) for c in codes.ravel())
+    return tuple(codes.ravel().tolist())  # Python ints, as int(c) of each gave
 
 
 def _pull_inside(codes: np.ndarray, exact: np.ndarray, box: np.ndarray, norm_max: float
