@@ -8,7 +8,10 @@ with the downlink broadcast, modelled here out of band). A slot carries whole fr
 ``frame_bytes`` in all and ``frames_per_slot`` of them, sent at the slot's start and heard
 ``delay_s`` later (the slot is sized for the transmission, the propagation and the guard).
 Frames that do not fit wait for the owner's next slot (first in, first out); a frame larger
-than a slot can carry is dropped and counted.
+than a slot can carry is dropped and counted. A frame sent with a ``key`` supersedes the one
+of that key still queued at its owner (a latest-value queue, as goby-acomms queues with
+``max_queue: 1, newest_first``): a vehicle's newer state replaces the stale one it would
+otherwise send first, which no answer could use (counted in ``superseded``).
 
 Presets (slot, guard, frame limit) after real modems and their practice:
 - ``goby-10s``: 10 s slots of <= 128 B, the slotting goby-acomms deployments use with the
@@ -100,6 +103,7 @@ class _Queued:
     owner: int
     frame: bytes
     dest: int  # vehicle index for a downlink frame, -1 for the controller
+    key: str | None = None  # a newer frame of the same key replaces this one while queued
 
 
 @dataclass
@@ -120,6 +124,7 @@ class TdmaChannel:
     carried_bytes: int = 0
     slots_used: int = 0
     polls: int = 0
+    superseded: int = 0  # queued frames replaced by a newer one of the same key
 
     def __post_init__(self) -> None:
         self.queues = [deque() for _ in range(self.vehicles + 1)]
@@ -128,11 +133,17 @@ class TdmaChannel:
     def per_cycle(self) -> int:
         return self.profile.uplink_slots + 1
 
-    def send(self, owner: int, frame: bytes, dest: int = -1) -> None:
+    def send(self, owner: int, frame: bytes, dest: int = -1, key: str | None = None) -> None:
         if len(frame) > self.profile.frame_bytes:
             self.dropped += 1  # can never be sent: counted, like any loss
             return
-        self.queues[owner].append(_Queued(owner, frame, dest))
+        q = self.queues[owner]
+        if key is not None:
+            stale = [item for item in q if item.key == key and item.dest == dest]
+            for item in stale:
+                q.remove(item)
+            self.superseded += len(stale)
+        q.append(_Queued(owner, frame, dest, key))
 
     def slot_start(self, slot: int) -> float:
         return slot * self.profile.slot_s

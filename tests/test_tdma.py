@@ -96,3 +96,16 @@ def test_two_vehicles_share_one_channel_to_xi_f(seed_scenario) -> None:
     out = run_shared_channel(seed_scenario, "fixed", [0, 1], PRESETS["short-10k"])
     assert [r["in_terminal_set"] for r in out["runs"]] == [True, True]
     assert out["dropped"] == 0 and out["slots_used"] > 0
+
+
+def test_a_newer_state_supersedes_the_stale_one_still_queued() -> None:
+    ch = TdmaChannel(_profile(), vehicles=2)  # cycle: up0 up1 down (3 s)
+    ch.send(1, b"old-state", key="state")  # vehicle 1 waits for a slot (e.g. none reserved)
+    ch.send(1, b"status")  # unkeyed frames stay in order
+    ch.send(1, b"new-state", key="state")  # its newer state: the old one is of no use now
+    ch.send(2, b"answer-a", dest=0, key="state")  # the same key to another destination stays
+    ch.send(2, b"answer-b", dest=1, key="state")
+    assert ch.superseded == 1
+    assert ch.reserve(1, cycle=0) == 1
+    heard = [(o, f) for _, o, _, f in ch.advance(2.0)]
+    assert heard == [(1, b"status"), (1, b"new-state"), (2, b"answer-a"), (2, b"answer-b")]

@@ -119,14 +119,17 @@ def run_shared_channel(scenario: Scenario, policy: str, seeds: list[int],
             started[i] = True
             out += v.substep()
             for msg in out:
-                channel.send(i, vcodecs[i].encode(msg))
+                # a newer state supersedes a queued older one (its answer would come too late)
+                key = "state" if isinstance(msg, VehicleState) else None
+                channel.send(i, vcodecs[i].encode(msg), key=key)
         pending += channel.advance(now)
         g += 1
     runs = []
     for v in vehicles:
         runs.append({"in_terminal_set": bool(scenario.in_terminal_set(v.history.states[v.k])),
                      "late": v.late, "dry_samples": v.dry_samples})
-    return {"runs": runs, "dropped": channel.dropped, "slots_used": channel.slots_used,
+    return {"runs": runs, "dropped": channel.dropped, "superseded": channel.superseded,
+            "slots_used": channel.slots_used,
             "carried_bytes": channel.carried_bytes, "cycle_s": cycle, "unreserved": unreserved,
             "snapped": sum(c.policy.snapped for c in controllers)}
 
