@@ -217,8 +217,11 @@ def run_controller(scenario: Scenario, transport: TransportOptions, keys: Keys,
 
     session = zenoh.open(zenoh_config(transport))
     try:
+        # REMOTE: the subscriber below (stmpc/<id>/*) matches this key too; without it every
+        # answer was also delivered to our own on_frame, inline in put (#11 latency)
         pub = session.declare_publisher(
-            keys.trajectory, express=True, congestion_control=zenoh.CongestionControl.BLOCK)
+            keys.trajectory, express=True, congestion_control=zenoh.CongestionControl.BLOCK,
+            allowed_destination=zenoh.Locality.REMOTE)
         sender = EmulatedSender(lambda b: pub.put(b, timestamp=session.new_timestamp()),
                                 opts.link, seed=opts.link_seed, time_scale=opts.time_scale)
         session.declare_subscriber(f"stmpc/{keys.vehicle_id}/*", on_frame)
