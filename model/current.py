@@ -21,6 +21,7 @@ import math
 
 import numpy as np
 
+from model.kinematics import rollout
 from model.scenario import Scenario
 
 __all__ = ["enclosing_ball", "prediction_current", "residual_bound", "rollout_current",
@@ -82,28 +83,9 @@ def residual_bound(scenario: Scenario, c_hat: np.ndarray | None, error_bound: fl
 def rollout_current(x0: np.ndarray, inputs: np.ndarray, dt_s: float,
                     current: np.ndarray | None = None) -> np.ndarray:
     """States at the sample instants under x' = R(heading) u + c, c constant (world frame),
-    shape (len(inputs) + 1, 3); the exact step of model.kinematics with alpha = c.
-    Equal to model.kinematics.rollout for c = 0."""
-    inputs = np.asarray(inputs, dtype=float).reshape(-1, 3)
-    c = np.zeros(3) if current is None else np.asarray(current, dtype=float)
-    n = len(inputs)
-    out = np.empty((n + 1, 3))
-    out[0] = x0
-    if n == 0:
-        return out
-    z = (inputs[:, 2] + c[2]) * dt_s
-    out[1:, 2] = np.cumsum(np.concatenate([[x0[2]], z]))[1:]
-    sinc = np.sinc(z / np.pi)
-    half = np.sinc(z / (2 * np.pi))
-    big_s = dt_s * sinc
-    big_c = dt_s * 0.5 * z * half * half
-    bx = big_s * inputs[:, 0] - big_c * inputs[:, 1]
-    by = big_c * inputs[:, 0] + big_s * inputs[:, 1]
-    heading = out[:-1, 2]
-    co, si = np.cos(heading), np.sin(heading)
-    out[1:, 0] = np.cumsum(np.concatenate([[x0[0]], co * bx - si * by + c[0] * dt_s]))[1:]
-    out[1:, 1] = np.cumsum(np.concatenate([[x0[1]], si * bx + co * by + c[1] * dt_s]))[1:]
-    return out
+    shape (len(inputs) + 1, 3): :func:`model.kinematics.rollout` with alpha = c (c = 0 when
+    None)."""
+    return rollout(x0, inputs, dt_s, np.zeros(3) if current is None else current)
 
 
 def rollout_pieces_current(x0: np.ndarray, durations_s: np.ndarray, inputs: np.ndarray,

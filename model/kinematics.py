@@ -72,20 +72,23 @@ def step_exact(
     )
 
 
-def rollout(x0: np.ndarray, inputs: np.ndarray, dt_s: float) -> np.ndarray:
+def rollout(x0: np.ndarray, inputs: np.ndarray, dt_s: float,
+            current: np.ndarray | None = None) -> np.ndarray:
     """Nominal states at the sample instants, shape (len(inputs) + 1, 3).
 
-    Vectorised :func:`step_exact` with alpha = 0: the headings are a running sum, and each
-    sample's position increment depends only on its own start heading, so the sums are taken
-    in the same order as stepping one sample at a time.
+    Vectorised :func:`step_exact` with alpha = 0, or with alpha = ``current`` (a constant
+    world-frame current, the exact step under x' = R(heading) u + c): the headings are a
+    running sum, and each sample's position increment depends only on its own start heading,
+    so the sums are taken in the same order as stepping one sample at a time.
     """
     inputs = np.asarray(inputs, dtype=float).reshape(-1, 3)
+    c = None if current is None else np.asarray(current, dtype=float)
     n = len(inputs)
     out = np.empty((n + 1, 3))
     out[0] = x0
     if n == 0:
         return out
-    z = inputs[:, 2] * dt_s
+    z = (inputs[:, 2] if c is None else inputs[:, 2] + c[2]) * dt_s
     out[1:, 2] = np.cumsum(np.concatenate([[x0[2]], z]))[1:]
     sinc = np.sinc(z / np.pi)
     half = np.sinc(z / (2 * np.pi))
@@ -94,9 +97,12 @@ def rollout(x0: np.ndarray, inputs: np.ndarray, dt_s: float) -> np.ndarray:
     bx = big_s * inputs[:, 0] - big_c * inputs[:, 1]
     by = big_c * inputs[:, 0] + big_s * inputs[:, 1]
     heading = out[:-1, 2]
-    c, s = np.cos(heading), np.sin(heading)
-    out[1:, 0] = np.cumsum(np.concatenate([[x0[0]], c * bx - s * by]))[1:]
-    out[1:, 1] = np.cumsum(np.concatenate([[x0[1]], s * bx + c * by]))[1:]
+    co, si = np.cos(heading), np.sin(heading)
+    dx, dy = co * bx - si * by, si * bx + co * by
+    if c is not None:
+        dx, dy = dx + c[0] * dt_s, dy + c[1] * dt_s
+    out[1:, 0] = np.cumsum(np.concatenate([[x0[0]], dx]))[1:]
+    out[1:, 1] = np.cumsum(np.concatenate([[x0[1]], dy]))[1:]
     return out
 
 

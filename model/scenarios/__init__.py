@@ -1,1 +1,2 @@
-"""Preset scenario files (``seed.toml``), loaded by name with :func:`model.scenario.load_scenario`."""
+"""Preset scenario files (``seed.toml`` ...), loaded by name with
+:func:`model.scenario.load_scenario`."""
