@@ -14,6 +14,7 @@ import stat
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -308,8 +309,15 @@ def test_demo_stopped_removes_its_key_and_children(tmp_path: Path, sig: signal.S
     _, err = demo.communicate(timeout=TIMEOUT_S)
     assert demo.returncode == 130, err
     assert list((tmp_path / "tmp").iterdir()) == []
-    ps = subprocess.run(["ps", "-eo", "args"], capture_output=True, text=True,
-                        check=False).stdout
+    # nothing left running: a child seen right at the demo's exit must be gone within a
+    # bounded wait (see tests/test_two_process.py::test_stopped_demo_leaves_no_process)
+    deadline = time.monotonic() + 10.0
+    while True:
+        ps = subprocess.run(["ps", "-eo", "args"], capture_output=True, text=True,
+                            check=False).stdout
+        if str(keys[0]) not in ps or time.monotonic() > deadline:
+            break
+        threading.Event().wait(0.05)
     assert str(keys[0]) not in ps
 
 
