@@ -22,6 +22,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -315,6 +316,20 @@ def _interrupt(signum: int, frame: Any) -> None:
     raise KeyboardInterrupt  # SIGTERM takes the Ctrl-C path: children stopped, key removed
 
 
+def run_guarded(run: Callable[[], dict[str, Any]]) -> dict[str, Any] | int:
+    """Run a demo with SIGTERM on the Ctrl-C path (children stopped, key removed): its
+    summary, or its exit status once the one line saying why is on stderr."""
+    signal.signal(signal.SIGTERM, _interrupt)
+    try:
+        return run()
+    except DemoFailed as exc:
+        print(f"stmpc: demo: {exc}", file=sys.stderr)
+        return exc.code if exc.code > 0 else 1
+    except KeyboardInterrupt:
+        print("stmpc: demo: interrupted; all processes stopped", file=sys.stderr)
+        return 130
+
+
 def cmd_demo(a: argparse.Namespace) -> int:
     """Exit status: 0 the vehicle ended in xi_f; 1 it did not (one line says so), or a child
     failed (its status if > 0, its stderr shown); 2 bad input (checked when parsed, before any
@@ -327,15 +342,9 @@ def cmd_demo(a: argparse.Namespace) -> int:
         cfg.bridges.append(["foxglove", "--port", str(a.foxglove_port), "--wait-client"])
     if a.gcs:
         cfg.bridges.append(["gcs", *(x for e in a.gcs for x in ("--out", e))])
-    signal.signal(signal.SIGTERM, _interrupt)
-    try:
-        summary = run_demo(cfg)
-    except DemoFailed as exc:
-        print(f"stmpc: demo: {exc}", file=sys.stderr)
-        return exc.code if exc.code > 0 else 1
-    except KeyboardInterrupt:
-        print("stmpc: demo: interrupted; all processes stopped", file=sys.stderr)
-        return 130
+    summary = run_guarded(lambda: run_demo(cfg))
+    if isinstance(summary, int):
+        return summary
     if a.json:
         sys.stdout.write(json.dumps(summary) + "\n")
     else:

@@ -16,7 +16,15 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from stmpc.demo import Child, DemoFailed, _await_ready, _finish, _stop, free_port, spawn_node
+from stmpc.demo import (
+    Child,
+    _await_ready,
+    _finish,
+    _stop,
+    free_port,
+    run_guarded,
+    spawn_node,
+)
 
 __all__ = ["cmd_fleet_demo", "run_fleet_demo"]
 
@@ -79,14 +87,9 @@ def run_fleet_demo(a: argparse.Namespace) -> dict[str, Any]:
 
 
 def cmd_fleet_demo(a: argparse.Namespace) -> int:
-    try:
-        summary = run_fleet_demo(a)
-    except DemoFailed as exc:
-        print(f"stmpc: demo: {exc}", file=sys.stderr)
-        return exc.code if exc.code > 0 else 1
-    except KeyboardInterrupt:
-        print("stmpc: demo: interrupted; all processes stopped", file=sys.stderr)
-        return 130
+    summary = run_guarded(lambda: run_fleet_demo(a))
+    if isinstance(summary, int):
+        return summary
     if a.json:
         sys.stdout.write(json.dumps(summary) + "\n")
     else:
