@@ -18,6 +18,8 @@ import sys
 import threading
 from typing import Any
 
+from bus.args import connect_endpoint, listen_endpoint
+
 __all__ = ["router_config", "run_router"]
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
@@ -61,8 +63,10 @@ def run_router(conf: Any, stop: threading.Event, ready: Any = None) -> dict[str,
 def add_router_parser(sub: Any) -> None:
     r = sub.add_parser("router", help="a Zenoh router (client-mode nodes connect to it)")
     r.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
+                   type=listen_endpoint,
                    help=f"endpoint to listen on (default {DEFAULT_LISTEN}); repeatable")
     r.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
+                   type=connect_endpoint,
                    help="another router to join (router to router); repeatable")
     r.add_argument("--zenoh-config", default=None, metavar="FILE", help="Zenoh JSON5 config")
     r.add_argument("--cfg", action="append", default=None, metavar="KEY=JSON5",

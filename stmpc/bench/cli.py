@@ -10,6 +10,7 @@ from typing import Any
 from bus.args import CliError, output_dir, positive_float, positive_int, probability
 from bus.cli import link_preset, scenario_arg, scenario_name
 from controller.cli import policy_list, policy_name
+from model.tdma import PRESETS as TDMA_PRESETS
 
 __all__ = ["add_bench_parser"]
 
@@ -159,6 +160,7 @@ def add_bench_parser(sub: Any) -> None:
                    help="one size (twice the one that holds): goodput, flags, recovery")
 
     p = bench("channel", "vehicles one TDMA acoustic channel carries to xi_f", _channel)
-    p.add_argument("--preset", default=None, help="a TDMA preset (model.tdma.PRESETS)")
+    p.add_argument("--preset", default=None, choices=sorted(TDMA_PRESETS),
+                   help="a TDMA preset (model.tdma.PRESETS)")
     p.add_argument("--seeds", type=positive_int, default=20)
     p.add_argument("--max-vehicles", type=positive_int, default=32)
