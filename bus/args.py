@@ -85,8 +85,30 @@ class Parser(argparse.ArgumentParser):
         sys.exit(2)
 
 
+PARENT_PID_ENV = "STMPC_PARENT_PID"  # set by stmpc.demo.spawn_node for the nodes it starts
+
+
+def _die_with_parent() -> None:
+    """A node started by a demo or a bench gets SIGTERM when that parent dies, however it dies
+    (Linux PR_SET_PDEATHSIG), so no node outlives the process that owns it. The variable is
+    consumed, so processes this node starts in turn do not inherit it."""
+    pid = os.environ.pop(PARENT_PID_ENV, "")
+    if not pid.isdigit():
+        return
+    try:
+        import ctypes
+
+        if ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM)) != 0:  # 1: SET_PDEATHSIG
+            return
+    except (OSError, AttributeError):
+        return
+    if os.getppid() != int(pid):  # the parent was gone before prctl took hold
+        os.kill(os.getpid(), signal.SIGTERM)  # delivered once the signals are unblocked
+
+
 def run_main(parser: argparse.ArgumentParser, argv: list[str] | None = None) -> int:
     """Parse ``argv``, run the command; the exit status. See the module docstring."""
+    _die_with_parent()
     # A parent (stmpc.demo.spawn_node) may start us with SIGINT/SIGTERM blocked, so that a
     # Ctrl-C cannot fall between fork and its bookkeeping; pending signals arrive here.
     signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})

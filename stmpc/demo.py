@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from bus.args import output_dir, port, positive_float, probability
+from bus.args import PARENT_PID_ENV, output_dir, port, positive_float, probability
 from bus.cli import key_file, link_preset, node_seed, scenario_name
 from controller.cli import policy_name
 from stmpc.bridges.cli import mavlink_endpoint, server_port
@@ -80,6 +80,7 @@ def spawn_node(name: str, args: list[str], workdir: Path,
             stderr=err.open("w"),
             text=True,
             start_new_session=True,  # our own signal handling; the demo forwards Ctrl-C
+            env={**os.environ, PARENT_PID_ENV: str(os.getpid())},  # dies with us (bus.args)
         )
         child = Child(name, proc, err)
         if registry is not None:

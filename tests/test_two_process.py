@@ -146,3 +146,27 @@ def test_demo_fails_with_the_childs_status_and_stderr(tmp_path: Path) -> None:
     assert demo.returncode != 0
     assert "vehicle exited with status -9" in err
     assert _pids_with(str(key)) == []
+
+
+def test_a_demo_killed_with_sigkill_takes_its_nodes_with_it(tmp_path: Path) -> None:
+    """No node outlives the demo, even one killed with no chance to stop its children:
+    each node asks the kernel for SIGTERM when its parent dies (bus.args, PR_SET_PDEATHSIG)."""
+    key = tmp_path / "marker.key"
+    demo = subprocess.Popen([sys.executable, "-m", "stmpc.cli", "demo", "--realtime",
+                             "--out", str(tmp_path / "runs"), "--key", str(key)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    marker = str(key)
+    deadline = time.monotonic() + 60
+    while len(_pids_with(marker)) < 4 and time.monotonic() < deadline:  # demo + 3 nodes
+        try:
+            demo.wait(timeout=0.2)
+            break
+        except subprocess.TimeoutExpired:
+            continue
+    assert demo.poll() is None and len(_pids_with(marker)) >= 4
+    demo.kill()
+    demo.wait(timeout=10)
+    deadline = time.monotonic() + 15.0
+    while _pids_with(marker) and time.monotonic() < deadline:
+        threading.Event().wait(0.05)
+    assert _pids_with(marker) == []
