@@ -22,6 +22,7 @@ from model.current import (
 )
 from model.kinematics import local_law, wrap_angle
 from model.scenario import Scenario
+from model.tracking import rollout_tracked
 from protocol import (
     InputTrajectory,
     Mode,
@@ -97,6 +98,10 @@ class Controller:
         self.plans: dict[int, np.ndarray] = {}  # time_ms -> committed inputs (N, 3)
         self.bounds: dict[int, tuple[float, ...]] = {}  # time_ms -> beta(j dt) relied on
         self.bounds_sub: dict[int, tuple[float, ...]] = {}  # time_ms -> beta per substep
+        self.lead_bounds_sub: dict[int, tuple[float, ...]] = {}  # measured at -> per substep
+        # the last plans sent, by trajectory id: (start_ms, states, inputs sent, flags),
+        # so a tracked lead is predicted against the plan the state says the vehicle runs
+        self._committed: dict[int, tuple[int, np.ndarray, np.ndarray, int]] = {}
 
     @property
     def solves(self) -> int:
@@ -139,7 +144,21 @@ class Controller:
         c_hat = np.array(state.current, dtype=float)
         c_bound = state.current_error_bound
         c_p = prediction_current(s, c_hat, c_bound)
-        x = rollout_pieces_current(measured, *lead, c_p)[-1]
+        tracked = self._tracked_lead(state)
+        if tracked is not None:
+            # over a lead of whole samples the vehicle tracks the closed loop predicted from
+            # this state on the plan it runs (theory 4.6): the plan starts at its end; the
+            # lead's inputs are that prediction's, the reference the vehicle tracks
+            plan_start, p_states, p_inputs, _ = tracked
+            i = (state.time_ms - plan_start) // period
+            n_lead = self.lead_ms // period
+            xs, us = rollout_tracked(measured, p_states[i:i + n_lead + 1],
+                                     p_inputs[i:i + n_lead], s.limits,
+                                     np.array(s.trigger.track_gain), s.dt, c_p)
+            x = xs[-1]
+            lead = (np.full(n_lead, s.dt), us)
+        else:
+            x = rollout_pieces_current(measured, *lead, c_p)[-1]
         # A tracking policy plans inside xi_f too: its vehicle tracks the plan to its end
         # and only then hands over to the local law (cheaper than the local law at once).
         tracks = bool(getattr(self.policy, "tracks", False))
@@ -181,6 +200,8 @@ class Controller:
         residual = residual_bound(s, c_hat, c_bound, tau)
         ctx = TriggerContext(s, states, applied, cost, *lead, current=c_p, residual=residual,
                              soft_terminal=soft)
+        if tracked is not None:  # r(lead) bounds ||alpha - c_p|| over the whole lead
+            ctx = replace(ctx, lead_tracked=True, lead_residual=float(residual[0]))
         decision = self.policy.decide(ctx)
         if decision.interval_samples < self.min_interval:
             # The next measurement cannot come before this plan starts: with one request in
@@ -203,11 +224,37 @@ class Controller:
         self.bounds[start_ms] = decision.bound_m
         if decision.bound_sub:
             self.bounds_sub[start_ms] = decision.bound_sub
+        if decision.lead_bound_sub:
+            self.lead_bounds_sub[state.time_ms] = decision.lead_bound_sub
         next_ms = start_ms + decision.interval_samples * period
         # Rule: the vehicle must be able to run a lead past t_{n+1} while it waits.
         send = min(max(decision.send_samples,
                        decision.interval_samples + self.min_interval), len(applied))
-        return self._trajectory(start_ms, codes[: 3 * send], decision, next_ms)
+        traj = self._trajectory(start_ms, codes[: 3 * send], decision, next_ms)
+        self._committed[traj.trajectory_id] = (start_ms, states, applied[:send],
+                                               int(decision.flags))
+        if len(self._committed) > 8:
+            del self._committed[next(iter(self._committed))]
+        return traj
+
+    def _tracked_lead(self, state: VehicleState
+                      ) -> tuple[int, np.ndarray, np.ndarray, int] | None:
+        """The plan the vehicle tracks over this state's lead, or None where the lead is
+        not tracked (the vehicle's own test, Vehicle._lead_trackable): a lead of whole
+        samples > 0, a state at a sample boundary, in MPC under a TRACK plan of ours whose
+        sent inputs cover the lead."""
+        period = self.scenario.run.period_ms
+        if not self.lead_ms or self.lead_ms % period or state.time_ms % period:
+            return None
+        if state.mode != Mode.MPC:
+            return None
+        plan = self._committed.get(state.trajectory_id)
+        if plan is None or not plan[3] & TrajectoryFlags.TRACK:
+            return None
+        i = (state.time_ms - plan[0]) // period
+        if i < 0 or i + self.lead_ms // period > len(plan[2]):
+            return None
+        return plan
 
     def _quantized_candidate(self, x: np.ndarray, start_ms: int, c_p: np.ndarray
                              ) -> tuple[tuple[int, ...], np.ndarray, np.ndarray, float] | None:

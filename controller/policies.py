@@ -57,6 +57,11 @@ class TriggerContext:
     # r(lead + k dt) >= ||alpha - c_p|| at plan sample k (k = 0..N); None: alpha_bar throughout
     residual: np.ndarray | None = None
     soft_terminal: bool = False  # the plan's x_N is outside xi_f: no decrease can be claimed
+    # A tracked lead (docs/theory.md 4.6): over the lead the vehicle tracks the closed loop
+    # predicted from the measurement (model.tracking.rollout_tracked, inputs lead_inputs)
+    # and the plan starts at its end; lead_residual bounds ||alpha - c_p|| over the lead.
+    lead_tracked: bool = False
+    lead_residual: float = 0.0
 
     def residual_at(self, k: int) -> float:
         """The residual bound over [measurement, plan sample k] (r grows with time)."""
@@ -90,6 +95,8 @@ class TriggerDecision:
     bound_sub: tuple[float, ...] = ()
     # the promise's candidate: the plan rotated up to this plan sample, then the local law
     switch_sample: int | None = None
+    # a tracked lead: the bound on ||x - reference|| at every substep since the measurement
+    lead_bound_sub: tuple[float, ...] = ()
 
 
 class TriggerPolicy(Protocol):
@@ -313,7 +320,9 @@ class StructuredRule:
         return self._choose(ctx, b_pos, b_head, None, _flags(True))
 
     def _choose(self, ctx: TriggerContext, b_pos: np.ndarray, b_head: np.ndarray,
-                beta: np.ndarray | None, flags: TrajectoryFlags) -> TriggerDecision:
+                beta: np.ndarray | None, flags: TrajectoryFlags,
+                cand: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+                ) -> TriggerDecision:
         """The largest m whose rotated candidate (section 4.4 (b)) is feasible and costs at
         most Psi S(m') more than the plan, for every m' <= m, under deviation bounds b_pos,
         b_head (and the joint bound beta on ||(e_pos, e_heading)||, if given) at the samples
@@ -345,10 +354,13 @@ class StructuredRule:
             # The next measurement comes m samples after this one, lead_s before plan time
             # m dt; from it the next plan is predicted over the lead with these same
             # (unrotated) inputs, so a heading error turns into position error meanwhile.
-            bh = float(b_head[m])
-            lead_run = float(run[m] - np.interp(m * s.dt - lead_s, plan_t, run))
-            bp = float(b_pos[m]) + bh * lead_run
-            bj = math.inf if beta is None else float(beta[m]) + bh * lead_run
+            if cand is not None:  # the candidate's start: bounds given (a tracked next lead)
+                bp, bh, bj = float(cand[0][m]), float(cand[1][m]), float(cand[2][m])
+            else:
+                bh = float(b_head[m])
+                lead_run = float(run[m] - np.interp(m * s.dt - lead_s, plan_t, run))
+                bp = float(b_pos[m]) + bh * lead_run
+                bj = math.inf if beta is None else float(beta[m]) + bh * lead_run
             bh = min(bh, bj)
             bp = min(bp, bj)
             kf = np.arange(m, n + 1)
@@ -433,6 +445,7 @@ class TubeRule(StructuredRule):
         z_max = (s.limits.yaw_rate_max_radps + s.disturbance.bound) * s.dt
         self._z = np.linspace(-z_max, z_max, self._TURN_GRID)
         self.last_bound_sub: np.ndarray = np.zeros(0)
+        self.last_lead_sub: np.ndarray = np.zeros(0)
 
     def _sigma_p(self, scale: float, frac: float) -> float:
         """max_z ||I - scale k (frac dt) M(z frac)|| over the admissible turns."""
@@ -446,12 +459,19 @@ class TubeRule(StructuredRule):
                            ) -> np.ndarray:
         """(b_pos, b_head, beta) at every substep of the plan, from b0 at its start, under
         tracking: shape (N * substeps + 1, 3)."""
+        return self.tube(ctx.inputs, [ctx.residual_at(i + 1) for i in range(len(ctx.inputs))],
+                         b0)
+
+    def tube(self, inputs: np.ndarray, residuals: list[float],
+             b0: tuple[float, float, float]) -> np.ndarray:
+        """The recursion of the class docstring over ``inputs`` (one per sample, tracked),
+        residual bound ``residuals[i]`` in sample i, from b0: shape (len * substeps + 1, 3)."""
         s = self.scenario
         lim = s.limits
         dt = s.dt
         k3 = self.gain[2]
         k = self.gain[0]
-        n = len(ctx.inputs)
+        n = len(inputs)
         per = self.substeps
         planar_max = min(lim.surge_max_mps, lim.sway_max_mps)
         fr = np.arange(1, per + 1) / per  # substep fractions of the sample
@@ -459,10 +479,10 @@ class TubeRule(StructuredRule):
         bp, bh, bj = b0
         out = [(bp, bh, bj)]
         for i in range(n):
-            u = ctx.inputs[i]
+            u = inputs[i]
             v = float(np.hypot(u[0], u[1]))
             w = abs(float(u[2]))
-            r = ctx.residual_at(i + 1)
+            r = residuals[i]
             rotated = v <= planar_max + 1e-12 and float(np.linalg.norm(u)) <= (
                 lim.input_norm_max + 1e-12)
             if rotated:
@@ -501,9 +521,17 @@ class TubeRule(StructuredRule):
         h = s.dt / per
         n = len(ctx.inputs)
         lead_sub = round(ctx.lead_s / h)
-        # over the lead (real time) the vehicle runs its current plan open loop while it
-        # waits: the open-loop bound at the plan's start, on the substep grid
-        if lead_sub:
+        self.last_lead_sub = np.zeros(0)
+        if ctx.lead_tracked:
+            # tracked lead (theory 4.6): the vehicle tracks the predicted closed loop from
+            # the measurement on, so the tube of that reference from 0 bounds the start
+            lt = self.tube(ctx.lead_inputs, [ctx.lead_residual] * len(ctx.lead_inputs),
+                           (0.0, 0.0, 0.0))
+            self.last_lead_sub = np.minimum(np.hypot(lt[:, 0], lt[:, 1]), lt[:, 2])
+            b0 = (float(lt[-1, 0]), float(lt[-1, 1]), float(lt[-1, 2]))
+        # over an untracked lead (real time) the vehicle runs its current plan open loop
+        # while it waits: the open-loop bound at the plan's start, on the substep grid
+        elif lead_sub:
             pieces = [np.repeat(u[None, :], round(d / h), axis=0)
                       for d, u in zip(ctx.lead_durations_s, ctx.lead_inputs, strict=True)]
             fine = np.vstack(pieces)
@@ -518,10 +546,18 @@ class TubeRule(StructuredRule):
         b = sub[idx]
         if lead_sub:
             b[0] = (0.0, 0.0, 0.0)
-        d = self._choose(ctx, b[:, 0], b[:, 1], b[:, 2], flags)
+        cand = None
+        if lead_sub and lead_sub % per == 0:
+            # the next lead is tracked too: the next plan starts at the zero-residual closed
+            # loop from the next measurement, within this tube at plan time m dt (the
+            # recursion is nondecreasing in its bounds and r); no heading-to-position term
+            c = sub[np.clip(np.arange(n + 1) * per, 0, len(sub) - 1)]
+            cand = (c[:, 0], c[:, 1], c[:, 2])
+        d = self._choose(ctx, b[:, 0], b[:, 1], b[:, 2], flags, cand=cand)
         last = min(len(sub), (d.interval_samples + math.ceil(ctx.lead_s / s.dt - 1e-9)) * per
                    + 1)
-        return replace(d, bound_sub=tuple(float(v) for v in self.last_bound_sub[:last]))
+        return replace(d, bound_sub=tuple(float(v) for v in self.last_bound_sub[:last]),
+                       lead_bound_sub=tuple(float(v) for v in self.last_lead_sub))
 
 
 def _soft_decision(ctx: TriggerContext, flags: TrajectoryFlags | None = None

@@ -139,17 +139,22 @@ def finish(res: RunResult, scenario: Scenario, vehicle: Vehicle, controller: Con
     res.wall_s = wall_s
     res.promises_voided = controller.promises_voided
     res.bound_checks, res.bound_exceedances = check_bounds(
-        scenario, h, controller.bounds, controller.bounds_sub, vehicle.lead_ms)
+        scenario, h, controller.bounds, controller.bounds_sub, vehicle.lead_ms,
+        lead_bounds_sub=controller.lead_bounds_sub)
     return res
 
 
 def check_bounds(scenario: Scenario, h: VehicleHistory, bounds: dict[int, tuple[float, ...]],
                  bounds_sub: dict[int, tuple[float, ...]], lead_ms: int = 0,
-                 tol: float = 1e-6) -> tuple[int, int]:
+                 tol: float = 1e-6,
+                 lead_bounds_sub: dict[int, tuple[float, ...]] | None = None
+                 ) -> tuple[int, int]:
     """(checked, exceeded): the measured deviation (heading wrapped) against the bound the
     rule relied on, at every sample of every plan with a bound, and at every substep where
     the rule gave one (tube). With a lead the bound's index j counts from the measurement,
-    a lead before the plan's start: the sample check takes the entry a lead later."""
+    a lead before the plan's start: the sample check takes the entry a lead later. Leads of
+    whole samples are tracked (theory 4.6): the plan's substeps are checked too, and every
+    substep of a tracked lead against its own bound (``lead_bounds_sub``, by measurement)."""
     period = scenario.run.period_ms
     shift = -(-lead_ms // period)
     checked = exceeded = 0
@@ -160,9 +165,18 @@ def check_bounds(scenario: Scenario, h: VehicleHistory, bounds: dict[int, tuple[
             continue
         checked += 1
         exceeded += int(h.deviation_m[k] > b[j + shift] + tol)
-    if lead_ms or h.elapsed_sub is None or h.deviation_sub_m is None:
-        return checked, exceeded
     sub_ms = period // scenario.disturbance.substeps
+    if lead_bounds_sub and h.lead_elapsed_sub is not None and \
+            h.lead_deviation_sub_m is not None:
+        for i in range(len(h.lead_deviation_sub_m)):
+            j = int(h.lead_elapsed_sub[i])
+            b = lead_bounds_sub.get((i - j) * sub_ms) if j > 0 else None
+            if not b or j >= len(b):
+                continue
+            checked += 1
+            exceeded += int(h.lead_deviation_sub_m[i] > b[j] + tol)
+    if (lead_ms % period) or h.elapsed_sub is None or h.deviation_sub_m is None:
+        return checked, exceeded
     for i in range(len(h.deviation_sub_m)):
         j = int(h.elapsed_sub[i])
         b = bounds_sub.get((i - j) * sub_ms) if j > 0 else None

@@ -161,7 +161,7 @@ def test_tracking_keeps_the_world_velocity() -> None:
     """The free part: with only a heading error, the rotated input's world velocity is the
     plan's, and with no margin left the feedback spends nothing."""
     from model.scenario import load_scenario
-    from vehicle_sim.tracking import track_input
+    from model.tracking import track_input
 
     s = load_scenario("seed")
     u = np.array([1.6, 1.2, 0.0])  # ||u|| = 2: no margin

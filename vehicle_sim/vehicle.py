@@ -32,7 +32,7 @@ from protocol import (
 from vehicle_sim.buffer import TrajectoryBuffer
 from vehicle_sim.estimator import CurrentEstimator
 from vehicle_sim.plant import Plant, enforce_limits
-from vehicle_sim.tracking import track_input
+from model.tracking import rollout_tracked, track_input
 
 __all__ = ["TRANSITIONS", "Vehicle", "VehicleHistory"]
 
@@ -77,6 +77,9 @@ class VehicleHistory:
     elapsed: np.ndarray
     deviation_sub_m: np.ndarray | None = None  # (samples * substeps + 1,), NaN without a plan
     elapsed_sub: np.ndarray | None = None  # substeps since the plan's start (-1: none)
+    # over a tracked lead: ||x - reference|| and substeps since the measurement (-1: none)
+    lead_deviation_sub_m: np.ndarray | None = None
+    lead_elapsed_sub: np.ndarray | None = None
 
     @classmethod
     def empty(cls, samples: int, substeps: int = 1) -> VehicleHistory:
@@ -88,7 +91,21 @@ class VehicleHistory:
             elapsed=np.full(samples + 1, -1, dtype=np.int32),
             deviation_sub_m=np.full(samples * substeps + 1, np.nan),
             elapsed_sub=np.full(samples * substeps + 1, -1, dtype=np.int32),
+            lead_deviation_sub_m=np.full(samples * substeps + 1, np.nan),
+            lead_elapsed_sub=np.full(samples * substeps + 1, -1, dtype=np.int32),
         )
+
+
+@dataclass(frozen=True)
+class LeadReference:
+    """What a vehicle tracks over a tracked lead (theory 4.6): the closed loop predicted from
+    the state it sent (``model.tracking.rollout_tracked``): states at the lead's sample
+    instants, the inputs between them, the sample the lead starts at, the current c_p."""
+
+    states: np.ndarray
+    inputs: np.ndarray
+    first_k: int
+    current: np.ndarray
 
 
 class Vehicle:
@@ -134,6 +151,11 @@ class Vehicle:
         # c_p of model.current, computed from the fields as sent (the controller does the same)
         self.estimator = CurrentEstimator(scenario)
         self._sent_current: dict[int, np.ndarray] = {}  # time_ms -> c_p of that state
+        # a tracked lead (docs/theory.md 4.6): per state sent, the reference both sides
+        # predict over its lead (states, inputs, first sample); the one tracked now
+        self._sent_start: dict[int, LeadReference] = {}
+        self._lead_ref: LeadReference | None = None
+        self._lead_sample: tuple[LeadReference, int] | None = None  # this sample's, and j
         self._plan_current = np.zeros(3)
         self._plan_inputs: np.ndarray | None = None
         self._nominal = np.zeros(3)  # x_hat at the current substep (for the deviation)
@@ -258,7 +280,42 @@ class Vehicle:
 
     def _request(self, reason: Reason) -> VehicleState:
         self.awaiting_ms = self.time_ms
-        return self._state(reason)
+        trackable = self._lead_trackable()
+        msg = self._state(reason)
+        self._lead_ref = None
+        if trackable:
+            # over a lead of whole samples the vehicle tracks the closed loop predicted from
+            # this state on its plan (no residual); the answer starts at its end (controller:
+            # the same function of the same numbers)
+            assert self._plan is not None and self._plan_inputs is not None
+            j = self.k - self._plan_start_k
+            n = self.lead_ms // self.period_ms
+            xs, us = rollout_tracked(
+                self._sent[msg.time_ms], self._plan[j:j + n + 1], self._plan_inputs[j:j + n],
+                self.scenario.limits, np.array(self.scenario.trigger.track_gain),
+                self.scenario.dt, self._sent_current[msg.time_ms])
+            self._lead_ref = self._sent_start[msg.time_ms] = LeadReference(
+                xs, us, self.k, self._sent_current[msg.time_ms])
+        elif self.plant.j and self.mode == Mode.MPC:
+            # asked within a sample: the rest of it runs the plan's input as it is, which is
+            # what the controller predicts over an untracked lead
+            u = self.buffer.input_at(self.time_ms)
+            if u is not None:
+                self._u = u
+        return msg
+
+    def _lead_trackable(self) -> bool:
+        """Track over this request's lead: a lead of whole samples > 0, asked at a sample
+        boundary, in MPC under a TRACK plan whose inputs cover the lead (the controller
+        applies the same test to the state it receives)."""
+        if not self.lead_ms or self.lead_ms % self.period_ms or self.plant.j:
+            return False
+        if self.mode != Mode.MPC or not self.flags & TrajectoryFlags.TRACK:
+            return False
+        if self._plan is None or self._plan_inputs is None:
+            return False
+        j = self.k - self._plan_start_k
+        return 0 <= j and j + self.lead_ms // self.period_ms <= len(self._plan_inputs)
 
     def begin(self) -> list[VehicleState]:
         """At t = 0: publish the initial state and ask for the first trajectory.
@@ -335,7 +392,13 @@ class Vehicle:
         anchor_ms, durations, prefix = anchor
         self.buffer.load(traj.start_ms, inputs)
         c_p = self._sent_current.get(anchor_ms, np.zeros(3))
-        start_x = rollout_pieces_current(self._sent[anchor_ms], durations, prefix, c_p)[-1]
+        # a tracked lead: the plan starts where its reference ends, and the rest of the
+        # lead (an answer that came early) still tracks that reference
+        self._lead_ref = self._sent_start.get(anchor_ms)
+        if self._lead_ref is not None:
+            start_x = self._lead_ref.states[-1]
+        else:
+            start_x = rollout_pieces_current(self._sent[anchor_ms], durations, prefix, c_p)[-1]
         self._plan = rollout_current(start_x, inputs, self.scenario.dt, c_p)
         self._plan_inputs = inputs
         self._plan_current = c_p
@@ -391,9 +454,25 @@ class Vehicle:
         return []
 
     # -- the sample ------------------------------------------------------------------------
+    def _lead_deviation_sub(self) -> None:
+        """||x - reference|| at this substep of a tracked lead (the reference integrated
+        exactly from its sample's start under its current)."""
+        assert self._lead_sample is not None
+        ref, j = self._lead_sample
+        n = self.plant.substeps
+        within = self.plant.j if self.plant.j else n  # substeps into the sample
+        x_ref = step_exact(ref.states[j], ref.inputs[j], within * self.plant.h_s, ref.current)
+        h = self.history
+        k_start = self.k if self.plant.j else self.k - 1  # the sample these substeps are in
+        i = k_start * n + within
+        if h.lead_deviation_sub_m is not None and h.lead_elapsed_sub is not None and \
+                i < len(h.lead_deviation_sub_m):
+            h.lead_deviation_sub_m[i] = float(np.linalg.norm(state_error(self.plant.x, x_ref)))
+            h.lead_elapsed_sub[i] = j * n + within
+
     def _deviation(self) -> None:
         k = self.k
-        if self._plan is None or self.mode != Mode.MPC:
+        if self._plan is None or self.mode != Mode.MPC or self._lead_sample is not None:
             return
         j = k - self._plan_start_k
         if 0 <= j < len(self._plan):
@@ -404,6 +483,9 @@ class Vehicle:
     def _deviation_sub(self) -> None:
         """||x - x_hat|| (heading wrapped) at this substep, x_hat the plan's nominal state."""
         if self._plan is None or self.mode != Mode.MPC or self._plan_inputs is None:
+            return
+        if self._lead_sample is not None:
+            self._lead_deviation_sub()
             return
         j = self.k - self._plan_start_k
         if not 0 <= j < len(self._plan_inputs):
@@ -419,6 +501,7 @@ class Vehicle:
             h.elapsed_sub[i] = i - self._plan_start_k * self.plant.substeps
 
     def _input(self) -> np.ndarray:
+        self._lead_sample = None  # set by _tracked when this sample tracks a lead reference
         if self.mode == Mode.LOCAL:
             target = np.array(self.scenario.run.target_state)
             return local_law(self.plant.x, self.scenario.K, target, self.current_now())
@@ -449,10 +532,22 @@ class Vehicle:
         """TRACK: the plan's input rotated by the heading error, plus feedback within the
         margin (vehicle_sim.tracking). Not while an answer is awaited over a lead: the
         controller predicts that stretch under the plan's inputs as they are."""
+        ref = self._lead_ref
+        if ref is not None:  # a tracked lead: track its reference
+            j = self.k - ref.first_k
+            if 0 <= j < len(ref.inputs) and (self.awaiting_ms is not None
+                                             or self.k < self._plan_start_k):
+                out, scale, _ = track_input(self.plant.x, ref.states[j], ref.inputs[j],
+                                            self.scenario.limits,
+                                            np.array(self.scenario.trigger.track_gain),
+                                            self.scenario.dt)
+                self.track_scale.append(scale)
+                self._lead_sample = (ref, j)
+                return out
         if not self.flags & TrajectoryFlags.TRACK or self._plan is None:
             return u
-        if self.lead_ms and self.awaiting_ms is not None:
-            return u
+        if self.awaiting_ms is not None and self._lead_ref is None:
+            return u  # an untracked lead: the plan's input as it is (what is predicted)
         j = self.k - self._plan_start_k
         if not 0 <= j < len(self._plan) - 1:
             return u

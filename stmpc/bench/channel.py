@@ -151,7 +151,10 @@ def _reserve(channel: TdmaChannel, i: int, reply: InputTrajectory, offset_ms: in
             t_next = (k + 1) * cycle_ms
             if t_next != reply.next_trigger_ms:
                 reply = replace(reply, next_trigger_ms=t_next)
-            return reply, cycle_ms - j * slot_ms
+            lead = cycle_ms - j * slot_ms
+            # measured at the sample boundary at or before the slot: a lead of whole samples,
+            # which the vehicle tracks (docs/theory.md 4.6); the state waits for its slot
+            return reply, -(-lead // reply.period_ms) * reply.period_ms
     return reply, None
 
 

@@ -12,6 +12,9 @@ At the start of sample j of the plan, with e = x - x_hat_j (heading wrapped):
 
 The trigger rule bounds the deviation this closed loop can reach (controller.policies.
 TubeRule; derivation in docs/theory.md section 4.5). Returns the input and s.
+
+Layer 1 (model): the vehicle applies this law and the controller evaluates the same law to
+predict the vehicle over a tracked lead (``rollout_tracked``, docs/theory.md section 4.6).
 """
 
 from __future__ import annotations
@@ -21,10 +24,10 @@ import math
 import numpy as np
 
 from model.feedback import scales
-from model.kinematics import rotation, state_error
+from model.kinematics import rotation, state_error, step_exact
 from model.scenario import Limits
 
-__all__ = ["scales", "track_input"]  # scales: model.feedback, shared with the rule
+__all__ = ["rollout_tracked", "scales", "track_input"]  # scales: model.feedback
 
 
 def track_input(x: np.ndarray, x_hat: np.ndarray, u_plan: np.ndarray, limits: Limits,
@@ -48,3 +51,21 @@ def track_input(x: np.ndarray, x_hat: np.ndarray, u_plan: np.ndarray, limits: Li
     out = np.array([c * u[0] - si * u[1], si * u[0] + c * u[1], u[2] + d_w])
     out[:2] += s_p * fb[:2]
     return out, s_p, True
+
+
+def rollout_tracked(x0: np.ndarray, plan_states: np.ndarray, plan_inputs: np.ndarray,
+                    limits: Limits, gain: np.ndarray, dt: float,
+                    current: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(states, inputs) of a vehicle tracking a plan from x0 with no residual disturbance:
+    sample j applies ``track_input(x_j, plan_states[j], plan_inputs[j])``, held over the
+    sample, integrated exactly under the constant current; states (len(plan_inputs) + 1, 3)
+    at the sample instants, inputs (len(plan_inputs), 3). What the vehicle is predicted to
+    do over a tracked lead; that prediction is then the reference it tracks (theory 4.6)."""
+    c = np.zeros(3) if current is None else np.asarray(current, dtype=float)
+    states = np.empty((len(plan_inputs) + 1, 3))
+    inputs = np.empty((len(plan_inputs), 3))
+    states[0] = x0
+    for j, u_plan in enumerate(plan_inputs):
+        inputs[j], _, _ = track_input(states[j], plan_states[j], u_plan, limits, gain, dt)
+        states[j + 1] = step_exact(states[j], inputs[j], dt, c)
+    return states, inputs

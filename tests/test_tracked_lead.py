@@ -1,0 +1,43 @@
+"""A tracked lead (docs/theory.md 4.6): over a lead of whole samples the vehicle tracks the
+closed loop both sides predict, and the tube rule's bound over it is checked."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from model.scenario import load_scenario
+from model.tracking import rollout_tracked, track_input
+from stmpc.simulate import run_inprocess
+
+
+@pytest.mark.parametrize("lead_ms", [1000, 2000])
+def test_tracked_lead_converges_within_its_checked_bounds(lead_ms: int) -> None:
+    s = load_scenario("seed")
+    r = run_inprocess(s, "tube", seed=3, lead_ms=lead_ms)
+    assert r.in_terminal_set
+    h = r.history
+    lead_checked = int(np.sum(h.lead_elapsed_sub > 0))
+    assert lead_checked > 0  # the lead's own deviation was measured ...
+    assert r.bound_checks > lead_checked  # ... and checked, with the plans' substeps
+    assert r.bound_exceedances == 0
+    assert r.lyapunov_checks > 0 and r.lyapunov_violations == 0
+    # a certified interval on the approach (the open-loop lead gave none at 2 s)
+    assert r.solves <= 8
+
+
+def test_lead_reference_is_a_rollout_of_its_own_inputs() -> None:
+    """What the vehicle tracks is exactly reproduced by its inputs: tracking it with no
+    residual applies those inputs unchanged (e = 0, no feedback)."""
+    s = load_scenario("seed")
+    rng = np.random.default_rng(7)
+    gain = np.array(s.trigger.track_gain)
+    plan_inputs = rng.uniform(-0.8, 0.8, size=(4, 3))
+    from model.current import rollout_current
+    plan = rollout_current(np.array([-20.0, 5.0, 0.3]), plan_inputs, s.dt)
+    x0 = plan[0] + np.array([0.4, -0.3, 0.2])
+    xs, us = rollout_tracked(x0, plan, plan_inputs, s.limits, gain, s.dt)
+    for j in range(len(us)):
+        u, _, _ = track_input(xs[j], xs[j], us[j], s.limits, gain, s.dt)
+        np.testing.assert_allclose(u, us[j], atol=1e-12)
+    assert float(np.linalg.norm(xs[-1] - plan[-1])) < float(np.linalg.norm(x0 - plan[0]))
