@@ -25,7 +25,8 @@ __all__ = ["add_controller_parser", "controller_main", "policies_arg", "policy_l
 def add_controller_parser(sub: Any) -> argparse.ArgumentParser:
     c = sub.add_parser("controller", help="the remote controller process")
     add_node_flags(c)
-    c.add_argument("--policy", default="structured", type=policy_name)
+    c.add_argument("--policy", default=None, type=policy_name,
+                   help="the trigger rule (default: structured; with --fleet: tube)")
     c.add_argument("--solver", choices=["fast", "ipopt"], default=None)
     c.add_argument("--fixed-interval", type=positive_int, default=None)
     c.add_argument("--lead-ms", type=uint16_ms, default=0,
@@ -51,8 +52,10 @@ def add_controller_parser(sub: Any) -> argparse.ArgumentParser:
     f.add_argument("--prebuild", type=positive_int, default=None, metavar="N",
                    help="build N controllers ahead, before vehicles announce themselves")
     f.add_argument("--processes", action="store_true",
-                   help="solve in one process per worker (the Python around a solve holds "
-                        "the GIL; threads share one core for it)")
+                   help="solve in one process per worker (the default: the Python around a "
+                        "solve holds the GIL; threads share one core for it)")
+    f.add_argument("--threads", action="store_true",
+                   help="solve in threads of this process instead of worker processes")
     c.set_defaults(func=controller_main)
     return c
 
@@ -71,7 +74,8 @@ def controller_main(a: argparse.Namespace) -> int:
     from controller.node import ControllerOptions, run_controller
 
     stop = stop_on_signals()
-    opts = ControllerOptions(policy=a.policy, solver=a.solver, fixed_interval=a.fixed_interval,
+    opts = ControllerOptions(policy=a.policy or "structured", solver=a.solver,
+                             fixed_interval=a.fixed_interval,
                              lead_ms=a.lead_ms, key_path=a.key, unsigned=a.unsigned,
                              exit_on_end=not a.stay, link=link,
                              link_seed=a.link_seed, time_scale=a.time_scale)

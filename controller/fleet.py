@@ -54,13 +54,16 @@ from protocol import (
     load_key,
 )
 
-__all__ = ["FleetOptions", "FleetReport", "bind_ocp", "pop_feasible_first", "run_fleet_controller",
+__all__ = ["DEFAULT_FLEET_POLICY", "FleetOptions", "FleetReport", "bind_ocp", "pop_feasible_first", "run_fleet_controller",
            "set_lead"]
+
+
+DEFAULT_FLEET_POLICY = "tube"  # the project's best sound rule (docs/theory.md)
 
 
 @dataclass(frozen=True)
 class FleetOptions:
-    policy: str = "structured"
+    policy: str = DEFAULT_FLEET_POLICY
     solver: str | None = None
     fixed_interval: int | None = None
     lead_ms: int | None = None  # None: each vehicle's own (the state's lead_ms field)
@@ -73,7 +76,7 @@ class FleetOptions:
     time_scale: float = 1.0
     log_overload: bool = True
     prebuild: int = 0  # Controllers built ahead, before vehicles announce themselves
-    processes: bool = False  # solve in one process per worker (no GIL between them)
+    processes: bool = True  # solve in one process per worker (no GIL between them)
 
 
 @dataclass
@@ -108,6 +111,7 @@ class FleetReport:
     outages: int = 0
     late_at_s: list[float] = field(default_factory=list)  # when each late answer went out
     answered_at_s: list[float] = field(default_factory=list)  # when each answer went out
+    started_at_unix: float = 0.0  # time.time() at t = 0 of late_at_s and answered_at_s
 
     def to_json(self) -> str:
         return json.dumps(asdict(self))
@@ -261,9 +265,11 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
         ctx = multiprocessing.get_context("fork")
         shards = [_Shard(ctx, scenario, opts) for _ in range(workers)]
     admitted = [0]
+    npending = [0]  # vehicles with a request waiting (under cv)
     seq = [0]
     closing = [False]
     t_start = time.monotonic()
+    report.started_at_unix = time.time()
     cpu0 = time.process_time()
 
     def vid_of(key: Any) -> str:
@@ -299,10 +305,17 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
                     continue
                 state, _arrival, due = s.pending
                 s.pending = None
+                npending[0] -= 1
                 s.queued = False
                 s.busy = True
             try:
                 _serve(s, state, due)
+            except Exception as exc:  # noqa: BLE001 - one vehicle's failure is said, not fatal
+                n = s.figures.refused.get("solve_error", 0) + 1
+                s.figures.refused["solve_error"] = n
+                if n == 1 or n % 100 == 0:
+                    print(f"fleet: {s.id}: no answer, the solve failed ({n} so far): "
+                          f"{type(exc).__name__}: {exc}", file=sys.stderr, flush=True)
             finally:
                 with cv:
                     s.busy = False
@@ -317,8 +330,8 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
         seq[0] += 1
         heapq.heappush(heaps[s.shard], (s.pending[2], seq[0], s.id))
         s.queued = True
-        waiting = sum(1 for v in served.values() if v.pending is not None)
-        report.max_queue = max(report.max_queue, waiting)  # vehicles with a request waiting
+        # vehicles with a request waiting
+        report.max_queue = max(report.max_queue, npending[0])
         cv.notify_all()
 
     def _solve(s: _Served, state: VehicleState) -> tuple[Any, Any]:
@@ -326,7 +339,11 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
         if shards:
             reply, rec, viol, checks, err = shards[s.shard].solve(s.id, state, s.lead)
             if err is not None:
-                s.figures.refused["solve_error"] = s.figures.refused.get("solve_error", 0) + 1
+                n = s.figures.refused.get("solve_error", 0) + 1
+                s.figures.refused["solve_error"] = n
+                if n == 1 or n % 100 == 0:  # said, not silently dropped
+                    print(f"fleet: {s.id}: no answer, the solve failed ({n} so far): {err}",
+                          file=sys.stderr, flush=True)
             s.figures.lyapunov_violations, s.figures.lyapunov_checks = viol, checks
             return reply, rec
         if s.controller is None or (state.run_id and s.ctrl_run != state.run_id):
@@ -459,6 +476,9 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
         def forget(s: _Served) -> None:
             with cv:
                 served.pop(s.id, None)
+                if s.pending is not None:
+                    s.pending = None
+                    npending[0] -= 1
             s.token.undeclare()
             s.pub.undeclare()
             s.figures.refused = {**s.figures.refused, **s.codec.refused}
@@ -471,7 +491,7 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
                 return True
             return bool(list(session.info.routers_zid()))
 
-        last_log = time.monotonic()
+        last_log = last_check = time.monotonic()
         logged = (0, 0)
         idle_since: float | None = None
         was_connected = True
@@ -520,10 +540,15 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
                         lead = opts.lead_ms if opts.lead_ms is not None else msg.lead_ms
                         if s.pending is not None:
                             s.figures.coalesced += 1  # superseded before it was served
+                        else:
+                            npending[0] += 1
                         s.pending = (msg, arrival, deadline(msg, arrival, lead))
                         s.lead = lead
                         if not s.busy:  # (queued already: again, under the new deadline;
                             _push(s)    # the older entry finds nothing pending)
+            if kind in ("state", "status") and now - last_check < 0.2:
+                continue  # the checks below every 0.2 s, not per frame (O(N) each)
+            last_check = now
             for s in list(served.values()):
                 if not s.present and now - s.absent_since > opts.forget_after_s and not s.busy:
                     forget(s)
@@ -599,11 +624,12 @@ def fleet_main(a: Any) -> int:
               file=sys.stderr)
         return 2
     stop = stop_on_signals()
-    opts = FleetOptions(policy=a.policy, solver=a.solver, fixed_interval=a.fixed_interval,
+    opts = FleetOptions(policy=a.policy or DEFAULT_FLEET_POLICY, solver=a.solver,
+                        fixed_interval=a.fixed_interval,
                         lead_ms=a.lead_ms or None, key_path=a.key, unsigned=a.unsigned,
                         workers=a.workers or 0, runs=a.runs or 0, until_idle_s=a.until_idle,
                         forget_after_s=a.forget_after, time_scale=a.time_scale,
-                        prebuild=a.prebuild or 0, processes=a.processes)
+                        prebuild=a.prebuild or 0, processes=not a.threads)
     report = run_fleet_controller(scenario, options_from_args(a), opts, stop)
     sys.stdout.write(report.to_json() + "\n")
     return 0

@@ -41,7 +41,22 @@ def _add_demo_vehicles(sub: Any) -> None:
     demo.set_defaults(func=func)
 
 
+def departure(text: str) -> tuple[float, float]:
+    """``type=`` for --depart F@S: 0 < F <= 1, S >= 0."""
+    import argparse
+
+    frac, sep, at = text.partition("@")
+    try:
+        f, s = float(frac), float(at)
+    except ValueError:
+        f = s = float("nan")
+    if not sep or not 0 < f <= 1 or not s >= 0:
+        raise argparse.ArgumentTypeError(f"want F@S with 0 < F <= 1 and S >= 0, got {text!r}")
+    return f, s
+
+
 def add_fleet_sim_parser(sub: Any) -> None:
+    from bus.args import positive_float
     from bus.cli import add_node_flags
     from bus.transport import add_transport_flags
 
@@ -53,10 +68,14 @@ def add_fleet_sim_parser(sub: Any) -> None:
     p.add_argument("--realtime", action="store_true")
     p.add_argument("--time-scale", type=float, default=1.0)
     p.add_argument("--lead-ms", type=int, default=200)
-    p.add_argument("--no-stagger", action="store_true")
-    p.add_argument("--launch-window", type=float, default=None, metavar="S",
-                   help="start the vehicles one after another over S simulated seconds "
-                        "(default: one sample period)")
+    p.add_argument("--no-stagger", action="store_true",
+                   help="start every vehicle at once (real time; the worst case)")
+    p.add_argument("--launch-window", type=positive_float, default=None, metavar="S",
+                   help="real time: start the vehicles one after another over S simulated "
+                        "seconds (default: 5)")
+    p.add_argument("--depart", type=departure, default=None, metavar="F@S",
+                   help="real time: the fraction F of the fleet (evenly spread) stops and "
+                        "leaves S simulated seconds after the first start (e.g. 0.5@15)")
     p.add_argument("--full", action="store_true", help="states and inputs per vehicle")
     add_transport_flags(p, listens=True)
     p.set_defaults(func=fleet_sim_main)
@@ -82,7 +101,7 @@ def fleet_sim_main(a: Any) -> int:
     opts = FleetSimOptions(vehicles=a.vehicles, prefix=a.prefix, first_seed=a.first_seed,
                            realtime=a.realtime, time_scale=a.time_scale, lead_ms=a.lead_ms,
                            key_path=a.key, unsigned=a.unsigned, stagger=not a.no_stagger,
-                           launch_window_s=a.launch_window,
+                           launch_window_s=a.launch_window, depart=a.depart,
                            full=a.full)
     try:
         out = run_fleet_sim(scenario, options_from_args(a), opts, stop)

@@ -7,10 +7,23 @@ seed ``first_seed + i - 1``. One wildcard subscriber per key kind routes frames 
 the key; one heap of the runners' deadlines drives them all.
 
 Start: a vehicle begins when its controller's token is up. In real time the starts are
-staggered over the launch window, one sample period unless ``launch_window_s`` says more
-(vehicle i at (i - 1) / N of it after the first controller appeared, simulated seconds), as
-vehicles launched one after another would be; ``--no-stagger``
-starts them together (the worst case for the controller: every request at the same instant).
+staggered over the launch window, ``DEFAULT_LAUNCH_WINDOW_S`` (5 s) of simulated time unless
+``launch_window_s`` says otherwise (vehicle i at (i - 1) / N of it after the first controller
+appeared), as vehicles launched one after another would be; a window of one sample period is
+the worst case short of ``--no-stagger``, which starts them together (every request at the
+same instant).
+
+Departures (``depart``: fraction f, at S simulated seconds after the first start): every
+vehicle i with floor((i + 1) f) > floor(i f) (an even spread: f = 0.5 is every second one)
+stops there and withdraws its token, as vehicles recovered from the water would; the load on
+the controller falls, which is what the overload benchmark's recovery is measured against.
+A departed vehicle's report says so (``departed``) and is kept out of the totals of those
+that stayed.
+
+Counting: ``retries`` are requests asked again (a RETRY state, counted once however many
+copies went out), split into ``start_retries`` (before the first plan was accepted) and
+``retries_after_start``; ``first_plan_timeouts`` counts vehicles that got no first plan in
+time and were flagged in failsafe (vehicle_sim.runner).
 
 Refused loudly at start-up (one line, exit 2): an id of ours already alive on the bus.
 """
@@ -31,7 +44,10 @@ from model.scenario import Scenario
 from protocol import Message, Reason, VehicleState, VehicleStatus, derive_key, load_key
 from vehicle_sim.runner import VehicleOptions, VehicleRunner
 
-__all__ = ["FleetSimOptions", "fleet_ids", "fleet_sysid", "run_fleet_sim"]
+__all__ = ["DEFAULT_LAUNCH_WINDOW_S", "FleetSimOptions", "fleet_ids", "fleet_sysid",
+           "run_fleet_sim"]
+
+DEFAULT_LAUNCH_WINDOW_S = 5.0  # simulated seconds over which a fleet's vehicles start
 
 
 @dataclass(frozen=True)
@@ -45,7 +61,8 @@ class FleetSimOptions:
     key_path: str | None = None  # the fleet key
     unsigned: bool = False
     stagger: bool = True
-    launch_window_s: float | None = None  # simulated seconds; None: one sample period
+    launch_window_s: float | None = None  # simulated seconds; None: DEFAULT_LAUNCH_WINDOW_S
+    depart: tuple[float, float] | None = None  # (fraction, simulated s after the first start)
     wait_controller_s: float = 30.0
     retries: int = 3
     full: bool = False  # per-vehicle states and inputs in the report
@@ -70,9 +87,12 @@ class _Hosted:
         self.controller_up = False
         self.started = False
         self.start_at: float | None = None
-        self.start_retries = 0
-        self.retries = 0  # RETRY states sent after the first plan was accepted
+        self.start_retries = 0  # RETRY requests before the first plan was accepted
+        self.retries = 0  # RETRY requests after the first plan was accepted
+        self.last_retry = -1  # request_id of the last RETRY counted (copies count once)
         self.scheduled = float("inf")
+        self.departs = False
+        self.departed = False
 
 
 def run_fleet_sim(scenario: Scenario, transport: TransportOptions, opts: FleetSimOptions,
@@ -134,7 +154,9 @@ def run_fleet_sim(scenario: Scenario, transport: TransportOptions, opts: FleetSi
 
             def send(msg: Message, frame: bytes, box: list[_Hosted] = box) -> None:
                 h = box[0]
-                if isinstance(msg, VehicleState) and msg.reason == Reason.RETRY:
+                if (isinstance(msg, VehicleState) and msg.reason == Reason.RETRY
+                        and msg.request_id != h.last_retry):
+                    h.last_retry = msg.request_id
                     if h.runner.vehicle.accepted == 0:
                         h.start_retries += 1  # the first request asked again: not a storm
                     else:
@@ -149,25 +171,35 @@ def run_fleet_sim(scenario: Scenario, transport: TransportOptions, opts: FleetSi
         # after our tokens: a controller that sees them can be heard
         session.liveliness().declare_subscriber("stmpc/*/alive/controller", on_alive,
                                                 history=True)
-        window = scenario.dt if opts.launch_window_s is None else opts.launch_window_s
+        window = DEFAULT_LAUNCH_WINDOW_S if opts.launch_window_s is None else \
+            opts.launch_window_s
         period_s = window * (opts.time_scale if opts.realtime else 0.0)
+        if opts.depart is not None:
+            f = opts.depart[0]
+            for i, h in enumerate(hosted):
+                h.departs = int((i + 1) * f) > int(i * f)
+        depart_at: float | None = None
+        departed_at_unix: float | None = None
         first_up: float | None = None
+        unstarted = len(hosted)  # vehicles not started yet
+        start_heap: list[tuple[float, int]] = []  # (start_at, index) of those with a time
         give_up = time.monotonic() + opts.wait_controller_s
         t0 = time.monotonic()
         while not stop.is_set():
             now = time.monotonic()
             if all(h.runner.done for h in hosted):
                 break
-            waiting = [h for h in hosted if not h.started]
-            if waiting and now > give_up and first_up is None:
-                raise IdentityError(f"no controller for {waiting[0].id} after "
+            if unstarted and now > give_up and first_up is None:
+                waiting = next(h for h in hosted if not h.started)
+                raise IdentityError(f"no controller for {waiting.id} after "
                                     f"{opts.wait_controller_s} s")
             timeout = 0.2
             if heap:
                 timeout = min(timeout, max(0.0, heap[0][0] - now))
-            pending_start = [h.start_at for h in waiting if h.start_at is not None]
-            if pending_start:
-                timeout = min(timeout, max(0.0, min(pending_start) - now))
+            if start_heap:
+                timeout = min(timeout, max(0.0, start_heap[0][0] - now))
+            if depart_at is not None:
+                timeout = min(timeout, max(0.0, depart_at - now))
             try:
                 item = inbox.get(timeout=timeout)
             except queue.Empty:
@@ -189,6 +221,7 @@ def run_fleet_sim(scenario: Scenario, transport: TransportOptions, opts: FleetSi
                             first_up = now
                         offset = (i / len(ids)) * period_s if opts.stagger else 0.0
                         h.start_at = max(now, first_up + offset)
+                        heapq.heappush(start_heap, (h.start_at, i))
                     if h.started:
                         schedule(i)
                 try:
@@ -196,11 +229,24 @@ def run_fleet_sim(scenario: Scenario, transport: TransportOptions, opts: FleetSi
                 except queue.Empty:
                     item = None
             now = time.monotonic()
-            for i, h in enumerate(hosted):
-                if not h.started and h.start_at is not None and now >= h.start_at:
-                    h.started = True
-                    h.runner.start(now)
-                    schedule(i)
+            while start_heap and start_heap[0][0] <= now:
+                _, i = heapq.heappop(start_heap)
+                h = hosted[i]
+                h.started = True
+                unstarted -= 1
+                h.runner.start(now)
+                schedule(i)
+                if depart_at is None and opts.depart is not None:
+                    depart_at = now + opts.depart[1] * (opts.time_scale if opts.realtime
+                                                        else 0.0)
+            if depart_at is not None and now >= depart_at:
+                depart_at = float("inf")  # once
+                departed_at_unix = time.time()
+                for h in hosted:
+                    if h.departs and not h.runner.done:
+                        h.departed = True
+                        h.runner.stopped = True
+                        h.token.undeclare()
             while heap and heap[0][0] <= now:
                 d, i = heapq.heappop(heap)
                 h = hosted[i]
@@ -211,7 +257,8 @@ def run_fleet_sim(scenario: Scenario, transport: TransportOptions, opts: FleetSi
                 schedule(i)
         wall_s = time.monotonic() - t0
         for h in hosted:
-            h.token.undeclare()
+            if not h.departed:
+                h.token.undeclare()
     vehicles = {}
     for i, h in enumerate(hosted):
         r = h.runner.finish() if h.started else None
@@ -220,10 +267,12 @@ def run_fleet_sim(scenario: Scenario, transport: TransportOptions, opts: FleetSi
             continue
         entry = {
             "started": True, "seed": opts.first_seed + i, "sysid": fleet_sysid(i),
+            "departed": h.departed,
             "samples": r.samples, "in_terminal_set": r.in_terminal_set,
             "final_state": r.final_state, "late_trajectories": r.late_trajectories,
-            "retries": h.retries, "start_retries": h.start_retries,
-            "runner_retries": r.retries,
+            "retries": h.start_retries + h.retries, "start_retries": h.start_retries,
+            "retries_after_start": h.retries,
+            "first_plan_timeouts": r.first_plan_timeouts,
             "failsafe_entries": r.failsafe_entries, "dry_samples": r.dry_samples,
             "accepted": r.accepted, "ignored": r.ignored,
             "unmatched_trajectories": r.unmatched_trajectories,
@@ -237,18 +286,26 @@ def run_fleet_sim(scenario: Scenario, transport: TransportOptions, opts: FleetSi
             entry["transitions"] = r.transitions
         vehicles[h.id] = entry
     ran = [v for v in vehicles.values() if v["started"]]
+    stayed = [v for v in ran if not v["departed"]]
     return {
         "vehicles": vehicles,
+        "launch_window_s": window if opts.realtime and opts.stagger else 0.0,
+        "departed_at_unix": departed_at_unix,
         "totals": {
             "vehicles": len(ids),
             "started": len(ran),
-            "in_terminal_set": sum(1 for v in ran if v["in_terminal_set"]),
-            "late_plans": sum(v["late_trajectories"] for v in ran),
-            "retries": sum(v["retries"] for v in ran),
-            "start_retries": sum(v["start_retries"] for v in ran),
-            "failsafe_entries": sum(v["failsafe_entries"] for v in ran),
-            "flagged_failsafe": sum(1 for v in ran if v["failsafe_entries"]),
-            "dry_samples": sum(v["dry_samples"] for v in ran),
+            "departed": len(ran) - len(stayed),
+            # the rest: of the vehicles that stayed to the end of their run
+            "in_terminal_set": sum(1 for v in stayed if v["in_terminal_set"]),
+            "late_plans": sum(v["late_trajectories"] for v in stayed),
+            "retries": sum(v["retries"] for v in stayed),
+            "start_retries": sum(v["start_retries"] for v in stayed),
+            "retries_after_start": sum(v["retries_after_start"] for v in stayed),
+            "failsafe_entries": sum(v["failsafe_entries"] for v in stayed),
+            "flagged_failsafe": sum(1 for v in stayed if v["failsafe_entries"]),
+            "first_plan_timeouts": sum(v["first_plan_timeouts"] for v in stayed),
+            "ended_in_failsafe": sum(1 for v in stayed if v["ended_in_failsafe"]),
+            "dry_samples": sum(v["dry_samples"] for v in stayed),
         },
         "wall_s": wall_s,
         "cpu_s": time.process_time() - cpu0,

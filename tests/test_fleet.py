@@ -22,6 +22,8 @@ from stmpc.demo import Child, free_port, spawn_node
 from stmpc.fleet_sim import fleet_sysid
 from stmpc.simulate import run_inprocess
 
+POLICY = "tube"  # the fleet controller's default rule (controller.fleet.DEFAULT_FLEET_POLICY)
+
 
 class Fleet:
     """A router on a free loopback port and the nodes around it (client mode)."""
@@ -131,7 +133,7 @@ def test_fleet_controller_serves_3_vehicles_equal_to_their_single_runs(fleet, se
     rec = fleet._spawn("recorder", ["record", *fleet.client(), "--out", str(mcap),
                                     "--scenario", "seed", "--print-ready"])
     assert rec.proc.stdout is not None and json.loads(rec.proc.stdout.readline())["ready"]
-    ctrl = fleet.controller("--runs", "3", *(["--processes"] if mode == "processes" else []))
+    ctrl = fleet.controller("--runs", "3", *(["--threads"] if mode == "threads" else []))
     sim = fleet.sim("--vehicles", "3", "--full")
     s, c = fleet.result(sim), fleet.result(ctrl)
     rec.proc.send_signal(signal.SIGINT)
@@ -139,7 +141,7 @@ def test_fleet_controller_serves_3_vehicles_equal_to_their_single_runs(fleet, se
     assert s["totals"]["in_terminal_set"] == 3 and s["totals"]["retries"] == 0
     for i in range(3):
         vid = f"auv{i + 1}"
-        ref = run_inprocess(seed_scenario, "structured", i)
+        ref = run_inprocess(seed_scenario, POLICY, i)
         v = s["vehicles"][vid]
         np.testing.assert_allclose(np.array(v["states"]), ref.history.states, atol=1e-6, rtol=0)
         assert c["vehicles"][vid]["trigger_times_s"] == ref.trigger_times_s
@@ -148,7 +150,7 @@ def test_fleet_controller_serves_3_vehicles_equal_to_their_single_runs(fleet, se
         assert c["vehicles"][vid]["refused"] == {}
     assert c["totals"]["vehicles"] == 3 and c["totals"]["ended"] == 3
     r = report_recording(mcap, figures=False)
-    refs = [run_inprocess(seed_scenario, "structured", i) for i in range(3)]
+    refs = [run_inprocess(seed_scenario, POLICY, i) for i in range(3)]
     assert sorted(r["vehicles"]) == ["auv1", "auv2", "auv3"]
     for i, ref in enumerate(refs):
         assert r["vehicles"][f"auv{i + 1}"]["solves"] == ref.solves
@@ -239,7 +241,7 @@ def test_two_routers_carry_a_fleet_between_sites(fleet, seed_scenario) -> None:
     sim = fleet.sim("--vehicles", "2", "--full")  # on router A
     s, c = fleet.result(sim), fleet.result(ctrl)
     for i in range(2):
-        ref = run_inprocess(seed_scenario, "structured", i)
+        ref = run_inprocess(seed_scenario, POLICY, i)
         v = s["vehicles"][f"auv{i + 1}"]
         np.testing.assert_allclose(np.array(v["states"]), ref.history.states, atol=1e-6, rtol=0)
         assert c["vehicles"][f"auv{i + 1}"]["trigger_times_s"] == ref.trigger_times_s
@@ -272,12 +274,12 @@ def test_a_vehicle_leaving_ends_its_state_not_the_process(fleet, seed_scenario) 
                                     name="second"))
     c = fleet.result(ctrl, 60)
     for out, seed in ((first, 0), (second, 1)):
-        ref = run_inprocess(seed_scenario, "structured", seed)
+        ref = run_inprocess(seed_scenario, POLICY, seed)
         np.testing.assert_allclose(np.array(out["vehicles"]["auv1"]["states"]),
                                    ref.history.states, atol=1e-6, rtol=0)
     v = c["vehicles"]["auv1"]
     assert v["runs"] == 2
-    refs = [run_inprocess(seed_scenario, "structured", s) for s in (0, 1)]
+    refs = [run_inprocess(seed_scenario, POLICY, s) for s in (0, 1)]
     assert v["trigger_times_s"] == refs[0].trigger_times_s + refs[1].trigger_times_s
 
 

@@ -130,7 +130,7 @@ def test_seed_scenario_through_the_router_equals_the_in_process_run(hosts, tmp_p
                       tmp_path, "vehicle")
     s = _result(sim, tmp_path, "vehicle")
     c = _result(ctrl, tmp_path, "controller")
-    ref = run_inprocess(seed_scenario, "structured", 0)
+    ref = run_inprocess(seed_scenario, "tube", 0)  # the fleet default
     v = s["vehicles"]["auv1"]
     np.testing.assert_allclose(np.array(v["states"]), ref.history.states, atol=1e-6, rtol=0)
     assert c["vehicles"]["auv1"]["trigger_times_s"] == ref.trigger_times_s

@@ -27,6 +27,15 @@ Rules (#13, #11):
   state) goes out ``repeat_retries`` (2) times, each copy signed anew: after a loss, one answer
   per round trip is what counts (the first request of each trigger goes out once, so a clean
   link pays nothing).
+* A vehicle that never got its first plan is flagged, not left waiting (#11): once its first
+  request (START) is ``first_plan_periods`` sample periods past the start of the plan it
+  asked for (simulated time; and at least ``answer_timeout_s`` of wall clock after it was
+  sent), or in lockstep once its retries are used up, it enters failsafe
+  (``Vehicle.controller_lost``: the WAITING row of the mode table), counted in
+  ``failsafe_entries`` and ``first_plan_timeouts`` and on its status, and keeps asking with
+  backoff like any vehicle in failsafe; the first plan that comes takes it to MPC. (WAITING
+  and failsafe both hold a zero command: the flag changes what the fleet is told, not what
+  the thrusters do.)
 * Real time, unless ``opts.adapt_lead`` is off (an explicit ``--lead-ms``): the vehicle
   measures each request's round trip (state sent -> answer accepted, wall clock) and sizes its
   lead to ``srtt + 2 rttvar`` (the RFC 6298 estimators; 2, not the RTO's 4, since a lead too
@@ -87,6 +96,8 @@ class VehicleOptions:
     repeat_retries: int = 2  # frames per retry (and failsafe) request: a lossy link's answer
     pause_after_s: float | None = None  # real time: a stall this long is a pause (None: the
     # larger of 1 s and two sample periods of wall clock; 0: never, always catch up)
+    first_plan_periods: int = 3  # no first plan this many periods past its start: failsafe
+    # (0: never; see the module docstring)
 
 
 @dataclass
@@ -117,6 +128,7 @@ class VehicleReport:
     lead_ms: int = 0  # at the end of the run (adaptive in real time)
     round_trip_ms: list[float] = field(default_factory=list)  # wall ms, per answered request
     paused_s: float = 0.0  # real time: wall seconds the process was stopped (not simulated)
+    first_plan_timeouts: int = 0  # times the first plan did not come in time: failsafe
 
     def to_json(self) -> str:
         return json.dumps(asdict(self))
@@ -163,6 +175,8 @@ class VehicleRunner:
         self._srtt: float | None = None
         self._rttvar = 0.0
         self._started_at: float | None = None
+        # the first plan: due by this vehicle time (ms) and wall clock, else failsafe
+        self._first_due: tuple[int, float] | None = None
         # lockstep: when the wait for the outstanding answer ends, and retries used so far
         self._wait_until: float | None = None
         self._tries = 0
@@ -213,6 +227,11 @@ class VehicleRunner:
         if len(self._sent_wall) > 256:
             self._sent_wall.clear()
         self._sent_wall[msg.request_id] = self._clock()
+        if msg.reason.name == "START" and self.opts.first_plan_periods:
+            period = self.vehicle.period_ms
+            start_ms = -(-(msg.time_ms + msg.lead_ms) // period) * period
+            self._first_due = (start_ms + self.opts.first_plan_periods * period,
+                               self._clock() + self.opts.answer_timeout_s)
         if msg.reason.name != "RETRY":
             self._attempt = 0  # a fresh request starts the backoff again
         self._retry_at_ms = msg.time_ms + self._backoff_ms(self._attempt)
@@ -337,7 +356,10 @@ class VehicleRunner:
                 self.publish(v.retry())
                 self._wait_until = now + self._timeout_s
                 return
-            # go on without an answer: the buffer runs dry, failsafe acts
+            # go on without an answer: the buffer runs dry, failsafe acts; a vehicle that
+            # never got its first plan is flagged the same way (it would wait unflagged)
+            if v.mode == Mode.WAITING and v.accepted == 0 and self.opts.first_plan_periods:
+                self._no_first_plan()
         self.publish(v.tick())
         # a new wait (for the request this tick made, or again for the one outstanding)
         self._wait_until = now + self._timeout_s
@@ -356,6 +378,11 @@ class VehicleRunner:
             self.publish(v.substep())
             if v.done:
                 break
+            due = self._first_due
+            if (due is not None and v.mode == Mode.WAITING and v.accepted == 0
+                    and v.time_ms >= due[0] and now >= due[1]):
+                self._no_first_plan()  # (its FAILSAFE_ENTERED request restarts the backoff)
+                continue
             asking = v.awaiting_ms is not None or v.mode == Mode.FAILSAFE
             if not asking:
                 self._retry_at_ms, self._attempt = None, 0
@@ -364,6 +391,12 @@ class VehicleRunner:
                 self._attempt += 1
                 self.report.retries += 1
                 self.publish(v.retry())
+
+    def _no_first_plan(self) -> None:
+        """The first plan did not come in time: enter failsafe (flagged) and keep asking."""
+        self._first_due = None
+        self.report.first_plan_timeouts += 1
+        self.publish(self.vehicle.controller_lost())
 
     # -- the end ---------------------------------------------------------------------------
     def finish(self, wall_s: float | None = None) -> VehicleReport:

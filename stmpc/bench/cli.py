@@ -79,12 +79,16 @@ def _fleet(a: argparse.Namespace) -> int:
         sizes = []
     if not sizes or min(sizes) < 1:
         raise CliError(f"--vehicles {a.vehicles!r}: a comma list of positive integers")
+    def say(m: str) -> None:
+        print(m, file=sys.stderr, flush=True)
+
     if a.overload:
         return _emit(run_overload(sizes[0], a.time_scale, a.lead_ms,
                                   launch_window_s=a.launch_window,
-                                  processes=not a.threads, policy=a.policy), a.json)
-    return _emit(run_fleet_bench(sizes, a.time_scale, a.lead_ms,
-                                 progress=lambda m: print(m, file=sys.stderr, flush=True),
+                                  processes=not a.threads, policy=a.policy,
+                                  depart_s=None if a.no_departure else a.depart_s,
+                                  progress=say), a.json)
+    return _emit(run_fleet_bench(sizes, a.time_scale, a.lead_ms, progress=say,
                                  launch_window_s=a.launch_window, processes=not a.threads,
                                  policy=a.policy),
                  a.json)
@@ -147,17 +151,23 @@ def add_bench_parser(sub: Any) -> None:
     # #11 fleet benches (stmpc.bench.fleet, stmpc.bench.channel)
     p = bench("fleet", "N vehicles, one fleet controller, a router, real time", _fleet)
     p.add_argument("--vehicles", default="1,16,64,256", help="comma list of fleet sizes")
-    p.add_argument("--policy", default="structured", type=policy_name,
-                   help="the fleet controller's trigger policy")
+    p.add_argument("--policy", default="tube", type=policy_name,
+                   help="the fleet controller's trigger policy (default: tube, as the fleet "
+                        "controller's)")
     p.add_argument("--time-scale", type=positive_float, default=1.0)
     p.add_argument("--lead-ms", type=positive_int, default=200)
     p.add_argument("--launch-window", type=positive_float, default=None, metavar="S",
                    help="vehicles start one after another over S simulated seconds "
-                        "(default: one sample period)")
+                        "(default: 5; 1, one sample period, is the burst case)")
     p.add_argument("--threads", action="store_true",
                    help="the fleet controller solves in threads (default: one process each)")
     p.add_argument("--overload", action="store_true",
                    help="one size (twice the one that holds): goodput, flags, recovery")
+    p.add_argument("--depart-s", type=positive_float, default=10.0, metavar="S",
+                   help="--overload: half the fleet leaves S simulated seconds after the "
+                        "first start (the load falls; default 10)")
+    p.add_argument("--no-departure", action="store_true",
+                   help="--overload: nobody leaves")
 
     p = bench("channel", "vehicles one TDMA acoustic channel carries to xi_f", _channel)
     p.add_argument("--preset", default=None, choices=sorted(TDMA_PRESETS),

@@ -2,15 +2,23 @@
 and a router, all on loopback in client mode, real time (x ``time_scale``), the seed scenario,
 disturbance seeds 0..N-1.
 
+Defaults, as a fleet would run: the fleet controller's default trigger rule (``tube``, the
+project's best sound rule, docs/theory.md), solver processes, and the vehicles launched one
+after another over ``DEFAULT_LAUNCH_WINDOW_S`` (5 s) of simulated time (``launch_window_s``;
+a one-period window is the burst case). The set-up is printed on stderr.
+
 Per N, from the processes' own reports: vehicles in xi_f at the end, late plans (accepted
-after their start), retries beyond the first START, failsafe entries, the controller's CPU
-per vehicle-run (its process time / N), the peak RSS of the three processes together, and
-the wall time of the run.
+after their start), retries (every request asked again, the START's included: 0 means no
+request but the first of each trigger went out), failsafe entries, the controller's CPU per
+vehicle-run (its process time / N), the peak RSS of the three processes together, and the
+wall time of the run.
 
 ``--overload``: the same at the given N (twice the N that holds), plus what shows whether the
-fleet collapses or degrades gracefully: goodput (on-time answers per second) against capacity
-(the controller's solves per second of CPU, from its own figures), vehicles converged or
-flagged in failsafe, and when the last late answer came (recovery).
+fleet collapses or degrades gracefully and recovers: goodput (on-time answers per second)
+against capacity (the most answers the controller gave in any 5 s), vehicles converged or
+flagged in failsafe, and recovery once the load falls: half the fleet (every second vehicle)
+leaves ``depart_s`` simulated seconds after the first start; the late answers after that,
+and whether every vehicle that stayed converged and left failsafe.
 """
 
 from __future__ import annotations
@@ -23,8 +31,10 @@ import time
 from pathlib import Path
 from typing import Any
 
+from controller.fleet import DEFAULT_FLEET_POLICY
 from protocol import generate_key
 from stmpc.demo import Child, free_port, spawn_node
+from stmpc.fleet_sim import DEFAULT_LAUNCH_WINDOW_S
 
 __all__ = ["run_fleet_bench", "run_fleet_once"]
 
@@ -52,10 +62,19 @@ def _result(child: Child, timeout_s: float) -> dict[str, Any]:
     return json.loads(out.strip().splitlines()[-1])
 
 
+def describe(vehicles: list[int] | int, time_scale: float, policy: str,
+             launch_window_s: float | None, processes: bool, lead_ms: int) -> str:
+    window = DEFAULT_LAUNCH_WINDOW_S if launch_window_s is None else launch_window_s
+    return (f"fleet: {vehicles} vehicles, x{time_scale}, policy {policy}, launch window "
+            f"{window:g} s (simulated), initial lead {lead_ms} ms (then adaptive), solver "
+            f"{'processes' if processes else 'threads'}")
+
+
 def run_fleet_once(vehicles: int, time_scale: float = 1.0, lead_ms: int = 200,
-                   scenario: str = "seed", policy: str = "structured",
+                   scenario: str = "seed", policy: str = DEFAULT_FLEET_POLICY,
                    stagger: bool = True, launch_window_s: float | None = None,
-                   processes: bool = True) -> dict[str, Any]:
+                   processes: bool = True,
+                   depart: tuple[float, float] | None = None) -> dict[str, Any]:
     """One run; returns the processes' reports (``sim``, ``controller``) and the figures."""
     work = Path(tempfile.mkdtemp(prefix="stmpc-fleet-"))
     key = work / "fleet.key"
@@ -68,19 +87,26 @@ def run_fleet_once(vehicles: int, time_scale: float = 1.0, lead_ms: int = 200,
         assert router.proc.stdout is not None
         if not json.loads(router.proc.stdout.readline() or "{}").get("ready"):
             raise RuntimeError(f"router did not start:\n{router.stderr()}")
-        run_s = (45 + (launch_window_s or 0)) * time_scale  # seed: 45 samples of 1 s
+        window = DEFAULT_LAUNCH_WINDOW_S if launch_window_s is None else launch_window_s
+        run_s = (45 + window) * time_scale  # seed: 45 samples of 1 s
+        # --runs: the END statuses of the vehicles that stay; those that depart withdraw
+        # their tokens, and --until-idle ends the controller once every vehicle has gone
+        stay = vehicles - (0 if depart is None else
+                           sum(1 for i in range(vehicles)
+                               if int((i + 1) * depart[0]) > int(i * depart[0])))
         ctrl = spawn_node("controller", [
             "controller", "--fleet", "--scenario", scenario, "--policy", policy, "--key",
-            str(key), *client, "--runs", str(vehicles), "--time-scale", str(time_scale),
+            str(key), *client, "--runs", str(max(1, stay)), "--time-scale", str(time_scale),
             "--until-idle", "5", "--prebuild", str(vehicles),
-            *(["--processes"] if processes else [])], work, children)  # the lead: each state's own
+            *([] if processes else ["--threads"])], work, children)  # lead: each state's own
         sim_args = ["fleet-sim", "--scenario", scenario, "--key", str(key), *client,
                     "--vehicles", str(vehicles), "--realtime", "--time-scale", str(time_scale),
                     "--lead-ms", str(lead_ms)]
         if not stagger:
             sim_args.append("--no-stagger")
-        if launch_window_s is not None:
-            sim_args += ["--launch-window", str(launch_window_s)]
+        sim_args += ["--launch-window", str(window)]
+        if depart is not None:
+            sim_args += ["--depart", f"{depart[0]}@{depart[1]}"]
         sim = spawn_node("fleet-sim", sim_args, work, children)
         s = _result(sim, run_s * 3 + 120)
         c = _result(ctrl, 60)
@@ -112,16 +138,25 @@ def run_fleet_once(vehicles: int, time_scale: float = 1.0, lead_ms: int = 200,
 def run_fleet_bench(vehicles: list[int], time_scale: float = 1.0, lead_ms: int = 200,
                     scenario: str = "seed", progress: Any = None,
                     launch_window_s: float | None = None,
-                    processes: bool = True, policy: str = "structured") -> dict[str, Any]:
+                    processes: bool = True, policy: str = DEFAULT_FLEET_POLICY,
+                    stagger: bool = True) -> dict[str, Any]:
+    if progress is not None:
+        progress(describe(vehicles, time_scale, policy,
+                          launch_window_s if stagger else 0.0, processes, lead_ms))
     runs = []
     for n in vehicles:
         t0 = time.monotonic()
-        r = run_fleet_once(n, time_scale, lead_ms, scenario, policy,
+        r = run_fleet_once(n, time_scale, lead_ms, scenario, policy, stagger=stagger,
                            launch_window_s=launch_window_s, processes=processes)
         runs.append(r["row"])
         if progress is not None:
+            t = r["sim"]["totals"]
             progress(f"fleet: {n} vehicles x{time_scale}: {r['row']} "
-                     f"({time.monotonic() - t0:.0f} s; controller totals "
+                     f"(start retries {t['start_retries']}, retries after the first plan "
+                     f"{t['retries_after_start']}, first-plan timeouts "
+                     f"{t['first_plan_timeouts']}, lyapunov violations "
+                     f"{r['controller']['totals']['lyapunov_violations']}; "
+                     f"{time.monotonic() - t0:.0f} s; controller totals "
                      f"{r['controller']['totals']}; max queue {r['controller']['max_queue']}; "
                      f"rss MB {r['rss_mb']}; sim cpu {r['sim']['cpu_s']:.1f} s)")
     return {"runs": runs}
@@ -129,14 +164,25 @@ def run_fleet_bench(vehicles: list[int], time_scale: float = 1.0, lead_ms: int =
 
 def run_overload(vehicles: int, time_scale: float, lead_ms: int = 200,
                  scenario: str = "seed", launch_window_s: float | None = None,
-                 processes: bool = True, policy: str = "structured") -> dict[str, Any]:
+                 processes: bool = True, policy: str = DEFAULT_FLEET_POLICY,
+                 stagger: bool = True, depart_s: float | None = 10.0,
+                 progress: Any = None) -> dict[str, Any]:
     """Twice the N that holds: goodput against capacity, converged or flagged, recovery.
 
     capacity: the answers per second the controller gave in its busiest 5 s window (5 s of
     the vehicles' clock), its queue full; goodput_of_capacity: the on-time share of those;
-    demand: states per second over the run; goodput: on-time answers per second over it."""
-    r = run_fleet_once(vehicles, time_scale, lead_ms, scenario, policy,
-                       launch_window_s=launch_window_s, processes=processes)
+    demand: states per second over the run; goodput: on-time answers per second over it.
+    Recovery: half the fleet leaves ``depart_s`` simulated seconds after the first start
+    (None: nobody leaves); the figures of the vehicles that stayed, and the late answers
+    after the departure."""
+    depart = None if depart_s is None else (0.5, depart_s)
+    if progress is not None:
+        progress(describe(vehicles, time_scale, policy,
+                          launch_window_s if stagger else 0.0, processes, lead_ms)
+                 + ("" if depart is None else f"; half the fleet leaves {depart_s:g} s "
+                    "(simulated) after the first start"))
+    r = run_fleet_once(vehicles, time_scale, lead_ms, scenario, policy, stagger=stagger,
+                       launch_window_s=launch_window_s, processes=processes, depart=depart)
     c, s = r["controller"], r["sim"]
     tot = c["totals"]
     answers = tot["trajectories_sent"]
@@ -158,10 +204,15 @@ def run_overload(vehicles: int, time_scale: float, lead_ms: int = 200,
     goodput_busy = (best - late_in) / window
     demand = tot["states"] / run_s
     goodput = on_time / run_s
-    flagged = [v for v in s["vehicles"].values() if v["failsafe_entries"]]
-    neither = [vid for vid, v in s["vehicles"].items()
-               if not v["in_terminal_set"] and not v["failsafe_entries"]]
+    stayed = {vid: v for vid, v in s["vehicles"].items() if not v.get("departed")}
+    flagged = [v for v in stayed.values() if v.get("failsafe_entries")]
+    neither = [vid for vid, v in stayed.items()
+               if not v["in_terminal_set"] and not v.get("failsafe_entries")]
     late_at = c["late_at_s"]
+    # recovery: the controller's times (s after its start) against the departure
+    dep = s.get("departed_at_unix")
+    dep_s = None if dep is None else round(dep - c["started_at_unix"], 3)
+    late_after = None if dep_s is None else [t for t in late_at if t > dep_s]
     return {
         "overload": {
             **r["row"],
@@ -174,15 +225,21 @@ def run_overload(vehicles: int, time_scale: float, lead_ms: int = 200,
             "goodput_of_capacity": round(goodput_busy / capacity, 3) if capacity else None,
             "busiest_window_ends_s": best_t,
             "goodput_of_demand": round(on_time / max(1, tot["states"]), 3),
+            "departed": s["totals"]["departed"],
+            "stayed": len(stayed),
             "converged": s["totals"]["in_terminal_set"],
             "flagged_failsafe": len(flagged),
+            "first_plan_timeouts": s["totals"]["first_plan_timeouts"],
             "neither_converged_nor_flagged": len(neither),
             "neither_detail": [{k: s["vehicles"][vid].get(k) for k in
                                 ("accepted", "samples", "dry_samples", "late_trajectories",
                                  "start_retries", "retries")} for vid in neither[:10]],
-            "recovered_from_failsafe": sum(v.get("recovered", 0) for v in s["vehicles"].values()),
-            "ended_in_failsafe": sum(1 for v in s["vehicles"].values()
-                                     if v.get("ended_in_failsafe")),
+            "recovered_from_failsafe": sum(v.get("recovered", 0) for v in stayed.values()),
+            "ended_in_failsafe": sum(1 for v in stayed.values() if v.get("ended_in_failsafe")),
+            "stayed_not_converged": sum(1 for v in stayed.values()
+                                        if not v["in_terminal_set"]),
+            "departed_at_s": dep_s,
+            "late_answers_after_departure": None if late_after is None else len(late_after),
             "last_late_answer_s": max(late_at) if late_at else None,
             "controller_wall_s": round(c["wall_s"], 2),
             "max_queue": c["max_queue"],
