@@ -1,8 +1,11 @@
 """The controller process: one Zenoh session around a :class:`Controller`.
 
-It blocks on one queue fed by Zenoh's callbacks: no polling loop, no periodic timer. Every
-return from that blocking get is a wake-up and is counted; per trigger it logs one JSON line
-on stderr with the solve time and the interval chosen.
+It blocks on one queue fed by Zenoh's callbacks: no polling loop, no periodic timer. A state
+that finds the controller idle is answered in the callback itself (#11 latency: no thread
+hand-off on the round trip); whatever arrives while it is busy goes through the queue. Every
+answer in the callback and every return from that blocking get with something to do is a
+wake-up and is counted; per trigger it logs one JSON line on stderr with the solve time and
+the interval chosen.
 
 Rules (#13, #11):
 
@@ -59,7 +62,7 @@ from protocol import (
     load_key,
 )
 
-__all__ = ["ControllerOptions", "ControllerReport", "plausible", "run_controller"]
+__all__ = ["ControllerOptions", "ControllerReport", "InlineGate", "plausible", "run_controller"]
 
 
 @dataclass(frozen=True)
@@ -76,6 +79,7 @@ class ControllerOptions:
     link_seed: int = 1
     time_scale: float = 1.0  # of the link emulator, to match a time-scaled real-time vehicle
     vehicle_grace_s: float = 30.0  # wait this long for a vanished vehicle (no END) to return
+    inline_answers: bool = True  # answer an idle controller's state in Zenoh's callback thread
 
 
 @dataclass
@@ -98,6 +102,7 @@ class ControllerReport:
     runs: int = 0
     status_wakeups: int = 0  # wake-ups for a status frame only (LOCAL_ENTERED, END), apart
     repeats: int = 0  # copies of a request already answered (the vehicle repeats retries)
+    inline_answers: int = 0  # states handled in Zenoh's callback thread (the rest: main thread)
 
     def to_json(self) -> str:
         return json.dumps(asdict(self))
@@ -127,6 +132,80 @@ def set_lead(controller: Controller, lead_ms: int, period_ms: int) -> None:
     """Plan from the state predicted ``lead_ms`` ahead (what Controller(lead_ms=) sets)."""
     controller.lead_ms = lead_ms
     controller.min_interval = max(1, -(-lead_ms // period_ms))
+
+
+class InlineGate:
+    """Who handles a frame: Zenoh's callback thread (inline) or the main thread (#11 latency).
+
+    A state that finds the controller idle is answered in the callback itself, one thread
+    hand-off fewer on the round trip; anything else goes through the inbox to the main thread.
+    Rules: one thread at a time handles frames (``busy``); a state never overtakes an item
+    queued before it (``queued`` counts items put and not yet handled); after an answer in
+    the callback, states go through the inbox until the main thread has drained it: Zenoh
+    hands the callback the frames that arrived during a solve only once it returns, one at a
+    time, and only the main thread sees them together to coalesce them (load shed). The main
+    thread re-arms inline answers when a batch leaves nothing queued.
+    """
+
+    def __init__(self, inbox: queue.Queue[tuple[str, Any]], inline: bool = True) -> None:
+        self.inbox = inbox
+        self.inline = inline
+        self._cv = threading.Condition()
+        self.busy = False
+        self.armed = inline
+        self.queued = 0
+        self.closed = False
+
+    def put(self, item: tuple[str, Any]) -> None:
+        """Queue an item for the main thread."""
+        with self._cv:
+            self.queued += 1
+            self.inbox.put(item)
+
+    def take_inline(self, item: tuple[str, Any]) -> bool:
+        """True: the caller handles ``item`` now and then calls :meth:`inline_done`; False:
+        it was queued."""
+        with self._cv:
+            if self.armed and not (self.busy or self.queued or self.closed):
+                self.busy, self.armed = True, False
+                return True
+            self.queued += 1
+            self.inbox.put(item)
+            return False
+
+    def inline_done(self) -> None:
+        with self._cv:
+            self.busy = False
+            self.queued += 1
+            self.inbox.put(("rearm", None))  # wakes the main thread: drain, then re-arm
+            self._cv.notify_all()
+
+    def begin_batch(self, items: list[tuple[str, Any]]) -> None:
+        """Main thread, holding ``items`` taken from the inbox: wait for an inline answer to
+        finish, then take whatever else is queued (appended to ``items``)."""
+        with self._cv:
+            while self.busy:
+                self._cv.wait()
+            self.busy = True
+            while True:
+                try:
+                    items.append(self.inbox.get_nowait())
+                except queue.Empty:
+                    break
+
+    def end_batch(self, handled: int) -> None:
+        with self._cv:
+            self.busy = False
+            self.queued -= handled
+            self.armed = self.inline and not (self.queued or self.closed)
+            self._cv.notify_all()
+
+    def close(self) -> None:
+        """No inline answer from now on; returns when none is running."""
+        with self._cv:
+            self.closed, self.armed = True, False
+            while self.busy:
+                self._cv.wait()
 
 
 def run_controller(scenario: Scenario, transport: TransportOptions, keys: Keys,
@@ -162,17 +241,28 @@ def run_controller(scenario: Scenario, transport: TransportOptions, keys: Keys,
     records: list[Any] = []  # of the controllers of earlier runs
     inbox: queue.Queue[tuple[str, Any]] = queue.Queue()
 
+    gate = InlineGate(inbox, opts.inline_answers)
+    ended = False  # the vehicle's END status was seen
+    answered: list[tuple[int, int]] = []  # (run_id, request_id) of the last answers
+    gone_since: float | None = None
+
     def on_frame(sample: Any) -> None:
         # One subscriber for state and status: they share the vehicle's signing stream, and
         # two subscribers' callbacks may interleave them out of order (refused as replays).
         key = str(sample.key_expr)
-        if key == keys.state:
-            inbox.put(("frame", sample.payload.to_bytes()))
-        elif key == keys.status:
-            inbox.put(("status", sample.payload.to_bytes()))
+        if key == keys.status:
+            gate.put(("status", sample.payload.to_bytes()))
+        elif key == keys.state:
+            item = ("frame", sample.payload.to_bytes())
+            if gate.take_inline(item):  # the controller is idle: answer here (InlineGate)
+                try:
+                    report.inline_answers += 1
+                    handle([item])
+                finally:
+                    gate.inline_done()
 
     def on_vehicle(sample: Any) -> None:
-        inbox.put(("vehicle", sample.kind == zenoh.SampleKind.PUT))
+        gate.put(("vehicle", sample.kind == zenoh.SampleKind.PUT))
 
     def answer(state: VehicleState) -> None:
         nonlocal controller, run_id
@@ -215,6 +305,68 @@ def run_controller(scenario: Scenario, transport: TransportOptions, keys: Keys,
                     rec.interval_samples, "cost": round(rec.cost, 3)}
             print(json.dumps(line), file=sys.stderr, flush=True)
 
+    def handle(items: list[tuple[str, Any]]) -> bool:
+        """Handle one batch of inbox items (or one state, in the callback); True: stop."""
+        nonlocal ended, gone_since
+        items = [item for item in items if item[0] != "rearm"]
+        if not items:
+            return False  # only the main thread's re-arm after an answer in the callback
+        if all(kind in ("status", "ended") for kind, _ in items):
+            report.status_wakeups += 1
+        else:
+            report.wakeups += 1
+        states: list[VehicleState] = []
+        stop_now = False
+        for kind, value in items:
+            if kind == "stop":
+                stop_now = True
+            elif kind == "ended":
+                if value:  # the vehicle's run is over (its END status may have been lost)
+                    ended = True
+                    if gone_since is not None and opts.exit_on_end:
+                        report.ended = stop_now = True
+            elif kind == "vehicle":
+                if value:
+                    gone_since = None
+                elif opts.exit_on_end:
+                    gone_since = time.monotonic()
+                    if ended:
+                        report.ended = stop_now = True
+                if value and len(items) == 1:
+                    report.wakeups -= 1  # the vehicle's arrival is not a wake-up
+            else:
+                report.bytes_received += len(value)
+                try:
+                    msg = (status_codec if kind == "status" else codec).decode(value)
+                except ProtocolError:
+                    continue
+                if kind == "status":
+                    if isinstance(msg, VehicleStatus) and msg.reason == Reason.END:
+                        ended = True
+                        if gone_since is not None and opts.exit_on_end:
+                            report.ended = stop_now = True
+                elif isinstance(msg, VehicleState):
+                    why = plausible(msg, scenario)
+                    ask = (msg.run_id, msg.request_id)
+                    if why is None and msg.request_id and ask in answered:
+                        report.repeats += 1  # a copy of a request: answered already
+                    elif why is None:
+                        states.append(msg)
+                    else:  # counted, never planned from, never coalesced with
+                        refused[why] += 1
+        if stop_now:
+            return True
+        if len(states) > 1:
+            report.coalesced += len(states) - 1
+            print(json.dumps({"overload": {"coalesced": len(states) - 1,
+                                           "coalesced_total": report.coalesced}}),
+                  file=sys.stderr, flush=True)
+        if states:
+            answer(states[-1])
+            answered.append((states[-1].run_id, states[-1].request_id))
+            del answered[:-8]
+        return False
+
     session = zenoh.open(zenoh_config(transport))
     try:
         # REMOTE: the subscriber below (stmpc/<id>/*) matches this key too; without it every
@@ -227,89 +379,35 @@ def run_controller(scenario: Scenario, transport: TransportOptions, keys: Keys,
         session.declare_subscriber(f"stmpc/{keys.vehicle_id}/*", on_frame)
         session.liveliness().declare_subscriber(keys.vehicle_alive, on_vehicle, history=True)
         session.liveliness().declare_subscriber(
-            keys.vehicle_ended, lambda smp: inbox.put(("ended", smp.kind == zenoh.SampleKind.PUT)))
+            keys.vehicle_ended, lambda smp: gate.put(("ended", smp.kind == zenoh.SampleKind.PUT)))
         # Declared after the subscribers: a vehicle that sees this token can be heard.
         token = session.liveliness().declare_token(keys.controller_alive)
 
         def wake_on_stop() -> None:
             stop.wait()
-            inbox.put(("stop", None))
+            gate.put(("stop", None))
 
         stopper = threading.Thread(target=wake_on_stop, daemon=True)
         stopper.start()
         if ready is not None:
             ready.set()
-        ended = False  # the vehicle's END status was seen
-        answered: list[tuple[int, int]] = []  # (run_id, request_id) of the last answers
-        gone_since: float | None = None
         while True:
             timeout = None
             if gone_since is not None:
                 timeout = max(0.0, gone_since + opts.vehicle_grace_s - time.monotonic())
             try:
-                items = [inbox.get(timeout=timeout)]  # the only place the controller waits
+                items = [inbox.get(timeout=timeout)]  # the only place the main thread waits
             except queue.Empty:
                 report.ended = True  # the vehicle did not come back
                 break
-            while True:  # and whatever queued meanwhile: answer only the newest state
-                try:
-                    items.append(inbox.get_nowait())
-                except queue.Empty:
-                    break
-            if all(kind in ("status", "ended") for kind, _ in items):
-                report.status_wakeups += 1
-            else:
-                report.wakeups += 1
-            states: list[VehicleState] = []
-            stop_now = False
-            for kind, value in items:
-                if kind == "stop":
-                    stop_now = True
-                elif kind == "ended":
-                    if value:  # the vehicle's run is over (its END status may have been lost)
-                        ended = True
-                        if gone_since is not None and opts.exit_on_end:
-                            report.ended = stop_now = True
-                elif kind == "vehicle":
-                    if value:
-                        gone_since = None
-                    elif opts.exit_on_end:
-                        gone_since = time.monotonic()
-                        if ended:
-                            report.ended = stop_now = True
-                    if value and len(items) == 1:
-                        report.wakeups -= 1  # the vehicle's arrival is not a wake-up
-                else:
-                    report.bytes_received += len(value)
-                    try:
-                        msg = (status_codec if kind == "status" else codec).decode(value)
-                    except ProtocolError:
-                        continue
-                    if kind == "status":
-                        if isinstance(msg, VehicleStatus) and msg.reason == Reason.END:
-                            ended = True
-                            if gone_since is not None and opts.exit_on_end:
-                                report.ended = stop_now = True
-                    elif isinstance(msg, VehicleState):
-                        why = plausible(msg, scenario)
-                        ask = (msg.run_id, msg.request_id)
-                        if why is None and msg.request_id and ask in answered:
-                            report.repeats += 1  # a copy of a request: answered already
-                        elif why is None:
-                            states.append(msg)
-                        else:  # counted, never planned from, never coalesced with
-                            refused[why] += 1
+            gate.begin_batch(items)  # and whatever queued meanwhile: answer only the newest
+            try:
+                stop_now = handle(items)
+            finally:
+                gate.end_batch(len(items))
             if stop_now:
                 break
-            if len(states) > 1:
-                report.coalesced += len(states) - 1
-                print(json.dumps({"overload": {"coalesced": len(states) - 1,
-                                               "coalesced_total": report.coalesced}}),
-                      file=sys.stderr, flush=True)
-            if states:
-                answer(states[-1])
-                answered.append((states[-1].run_id, states[-1].request_id))
-                del answered[:-8]
+        gate.close()  # no answer in the callback from here on, and none still running
         sender.close(flush_s=(opts.link.delay_s + opts.link.jitter_s) * opts.time_scale + 0.5)
         report.link_dropped = sender.dropped
         with contextlib.suppress(Exception):  # a session in trouble: close says why

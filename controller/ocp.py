@@ -48,7 +48,7 @@ from typing import Any, Self
 import casadi as ca
 import numpy as np
 
-from model.kinematics import local_law, path_error, step_exact, wrap_angle
+from model.kinematics import local_law, path_error, sinc, step_exact, wrap_angle
 from model.scenario import Scenario, ScenarioError
 from protocol import MAX_SAMPLES_PER_FRAME
 
@@ -425,8 +425,8 @@ class Ocp:
         c = np.asarray(current, dtype=float)
         u = np.asarray(u0, dtype=float)
         z = (u[2] + c[2]) * self.dt
-        big_s = self.dt * np.sinc(z / np.pi)
-        half = np.sinc(z / (2 * np.pi))
+        big_s = self.dt * sinc(z / np.pi)
+        half = sinc(z / (2 * np.pi))
         big_c = self.dt * 0.5 * z * half * half
         bx = big_s * u[0] - big_c * u[1]
         by = big_c * u[0] + big_s * u[1]
@@ -709,14 +709,15 @@ def _steps(
     """step_exact (alpha = current, 0 if None) from every row of states (M, 3) with inputs
     (M, 3), vectorized.
 
-    The same closed form as model.kinematics (np.sinc, not the OCP's polynomial), so the check
-    is independent of the transcription; a test holds the two to 1e-12.
+    The same closed form as model.kinematics (its sinc: np.sinc's values, not the OCP's
+    polynomial), so the check is independent of the transcription; a test holds the two to
+    1e-12.
     """
     c = np.zeros(3) if current is None else np.asarray(current, dtype=float)
     mu, nu, om = inputs[:, 0], inputs[:, 1], inputs[:, 2] + c[2]
     z = om * dt
-    big_s = dt * np.sinc(z / np.pi)
-    half = np.sinc(z / (2 * np.pi))
+    big_s = dt * sinc(z / np.pi)
+    half = sinc(z / (2 * np.pi))
     big_c = dt * 0.5 * z * half * half
     bx = big_s * mu - big_c * nu
     by = big_c * mu + big_s * nu

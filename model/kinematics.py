@@ -19,6 +19,7 @@ __all__ = [
     "rollout",
     "rollout_pieces",
     "rotation",
+    "sinc",
     "state_error",
     "step_exact",
     "wrap_angle",
@@ -36,12 +37,27 @@ def f(x: np.ndarray, u: np.ndarray) -> np.ndarray:
     return rotation(float(x[2])) @ np.asarray(u, dtype=float)
 
 
+_EPS = float(np.finfo(np.float64).eps)
+
+
+def sinc(x: np.ndarray | float) -> np.ndarray | np.float64:
+    """np.sinc(x) = sin(pi x) / (pi x), by numpy's own arithmetic (y = pi x, a zero y
+    replaced by float64 eps, then sin(y) / y; numpy < 2.1 put 1e-20 before the product,
+    which also gives exactly 1 at x = 0), without np.sinc's per-call overhead. Same values
+    as np.sinc bit for bit (tests/test_kinematics.py holds them to it)."""
+    y = np.pi * x
+    if isinstance(y, float):  # a Python float or np.float64 scalar
+        return np.sin(y if y else _EPS) / (y if y else _EPS)
+    y = np.where(y, y, _EPS)
+    return np.sin(y) / y
+
+
 def planar_turn_integrals(rate_radps: float, h_s: float) -> tuple[float, float]:
     """(S, C) = (int_0^h cos(w s) ds, int_0^h sin(w s) ds), smooth through w = 0."""
     z = rate_radps * h_s
-    sinc = np.sinc(z / np.pi)  # sin(z)/z
-    half = np.sinc(z / (2 * np.pi))  # sin(z/2)/(z/2)
-    return float(h_s * sinc), float(h_s * 0.5 * z * half * half)
+    sinc_z = sinc(z / np.pi)  # sin(z)/z
+    half = sinc(z / (2 * np.pi))  # sin(z/2)/(z/2)
+    return float(h_s * sinc_z), float(h_s * 0.5 * z * half * half)
 
 
 def step_exact(
@@ -88,21 +104,27 @@ def rollout(x0: np.ndarray, inputs: np.ndarray, dt_s: float,
     out[0] = x0
     if n == 0:
         return out
+    # running sums from x0, as cumsum(concatenate([[x0_i], increments])) adds them
+    sums = np.empty((3, n + 1))
+    sums[:, 0] = out[0]
     z = (inputs[:, 2] if c is None else inputs[:, 2] + c[2]) * dt_s
-    out[1:, 2] = np.cumsum(np.concatenate([[x0[2]], z]))[1:]
-    sinc = np.sinc(z / np.pi)
-    half = np.sinc(z / (2 * np.pi))
-    big_s = dt_s * sinc
+    sums[2, 1:] = z
+    np.cumsum(sums[2], out=sums[2])
+    sinc_z = sinc(z / np.pi)
+    half = sinc(z / (2 * np.pi))
+    big_s = dt_s * sinc_z
     big_c = dt_s * 0.5 * z * half * half
     bx = big_s * inputs[:, 0] - big_c * inputs[:, 1]
     by = big_c * inputs[:, 0] + big_s * inputs[:, 1]
-    heading = out[:-1, 2]
+    heading = sums[2, :-1]
     co, si = np.cos(heading), np.sin(heading)
     dx, dy = co * bx - si * by, si * bx + co * by
     if c is not None:
         dx, dy = dx + c[0] * dt_s, dy + c[1] * dt_s
-    out[1:, 0] = np.cumsum(np.concatenate([[x0[0]], dx]))[1:]
-    out[1:, 1] = np.cumsum(np.concatenate([[x0[1]], dy]))[1:]
+    sums[0, 1:] = dx
+    sums[1, 1:] = dy
+    np.cumsum(sums[:2], axis=1, out=sums[:2])
+    out[1:] = sums[:, 1:].T
     return out
 
 

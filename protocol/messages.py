@@ -80,6 +80,7 @@ class TrajectoryFlags(IntFlag):
 _ALL_FLAGS = int(TrajectoryFlags.DUAL_MODE | TrajectoryFlags.EVENT_CHECK
                  | TrajectoryFlags.SOFT_TERMINAL | TrajectoryFlags.TRACK)
 _UINT8 = 0xFF
+_INT_ONLY = {int}
 _INT8_MAX = 0x7F  # int8 fields use [-127, 127], symmetric
 
 
@@ -98,19 +99,21 @@ def _set(obj: Any, name: str, value: Any) -> None:
 
 def _uint(obj: Any, name: str, maximum: int, minimum: int = 0) -> None:
     value = getattr(obj, name)
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
-        raise InvalidMessage(name, f"expected an integer, got {value!r}")
-    value = int(value)
+    if type(value) is not int:  # a plain int is kept as it is (int(v) is v): no ABC check
+        if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+            raise InvalidMessage(name, f"expected an integer, got {value!r}")
+        value = int(value)
+        _set(obj, name, value)
     if not minimum <= value <= maximum:
         raise InvalidMessage(name, f"{value} is outside [{minimum}, {maximum}]")
-    _set(obj, name, value)
 
 
 def _float32(obj: Any, name: str) -> None:
     value = getattr(obj, name)
-    if isinstance(value, bool) or not isinstance(value, numbers.Real):
-        raise InvalidMessage(name, f"expected a number, got {value!r}")
-    value = float(value)
+    if type(value) is not float:
+        if isinstance(value, bool) or not isinstance(value, numbers.Real):
+            raise InvalidMessage(name, f"expected a number, got {value!r}")
+        value = float(value)
     if not math.isfinite(value):
         raise InvalidMessage(name, f"{value} is not finite")
     try:
@@ -122,6 +125,8 @@ def _float32(obj: Any, name: str) -> None:
 
 def _enum(obj: Any, name: str, kind: type[IntEnum]) -> None:
     value = getattr(obj, name)
+    if type(value) is kind:  # kind(member) is that member
+        return
     try:
         _set(obj, name, kind(value))
     except (ValueError, TypeError):
@@ -245,11 +250,12 @@ class InputTrajectory:
         _uint(self, "run_id", _UINT32)
         _uint(self, "request_id", _UINT16)
         flags = self.flags
-        if isinstance(flags, bool) or not isinstance(flags, numbers.Integral):
-            raise InvalidMessage("flags", f"expected TrajectoryFlags, got {flags!r}")
-        if int(flags) & ~_ALL_FLAGS:
-            raise InvalidMessage("flags", f"unknown bits in 0x{int(flags):02x}")
-        _set(self, "flags", TrajectoryFlags(int(flags)))
+        if type(flags) is not TrajectoryFlags or int(flags) & ~_ALL_FLAGS:
+            if isinstance(flags, bool) or not isinstance(flags, numbers.Integral):
+                raise InvalidMessage("flags", f"expected TrajectoryFlags, got {flags!r}")
+            if int(flags) & ~_ALL_FLAGS:
+                raise InvalidMessage("flags", f"unknown bits in 0x{int(flags):02x}")
+            _set(self, "flags", TrajectoryFlags(int(flags)))
         self._check_codes()
         self._check_times()
 
@@ -263,7 +269,7 @@ class InputTrajectory:
             raise InvalidMessage("codes", f"length {len(codes)} is not a multiple of 3")
         if len(codes) // 3 > MAX_SAMPLES_PER_FRAME:
             raise TrajectoryTooLong(len(codes) // 3, MAX_SAMPLES_PER_FRAME)
-        if codes and not all(type(c) is int for c in codes):  # numpy ints and such
+        if codes and set(map(type, codes)) != _INT_ONLY:  # numpy ints and such
             for i, code in enumerate(codes):
                 if isinstance(code, bool) or not isinstance(code, numbers.Integral):
                     raise InvalidMessage(f"codes[{i}]", f"expected an integer, got {code!r}")

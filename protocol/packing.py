@@ -34,9 +34,15 @@ __all__ = ["code_values", "dequantize", "quantize", "sample_norms"]
 
 def _check_box(box: np.ndarray) -> np.ndarray:
     b = np.asarray(box, dtype=np.float64)
-    if b.shape != (3,) or not np.all(np.isfinite(b)) or not np.all(b > 0):
+    if b.shape != (3,) or not (np.isfinite(b).all() and (b > 0).all()):
         raise LocalProtocolError(f"box must be 3 positive finite bounds, got {box!r}")
     return b
+
+
+def _values(codes: np.ndarray, box: np.ndarray) -> np.ndarray:
+    """:func:`code_values` of int codes for a checked box (no checks, the same arithmetic:
+    np.minimum(np.maximum(.)) is np.clip's definition, the float product the same)."""
+    return np.minimum(np.maximum(codes * (box / CODE_MAX), -box), box)
 
 
 def code_values(codes: np.ndarray, box: np.ndarray) -> np.ndarray:
@@ -46,8 +52,7 @@ def code_values(codes: np.ndarray, box: np.ndarray) -> np.ndarray:
     the decoder's checks. Rule: the result is clipped to the box, because ``127 * (box / 127)``
     can exceed ``box`` by one ulp; the clip moves nothing else.
     """
-    b = _check_box(box)
-    return np.clip(np.asarray(codes, dtype=np.float64) * (b / CODE_MAX), -b, b)
+    return _values(np.asarray(codes, dtype=np.float64), _check_box(box))
 
 
 def sample_norms(values: np.ndarray) -> np.ndarray:
@@ -82,46 +87,70 @@ def quantize(inputs: np.ndarray, box: np.ndarray, norm_max: float) -> tuple[int,
     u = np.asarray(inputs, dtype=np.float64)
     if u.ndim != 2 or u.shape[1] != 3:
         raise LocalProtocolError(f"inputs must have shape (n, 3), got {u.shape}")
-    if not np.all(np.isfinite(u)):
+    if not np.isfinite(u).all():
         raise LocalProtocolError("inputs contain a non-finite value")
     if not (np.isfinite(norm_max) and norm_max > 0):
         raise LocalProtocolError(f"norm_max must be positive and finite, got {norm_max!r}")
     b = _check_box(box)
     exact = u / (b / CODE_MAX)
     codes = np.clip(np.rint(exact), -CODE_MAX, CODE_MAX).astype(np.int64)
-    over = np.flatnonzero(sample_norms(code_values(codes, b)) > norm_max)
+    over = np.flatnonzero(sample_norms(_values(codes, b)) > norm_max)
     if over.size:
         codes[over] = _pull_inside(codes[over], exact[over], b, norm_max)
     return tuple(codes.ravel().tolist())  # Python ints, as int(c) of each gave
+
+
+_STEPS = np.arange(4)[None, :, None]  # 0..3 one-code steps, broadcast over (rows, steps, 3)
 
 
 def _pull_inside(codes: np.ndarray, exact: np.ndarray, box: np.ndarray, norm_max: float
                  ) -> np.ndarray:
     """Step codes toward zero until each sample's norm is <= norm_max (guarantees 2, 3).
 
-    Rows are the samples over the norm, stepped together: per step, each row still over the
-    norm moves one code of its largest-magnitude candidate one LSB toward zero, preferring a
+    Rows are the samples over the norm. Each row still over the norm moves, one step at a
+    time, one code of its largest-magnitude candidate one LSB toward zero, preferring a
     component rounded away from zero and not yet stepped, then any nonzero one not yet
     stepped, then any nonzero one (ties go to the first component).
+
+    The first two tiers never see a magnitude change (a component leaves them when it is
+    stepped), so their order is fixed up front: rounded-outward components by magnitude,
+    then the other nonzero ones by magnitude (a stable sort keeps ties on the first
+    component). All of a row's up to 3 such steps are tried at once and the first that
+    lands inside is kept; the rare row still outside after them (an input outside the norm
+    ball) goes on one step at a time in :func:`_pull_rest`.
     """
     c = codes.copy()
     outward = np.abs(c) > np.abs(exact)  # rounded away from zero
-    stepped = np.zeros(c.shape, dtype=bool)
+    tier = np.where(outward, 0, np.where(c != 0, 1, 2))
+    order = np.lexsort((-np.abs(_values(c, box)), tier))
+    rank = np.argsort(order, axis=1)  # each component's place in its row's step order
+    eligible = tier < 2
+    trials = c[:, None, :] - np.sign(c)[:, None, :] * (
+        (rank[:, None, :] < _STEPS) & eligible[:, None, :])  # (rows, 0..3 steps, 3)
+    m = len(c)
+    inside = ~(sample_norms(_values(trials.reshape(-1, 3), box)).reshape(m, 4) > norm_max)
+    rows = np.arange(m)
+    out = trials[rows, np.argmax(inside, axis=1)]
+    rest = np.flatnonzero(~inside[:, -1])
+    if rest.size:
+        out[rest] = _pull_rest(trials[rest, -1], box, norm_max)
+    return out
+
+
+def _pull_rest(codes: np.ndarray, box: np.ndarray, norm_max: float) -> np.ndarray:
+    """Rows whose every nonzero component has been stepped once and that are still over the
+    norm: step the largest-magnitude nonzero component (the first of equals) one code toward
+    zero until inside."""
+    c = codes.copy()
     rows = np.arange(len(c))
     while True:
-        active = sample_norms(code_values(c, box)) > norm_max
+        active = sample_norms(_values(c, box)) > norm_max
         if not active.any():
             return c
-        nonzero = c != 0
-        candidates = outward & ~stepped
-        fallback = nonzero & ~stepped
-        candidates = np.where(candidates.any(axis=1, keepdims=True), candidates,
-                              np.where(fallback.any(axis=1, keepdims=True), fallback, nonzero))
-        magnitude = np.where(candidates, np.abs(code_values(c, box)), -1.0)
+        magnitude = np.where(c != 0, np.abs(_values(c, box)), -1.0)
         i = np.argmax(magnitude, axis=1)
         r = rows[active]
         c[r, i[active]] -= np.sign(c[r, i[active]])
-        stepped[r, i[active]] = True
 
 
 def dequantize(codes: tuple[int, ...], box: np.ndarray) -> np.ndarray:
@@ -133,6 +162,6 @@ def dequantize(codes: tuple[int, ...], box: np.ndarray) -> np.ndarray:
     c = np.asarray(codes, dtype=np.int64)
     if c.ndim != 1 or c.size % 3:
         raise LocalProtocolError(f"codes must be a flat sequence of 3n ints, got {c.shape}")
-    if c.size and np.max(np.abs(c)) > CODE_MAX:
+    if c.size and (c.max() > CODE_MAX or c.min() < -CODE_MAX):
         raise LocalProtocolError("codes must be in [-127, 127]")
-    return code_values(c.reshape(-1, 3), box)
+    return _values(c.reshape(-1, 3).astype(np.float64), _check_box(box))

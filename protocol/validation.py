@@ -8,14 +8,14 @@ bound that the inputs must respect, and the longest trajectory the receiver acce
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from .errors import InvalidContent, LocalProtocolError
 from .messages import MAX_SAMPLES_PER_FRAME, InputTrajectory, Message
-from .packing import code_values, sample_norms
+from .packing import _check_box, _values, sample_norms
 
 __all__ = ["NORM_TOLERANCE", "ContentLimits", "check_content"]
 
@@ -37,6 +37,8 @@ class ContentLimits:
     box: tuple[float, float, float]
     norm_max: float
     max_count: int = MAX_SAMPLES_PER_FRAME
+    # the box as checked floats, built once, not per received frame (no part of eq or repr)
+    _box_array: np.ndarray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         box = tuple(float(b) for b in np.asarray(self.box, dtype=np.float64).ravel())
@@ -52,6 +54,9 @@ class ContentLimits:
             )
         object.__setattr__(self, "box", box)
         object.__setattr__(self, "norm_max", float(self.norm_max))
+        box_array = _check_box(np.array(box, dtype=np.float64))
+        box_array.setflags(write=False)
+        object.__setattr__(self, "_box_array", box_array)
 
     @classmethod
     def from_limits(cls, limits: Any, max_count: int = MAX_SAMPLES_PER_FRAME) -> ContentLimits:
@@ -67,10 +72,10 @@ def check_content(message: Message, limits: ContentLimits | None) -> None:
         raise InvalidContent(
             "count", f"{message.count} samples, at most {limits.max_count} accepted")
     if message.count:
-        values = code_values(np.reshape(message.codes, (-1, 3)), np.asarray(limits.box))
-        norms = sample_norms(values)
-        worst = int(np.argmax(norms))
-        if norms[worst] > limits.norm_max * (1 + NORM_TOLERANCE):
+        codes = np.array(message.codes, dtype=np.float64).reshape(-1, 3)
+        norms = sample_norms(_values(codes, limits._box_array))  # code_values, box checked
+        if norms.max() > limits.norm_max * (1 + NORM_TOLERANCE):
+            worst = int(np.argmax(norms))
             raise InvalidContent(
                 f"codes[{3 * worst}:{3 * worst + 3}]",
                 f"sample {worst} has norm {norms[worst]:.6g} > norm_max {limits.norm_max:g}",
