@@ -280,8 +280,10 @@ def run_controller(scenario: Scenario, transport: TransportOptions, keys: Keys,
             reply = controller.on_state(state)
             if reply is None:
                 return
-            reply = replace(reply, target_system=target, run_id=state.run_id,
-                            request_id=state.request_id)
+            if (reply.target_system, reply.run_id, reply.request_id) != (
+                    target, state.run_id, state.request_id):  # not named yet: name it
+                reply = replace(reply, target_system=target, run_id=state.run_id,
+                                request_id=state.request_id)
             out = codec.encode(reply)
         except Exception as exc:  # noqa: BLE001 - no state may stop the controller
             refused["unanswerable"] += 1

@@ -235,6 +235,7 @@ class Ocp:
         self.dt = dt = scenario.dt
         self.target = np.array(scenario.run.target_state, dtype=float)
         self._box = scenario.limits.box
+        self._K = scenario.K  # the local gain, built once (Scenario.K makes a new array)
         self._u_bar = scenario.limits.input_norm_max
         self._norm2 = self._u_bar**2
         self._P = scenario.P
@@ -336,7 +337,7 @@ class Ocp:
         inputs = np.empty((self.N, 3))
         states[0] = x0
         for k in range(self.N):
-            u = local_law(states[k], self.scenario.K, self.target, c)
+            u = local_law(states[k], self._K, self.target, c)
             u = u / max(1.0, float(np.max(np.abs(u) / self._box)))
             u = u / max(1.0, math.sqrt(float(u @ u) / self._norm2))
             inputs[k] = u
@@ -365,7 +366,7 @@ class Ocp:
         states[: keep + 1] = previous.states[shift:]
         inputs[:keep] = previous.inputs[shift:]
         for k in range(keep, n):
-            inputs[k] = local_law(states[k], self.scenario.K, self.target, c)
+            inputs[k] = local_law(states[k], self._K, self.target, c)
             states[k + 1] = step_exact(states[k], inputs[k], self.dt, c)
         mult = previous.multipliers if previous.multipliers is not None else self._last_multipliers
         shifted = None
@@ -377,10 +378,15 @@ class Ocp:
         return WarmStart(states, inputs, shifted)
 
     def _shift_stages(self, v: np.ndarray, width: int, shift: int) -> np.ndarray:
+        """Stages [shift, N) moved to the front, the last stage repeated behind them, the tail
+        past the N stages kept: copies only (the result vstack/np.r_ gave, cheaper)."""
         n = self.N
-        blocks = v[: width * n].reshape(n, width)
-        moved = np.vstack([blocks[shift:], np.repeat(blocks[-1:], shift, axis=0)])
-        return np.concatenate([moved.ravel(), v[width * n :]])  # np.r_'s result, cheaper
+        keep = width * (n - shift)
+        out = np.empty(len(v))
+        out[:keep] = v[width * shift : width * n]
+        out[keep : width * n] = np.tile(v[width * (n - 1) : width * n], shift)
+        out[width * n :] = v[width * n :]
+        return out
 
     # -- the NLP, for solve and for benchmarks ------------------------------------------------
     @property

@@ -39,7 +39,7 @@ from .messages import (
     VehicleStatus,
     saturate,
 )
-from .packing import dequantize, quantize
+from .packing import dequantize, quantize, quantize_values
 from .validation import ContentLimits
 from .wire import wire_size
 
@@ -62,6 +62,7 @@ __all__ = [
     "wire_size",
     # packing
     "quantize",
+    "quantize_values",
     "dequantize",
     # keys
     "generate_key",

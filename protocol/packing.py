@@ -29,7 +29,7 @@ import numpy as np
 from .errors import LocalProtocolError
 from .messages import CODE_MAX
 
-__all__ = ["code_values", "dequantize", "quantize", "sample_norms"]
+__all__ = ["code_values", "dequantize", "quantize", "quantize_values", "sample_norms"]
 
 
 def _check_box(box: np.ndarray) -> np.ndarray:
@@ -84,6 +84,13 @@ def quantize(inputs: np.ndarray, box: np.ndarray, norm_max: float) -> tuple[int,
     LocalProtocolError
         Non-finite inputs, a wrong shape, or bad bounds.
     """
+    return quantize_values(inputs, box, norm_max)[0]
+
+
+def quantize_values(inputs: np.ndarray, box: np.ndarray, norm_max: float
+                    ) -> tuple[tuple[int, ...], np.ndarray]:
+    """(:func:`quantize`, its :func:`dequantize`): the codes and the values they stand for,
+    shape (n, 3), without turning the codes back into an array. Same arguments and errors."""
     u = np.asarray(inputs, dtype=np.float64)
     if u.ndim != 2 or u.shape[1] != 3:
         raise LocalProtocolError(f"inputs must have shape (n, 3), got {u.shape}")
@@ -94,10 +101,12 @@ def quantize(inputs: np.ndarray, box: np.ndarray, norm_max: float) -> tuple[int,
     b = _check_box(box)
     exact = u / (b / CODE_MAX)
     codes = np.clip(np.rint(exact), -CODE_MAX, CODE_MAX).astype(np.int64)
-    over = np.flatnonzero(sample_norms(_values(codes, b)) > norm_max)
+    values = _values(codes, b)
+    over = np.flatnonzero(sample_norms(values) > norm_max)
     if over.size:
         codes[over] = _pull_inside(codes[over], exact[over], b, norm_max)
-    return tuple(codes.ravel().tolist())  # Python ints, as int(c) of each gave
+        values[over] = _values(codes[over], b)
+    return tuple(codes.ravel().tolist()), values  # Python ints, as int(c) of each gave
 
 
 _STEPS = np.arange(4)[None, :, None]  # 0..3 one-code steps, broadcast over (rows, steps, 3)

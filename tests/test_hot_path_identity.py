@@ -24,6 +24,7 @@ from protocol import (
     VehicleState,
     dequantize,
     quantize,
+    quantize_values,
 )
 from protocol.messages import CODE_MAX
 from protocol.packing import code_values, sample_norms
@@ -140,6 +141,8 @@ def test_quantize_gives_the_previous_codes_over_many_random_inputs() -> None:
         codes = quantize(u, box, norm_max)
         assert codes == _ref_quantize(u, box, norm_max)
         assert all(type(c) is int for c in codes)
+        same, values = quantize_values(u, box, norm_max)  # codes and their dequantize
+        assert same == codes and np.array_equal(values, dequantize(codes, box))
         outside += int(np.any(sample_norms(u) > norm_max))
     assert outside > 1000  # the cases did reach the pull-inside path, outside the ball too
 
@@ -228,3 +231,22 @@ def test_message_fast_paths_keep_the_checks() -> None:
         InputTrajectory(1, 0, 100, 100, TrajectoryFlags.NONE, 0, (1, True, 3))
     with pytest.raises(InvalidMessage):
         InputTrajectory(1, 0, 100, 100, TrajectoryFlags.NONE, 0, (1, 2, 128))
+
+
+def test_warm_start_stage_shift_is_the_previous_copy() -> None:
+    from controller.ocp import Ocp
+
+    def ref(v, width, shift, n):
+        blocks = v[: width * n].reshape(n, width)
+        moved = np.vstack([blocks[shift:], np.repeat(blocks[-1:], shift, axis=0)])
+        return np.concatenate([moved.ravel(), v[width * n:]])
+
+    class Stub:
+        N = 30
+
+    rng = np.random.default_rng(4)
+    for width, extra in ((6, 4), (4, 1)):
+        for shift in range(1, 31):
+            v = rng.normal(size=width * 30 + extra)
+            assert np.array_equal(Ocp._shift_stages(Stub(), v, width, shift),
+                                  ref(v, width, shift, 30))
