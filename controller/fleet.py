@@ -12,6 +12,17 @@ Scheduling (rules, stated once):
   the newest is answered (the older ones are superseded: counted as ``coalesced``). An answer
   published after its deadline is counted as ``late``; both are reported per vehicle, in the
   totals, and on stderr once a second while they grow (``fleet: overload ...``).
+- Admission: a vehicle is told a controller is there (its controller token, which it waits
+  for before it begins its run) at a bounded rate: a token bucket of ``admit_rate`` vehicles
+  per second (``ADMIT_PER_WORKER_S``, 32 per worker, unless set), bursts of an eighth of a
+  second's worth; the others wait in the order they announced themselves. Every first
+  request is a cold solve with under a second to its deadline, so a fleet launched at once
+  (hundreds of STARTs in one period) would otherwise ask for more than the workers can
+  answer in time; the vehicles started together also re-plan together (the trigger rule's
+  intervals are alike), and a late first plan inflates that vehicle's measured round trip,
+  so its lead, for the rest of its run. A vehicle not yet admitted has not begun its run (it
+  waits, as a vehicle waits for its controller). The wait is counted (``admission_waits``,
+  ``admission_wait_max_s``, ``admission_wait_mean_s``) and said on stderr.
 - A vehicle's token going away suspends its state; a vehicle not back within
   ``forget_after_s`` is forgotten (its figures are kept in the report). A new run_id on the
   same id starts a fresh Controller. The process ends only when told: a signal, ``runs`` END
@@ -25,6 +36,7 @@ around it does not). See docs and /README "Fleet".
 
 from __future__ import annotations
 
+import collections
 import copy
 import heapq
 import json
@@ -59,6 +71,8 @@ __all__ = ["DEFAULT_FLEET_POLICY", "FleetOptions", "FleetReport", "bind_ocp", "p
 
 
 DEFAULT_FLEET_POLICY = "tube"  # the project's best sound rule (docs/theory.md)
+# Admission: vehicles per second per worker (docs/fleet.md has what was measured).
+ADMIT_PER_WORKER_S = 32.0
 
 
 @dataclass(frozen=True)
@@ -76,6 +90,8 @@ class FleetOptions:
     time_scale: float = 1.0
     log_overload: bool = True
     prebuild: int = 0  # Controllers built ahead, before vehicles announce themselves
+    admit_rate: float = 0.0  # vehicles admitted per second (0: ADMIT_PER_WORKER_S per
+    # worker; see the module docstring, "Admission")
     processes: bool = True  # solve in one process per worker (no GIL between them)
 
 
@@ -88,6 +104,8 @@ class VehicleFigures:
     solves: int = 0
     trajectories_sent: int = 0
     coalesced: int = 0
+    repeats: int = 0  # copies of a request in service or answered already
+    covered: int = 0  # retries that came while an answer was being solved: it answers them
     late: int = 0
     ended: bool = False
     refused: dict[str, int] = field(default_factory=dict)
@@ -109,6 +127,9 @@ class FleetReport:
     rss_mb: float = 0.0
     wall_s: float = 0.0
     outages: int = 0
+    admission_waits: int = 0  # vehicles that waited for a start slot
+    admission_wait_max_s: float = 0.0
+    admission_wait_mean_s: float = 0.0
     late_at_s: list[float] = field(default_factory=list)  # when each late answer went out
     answered_at_s: list[float] = field(default_factory=list)  # when each answer went out
     started_at_unix: float = 0.0  # time.time() at t = 0 of late_at_s and answered_at_s
@@ -229,6 +250,8 @@ class _Served:
         self.lock = threading.Lock()  # the codec (decode in the loop, encode in a worker)
         self.pending: tuple[VehicleState, float, float] | None = None  # state, arrival, due
         self.busy = False
+        self.serving: tuple[int, int] | None = None  # (run_id, request_id) being solved
+        self.answered: collections.deque[tuple[int, int]] = collections.deque(maxlen=8)
         self.queued = False
         self.present = True
         self.absent_since = 0.0
@@ -237,6 +260,7 @@ class _Served:
         self.shard = 0
         self.ctrl_run = 0  # the run its Controller serves (thread mode)
         self.figures = VehicleFigures(vehicle_id)
+        self.built_at = 0.0
 
 
 def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: FleetOptions,
@@ -306,6 +330,7 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
                 state, _arrival, due = s.pending
                 s.pending = None
                 npending[0] -= 1
+                s.serving = (state.run_id, state.request_id)
                 s.queued = False
                 s.busy = True
             try:
@@ -318,6 +343,9 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
                           f"{type(exc).__name__}: {exc}", file=sys.stderr, flush=True)
             finally:
                 with cv:
+                    if s.serving is not None:
+                        s.answered.append(s.serving)
+                    s.serving = None
                     s.busy = False
                     if s.pending is not None and not s.queued:
                         _push(s)
@@ -414,6 +442,10 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
             ready.set()
 
         building: set[str] = set()
+        admitting: collections.deque[_Served] = collections.deque()  # built, no token yet
+        admit_rate = opts.admit_rate or ADMIT_PER_WORKER_S * workers
+        bucket = {"tokens": max(1.0, admit_rate / 8), "at": time.monotonic()}
+        waits: list[float] = []  # s between built and admitted, where it waited
         build_q: queue.Queue[str] = queue.Queue()
         spares: list[Controller] = []
 
@@ -456,14 +488,14 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
         def serve(vid: str, controller: Controller) -> None:
             """Its Controller is built: publisher, codec, and the token the vehicle waits for."""
             building.discard(vid)
-            ctrl_key = f"stmpc/{vid}/alive/controller"
             key = None if fleet_key is None else derive_key(fleet_key, vid)
             codec = Codec(system_id=CONTROLLER_SYSID, key=key, clock=time.time,
                           require_signed=key is not None, limits=limits)
             pub = session.declare_publisher(f"stmpc/{vid}/trajectory", express=True,
                                             congestion_control=zenoh.CongestionControl.BLOCK)
-            token = session.liveliness().declare_token(ctrl_key)
-            s = _Served(vid, controller, codec, pub, token)
+            s = _Served(vid, controller, codec, pub, None)
+            s.built_at = time.monotonic()
+            admitting.append(s)
             s.shard = admitted[0] % workers  # round robin: its worker (and process) for good
             admitted[0] += 1
             old = report.vehicles.get(vid)
@@ -472,6 +504,23 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
             with cv:
                 served[vid] = s
             report.vehicles[vid] = s.figures
+            pump()
+
+        def pump() -> None:
+            """Declare the tokens of waiting vehicles as fast as the bucket allows."""
+            now = time.monotonic()
+            burst = max(1.0, admit_rate / 8)
+            bucket["tokens"] = min(burst, bucket["tokens"] + (now - bucket["at"]) * admit_rate)
+            bucket["at"] = now
+            while admitting and bucket["tokens"] >= 1.0:
+                s = admitting.popleft()
+                if served.get(s.id) is not s:
+                    continue  # forgotten meanwhile
+                s.token = session.liveliness().declare_token(f"stmpc/{s.id}/alive/controller")
+                bucket["tokens"] -= 1.0
+                waited = now - s.built_at
+                if waited > 0.05:
+                    waits.append(waited)
 
         def forget(s: _Served) -> None:
             with cv:
@@ -479,7 +528,8 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
                 if s.pending is not None:
                     s.pending = None
                     npending[0] -= 1
-            s.token.undeclare()
+            if s.token is not None:
+                s.token.undeclare()
             s.pub.undeclare()
             s.figures.refused = {**s.figures.refused, **s.codec.refused}
             if s.controller is not None:  # (in process mode the shard's figures are kept)
@@ -497,7 +547,7 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
         was_connected = True
         while True:
             try:
-                kind, vid, value, arrival = events.get(timeout=0.2)
+                kind, vid, value, arrival = events.get(timeout=0.02 if admitting else 0.2)
             except queue.Empty:
                 kind = "tick"
             now = time.monotonic()
@@ -514,6 +564,7 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
                         s.present = True
                 elif s is not None:
                     s.present, s.absent_since = False, now
+
             elif kind in ("state", "status"):
                 s = served.get(vid)
                 if s is None:
@@ -538,14 +589,29 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
                             s.run_id = msg.run_id
                             s.figures.runs += 1
                         lead = opts.lead_ms if opts.lead_ms is not None else msg.lead_ms
-                        if s.pending is not None:
-                            s.figures.coalesced += 1  # superseded before it was served
+                        ask = (msg.run_id, msg.request_id)
+                        if msg.request_id and (ask == s.serving or ask in s.answered or (
+                                s.pending is not None and ask == (s.pending[0].run_id,
+                                                                  s.pending[0].request_id))):
+                            s.figures.repeats += 1  # a copy (retries go out twice)
+                        elif (msg.reason == Reason.RETRY and s.serving is not None
+                                and s.serving[0] == msg.run_id and s.pending is None):
+                            # Rule: a retry that comes while this vehicle's answer is being
+                            # solved is answered by it (the vehicle takes an answer to any
+                            # request of its run); solving it again is load, not recovery.
+                            # Should that answer be lost, the vehicle asks again (backoff).
+                            s.figures.covered += 1
                         else:
-                            npending[0] += 1
-                        s.pending = (msg, arrival, deadline(msg, arrival, lead))
-                        s.lead = lead
-                        if not s.busy:  # (queued already: again, under the new deadline;
-                            _push(s)    # the older entry finds nothing pending)
+                            if s.pending is not None:
+                                s.figures.coalesced += 1  # superseded before it was served
+                            else:
+                                npending[0] += 1
+                            s.pending = (msg, arrival, deadline(msg, arrival, lead))
+                            s.lead = lead
+                            if not s.busy:  # (queued already: again, under the new deadline;
+                                _push(s)    # the older entry finds nothing pending)
+            if admitting:
+                pump()
             if kind in ("state", "status") and now - last_check < 0.2:
                 continue  # the checks below every 0.2 s, not per frame (O(N) each)
             last_check = now
@@ -560,6 +626,11 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
             elif is_connected and not was_connected:
                 print("fleet: the router is back", file=sys.stderr, flush=True)
             was_connected = is_connected
+            if now - last_log >= 1.0 and admitting:
+                print(f"fleet: admission: {len(admitting)} vehicles wait to be admitted "
+                      f"({admit_rate:g} a second)",
+                      file=sys.stderr, flush=True)
+                last_log = last_log if opts.log_overload else now
             if opts.log_overload and now - last_log >= 1.0:
                 figs = list(report.vehicles.values())
                 shed = (sum(f.coalesced for f in figs), sum(f.late for f in figs))
@@ -587,6 +658,9 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
             cv.notify_all()
         for t in threads:
             t.join(timeout=10.0)
+        report.admission_waits = len(waits)
+        report.admission_wait_max_s = round(max(waits, default=0.0), 3)
+        report.admission_wait_mean_s = round(sum(waits) / len(waits), 3) if waits else 0.0
         for s in list(served.values()):
             forget(s)
     shard_rss = sum(_vmhwm_mb(sh.proc.pid) for sh in shards)
@@ -607,6 +681,8 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
         "solves": sum(f.solves for f in figs),
         "trajectories_sent": sum(f.trajectories_sent for f in figs),
         "coalesced": sum(f.coalesced for f in figs),
+        "repeats": sum(f.repeats for f in figs),
+        "covered": sum(f.covered for f in figs),
         "late": sum(f.late for f in figs),
         "lyapunov_violations": sum(f.lyapunov_violations for f in figs),
     }
@@ -629,7 +705,8 @@ def fleet_main(a: Any) -> int:
                         lead_ms=a.lead_ms or None, key_path=a.key, unsigned=a.unsigned,
                         workers=a.workers or 0, runs=a.runs or 0, until_idle_s=a.until_idle,
                         forget_after_s=a.forget_after, time_scale=a.time_scale,
-                        prebuild=a.prebuild or 0, processes=not a.threads)
+                        prebuild=a.prebuild or 0, processes=not a.threads,
+                        admit_rate=a.admit_rate or 0.0)
     report = run_fleet_controller(scenario, options_from_args(a), opts, stop)
     sys.stdout.write(report.to_json() + "\n")
     return 0

@@ -93,6 +93,7 @@ class _Hosted:
         self.scheduled = float("inf")
         self.departs = False
         self.departed = False
+        self.start_delay = 0.0  # wall s its start waited for its controller past its launch
 
 
 def run_fleet_sim(scenario: Scenario, transport: TransportOptions, opts: FleetSimOptions,
@@ -221,6 +222,8 @@ def run_fleet_sim(scenario: Scenario, transport: TransportOptions, opts: FleetSi
                             first_up = now
                         offset = (i / len(ids)) * period_s if opts.stagger else 0.0
                         h.start_at = max(now, first_up + offset)
+                        # its controller came after its launch time (admission): a delay
+                        h.start_delay = max(0.0, now - (first_up + offset))
                         heapq.heappush(start_heap, (h.start_at, i))
                     if h.started:
                         schedule(i)
@@ -232,8 +235,10 @@ def run_fleet_sim(scenario: Scenario, transport: TransportOptions, opts: FleetSi
             while start_heap and start_heap[0][0] <= now:
                 _, i = heapq.heappop(start_heap)
                 h = hosted[i]
-                h.started = True
                 unstarted -= 1
+                if h.departed:
+                    continue  # left before its start
+                h.started = True
                 h.runner.start(now)
                 schedule(i)
                 if depart_at is None and opts.depart is not None:
@@ -263,7 +268,8 @@ def run_fleet_sim(scenario: Scenario, transport: TransportOptions, opts: FleetSi
     for i, h in enumerate(hosted):
         r = h.runner.finish() if h.started else None
         if r is None:
-            vehicles[h.id] = {"started": False, "in_terminal_set": False}
+            vehicles[h.id] = {"started": False, "departed": h.departed,
+                              "in_terminal_set": False}
             continue
         entry = {
             "started": True, "seed": opts.first_seed + i, "sysid": fleet_sysid(i),
@@ -273,6 +279,7 @@ def run_fleet_sim(scenario: Scenario, transport: TransportOptions, opts: FleetSi
             "retries": h.start_retries + h.retries, "start_retries": h.start_retries,
             "retries_after_start": h.retries,
             "first_plan_timeouts": r.first_plan_timeouts,
+            "start_delay_s": round(h.start_delay, 3),
             "failsafe_entries": r.failsafe_entries, "dry_samples": r.dry_samples,
             "accepted": r.accepted, "ignored": r.ignored,
             "unmatched_trajectories": r.unmatched_trajectories,
@@ -294,7 +301,7 @@ def run_fleet_sim(scenario: Scenario, transport: TransportOptions, opts: FleetSi
         "totals": {
             "vehicles": len(ids),
             "started": len(ran),
-            "departed": len(ran) - len(stayed),
+            "departed": sum(1 for v in vehicles.values() if v["departed"]),
             # the rest: of the vehicles that stayed to the end of their run
             "in_terminal_set": sum(1 for v in stayed if v["in_terminal_set"]),
             "late_plans": sum(v["late_trajectories"] for v in stayed),
@@ -305,6 +312,9 @@ def run_fleet_sim(scenario: Scenario, transport: TransportOptions, opts: FleetSi
             "flagged_failsafe": sum(1 for v in stayed if v["failsafe_entries"]),
             "first_plan_timeouts": sum(v["first_plan_timeouts"] for v in stayed),
             "ended_in_failsafe": sum(1 for v in stayed if v["ended_in_failsafe"]),
+            # started later than launched: the controller admitted it later (wall s)
+            "start_delayed": sum(1 for v in ran if v["start_delay_s"] > 0.05),
+            "start_delay_max_s": max((v["start_delay_s"] for v in ran), default=0.0),
             "dry_samples": sum(v["dry_samples"] for v in stayed),
         },
         "wall_s": wall_s,

@@ -5,6 +5,7 @@ test's own (no sleeps); the fleet tests are real processes through a real router
 
 from __future__ import annotations
 
+import itertools
 import threading
 import time
 from dataclasses import replace
@@ -15,9 +16,8 @@ import pytest
 from controller.controller import Controller
 from controller.policies import make_policy
 from protocol import Codec, Mode, Reason, VehicleState, VehicleStatus
-from vehicle_sim.runner import MAX_BACKOFF_PERIODS, VehicleOptions, VehicleRunner
-
 from tests.test_fleet import Fleet
+from vehicle_sim.runner import MAX_BACKOFF_PERIODS, VehicleOptions, VehicleRunner
 
 
 class Clock:
@@ -77,7 +77,7 @@ def test_real_time_no_first_plan_flags_failsafe_keeps_asking_with_backoff_then_r
         _step(r, clock)
     assert r.vehicle.mode == Mode.FAILSAFE and r.report.first_plan_timeouts == 1
     asks = sorted({m.time_ms for _, m in _states(sent) if m.reason == Reason.RETRY})
-    gaps = [b - a for a, b in zip(asks, asks[1:], strict=False)]
+    gaps = [b - a for a, b in itertools.pairwise(asks)]
     assert len(asks) >= 5 and gaps[-1] > gaps[0]  # backoff: the gaps grow ...
     assert max(gaps) <= MAX_BACKOFF_PERIODS * period_ms * 1.25  # ... up to the cap (jitter)
     assert r.vehicle.dry_samples > 0  # failsafe with a request out: counted as dry
@@ -220,3 +220,29 @@ def test_bad_departure_refused_in_one_line(bad: str) -> None:
     lines = out.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("stmpc: ") and "--depart" in lines[0], lines
 
+
+
+def test_admission_at_a_bounded_rate_leaves_the_runs_unchanged(
+        tmp_path, seed_scenario) -> None:
+    """--admit-rate 4: vehicles admitted (their controller tokens declared) at 4 a second,
+    bursts of one, so two of three wait; lockstep runs still equal their in-process runs
+    (waiting is before the run begins)."""
+    import numpy as np
+
+    from stmpc.simulate import run_inprocess
+
+    fleet = Fleet(tmp_path)
+    try:
+        fleet.start_router()
+        ctrl = fleet.controller("--runs", "3", "--admit-rate", "4")
+        sim = fleet.sim("--vehicles", "3", "--full")
+        s, c = fleet.result(sim), fleet.result(ctrl)
+        assert c["admission_waits"] >= 1 and c["admission_wait_max_s"] > 0, c
+        for i in range(3):
+            ref = run_inprocess(seed_scenario, "tube", i)
+            v = s["vehicles"][f"auv{i + 1}"]
+            np.testing.assert_allclose(np.array(v["states"]), ref.history.states, atol=1e-6,
+                                       rtol=0)
+        assert c["totals"]["repeats"] == 0 and c["totals"]["covered"] == 0
+    finally:
+        fleet.close()

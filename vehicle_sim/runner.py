@@ -234,12 +234,17 @@ class VehicleRunner:
                                self._clock() + self.opts.answer_timeout_s)
         if msg.reason.name != "RETRY":
             self._attempt = 0  # a fresh request starts the backoff again
-        self._retry_at_ms = msg.time_ms + self._backoff_ms(self._attempt)
+        period = self.vehicle.period_ms
+        until_start = -(-(msg.time_ms + msg.lead_ms) // period) * period - msg.time_ms
+        self._retry_at_ms = msg.time_ms + self._backoff_ms(self._attempt, until_start)
 
-    def _backoff_ms(self, attempt: int) -> int:
+    def _backoff_ms(self, attempt: int, until_start_ms: int | None = None) -> int:
         """Wait before asking again (vehicle ms): once the round trip has been measured, the
         retransmission timeout srtt + 4 rttvar (RFC 6298) in simulated time, at least one
-        substep; before that, the lead plus half a sample. Doubled per retry up to
+        substep; before that, half a sample past the start of the plan asked for
+        (``until_start_ms`` after the request: the lead, rounded up to the sample grid; with
+        nothing measured, an answer is not overdue before then: a first request asked again
+        before its plan was due is load on a busy controller, #11). Doubled per retry up to
         MAX_BACKOFF_PERIODS, times a seeded jitter in [1, 1.25) so vehicles that lost the same
         frame do not ask in step."""
         period = self.vehicle.period_ms
@@ -247,7 +252,8 @@ class VehicleRunner:
             rto_ms = (self._srtt + 4 * self._rttvar) / self.opts.time_scale * 1000
             base = max(self.vehicle.substep_ms, int(rto_ms))
         else:
-            base = self.vehicle.lead_ms + period // 2
+            until = self.vehicle.lead_ms if until_start_ms is None else until_start_ms
+            base = max(self.vehicle.lead_ms, until) + period // 2
         wait = min(MAX_BACKOFF_PERIODS * period, base * 2 ** min(attempt, 16))
         return int(wait * (1.0 + 0.25 * self._rng.random()))
 

@@ -24,6 +24,7 @@ and whether every vehicle that stayed converged and left failsafe.
 from __future__ import annotations
 
 import json
+import os
 import signal
 import subprocess
 import tempfile
@@ -98,6 +99,8 @@ def run_fleet_once(vehicles: int, time_scale: float = 1.0, lead_ms: int = 200,
             "controller", "--fleet", "--scenario", scenario, "--policy", policy, "--key",
             str(key), *client, "--runs", str(max(1, stay)), "--time-scale", str(time_scale),
             "--until-idle", "5", "--prebuild", str(vehicles),
+            *([] if not os.environ.get("STMPC_ADMIT_RATE") else
+              ["--admit-rate", os.environ["STMPC_ADMIT_RATE"]]),
             *([] if processes else ["--threads"])], work, children)  # lead: each state's own
         sim_args = ["fleet-sim", "--scenario", scenario, "--key", str(key), *client,
                     "--vehicles", str(vehicles), "--realtime", "--time-scale", str(time_scale),
@@ -155,7 +158,9 @@ def run_fleet_bench(vehicles: list[int], time_scale: float = 1.0, lead_ms: int =
                      f"(start retries {t['start_retries']}, retries after the first plan "
                      f"{t['retries_after_start']}, first-plan timeouts "
                      f"{t['first_plan_timeouts']}, lyapunov violations "
-                     f"{r['controller']['totals']['lyapunov_violations']}; "
+                     f"{r['controller']['totals']['lyapunov_violations']}; admission: "
+                     f"{t['start_delayed']} vehicles started later than launched, by up to "
+                     f"{t['start_delay_max_s']} s; "
                      f"{time.monotonic() - t0:.0f} s; controller totals "
                      f"{r['controller']['totals']}; max queue {r['controller']['max_queue']}; "
                      f"rss MB {r['rss_mb']}; sim cpu {r['sim']['cpu_s']:.1f} s)")
@@ -242,6 +247,10 @@ def run_overload(vehicles: int, time_scale: float, lead_ms: int = 200,
             "late_answers_after_departure": None if late_after is None else len(late_after),
             "last_late_answer_s": max(late_at) if late_at else None,
             "controller_wall_s": round(c["wall_s"], 2),
+            "admission_waits": c["admission_waits"],
+            "admission_wait_max_s": c["admission_wait_max_s"],
+            "start_delayed": s["totals"]["start_delayed"],
+            "start_delay_max_s": s["totals"]["start_delay_max_s"],
             "max_queue": c["max_queue"],
             "rss_mb": r["rss_mb"],
         }
