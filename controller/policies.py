@@ -97,6 +97,9 @@ class TriggerDecision:
     switch_sample: int | None = None
     # a tracked lead: the bound on ||x - reference|| at every substep since the measurement
     lead_bound_sub: tuple[float, ...] = ()
+    # every shorter interval the rule certified too: (m', promise, switch sample), so a
+    # wrapper that shortens the interval (a TDMA slot, a frame limit) keeps a valid promise
+    certified: tuple[tuple[int, float, int], ...] = ()
 
 
 class TriggerPolicy(Protocol):
@@ -346,6 +349,7 @@ class StructuredRule:
         m_ok = 0
         promise = None
         switch = None
+        certified: list[tuple[int, float, int]] = []
         c = np.asarray(ctx.current, dtype=float)
         r_w = np.array(s.ocp.input_weights)
         ff_cc = float(c @ (r_w * c))  # c^T R c (R rotation-invariant: r1 = r2)
@@ -401,6 +405,7 @@ class StructuredRule:
             m_ok = m
             promise = gained - best
             switch = best_kf
+            certified.append((m, promise, switch))
         m = max(m_ok, min_m)
         send = min(m + s.trigger.reserve_samples, n)
         # beta(j dt) for j samples since the measurement (what the vehicle can observe)
@@ -410,7 +415,7 @@ class StructuredRule:
         if beta is not None:
             hyp = np.minimum(hyp, beta[:last])
         bound = tuple(float(v) for v in hyp)
-        return TriggerDecision(m, send, promise, flags, bound_m=bound,
+        return TriggerDecision(m, send, promise, flags, bound_m=bound, certified=tuple(certified),
                                switch_sample=switch if promise is not None else None)
 
 

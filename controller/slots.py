@@ -2,8 +2,11 @@
 slot (``model.tdma.snap_interval``): a whole number of cycles, at least one, and no longer
 than one slot's frame can carry.
 
-Rule: where the snap changes the interval, the inner rule's promise (eq. 24) was made for
-another instant, so none is claimed (``promise=None``: nothing is checked, nothing pretended).
+Rule: where the snap shortens the interval to one the inner rule also certified (its
+``certified`` list: the rule picks the largest m such that every m' <= m passes), that m''s
+promise and candidate are kept and checked; where it lengthens it, or the rule certified
+nothing there, the promise (eq. 24) was made for another instant, so none is claimed
+(``promise=None``: nothing is checked, nothing pretended).
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ class SlotPolicy:
         self.lead_samples = lead_samples
         self.samples_cap = samples_cap
         self.snapped = 0  # decisions whose interval the snap changed
+        self.kept = 0  # of them, those whose promise a shorter certified interval kept
 
     def decide(self, ctx: TriggerContext) -> TriggerDecision:
         d = self.inner.decide(ctx)
@@ -34,10 +38,13 @@ class SlotPolicy:
                           self.samples_cap)
         if m == 0:  # not one cycle fits a slot: the plan cannot be carried; say so by size
             m = round(self.cycle_s / self.period_s)
+        send = min(max(d.send_samples, m + self.lead_samples), self.samples_cap)
         if m == d.interval_samples:
-            return replace(d, send_samples=min(max(d.send_samples, m + self.lead_samples),
-                                               self.samples_cap))
+            return replace(d, send_samples=send)
         self.snapped += 1
-        return replace(d, interval_samples=m, promise=None,
-                       send_samples=min(max(d.send_samples, m + self.lead_samples),
-                                        self.samples_cap))
+        kept = [c for c in d.certified if c[0] == m]
+        if kept:
+            self.kept += 1
+            return replace(d, interval_samples=m, promise=kept[0][1],
+                           switch_sample=kept[0][2], send_samples=send)
+        return replace(d, interval_samples=m, promise=None, send_samples=send)

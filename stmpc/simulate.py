@@ -20,7 +20,7 @@ from model.scenario import Scenario
 from protocol import Codec, ContentLimits, InputTrajectory, VehicleState
 from vehicle_sim.vehicle import Vehicle, VehicleHistory
 
-__all__ = ["CodecPair", "RunResult", "check_bounds", "closed_loop_cost", "run_inprocess"]
+__all__ = ["CodecPair", "RunResult", "check_bounds", "check_sub_bounds", "closed_loop_cost", "run_inprocess"]
 
 
 def closed_loop_cost(scenario: Scenario, states: np.ndarray, inputs: np.ndarray) -> float:
@@ -165,23 +165,29 @@ def check_bounds(scenario: Scenario, h: VehicleHistory, bounds: dict[int, tuple[
             continue
         checked += 1
         exceeded += int(h.deviation_m[k] > b[j + shift] + tol)
-    sub_ms = period // scenario.disturbance.substeps
-    if lead_bounds_sub and h.lead_elapsed_sub is not None and \
-            h.lead_deviation_sub_m is not None:
-        for i in range(len(h.lead_deviation_sub_m)):
-            j = int(h.lead_elapsed_sub[i])
-            b = lead_bounds_sub.get((i - j) * sub_ms) if j > 0 else None
+    c, e = check_sub_bounds(scenario, h, bounds_sub if lead_ms % period == 0 else {},
+                            lead_bounds_sub or {}, tol)
+    return checked + c, exceeded + e
+
+
+def check_sub_bounds(scenario: Scenario, h: VehicleHistory,
+                     bounds_sub: dict[int, tuple[float, ...]],
+                     lead_bounds_sub: dict[int, tuple[float, ...]],
+                     tol: float = 1e-6) -> tuple[int, int]:
+    """(checked, exceeded) at every substep: each plan's deviation against its tube
+    (``bounds_sub``, by plan start) and each tracked lead's against its own (by measurement).
+    Independent of the lead, so it holds where leads vary (a TDMA channel)."""
+    sub_ms = scenario.run.period_ms // scenario.disturbance.substeps
+    checked = exceeded = 0
+    for dev, elapsed, table in ((h.deviation_sub_m, h.elapsed_sub, bounds_sub),
+                                (h.lead_deviation_sub_m, h.lead_elapsed_sub, lead_bounds_sub)):
+        if dev is None or elapsed is None or not table:
+            continue
+        for i in range(len(dev)):
+            j = int(elapsed[i])
+            b = table.get((i - j) * sub_ms) if j > 0 else None
             if not b or j >= len(b):
                 continue
             checked += 1
-            exceeded += int(h.lead_deviation_sub_m[i] > b[j] + tol)
-    if (lead_ms % period) or h.elapsed_sub is None or h.deviation_sub_m is None:
-        return checked, exceeded
-    for i in range(len(h.deviation_sub_m)):
-        j = int(h.elapsed_sub[i])
-        b = bounds_sub.get((i - j) * sub_ms) if j > 0 else None
-        if not b or j >= len(b):
-            continue
-        checked += 1
-        exceeded += int(h.deviation_sub_m[i] > b[j] + tol)
+            exceeded += int(dev[i] > b[j] + tol)
     return checked, exceeded

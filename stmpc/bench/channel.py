@@ -32,6 +32,7 @@ from controller.slots import SlotPolicy
 from model.scenario import Scenario
 from model.tdma import PRESETS, TdmaChannel, TdmaProfile, max_samples
 from protocol import Codec, ContentLimits, InputTrajectory, VehicleState, derive_key
+from stmpc.simulate import check_sub_bounds
 from vehicle_sim.vehicle import Vehicle
 
 __all__ = ["DEFAULT_PRESET", "POLICIES", "run_channel_bench", "run_shared_channel"]
@@ -125,9 +126,13 @@ def run_shared_channel(scenario: Scenario, policy: str, seeds: list[int],
         pending += channel.advance(now)
         g += 1
     runs = []
-    for v in vehicles:
+    for v, c in zip(vehicles, controllers, strict=True):
+        checked, exceeded = check_sub_bounds(scenario, v.history, c.bounds_sub,
+                                             c.lead_bounds_sub)
         runs.append({"in_terminal_set": bool(scenario.in_terminal_set(v.history.states[v.k])),
-                     "late": v.late, "dry_samples": v.dry_samples})
+                     "late": v.late, "dry_samples": v.dry_samples,
+                     "bound_checks": checked, "bound_exceedances": exceeded,
+                     "eq24_checks": c.lyapunov_checks, "eq24_violations": c.lyapunov_violations})
     return {"runs": runs, "dropped": channel.dropped, "superseded": channel.superseded,
             "slots_used": channel.slots_used,
             "carried_bytes": channel.carried_bytes, "cycle_s": cycle, "unreserved": unreserved,
@@ -162,19 +167,27 @@ def _carried(scenario: Scenario, policy: str, profile: TdmaProfile, draws: int,
              max_vehicles: int) -> dict[str, Any]:
     best = 0
     failed_at = None
+    checks = {"bound_checks": 0, "bound_exceedances": 0, "eq24_checks": 0,
+              "eq24_violations": 0}  # over every run made for this policy
     for n in range(1, max_vehicles + 1):
         trials = math.ceil(draws / n)
         ok = True
         for r in range(trials):
             res = run_shared_channel(scenario, policy, list(range(r * n, (r + 1) * n)), profile)
-            if not all(run["in_terminal_set"] for run in res["runs"]):
+            for run in res["runs"]:
+                for key in checks:
+                    checks[key] += run[key]
+            # carried: in xi_f at the end, and never out of plan on the way (a vehicle that
+            # sat in failsafe for want of a slot was not carried, even if it got there)
+            if not all(run["in_terminal_set"] and run["dry_samples"] == 0
+                       for run in res["runs"]):
                 ok = False
                 break
         if not ok:
             failed_at = n
             break
         best = n
-    return {"vehicles_carried": best, "first_failure_at": failed_at}  # (the latter: stderr)
+    return {"vehicles_carried": best, "first_failure_at": failed_at, **checks}
 
 
 def run_channel_bench(scenario: Scenario, preset: str | None = None, seeds: int = 20,
@@ -191,5 +204,5 @@ def run_channel_bench(scenario: Scenario, preset: str | None = None, seeds: int 
         if progress is not None:
             progress(f"channel {name}: {p}: {r['vehicles_carried']} vehicles carried "
                      f"(first failure at N = {r['first_failure_at']})")
-        out[p] = {"vehicles_carried": r["vehicles_carried"]}
-    return {"preset": name, "policies": out}
+        out[p] = {k: v for k, v in r.items() if k != "first_failure_at"}
+    return {"preset": name, "scenario": scenario.name, "policies": out}
