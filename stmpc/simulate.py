@@ -140,15 +140,15 @@ def finish(res: RunResult, scenario: Scenario, vehicle: Vehicle, controller: Con
     res.promises_voided = controller.promises_voided
     res.bound_checks, res.bound_exceedances = check_bounds(
         scenario, h, controller.bounds, controller.bounds_sub, vehicle.lead_ms,
-        lead_bounds_sub=controller.lead_bounds_sub)
+        lead_bounds_sub=controller.lead_bounds_sub, late_starts=vehicle.late_starts)
     return res
 
 
 def check_bounds(scenario: Scenario, h: VehicleHistory, bounds: dict[int, tuple[float, ...]],
                  bounds_sub: dict[int, tuple[float, ...]], lead_ms: int = 0,
                  tol: float = 1e-6,
-                 lead_bounds_sub: dict[int, tuple[float, ...]] | None = None
-                 ) -> tuple[int, int]:
+                 lead_bounds_sub: dict[int, tuple[float, ...]] | None = None,
+                 late_starts: set[int] | None = None) -> tuple[int, int]:
     """(checked, exceeded): the measured deviation (heading wrapped) against the bound the
     rule relied on, at every sample of every plan with a bound, and at every substep where
     the rule gave one (tube). With a lead the bound's index j counts from the measurement,
@@ -166,17 +166,22 @@ def check_bounds(scenario: Scenario, h: VehicleHistory, bounds: dict[int, tuple[
         checked += 1
         exceeded += int(h.deviation_m[k] > b[j + shift] + tol)
     c, e = check_sub_bounds(scenario, h, bounds_sub if lead_ms % period == 0 else {},
-                            lead_bounds_sub or {}, tol)
+                            lead_bounds_sub or {}, tol, late_starts)
     return checked + c, exceeded + e
 
 
 def check_sub_bounds(scenario: Scenario, h: VehicleHistory,
                      bounds_sub: dict[int, tuple[float, ...]],
                      lead_bounds_sub: dict[int, tuple[float, ...]],
-                     tol: float = 1e-6) -> tuple[int, int]:
+                     tol: float = 1e-6, late_starts: set[int] | None = None
+                     ) -> tuple[int, int]:
     """(checked, exceeded) at every substep: each plan's deviation against its tube
     (``bounds_sub``, by plan start) and each tracked lead's against its own (by measurement).
-    Independent of the lead, so it holds where leads vary (a TDMA channel)."""
+    Independent of the lead, so it holds where leads vary (a TDMA channel). A plan the
+    vehicle accepted after its start (``late_starts``) is not checked: the tube assumes the
+    plan is tracked from its start, which did not happen (the caller counts those)."""
+    if late_starts:
+        bounds_sub = {k: v for k, v in bounds_sub.items() if k not in late_starts}
     sub_ms = scenario.run.period_ms // scenario.disturbance.substeps
     checked = exceeded = 0
     for dev, elapsed, table in ((h.deviation_sub_m, h.elapsed_sub, bounds_sub),

@@ -116,7 +116,7 @@ class Vehicle:
     """
 
     def __init__(self, scenario: Scenario, seed: int, lead_ms: int = 0,
-                 run_id: int | None = None) -> None:
+                 run_id: int | None = None, slotted: bool = False) -> None:
         self.scenario = scenario
         self.period_ms = scenario.run.period_ms
         self.substep_ms = self.period_ms // scenario.disturbance.substeps
@@ -126,6 +126,11 @@ class Vehicle:
         if lead_ms % self.substep_ms:
             raise ValueError(f"lead_ms must be a multiple of the substep, {self.substep_ms} ms")
         self.lead_ms = lead_ms
+        # On a TDMA channel (slotted) the vehicle may speak only in the slot its last answer
+        # reserved: no unscheduled (EVENT) request, which would wait for a polled slot and
+        # be answered late; the next trigger re-plans with the moved estimate instead (the
+        # plan's residual bound holds meanwhile: theory 4.6).
+        self.slotted = slotted
         self.plant = Plant(scenario, seed)
         self.mode = Mode.WAITING
         self.buffer = TrajectoryBuffer(self.period_ms)
@@ -164,6 +169,7 @@ class Vehicle:
         self.history.states[0] = self.plant.x
         self.dry_samples = 0
         self.late = 0
+        self.late_starts: set[int] = set()  # start_ms of the plans accepted late
         self.unmatched = 0
         self.accepted = 0
         self.ignored = 0
@@ -369,6 +375,7 @@ class Vehicle:
         self._last_start_ms = traj.start_ms
         if traj.start_ms < self.time_ms:
             self.late += 1  # its first samples have passed: skipped, the rest kept
+            self.late_starts.add(traj.start_ms)  # its bound's premise did not hold
         self.accepted += 1
         self.trajectory_id = traj.trajectory_id
         self.flags = TrajectoryFlags(traj.flags)
@@ -623,6 +630,8 @@ class Vehicle:
         request = self._request_check()
         if request:
             return request
+        if self.slotted:
+            return []
         if (self.flags & TrajectoryFlags.TRACK and self._plan is not None
                 and self.awaiting_ms is None and self._estimate_moved()):
             return [self._request(Reason.EVENT)]

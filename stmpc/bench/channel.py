@@ -65,7 +65,8 @@ def run_shared_channel(scenario: Scenario, policy: str, seeds: list[int],
     channel = TdmaChannel(profile, n)
     vehicles, controllers, vcodecs, ccodecs, offsets_ms = [], [], [], [], []
     for i, seed in enumerate(seeds):
-        vehicles.append(Vehicle(scenario, seed, lead_ms=cycle_ms))  # a START: lead C (below)
+        vehicles.append(Vehicle(scenario, seed, lead_ms=cycle_ms,  # a START: lead C (below)
+                                slotted=True))
         pol = SlotPolicy(make_policy(policy, scenario), period_s, cycle, c_samples, cap)
         controllers.append(Controller(scenario, pol, lead_ms=cycle_ms))
         key = derive_key(fleet_key, f"auv{i + 1}")
@@ -128,7 +129,7 @@ def run_shared_channel(scenario: Scenario, policy: str, seeds: list[int],
     runs = []
     for v, c in zip(vehicles, controllers, strict=True):
         checked, exceeded = check_sub_bounds(scenario, v.history, c.bounds_sub,
-                                             c.lead_bounds_sub)
+                                             c.lead_bounds_sub, late_starts=v.late_starts)
         runs.append({"in_terminal_set": bool(scenario.in_terminal_set(v.history.states[v.k])),
                      "late": v.late, "dry_samples": v.dry_samples,
                      "bound_checks": checked, "bound_exceedances": exceeded,
@@ -168,7 +169,7 @@ def _carried(scenario: Scenario, policy: str, profile: TdmaProfile, draws: int,
     best = 0
     failed_at = None
     checks = {"bound_checks": 0, "bound_exceedances": 0, "eq24_checks": 0,
-              "eq24_violations": 0}  # over every run made for this policy
+              "eq24_violations": 0, "late_plans": 0}  # over every run made for this policy
     for n in range(1, max_vehicles + 1):
         trials = math.ceil(draws / n)
         ok = True
@@ -176,7 +177,7 @@ def _carried(scenario: Scenario, policy: str, profile: TdmaProfile, draws: int,
             res = run_shared_channel(scenario, policy, list(range(r * n, (r + 1) * n)), profile)
             for run in res["runs"]:
                 for key in checks:
-                    checks[key] += run[key]
+                    checks[key] += run["late" if key == "late_plans" else key]
             # carried: in xi_f at the end, and never out of plan on the way (a vehicle that
             # sat in failsafe for want of a slot was not carried, even if it got there)
             if not all(run["in_terminal_set"] and run["dry_samples"] == 0
