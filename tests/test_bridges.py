@@ -342,7 +342,8 @@ def test_a_ground_station_sees_each_vehicle_of_a_fleet(tmp_path: Path) -> None:
         rec = fleet._spawn("recorder", ["record", *fleet.client(), "--out", str(mcap),
                                         "--scenario", "seed", "--print-ready"])
         assert rec.proc.stdout is not None and json.loads(rec.proc.stdout.readline())["ready"]
-        ctrl = fleet.controller("--runs", "3")
+        # structured: 8 states a run to compare (the fleet's default, tube, sends 3)
+        ctrl = fleet.controller("--runs", "3", "--policy", "structured")
         sim = fleet.sim("--vehicles", "3")
         fleet.result(sim)
         fleet.result(ctrl)
