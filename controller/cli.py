@@ -55,7 +55,8 @@ def add_controller_parser(sub: Any) -> argparse.ArgumentParser:
                    help="solve in one process per worker (the default: the Python around a "
                         "solve holds the GIL; threads share one core for it)")
     f.add_argument("--admit-rate", type=positive_float, default=None, metavar="R",
-                   help="admit at most R vehicles a second (default: 32 per worker)")
+                   help="admit at most R vehicles a second (default: half the answers a "
+                        "second the workers give, measured)")
     f.add_argument("--threads", action="store_true",
                    help="solve in threads of this process instead of worker processes")
     c.set_defaults(func=controller_main)

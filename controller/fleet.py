@@ -14,8 +14,10 @@ Scheduling (rules, stated once):
   totals, and on stderr once a second while they grow (``fleet: overload ...``).
 - Admission: a vehicle is told a controller is there (its controller token, which it waits
   for before it begins its run) at a bounded rate: a token bucket of ``admit_rate`` vehicles
-  per second (``ADMIT_PER_WORKER_S``, 32 per worker, unless set), bursts of an eighth of a
-  second's worth; the others wait in the order they announced themselves. Every first
+  per second, bursts of an eighth of a second's worth; the others wait in the order they
+  announced themselves. Unless set, the rate is ``ADMIT_SHARE`` (half) of what the workers
+  can answer, measured: workers / (mean wall time of an answer, an EWMA from a 15 ms prior;
+  ~64 /s on 2 cores with the tube rule), so a loaded machine admits more slowly. Every first
   request is a cold solve with under a second to its deadline, so a fleet launched at once
   (hundreds of STARTs in one period) would otherwise ask for more than the workers can
   answer in time; the vehicles started together also re-plan together (the trigger rule's
@@ -71,8 +73,10 @@ __all__ = ["DEFAULT_FLEET_POLICY", "FleetOptions", "FleetReport", "bind_ocp", "p
 
 
 DEFAULT_FLEET_POLICY = "tube"  # the project's best sound rule (docs/theory.md)
-# Admission: vehicles per second per worker (docs/fleet.md has what was measured).
-ADMIT_PER_WORKER_S = 32.0
+# Admission: vehicles admitted per second, as a share of the answers per second the workers
+# can give (measured); docs/fleet.md has what was measured.
+ADMIT_SHARE = 0.5
+SERVICE_PRIOR_S = 0.015  # the wall time of an answer before any was measured
 
 
 @dataclass(frozen=True)
@@ -90,8 +94,8 @@ class FleetOptions:
     time_scale: float = 1.0
     log_overload: bool = True
     prebuild: int = 0  # Controllers built ahead, before vehicles announce themselves
-    admit_rate: float = 0.0  # vehicles admitted per second (0: ADMIT_PER_WORKER_S per
-    # worker; see the module docstring, "Admission")
+    admit_rate: float = 0.0  # vehicles admitted per second (0: ADMIT_SHARE of the measured
+    # answer rate; see the module docstring, "Admission")
     processes: bool = True  # solve in one process per worker (no GIL between them)
 
 
@@ -130,6 +134,7 @@ class FleetReport:
     admission_waits: int = 0  # vehicles that waited for a start slot
     admission_wait_max_s: float = 0.0
     admission_wait_mean_s: float = 0.0
+    admit_rate_min: float = 0.0  # the lowest admission rate used (vehicles/s)
     late_at_s: list[float] = field(default_factory=list)  # when each late answer went out
     answered_at_s: list[float] = field(default_factory=list)  # when each answer went out
     started_at_unix: float = 0.0  # time.time() at t = 0 of late_at_s and answered_at_s
@@ -289,6 +294,7 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
         ctx = multiprocessing.get_context("fork")
         shards = [_Shard(ctx, scenario, opts) for _ in range(workers)]
     admitted = [0]
+    service = {"ewma_s": SERVICE_PRIOR_S}
     npending = [0]  # vehicles with a request waiting (under cv)
     seq = [0]
     closing = [False]
@@ -391,7 +397,10 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
         return reply, rec
 
     def _serve(s: _Served, state: VehicleState, due: float) -> None:
+        t0 = time.monotonic()
         reply, rec = _solve(s, state)
+        # the wall time of an answer, for admission (a float store: no lock needed)
+        service["ewma_s"] = 0.9 * service["ewma_s"] + 0.1 * (time.monotonic() - t0)
         if reply is None:
             return
         reply = replace(reply, target_system=s.figures.sysid, run_id=state.run_id,
@@ -443,8 +452,12 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
 
         building: set[str] = set()
         admitting: collections.deque[_Served] = collections.deque()  # built, no token yet
-        admit_rate = opts.admit_rate or ADMIT_PER_WORKER_S * workers
-        bucket = {"tokens": max(1.0, admit_rate / 8), "at": time.monotonic()}
+        def admit_rate() -> float:
+            if opts.admit_rate:
+                return opts.admit_rate
+            return max(1.0, ADMIT_SHARE * workers / service["ewma_s"])
+
+        bucket = {"tokens": max(1.0, admit_rate() / 8), "at": time.monotonic()}
         waits: list[float] = []  # s between built and admitted, where it waited
         build_q: queue.Queue[str] = queue.Queue()
         spares: list[Controller] = []
@@ -509,8 +522,10 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
         def pump() -> None:
             """Declare the tokens of waiting vehicles as fast as the bucket allows."""
             now = time.monotonic()
-            burst = max(1.0, admit_rate / 8)
-            bucket["tokens"] = min(burst, bucket["tokens"] + (now - bucket["at"]) * admit_rate)
+            rate = admit_rate()
+            report.admit_rate_min = round(min(report.admit_rate_min or rate, rate), 1)
+            burst = max(1.0, rate / 8)
+            bucket["tokens"] = min(burst, bucket["tokens"] + (now - bucket["at"]) * rate)
             bucket["at"] = now
             while admitting and bucket["tokens"] >= 1.0:
                 s = admitting.popleft()
@@ -628,7 +643,7 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
             was_connected = is_connected
             if now - last_log >= 1.0 and admitting:
                 print(f"fleet: admission: {len(admitting)} vehicles wait to be admitted "
-                      f"({admit_rate:g} a second)",
+                      f"({admit_rate():.0f} a second: half what the workers answer)",
                       file=sys.stderr, flush=True)
                 last_log = last_log if opts.log_overload else now
             if opts.log_overload and now - last_log >= 1.0:

@@ -280,6 +280,8 @@ def run_fleet_sim(scenario: Scenario, transport: TransportOptions, opts: FleetSi
             "retries_after_start": h.retries,
             "first_plan_timeouts": r.first_plan_timeouts,
             "start_delay_s": round(h.start_delay, 3),
+            "lead_ms": r.lead_ms,  # at the end (adaptive)
+            "round_trip_ms": r.round_trip_ms,  # wall ms, per answered request
             "failsafe_entries": r.failsafe_entries, "dry_samples": r.dry_samples,
             "accepted": r.accepted, "ignored": r.ignored,
             "unmatched_trajectories": r.unmatched_trajectories,
