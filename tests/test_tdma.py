@@ -109,3 +109,57 @@ def test_a_newer_state_supersedes_the_stale_one_still_queued() -> None:
     assert ch.reserve(1, cycle=0) == 1
     heard = [(o, f) for _, o, _, f in ch.advance(2.0)]
     assert heard == [(1, b"status"), (1, b"new-state"), (2, b"answer-a"), (2, b"answer-b")]
+
+
+def test_slot_policy_keeps_the_promise_of_a_shorter_interval_the_rule_certified() -> None:
+    class Inner:
+        name, dual_mode = "inner", True
+
+        def decide(self, ctx: object) -> TriggerDecision:
+            # certified every m' <= 7; its promise and candidate switch differ per m'
+            return TriggerDecision(7, 7, 3.0, TrajectoryFlags.DUAL_MODE, switch_sample=20,
+                                   certified=((2, 0.5, 11), (4, 1.25, 14), (7, 3.0, 20)))
+
+    pol = SlotPolicy(Inner(), 1.0, 4.0, 4, 26)
+    d = pol.decide(None)  # type: ignore[arg-type]
+    assert (d.interval_samples, d.promise, d.switch_sample) == (4, 1.25, 14)
+    assert pol.snapped == 1 and pol.kept == 1
+
+
+def test_tube_on_a_channel_is_checked_and_holds_its_bounds() -> None:
+    """On whoi-psk-1s (2-4 s leads) in a steady current: the tracked leads and the plans'
+    tubes are checked at every substep, none exceeded, no vehicle sent an unscheduled
+    request, every vehicle in xi_f without running dry."""
+    from model.scenario import load_scenario
+    from stmpc.bench.channel import run_shared_channel
+
+    out = run_shared_channel(load_scenario("current"), "tube", [0, 1, 2, 3],
+                             PRESETS["whoi-psk-1s"])
+    runs = out["runs"]
+    assert all(r["in_terminal_set"] and r["dry_samples"] == 0 for r in runs)
+    assert all(r["bound_checks"] > 100 for r in runs)
+    assert sum(r["bound_exceedances"] for r in runs) == 0
+    assert out["unreserved"] == 0
+
+
+def test_a_slotted_vehicle_sends_no_unscheduled_request(seed_scenario) -> None:
+    """The estimate moving asks for a plan at once on a free link; on a TDMA channel the
+    vehicle keeps to its slot (its next trigger re-plans)."""
+    import numpy as np
+
+    from model.scenario import load_scenario
+    from protocol import Reason
+    from vehicle_sim.vehicle import Vehicle
+
+    s = load_scenario("current")
+    reasons = {}
+    for slotted in (False, True):
+        v = Vehicle(s, 0, slotted=slotted)
+        v._estimate_moved = lambda: True  # type: ignore[method-assign]
+        v.mode = v.mode.__class__.MPC
+        v.flags = TrajectoryFlags.TRACK | TrajectoryFlags.DUAL_MODE
+        v._plan = np.zeros((10, 3)) + np.array([-40.0, 10.0, 0.0])
+        v.next_trigger_ms = 9000
+        reasons[slotted] = [m.reason for m in v._checks() if hasattr(m, "reason")]
+    assert reasons[False] == [Reason.EVENT]
+    assert reasons[True] == []

@@ -170,7 +170,10 @@ def add_bench_parser(sub: Any) -> None:
                    help="--overload: nobody leaves")
 
     p = bench("channel", "vehicles one TDMA acoustic channel carries to xi_f", _channel)
+    # a fleet on one acoustic channel is at sea: a steady current each vehicle estimates
+    # (the seed's worst-case random disturbance and the rotating/gusty currents: --scenario)
+    p.set_defaults(scenario="current")
     p.add_argument("--preset", default=None, choices=sorted(TDMA_PRESETS),
-                   help="a TDMA preset (model.tdma.PRESETS)")
+                   help="a TDMA preset (model.tdma.PRESETS; default whoi-psk-1s)")
     p.add_argument("--seeds", type=positive_int, default=20)
     p.add_argument("--max-vehicles", type=positive_int, default=32)
