@@ -372,7 +372,9 @@ class StructuredRule:
             worst = np.minimum(worst, np.linalg.norm(e_hat[kf], axis=1) + bj)  # NaN stays
             steps = n + m - kf
             reach = worst * self.contraction**steps <= self.terminal_radius
-            rotated_ok = np.array([not np.any(speed[m:k] > planar_max + 1e-12) for k in kf])
+            # no planned speed over the rotation's limit in [m, k): k up to the first one
+            over = np.flatnonzero(speed[m:] > planar_max + 1e-12)
+            rotated_ok = kf <= (m + int(over[0]) if len(over) else n)
             valid = reach & rotated_ok  # NaN compares False
             if not np.any(valid):
                 break
@@ -449,6 +451,12 @@ class TubeRule(StructuredRule):
         self.substeps = s.disturbance.substeps
         z_max = (s.limits.yaw_rate_max_radps + s.disturbance.bound) * s.dt
         self._z = np.linspace(-z_max, z_max, self._TURN_GRID)
+        # per substep fraction f of a sample (rows): tau = f dt, the quadrature's 1 - t/tau,
+        # and the turn grid's sinc z f and c(z f) of sigma_p (they do not depend on the plan)
+        fr = np.arange(1, self.substeps + 1) / self.substeps
+        zf = self._z[None, :] * fr[:, None]
+        self._grid = (fr, fr * s.dt, 1.0 - np.linspace(0.0, 1.0, 33), np.sinc(zf / np.pi),
+                      0.5 * zf * np.sinc(zf / (2 * np.pi)) ** 2)
         self.last_bound_sub: np.ndarray = np.zeros(0)
         self.last_lead_sub: np.ndarray = np.zeros(0)
 
@@ -479,10 +487,10 @@ class TubeRule(StructuredRule):
         n = len(inputs)
         per = self.substeps
         planar_max = min(lim.surge_max_mps, lim.sway_max_mps)
-        fr = np.arange(1, per + 1) / per  # substep fractions of the sample
-        quad = np.linspace(0.0, 1.0, 33)
+        fr, tau, one_minus_q, zsinc, zc = self._grid
+        dx = tau / (len(one_minus_q) - 1)
         bp, bh, bj = b0
-        out = [(bp, bh, bj)]
+        out = [np.array([[bp, bh, bj]])]
         for i in range(n):
             u = inputs[i]
             v = float(np.hypot(u[0], u[1]))
@@ -499,23 +507,26 @@ class TubeRule(StructuredRule):
             cap = max(0.0, min(lim.yaw_rate_max_radps,
                                math.sqrt(max(lim.input_norm_max**2 - v * v, 0.0))) - w)
             dw = min(k3 * bh, cap) if rotated else 0.0
-            for f in fr:
-                tau = f * dt
-                d = v * tau * (1.0 - quad)  # distance still to run inside the piece
-                lam = (2 + d * d + np.sqrt(np.maximum((2 + d * d) ** 2 - 4, 0.0))) / 2
-                res_p = r * float(np.trapezoid(np.sqrt(1 + d * d), dx=tau / (len(quad) - 1)))
-                res_j = r * float(np.trapezoid(np.sqrt(lam), dx=tau / (len(quad) - 1)))
-                # the yaw feedback turns the body within the sample; the midpoint rotation
-                # cancels its first order at the sample's end (theory 4.5)
-                couple = (v * dw * tau * (dt - tau) / 2 + v * dw * dw * dt * dt * tau / 8
-                          if rotated else v * bh * tau)
-                sp = self._sigma_p(s_p, f)
-                nh = bh - a_h * tau + r * tau
-                sh = (bh - a_h * tau) / bh if bh > 0 else 1.0
-                out.append((sp * bp + res_p + couple, nh,
-                            max(sp, sh) * bj + res_j + couple))
-            bp, bh, bj = out[-1]
-        return np.array(out)
+            # every substep tau of the sample at once (rows): the same arithmetic per row
+            d = (v * tau)[:, None] * one_minus_q[None, :]  # distance still to run
+            lam = (2 + d * d + np.sqrt(np.maximum((2 + d * d) ** 2 - 4, 0.0))) / 2
+            y_p = np.sqrt(1 + d * d)
+            y_j = np.sqrt(lam)
+            res_p = r * np.add.reduce(dx[:, None] * (y_p[:, 1:] + y_p[:, :-1]) / 2.0, axis=1)
+            res_j = r * np.add.reduce(dx[:, None] * (y_j[:, 1:] + y_j[:, :-1]) / 2.0, axis=1)
+            # the yaw feedback turns the body within the sample; the midpoint rotation
+            # cancels its first order at the sample's end (theory 4.5)
+            couple = (v * dw * tau * (dt - tau) / 2 + v * dw * dw * dt * dt * tau / 8
+                      if rotated else v * bh * tau)
+            a = (s_p * self.gain[0] * self.scenario.dt * fr)[:, None]
+            sp = np.max(np.sqrt((1 - a * zsinc) ** 2 + (a * zc) ** 2), axis=1)
+            nh = bh - a_h * tau + r * tau
+            sh = (bh - a_h * tau) / bh if bh > 0 else np.ones(per)
+            rows = np.column_stack([sp * bp + res_p + couple, nh,
+                                    np.maximum(sp, sh) * bj + res_j + couple])
+            out.append(rows)
+            bp, bh, bj = (float(x) for x in rows[-1])
+        return np.vstack(out)
 
     def decide(self, ctx: TriggerContext) -> TriggerDecision:
         flags = _flags(True) | TrajectoryFlags.TRACK
