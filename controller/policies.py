@@ -489,11 +489,20 @@ class TubeRule(StructuredRule):
         planar_max = min(lim.surge_max_mps, lim.sway_max_mps)
         fr, tau, one_minus_q, zsinc, zc = self._grid
         dx = tau / (len(one_minus_q) - 1)
+        # the residual's integrals depend on the planned speed alone: every sample and
+        # substep at once, (n, substeps); rows are the same arithmetic as one at a time
+        speeds = np.hypot(inputs[:, 0], inputs[:, 1]) if n else np.zeros(0)
+        d = (speeds[:, None] * tau[None, :])[:, :, None] * one_minus_q  # distance to run
+        lam = (2 + d * d + np.sqrt(np.maximum((2 + d * d) ** 2 - 4, 0.0))) / 2
+        y_p = np.sqrt(1 + d * d)
+        y_j = np.sqrt(lam)
+        int_p = np.add.reduce(dx[None, :, None] * (y_p[..., 1:] + y_p[..., :-1]) / 2.0, axis=2)
+        int_j = np.add.reduce(dx[None, :, None] * (y_j[..., 1:] + y_j[..., :-1]) / 2.0, axis=2)
         bp, bh, bj = b0
         out = [np.array([[bp, bh, bj]])]
         for i in range(n):
             u = inputs[i]
-            v = float(np.hypot(u[0], u[1]))
+            v = float(speeds[i])
             w = abs(float(u[2]))
             r = residuals[i]
             rotated = v <= planar_max + 1e-12 and float(np.linalg.norm(u)) <= (
@@ -507,13 +516,9 @@ class TubeRule(StructuredRule):
             cap = max(0.0, min(lim.yaw_rate_max_radps,
                                math.sqrt(max(lim.input_norm_max**2 - v * v, 0.0))) - w)
             dw = min(k3 * bh, cap) if rotated else 0.0
-            # every substep tau of the sample at once (rows): the same arithmetic per row
-            d = (v * tau)[:, None] * one_minus_q[None, :]  # distance still to run
-            lam = (2 + d * d + np.sqrt(np.maximum((2 + d * d) ** 2 - 4, 0.0))) / 2
-            y_p = np.sqrt(1 + d * d)
-            y_j = np.sqrt(lam)
-            res_p = r * np.add.reduce(dx[:, None] * (y_p[:, 1:] + y_p[:, :-1]) / 2.0, axis=1)
-            res_j = r * np.add.reduce(dx[:, None] * (y_j[:, 1:] + y_j[:, :-1]) / 2.0, axis=1)
+            # every substep tau of the sample at once (rows)
+            res_p = r * int_p[i]
+            res_j = r * int_j[i]
             # the yaw feedback turns the body within the sample; the midpoint rotation
             # cancels its first order at the sample's end (theory 4.5)
             couple = (v * dw * tau * (dt - tau) / 2 + v * dw * dw * dt * dt * tau / 8
