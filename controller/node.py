@@ -415,6 +415,7 @@ def run_controller(scenario: Scenario, transport: TransportOptions, keys: Keys,
         with contextlib.suppress(Exception):  # a session in trouble: close says why
             token.undeclare()
     finally:
+        gate.close()  # also when the loop raised: no answer in the callback past this point
         close_quietly(session)
     runs = [*records, controller]
     report.solves = sum(c.solves for c in runs)

@@ -92,6 +92,7 @@ def test_the_main_thread_waits_for_an_inline_answer_and_close_stops_them() -> No
     t.join(timeout=10)
     assert seen == [True]
     gate.close()
+    gate.close()  # idempotent: the node closes it after its loop and again on the way out
     assert not gate.take_inline(("frame", b"2"))  # closed: queued, never handled inline
     assert not InlineGate(queue.Queue(), inline=False).take_inline(("frame", b"x"))
 
