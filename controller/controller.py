@@ -237,6 +237,11 @@ class Controller:
             del self._committed[next(iter(self._committed))]
         return traj
 
+    def committed_states(self, trajectory_id: int) -> np.ndarray | None:
+        """x_hat of a plan sent (one of the last 8), as the bounds assume it, or None."""
+        plan = self._committed.get(trajectory_id)
+        return None if plan is None else plan[1]
+
     def _tracked_lead(self, state: VehicleState
                       ) -> tuple[int, np.ndarray, np.ndarray, int] | None:
         """The plan the vehicle tracks over this state's lead, or None where the lead is
@@ -245,6 +250,8 @@ class Controller:
         sent inputs cover the lead."""
         period = self.scenario.run.period_ms
         if not self.lead_ms or self.lead_ms % period or state.time_ms % period:
+            return None
+        if state.lead_ms != self.lead_ms:  # the vehicle tracks over its own lead only
             return None
         if state.mode != Mode.MPC:
             return None
@@ -295,23 +302,39 @@ class Controller:
 
     def _lead_pieces(self, state: VehicleState, start_ms: int) -> tuple[np.ndarray, np.ndarray]:
         """What the vehicle applies from the measurement to the plan's start: durations (s)
-        and inputs of each piece, cut at the sample boundaries — its current plan, or zero."""
+        and inputs of each piece, cut at the sample boundaries — its buffer, or zero."""
         period = self.scenario.run.period_ms
         # WAITING with an answer of ours still to start (a retry crossed it in flight): the
         # vehicle will apply that plan from its start, as it does when it receives it.
         in_flight = state.mode == Mode.WAITING and self._prev_time_ms > state.time_ms
-        plan = self.plans.get(self._prev_time_ms) if (
-            state.mode == Mode.MPC or in_flight) else None
+        live = state.mode == Mode.MPC or in_flight
         durations, inputs = [], []
         now = state.time_ms
         while now < start_ms:
             end = min(start_ms, (now // period + 1) * period)
-            i = (now - self._prev_time_ms) // period
-            u = plan[i] if plan is not None and 0 <= i < len(plan) else np.zeros(3)
             durations.append((end - now) / 1000.0)
-            inputs.append(u)
+            inputs.append(self._buffer_input(now) if live else np.zeros(3))
             now = end
         return np.array(durations), np.array(inputs).reshape(-1, 3)
+
+    def _buffer_input(self, t_ms: int) -> np.ndarray:
+        """The input at t_ms of the vehicle's buffer with every plan we sent loaded in turn
+        (vehicle_sim.buffer.TrajectoryBuffer.load: a plan replaces the buffer from its start
+        and keeps the earlier samples only where the old buffer reached that start); zero
+        where it holds none (the vehicle then applies zero)."""
+        period = self.scenario.run.period_ms
+        plans = list(self._committed.values())
+        for i in range(len(plans) - 1, -1, -1):
+            start, _, sent, _ = plans[i]
+            if t_ms >= start:
+                k = (t_ms - start) // period
+                return sent[k] if k < len(sent) else np.zeros(3)
+            if i == 0:
+                break
+            q_start, _, q_sent, _ = plans[i - 1]
+            if not q_start < start <= q_start + len(q_sent) * period:
+                break  # the buffer was replaced whole: nothing before this start
+        return np.zeros(3)
 
     def _check_promise(self, cost: float, start_ms: int, c_p: np.ndarray) -> None:
         """Eq. 24 at t_{n+1}: J(t_{n+1}) - J(t_n) <= -(promise), promise from t_n's decision,

@@ -25,6 +25,7 @@ class SlotPolicy:
         self.inner = inner
         self.name = inner.name
         self.dual_mode = inner.dual_mode
+        self.tracks = bool(getattr(inner, "tracks", False))  # a tracking rule stays one
         self.period_s = period_s
         self.cycle_s = cycle_s
         self.lead_samples = lead_samples

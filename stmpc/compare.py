@@ -34,6 +34,7 @@ def _run_json(run: RunResult, dev: float) -> dict[str, Any]:
         "promises_voided": run.promises_voided,
         "bound_checks": run.bound_checks,
         "bound_exceedances": run.bound_exceedances,
+        "plan_desyncs": run.plan_desyncs,
         "soft_terminal_plans": sum(1 for r in run.records if r.soft_terminal),
         "candidates_sent": sum(1 for r in run.records if r.candidate_sent),
     }
@@ -79,6 +80,7 @@ def compare_policies(
             "lyapunov_violations": sum(r["lyapunov_violations"] for r in rows),
             "lyapunov_checks": sum(r["lyapunov_checks"] for r in rows),
             "bound_exceedances": sum(r["bound_exceedances"] for r in rows),
+            "plan_desyncs": sum(r["plan_desyncs"] for r in rows),
             "bound_checks": sum(r["bound_checks"] for r in rows),
             "runs": rows,
         }

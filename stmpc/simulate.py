@@ -57,6 +57,9 @@ class RunResult:
     wall_s: float = 0.0
     bound_checks: int = 0  # samples (and substeps, tube) where the deviation bound was checked
     bound_exceedances: int = 0  # of them, where the measured deviation exceeded it
+    # accepted plans whose nominal states the vehicle rolled out differently from the
+    # controller (both must hold the same x_hat for the bounds to mean anything)
+    plan_desyncs: int = 0
     promises_voided: int = 0  # the prediction's current changed: no eq. 24 check
 
     @property
@@ -116,7 +119,8 @@ def run_inprocess(
             res.frames_to_vehicle += 1
             traj = codecs.vehicle.decode(frame)
             assert isinstance(traj, InputTrajectory)
-            vehicle.receive(traj)
+            if vehicle.receive(traj):
+                res.plan_desyncs += int(plan_desync(vehicle, controller, traj) > 1e-9)
         if vehicle.done:
             break
         outbox = vehicle.substep()
@@ -142,6 +146,19 @@ def finish(res: RunResult, scenario: Scenario, vehicle: Vehicle, controller: Con
         scenario, h, controller.bounds, controller.bounds_sub, vehicle.lead_ms,
         lead_bounds_sub=controller.lead_bounds_sub, late_starts=vehicle.late_starts)
     return res
+
+
+def plan_desync(vehicle: Vehicle, controller: Controller, traj: InputTrajectory) -> float:
+    """max |x_hat vehicle - x_hat controller| over the plan the vehicle just accepted (0 for an
+    empty answer or a plan the controller no longer holds): the vehicle rolls out its own
+    nominal from the state it sent and the lead it predicted; the controller's bounds are
+    about the controller's nominal, so the two must agree (docs/theory.md 4.6)."""
+    plan = vehicle.nominal
+    mine = controller.committed_states(traj.trajectory_id)
+    if plan is None or mine is None or not traj.count:
+        return 0.0
+    theirs = mine[: len(plan)]
+    return float(np.max(np.abs(plan[: len(theirs)] - theirs)))
 
 
 def check_bounds(scenario: Scenario, h: VehicleHistory, bounds: dict[int, tuple[float, ...]],

@@ -177,6 +177,11 @@ class Vehicle:
         self.transitions: list[tuple[int, Mode, Mode, str]] = []
         self._u = np.zeros(3)  # input held over the current sample
 
+    @property
+    def nominal(self) -> np.ndarray | None:
+        """x_hat of the plan in force (the vehicle's own rollout), or None."""
+        return self._plan
+
     # -- clock -----------------------------------------------------------------------------
     @property
     def k(self) -> int:
@@ -302,7 +307,9 @@ class Vehicle:
                 self.scenario.dt, self._sent_current[msg.time_ms])
             self._lead_ref = self._sent_start[msg.time_ms] = LeadReference(
                 xs, us, self.k, self._sent_current[msg.time_ms])
-        elif self.plant.j and self.mode == Mode.MPC:
+            return msg
+        self._sent_start.pop(msg.time_ms, None)  # an earlier state of this instant's
+        if self.plant.j and self.mode == Mode.MPC:
             # asked within a sample: the rest of it runs the plan's input as it is, which is
             # what the controller predicts over an untracked lead
             u = self.buffer.input_at(self.time_ms)
@@ -621,6 +628,10 @@ class Vehicle:
             self._event("terminal_set")
             self.buffer.clear()
             self._plan = None
+            # a request still in flight is moot: its answer (planned over a lead the local
+            # law now runs) must not pull the vehicle back to MPC
+            self.awaiting_ms = None
+            self._lead_ref = None
             return [self.status(Reason.LOCAL_ENTERED)]  # on the status key: wakes no one
         if self.mode == Mode.LOCAL and not s.in_terminal_set(x):
             self._event("terminal_left")

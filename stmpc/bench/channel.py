@@ -32,7 +32,7 @@ from controller.slots import SlotPolicy
 from model.scenario import Scenario
 from model.tdma import PRESETS, TdmaChannel, TdmaProfile, max_samples
 from protocol import Codec, ContentLimits, InputTrajectory, VehicleState, derive_key
-from stmpc.simulate import check_sub_bounds
+from stmpc.simulate import check_sub_bounds, plan_desync
 from vehicle_sim.vehicle import Vehicle
 
 __all__ = ["DEFAULT_PRESET", "POLICIES", "run_channel_bench", "run_shared_channel"]
@@ -74,6 +74,7 @@ def run_shared_channel(scenario: Scenario, policy: str, seeds: list[int],
         ccodecs.append(Codec(system_id=255, key=key, clock=time.time, limits=limits))
         offsets_ms.append(i * cycle_ms)  # one START a cycle (a fleet launched in turn)
         channel.reserve(i, i)
+    desyncs = [0] * n
     next_lead: dict[tuple[int, int], int] = {}  # (vehicle, trajectory id) -> its next lead
     unreserved = 0
     pending: list[tuple[float, int, int, bytes]] = []
@@ -110,6 +111,8 @@ def run_shared_channel(scenario: Scenario, policy: str, seeds: list[int],
             else:
                 traj = vcodecs[dest].decode(frame)
                 if isinstance(traj, InputTrajectory) and vehicles[dest].receive(traj):
+                    desyncs[dest] += int(plan_desync(vehicles[dest], controllers[dest],
+                                                     traj) > 1e-9)
                     lead = next_lead.pop((dest, traj.trajectory_id), None)
                     if lead is not None:
                         vehicles[dest].lead_ms = lead
@@ -132,6 +135,7 @@ def run_shared_channel(scenario: Scenario, policy: str, seeds: list[int],
                                              c.lead_bounds_sub, late_starts=v.late_starts)
         runs.append({"in_terminal_set": bool(scenario.in_terminal_set(v.history.states[v.k])),
                      "late": v.late, "dry_samples": v.dry_samples,
+                     "plan_desyncs": desyncs[len(runs)],
                      "bound_checks": checked, "bound_exceedances": exceeded,
                      "eq24_checks": c.lyapunov_checks, "eq24_violations": c.lyapunov_violations})
     return {"runs": runs, "dropped": channel.dropped, "superseded": channel.superseded,
@@ -169,7 +173,8 @@ def _carried(scenario: Scenario, policy: str, profile: TdmaProfile, draws: int,
     best = 0
     failed_at = None
     checks = {"bound_checks": 0, "bound_exceedances": 0, "eq24_checks": 0,
-              "eq24_violations": 0, "late_plans": 0}  # over every run made for this policy
+              "eq24_violations": 0, "late_plans": 0,
+              "plan_desyncs": 0}  # over every run made for this policy
     for n in range(1, max_vehicles + 1):
         trials = math.ceil(draws / n)
         ok = True
