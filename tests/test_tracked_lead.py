@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from model.scenario import load_scenario
+from model.kinematics import step_exact
 from model.tracking import rollout_tracked, track_input
 from stmpc.simulate import run_inprocess
 
@@ -21,6 +22,7 @@ def test_tracked_lead_converges_within_its_checked_bounds(lead_ms: int) -> None:
     assert lead_checked > 0  # the lead's own deviation was measured ...
     assert r.bound_checks > lead_checked  # ... and checked, with the plans' substeps
     assert r.bound_exceedances == 0
+    assert r.plan_desyncs == 0  # both sides held the same x_hat for every plan
     assert r.lyapunov_checks > 0 and r.lyapunov_violations == 0
     # a certified interval on the approach (the open-loop lead gave none at 2 s)
     assert r.solves <= 8
@@ -38,6 +40,34 @@ def test_lead_reference_is_a_rollout_of_its_own_inputs() -> None:
     x0 = plan[0] + np.array([0.4, -0.3, 0.2])
     xs, us = rollout_tracked(x0, plan, plan_inputs, s.limits, gain, s.dt)
     for j in range(len(us)):
+        # the reference is the exact rollout of its inputs ...
+        np.testing.assert_array_equal(step_exact(xs[j], us[j], s.dt), xs[j + 1])
+        # ... each the tracking law's answer on the plan at that state ...
+        u, _, _ = track_input(xs[j], plan[j], plan_inputs[j], s.limits, gain, s.dt)
+        np.testing.assert_array_equal(u, us[j])
+        # ... and tracking the reference itself adds nothing (e = 0: no feedback, no turn)
         u, _, _ = track_input(xs[j], xs[j], us[j], s.limits, gain, s.dt)
         np.testing.assert_allclose(u, us[j], atol=1e-12)
     assert float(np.linalg.norm(xs[-1] - plan[-1])) < float(np.linalg.norm(x0 - plan[0]))
+
+
+@pytest.mark.parametrize("name", ["gusty", "rotating"])
+def test_both_sides_hold_the_same_nominal_with_re_plans_inside_a_lead(name: str) -> None:
+    """EVENT re-plans (the estimate moved) leave before the latest plan's start; the
+    controller must predict the lead from the buffer the vehicle holds (the earlier plan),
+    not zero (a review measured metres of desync in gusty at 2-3 s leads)."""
+    s = load_scenario(name)
+    for seed in range(3):
+        r = run_inprocess(s, "tube", seed=seed, lead_ms=3000)
+        assert r.plan_desyncs == 0
+        assert r.bound_exceedances == 0 and r.lyapunov_violations == 0
+
+
+def test_the_vehicle_forgets_old_states() -> None:
+    from vehicle_sim.vehicle import Vehicle
+
+    v = Vehicle(load_scenario("seed"), 0)
+    for _ in range(1500):
+        v.retry()
+        v.plant.k += 1  # a later instant each time (the plant's clock, not its state)
+    assert len(v._sent) <= 1024 and len(v._sent_current) <= 1024

@@ -221,6 +221,11 @@ class Vehicle:
             lead_ms=self.lead_ms,
             **self._current_fields(),
         )
+        if len(self._sent) >= 1024:  # remember the last 1024 states sent, as _requests does
+            for t in list(self._sent)[:256]:
+                del self._sent[t]
+                self._sent_current.pop(t, None)
+                self._sent_start.pop(t, None)
         self._sent[msg.time_ms] = np.array([msg.x_m, msg.y_m, msg.heading_rad])
         self._sent_current[msg.time_ms] = prediction_current(
             self.scenario, np.array(msg.current), msg.current_error_bound)
