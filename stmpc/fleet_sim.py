@@ -281,6 +281,7 @@ def run_fleet_sim(scenario: Scenario, transport: TransportOptions, opts: FleetSi
             "first_plan_timeouts": r.first_plan_timeouts,
             "start_delay_s": round(h.start_delay, 3),
             "lead_ms": r.lead_ms,  # at the end (adaptive)
+            "max_lag_ms": r.max_lag_ms,  # the most this host polled it behind its schedule
             "round_trip_ms": r.round_trip_ms,  # wall ms, per answered request
             "failsafe_entries": r.failsafe_entries, "dry_samples": r.dry_samples,
             "accepted": r.accepted, "ignored": r.ignored,

@@ -40,6 +40,7 @@ Rules (#13, #11):
   measures each request's round trip (state sent -> answer accepted, wall clock) and sizes its
   lead to ``srtt + 2 rttvar`` (the RFC 6298 estimators; 2, not the RTO's 4, since a lead too
   long costs prediction error and a lower trigger rate), in whole substeps of simulated time;
+  an answer that came within the lead it was asked with never lengthens it (``_measured``);
   the state carries the lead, and the controller plans over it.
 """
 
@@ -129,6 +130,7 @@ class VehicleReport:
     round_trip_ms: list[float] = field(default_factory=list)  # wall ms, per answered request
     paused_s: float = 0.0  # real time: wall seconds the process was stopped (not simulated)
     first_plan_timeouts: int = 0  # times the first plan did not come in time: failsafe
+    max_lag_ms: float = 0.0  # real time: the most the host polled behind the schedule (wall)
 
     def to_json(self) -> str:
         return json.dumps(asdict(self))
@@ -172,6 +174,7 @@ class VehicleRunner:
         self._attempt = 0  # retries since the last fresh request
         self._retry_at_ms: int | None = None  # vehicle time of the next retry
         self._sent_wall: dict[int, float] = {}  # request_id -> clock() when sent
+        self._sent_lead: dict[int, float] = {}  # request_id -> its lead, wall s
         self._srtt: float | None = None
         self._rttvar = 0.0
         self._started_at: float | None = None
@@ -226,7 +229,9 @@ class VehicleRunner:
         """A state that wants an answer left: time it, and set when to ask again."""
         if len(self._sent_wall) > 256:
             self._sent_wall.clear()
+            self._sent_lead.clear()
         self._sent_wall[msg.request_id] = self._clock()
+        self._sent_lead[msg.request_id] = msg.lead_ms / 1000 * self.opts.time_scale
         if msg.reason.name == "START" and self.opts.first_plan_periods:
             period = self.vehicle.period_ms
             start_ms = -(-(msg.time_ms + msg.lead_ms) // period) * period
@@ -292,8 +297,9 @@ class VehicleRunner:
             return
         if v.receive(msg):
             sent = self._sent_wall.pop(msg.request_id, None)
+            lead_s = self._sent_lead.pop(msg.request_id, None)
             if sent is not None:
-                self._measured(self._clock() - sent)
+                self._measured(self._clock() - sent, lead_s)
             if v.awaiting_ms is None:
                 self._retry_at_ms, self._attempt = None, 0
 
@@ -306,8 +312,15 @@ class VehicleRunner:
             return "unknown_request"
         return None
 
-    def _measured(self, rtt_s: float) -> None:
-        """One round trip (wall s): update the estimators, and the lead if it adapts."""
+    def _measured(self, rtt_s: float, lead_s: float | None = None) -> None:
+        """One round trip (wall s): update the estimators, and the lead if it adapts.
+
+        Rule: an answer that came within the lead it was asked with (``lead_s``, wall) never
+        lengthens the lead (it may shorten it). A controller that schedules by deadline
+        (the fleet's EDF) holds a request with a long lead until near its deadline when it is
+        busy, so that round trip measures the lead, not what the answer needs; lengthening
+        the lead from it fed back (measured, 256 vehicles: leads grew to 2 s, round trips to
+        1.6 s). An answer later than its lead lengthens the lead as before."""
         self.report.round_trip_ms.append(round(rtt_s * 1000, 3))
         if self._srtt is None:
             self._srtt, self._rttvar = rtt_s, rtt_s / 4
@@ -320,7 +333,10 @@ class VehicleRunner:
         step = v.substep_ms
         need_ms = (self._srtt + 2 * self._rttvar) / self.opts.time_scale * 1000
         lead = step * max(1, math.ceil(need_ms / step - 1e-9))
-        v.lead_ms = min(lead, (MAX_LEAD_PERIODS * v.period_ms) // step * step)
+        lead = min(lead, (MAX_LEAD_PERIODS * v.period_ms) // step * step)
+        if lead_s is not None and rtt_s <= lead_s:
+            lead = min(lead, v.lead_ms)  # in time: no longer than it was
+        v.lead_ms = lead
 
     # -- the clock -------------------------------------------------------------------------
     def start(self, now: float | None = None) -> None:
@@ -374,6 +390,8 @@ class VehicleRunner:
     def _poll_realtime(self, now: float) -> None:
         v = self.vehicle
         lag = now - self.deadline()
+        if lag > 0 and lag <= self._pause_after_s:
+            self.report.max_lag_ms = max(self.report.max_lag_ms, round(lag * 1000, 1))
         if lag > self._pause_after_s and self._started_at is not None:
             # Rule: the plant is simulated in this process, so while the process was stopped
             # (SIGSTOP, a debugger) it did not move either: simulated time pauses, and the
