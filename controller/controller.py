@@ -29,8 +29,7 @@ from protocol import (
     Reason,
     TrajectoryFlags,
     VehicleState,
-    dequantize,
-    quantize,
+    quantize_values,
 )
 
 __all__ = ["Controller", "TriggerRecord", "state_margin_m"]
@@ -158,7 +157,7 @@ class Controller:
             x = xs[-1]
             lead = (np.full(n_lead, s.dt), us)
         else:
-            x = rollout_pieces_current(measured, *lead, c_p)[-1]
+            x = rollout_pieces_current(measured, *lead, c_p)[-1] if len(lead[0]) else measured
         # A tracking policy plans inside xi_f too: its vehicle tracks the plan to its end
         # and only then hands over to the local law (cheaper than the local law at once).
         tracks = bool(getattr(self.policy, "tracks", False))
@@ -181,8 +180,7 @@ class Controller:
             inputs = self._fallback_inputs(start_ms)
         else:
             inputs = sol.inputs
-        codes = quantize(inputs, s.limits.box, s.limits.input_norm_max)
-        applied = dequantize(codes, s.limits.box)
+        codes, applied = quantize_values(inputs, s.limits.box, s.limits.input_norm_max)
         states = rollout_current(x, applied, s.dt, c_p)
         cost = self.ocp.cost_of(states, applied)
         soft = bool(getattr(sol, "soft_terminal", False)) or not s.in_terminal_set(states[-1])
@@ -295,8 +293,7 @@ class Controller:
             u = local_law(xk, s.K, target, c_p)
             inputs[k] = u
             xk = rollout_current(xk, u[None, :], s.dt, c_p)[-1]
-        codes = quantize(inputs, s.limits.box, s.limits.input_norm_max)
-        applied = dequantize(codes, s.limits.box)
+        codes, applied = quantize_values(inputs, s.limits.box, s.limits.input_norm_max)
         states = rollout_current(x, applied, s.dt, c_p)
         return codes, applied, states, self.ocp.cost_of(states, applied)
 
