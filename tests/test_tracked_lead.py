@@ -71,3 +71,15 @@ def test_the_vehicle_forgets_old_states() -> None:
         v.retry()
         v.plant.k += 1  # a later instant each time (the plant's clock, not its state)
     assert len(v._sent) <= 1024 and len(v._sent_current) <= 1024
+
+
+def test_late_answers_on_a_channel_keep_both_sides_in_step() -> None:
+    """short-10k's downlink makes answers late; a vehicle that ran dry meanwhile rolls out
+    the anchor of a late answer from what it held when it asked (its state's mode and every
+    plan loaded), as the controller does: no desync (was 4-10 per bench row)."""
+    from model.tdma import PRESETS
+    from stmpc.bench.channel import run_shared_channel
+
+    r = run_shared_channel(load_scenario("seed"), "tube", list(range(7)), PRESETS["short-10k"])
+    assert sum(x["late"] for x in r["runs"]) > 0  # the case is exercised
+    assert sum(x["plan_desyncs"] for x in r["runs"]) == 0

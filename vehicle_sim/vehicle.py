@@ -134,6 +134,12 @@ class Vehicle:
         self.plant = Plant(scenario, seed)
         self.mode = Mode.WAITING
         self.buffer = TrajectoryBuffer(self.period_ms)
+        # every plan loaded, never cleared: what the controller assumes the vehicle holds
+        # when it predicts an untracked lead (Controller._buffer_input); with the mode each
+        # state was sent in, the anchor of an answer is rolled out from it (not from the
+        # buffer as it is when the answer lands: a failsafe meanwhile may have cleared it)
+        self._shadow = TrajectoryBuffer(self.period_ms)
+        self._sent_mode: dict[int, Mode] = {}
         self.flags = TrajectoryFlags.NONE
         self.event_threshold_m = 0.0
         self.next_trigger_ms: int | None = None
@@ -226,7 +232,9 @@ class Vehicle:
                 del self._sent[t]
                 self._sent_current.pop(t, None)
                 self._sent_start.pop(t, None)
+                self._sent_mode.pop(t, None)
         self._sent[msg.time_ms] = np.array([msg.x_m, msg.y_m, msg.heading_rad])
+        self._sent_mode[msg.time_ms] = self.mode
         self._sent_current[msg.time_ms] = prediction_current(
             self.scenario, np.array(msg.current), msg.current_error_bound)
         self._requests[msg.request_id] = (msg.time_ms, msg.lead_ms)
@@ -410,6 +418,7 @@ class Vehicle:
         assert anchor is not None
         anchor_ms, durations, prefix = anchor
         self.buffer.load(traj.start_ms, inputs)
+        self._shadow.load(traj.start_ms, inputs)
         c_p = self._sent_current.get(anchor_ms, np.zeros(3))
         # a tracked lead: the plan starts where its reference ends, and the rest of the
         # lead (an answer that came early) still tracks that reference
@@ -450,9 +459,13 @@ class Vehicle:
             t = max(earlier)
         durations, prefix = [], []
         now = t
+        # the controller's model: the plans loaded, from the state's mode (MPC; or WAITING
+        # with a plan of ours starting after it: a retry crossed it in flight)
+        mode = self._sent_mode.get(t, self.mode)
+        live = mode == Mode.MPC or (mode == Mode.WAITING and self._last_start_ms > t)
         while now < start_ms:
             end = min(start_ms, (now // self.period_ms + 1) * self.period_ms)
-            u = self.buffer.input_at(now) if self.mode == Mode.MPC else None
+            u = self._shadow.input_at(now) if live else None
             durations.append((end - now) / 1000.0)
             prefix.append(np.zeros(3) if u is None else u)
             now = end
