@@ -28,6 +28,7 @@ Rules (#13, #11):
 from __future__ import annotations
 
 import contextlib
+import copy
 import json
 import math
 import queue
@@ -48,6 +49,7 @@ from bus.transport import (
     zenoh_config,
 )
 from controller.controller import Controller
+from controller.ocp import Ocp
 from controller.policies import make_policy
 from model.link import EmulatedSender, LinkProfile
 from model.scenario import Scenario
@@ -230,8 +232,13 @@ def run_controller(scenario: Scenario, transport: TransportOptions, keys: Keys,
     policy = make_policy(opts.policy, scenario, opts.fixed_interval)
     period = scenario.run.period_ms
 
+    # one Ocp built (~50 ms of CasADi), never solved: each run's Controller gets a shallow
+    # copy (its own warm-start state, the same functions), as the fleet controller does
+    proto = Ocp(scenario, opts.solver)
+
     def new_controller() -> Controller:
-        return Controller(scenario, policy, opts.solver, lead_ms=opts.lead_ms)
+        return Controller(scenario, policy, opts.solver, lead_ms=opts.lead_ms,
+                          ocp=copy.copy(proto))
 
     controller = new_controller()
     target = vehicle_sysid(keys.vehicle_id)

@@ -53,6 +53,7 @@ TRANSITIONS: dict[tuple[Mode, str], Mode] = {
     (Mode.LOCAL, "terminal_left"): Mode.MPC,
     (Mode.MPC, "dry"): Mode.FAILSAFE,
     (Mode.WAITING, "controller_lost"): Mode.FAILSAFE,
+    (Mode.WAITING, "no_first_plan"): Mode.FAILSAFE,  # asked, and no first plan came in time
     (Mode.MPC, "controller_lost"): Mode.FAILSAFE,
     (Mode.WAITING, "untrusted"): Mode.FAILSAFE,
     (Mode.MPC, "untrusted"): Mode.FAILSAFE,
@@ -473,6 +474,10 @@ class Vehicle:
 
     def controller_lost(self) -> list[VehicleState]:
         return self._to_failsafe("controller_lost")
+
+    def no_first_plan(self) -> list[VehicleState]:
+        """The runner's first-plan timeout (#11): failsafe, named for why."""
+        return self._to_failsafe("no_first_plan")
 
     def link_untrusted(self) -> list[VehicleState]:
         return self._to_failsafe("untrusted")
