@@ -71,6 +71,7 @@ def test_real_time_no_first_plan_flags_failsafe_keeps_asking_with_backoff_then_r
     # 4 s: due (and more than answer_timeout_s of wall clock since the START)
     assert r.vehicle.mode == Mode.FAILSAFE
     assert r.vehicle.failsafe_entries == 1 and r.report.first_plan_timeouts == 1
+    assert [t[3] for t in r.vehicle.transitions][-1] == "no_first_plan"  # named for why
     flagged = [m for _, m in _states(sent) if m.reason == Reason.FAILSAFE_ENTERED]
     assert len(flagged) == 2 and flagged[0].mode == Mode.FAILSAFE  # sent twice, flagged
     while r.vehicle.time_ms < 30 * period_ms:  # no answer: it keeps asking, backing off

@@ -420,7 +420,7 @@ class VehicleRunner:
         """The first plan did not come in time: enter failsafe (flagged) and keep asking."""
         self._first_due = None
         self.report.first_plan_timeouts += 1
-        self.publish(self.vehicle.controller_lost())
+        self.publish(self.vehicle.no_first_plan())
 
     # -- the end ---------------------------------------------------------------------------
     def finish(self, wall_s: float | None = None) -> VehicleReport:
