@@ -335,7 +335,8 @@ def cmd_demo(a: argparse.Namespace) -> int:
     """Exit status: 0 the vehicle ended in xi_f; 1 it did not (one line says so), or a child
     failed (its status if > 0, its stderr shown); 2 bad input (checked when parsed, before any
     process starts); 130 interrupted."""
-    cfg = DemoConfig(scenario=a.scenario, policy=a.policy, seed=a.seed, realtime=a.realtime,
+    cfg = DemoConfig(scenario=a.scenario, policy=a.policy or "structured", seed=a.seed,
+                     realtime=a.realtime,
                      time_scale=a.time_scale, record=not a.no_record, out_dir=a.out,
                      key=a.key, port=a.port, link=a.link, loss=a.loss,
                      secure=getattr(a, "secure", False))
@@ -405,7 +406,9 @@ def _bridge_summary(name: str, lines: Any) -> dict[str, Any]:
 def add_demo_parser(sub: Any) -> None:
     d = sub.add_parser("demo", help="vehicle + controller + recorder over Zenoh on loopback")
     d.add_argument("--scenario", default="seed", type=scenario_name)
-    d.add_argument("--policy", default="structured", type=policy_name)
+    d.add_argument("--policy", default=None, type=policy_name,
+                   help="trigger rule (default: structured; tube with --vehicles N > 1, as "
+                        "the fleet controller)")
     d.add_argument("--seed", type=node_seed, default=0)
     d.add_argument("--realtime", action="store_true")
     d.add_argument("--time-scale", type=positive_float, default=1.0)

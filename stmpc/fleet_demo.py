@@ -87,6 +87,7 @@ def run_fleet_demo(a: argparse.Namespace) -> dict[str, Any]:
 
 
 def cmd_fleet_demo(a: argparse.Namespace) -> int:
+    a.policy = a.policy or "tube"  # the fleet controller's default rule
     summary = run_guarded(lambda: run_fleet_demo(a))
     if isinstance(summary, int):
         return summary
