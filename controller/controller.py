@@ -14,6 +14,7 @@ import numpy as np
 
 from controller.ocp import Ocp, OcpSolution
 from controller.policies import TriggerContext, TriggerDecision, TriggerPolicy, lq
+from model.buffer import TrajectoryBuffer
 from model.current import (
     prediction_current,
     residual_bound,
@@ -101,6 +102,7 @@ class Controller:
         # the last plans sent, by trajectory id: (start_ms, states, inputs sent, flags),
         # so a tracked lead is predicted against the plan the state says the vehicle runs
         self._committed: dict[int, tuple[int, np.ndarray, np.ndarray, int]] = {}
+        self._vehicle_buffer = TrajectoryBuffer(scenario.run.period_ms)  # see _buffer_input
 
     @property
     def solves(self) -> int:
@@ -231,6 +233,7 @@ class Controller:
         traj = self._trajectory(start_ms, codes[: 3 * send], decision, next_ms)
         self._committed[traj.trajectory_id] = (start_ms, states, applied[:send],
                                                int(decision.flags))
+        self._vehicle_buffer.load(start_ms, applied[:send])
         if len(self._committed) > 8:
             del self._committed[next(iter(self._committed))]
         return traj
@@ -315,23 +318,11 @@ class Controller:
         return np.array(durations), np.array(inputs).reshape(-1, 3)
 
     def _buffer_input(self, t_ms: int) -> np.ndarray:
-        """The input at t_ms of the vehicle's buffer with every plan we sent loaded in turn
-        (vehicle_sim.buffer.TrajectoryBuffer.load: a plan replaces the buffer from its start
-        and keeps the earlier samples only where the old buffer reached that start); zero
-        where it holds none (the vehicle then applies zero)."""
-        period = self.scenario.run.period_ms
-        plans = list(self._committed.values())
-        for i in range(len(plans) - 1, -1, -1):
-            start, _, sent, _ = plans[i]
-            if t_ms >= start:
-                k = (t_ms - start) // period
-                return sent[k] if k < len(sent) else np.zeros(3)
-            if i == 0:
-                break
-            q_start, _, q_sent, _ = plans[i - 1]
-            if not q_start < start <= q_start + len(q_sent) * period:
-                break  # the buffer was replaced whole: nothing before this start
-        return np.zeros(3)
+        """The input at t_ms of our model of the vehicle's buffer (every plan we sent loaded
+        in turn, model.buffer.TrajectoryBuffer: the vehicle's own class); zero where it holds
+        none (the vehicle then applies zero)."""
+        u = self._vehicle_buffer.input_at(t_ms)
+        return np.zeros(3) if u is None else u
 
     def _check_promise(self, cost: float, start_ms: int, c_p: np.ndarray) -> None:
         """Eq. 24 at t_{n+1}: J(t_{n+1}) - J(t_n) <= -(promise), promise from t_n's decision,

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from protocol import InputTrajectory, Mode, Reason, TrajectoryFlags, quantize
-from vehicle_sim.buffer import TrajectoryBuffer
+from model.buffer import TrajectoryBuffer
 from vehicle_sim.vehicle import TRANSITIONS, Vehicle
 
 

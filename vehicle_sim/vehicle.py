@@ -29,7 +29,7 @@ from protocol import (
     dequantize,
     saturate,
 )
-from vehicle_sim.buffer import TrajectoryBuffer
+from model.buffer import TrajectoryBuffer
 from vehicle_sim.estimator import CurrentEstimator
 from vehicle_sim.plant import Plant, enforce_limits
 from model.tracking import rollout_tracked, track_input

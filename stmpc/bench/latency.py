@@ -35,7 +35,7 @@ from protocol import (
 )
 from stmpc.demo import free_port, spawn_node
 from stmpc.simulate import run_inprocess
-from vehicle_sim.buffer import TrajectoryBuffer
+from model.buffer import TrajectoryBuffer
 
 __all__ = ["run_latency_bench"]
 

@@ -1,4 +1,6 @@
-"""The vehicle's trajectory buffer: inputs by absolute time, applied open loop (eq. 10)."""
+"""The trajectory buffer: inputs by absolute time, applied open loop (eq. 10). The vehicle
+holds one; the controller holds its model of it (every plan it sent, loaded in turn) to
+predict a lead as the vehicle will run it. Layer 1 (model)."""
 
 from __future__ import annotations
 
