@@ -95,7 +95,6 @@ class Controller:
         self._prev_decision: TriggerDecision | None = None
         self._prev_cost = 0.0
         self._next_id = 1
-        self.plans: dict[int, np.ndarray] = {}  # time_ms -> committed inputs (N, 3)
         self.bounds: dict[int, tuple[float, ...]] = {}  # time_ms -> beta(j dt) relied on
         self.bounds_sub: dict[int, tuple[float, ...]] = {}  # time_ms -> beta per substep
         self.lead_bounds_sub: dict[int, tuple[float, ...]] = {}  # measured at -> per substep
@@ -220,7 +219,6 @@ class Controller:
         self._prev_decision = decision
         self._prev_cost = cost
         self._prev_current = c_p
-        self.plans[start_ms] = applied
         self.bounds[start_ms] = decision.bound_m
         if decision.bound_sub:
             self.bounds_sub[start_ms] = decision.bound_sub

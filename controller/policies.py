@@ -460,14 +460,6 @@ class TubeRule(StructuredRule):
         self.last_bound_sub: np.ndarray = np.zeros(0)
         self.last_lead_sub: np.ndarray = np.zeros(0)
 
-    def _sigma_p(self, scale: float, frac: float) -> float:
-        """max_z ||I - scale k (frac dt) M(z frac)|| over the admissible turns."""
-        a = scale * self.gain[0] * self.scenario.dt * frac
-        z = self._z * frac
-        sinc = np.sinc(z / np.pi)
-        c = 0.5 * z * np.sinc(z / (2 * np.pi)) ** 2
-        return float(np.max(np.sqrt((1 - a * sinc) ** 2 + (a * c) ** 2)))
-
     def closed_loop_bounds(self, ctx: TriggerContext, b0: tuple[float, float, float]
                            ) -> np.ndarray:
         """(b_pos, b_head, beta) at every substep of the plan, from b0 at its start, under

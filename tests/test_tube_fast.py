@@ -14,6 +14,15 @@ from model.feedback import scales
 from model.scenario import load_scenario
 
 
+def _sigma_p(rule: TubeRule, scale: float, frac: float) -> float:
+    """The previous per-call sigma_p: max_z ||I - scale k (frac dt) M(z frac)||."""
+    a = scale * rule.gain[0] * rule.scenario.dt * frac
+    z = rule._z * frac
+    sinc = np.sinc(z / np.pi)
+    c = 0.5 * z * np.sinc(z / (2 * np.pi)) ** 2
+    return float(np.max(np.sqrt((1 - a * sinc) ** 2 + (a * c) ** 2)))
+
+
 def _reference_tube(rule: TubeRule, inputs: np.ndarray, residuals: list[float],
                     b0: tuple[float, float, float]) -> np.ndarray:
     s = rule.scenario
@@ -43,7 +52,7 @@ def _reference_tube(rule: TubeRule, inputs: np.ndarray, residuals: list[float],
             res_j = r * float(np.trapezoid(np.sqrt(lam), dx=tau / (len(quad) - 1)))
             couple = (v * dw * tau * (dt - tau) / 2 + v * dw * dw * dt * dt * tau / 8
                       if rotated else v * bh * tau)
-            sp = rule._sigma_p(s_p, f)
+            sp = _sigma_p(rule, s_p, f)
             nh = bh - a_h * tau + r * tau
             sh = (bh - a_h * tau) / bh if bh > 0 else 1.0
             out.append((sp * bp + res_p + couple, nh, max(sp, sh) * bj + res_j + couple))
