@@ -81,7 +81,7 @@ class Controller:
         # #11 hook: a fleet controller passes a copy of one built Ocp (its CasADi functions
         # shared, its warm-start state its own) instead of building one per vehicle
         self.ocp = Ocp(scenario, solver) if ocp is None else ocp
-        self.records: list[TriggerRecord] = []
+        self._records: list[TriggerRecord] = []
         self.lyapunov_violations = 0
         self.lyapunov_checks = 0
         self.promises_voided = 0  # the prediction's current changed: another J, no check
@@ -102,13 +102,46 @@ class Controller:
         # so a tracked lead is predicted against the plan the state says the vehicle runs
         self._committed: dict[int, tuple[int, np.ndarray, np.ndarray, int]] = {}
         self._vehicle_buffer = TrajectoryBuffer(scenario.run.period_ms)  # see _buffer_input
+        self.target_system = 0  # the vehicle's MAVLink system id, named in every answer
+        # what the last answer left to do once it is on its way (see settle), and the warm
+        # start settle prepared for the trigger that answer scheduled: (start_ms, c_p, guess)
+        self._unsettled: tuple[object, ...] | None = None
+        self._next_warm: tuple[int, np.ndarray, object] | None = None
+
+    @property
+    def records(self) -> list[TriggerRecord]:
+        """One record per answer that solved (or fell back), oldest first."""
+        self.settle()
+        return self._records
 
     @property
     def solves(self) -> int:
         return sum(1 for r in self.records if r.solved)
 
+    def settle(self) -> None:
+        """The part of the last answer's work that the answer itself does not need: its
+        record (with L_Q), our model of the vehicle's buffer and of the plan sent, and the
+        warm start of the trigger it scheduled (eq. 14's shift, prepared now, used if that
+        trigger comes with the same c_p). The node calls it once the answer is sent, off the
+        round trip (#11 latency); :meth:`on_state` and every reader of what it fills call it
+        first, so results never depend on whether it was called."""
+        if self._unsettled is None:
+            return
+        (record, ctx, tid, start_ms, states, applied, flags, next_ms, c_p,
+         solved) = self._unsettled
+        self._unsettled = None
+        self._records.append(replace(record, lq=lq(ctx, record.interval_samples)))
+        self._committed[tid] = (start_ms, states, applied, flags)
+        self._vehicle_buffer.load(start_ms, applied)
+        if len(self._committed) > 8:
+            del self._committed[next(iter(self._committed))]
+        shift = (next_ms - start_ms) // self.scenario.run.period_ms
+        if solved and self._warm is not None and 0 < shift < self.scenario.ocp.horizon_samples:
+            self._next_warm = (next_ms, c_p,
+                               self.ocp.warm_start(self._warm, shift, current=c_p))
+
     def _trajectory(self, start_ms: int, codes: tuple[int, ...], decision: TriggerDecision,
-                    next_ms: int) -> InputTrajectory:
+                    next_ms: int, state: VehicleState) -> InputTrajectory:
         tid = self._next_id
         self._next_id = self._next_id % 65535 + 1
         return InputTrajectory(
@@ -119,10 +152,15 @@ class Controller:
             flags=decision.flags,
             event_threshold_cm=int(round(decision.event_threshold_m * 100)),
             codes=codes,
+            target_system=self.target_system,
+            run_id=state.run_id,
+            request_id=state.request_id,
         )
 
     def on_state(self, state: VehicleState) -> InputTrajectory | None:
-        """React to one state message; return the trajectory to publish, or None."""
+        """React to one state message; return the trajectory to publish, or None. The answer
+        names ``target_system`` and the state's run and request."""
+        self.settle()
         self.wakeups += 1
         if state.reason in (Reason.END, Reason.LOCAL_ENTERED) or state.mode == Mode.LOCAL:
             self._prev_decision = None  # xi_f reached: the local law takes over, nothing owed
@@ -165,11 +203,14 @@ class Controller:
         if self.policy.dual_mode and s.in_terminal_set(x) and not tracks:
             self._prev_decision = None
             d = TriggerDecision(1, 0, None, TrajectoryFlags.DUAL_MODE)
-            return self._trajectory(start_ms, (), d, start_ms)
+            return self._trajectory(start_ms, (), d, start_ms, state)
         warm = None
+        ready, self._next_warm = self._next_warm, None
         if self._warm is not None:
             shift = (start_ms - self._warm_time_ms) // period
-            if 0 < shift < s.ocp.horizon_samples:
+            if ready is not None and ready[0] == start_ms and np.array_equal(ready[1], c_p):
+                warm = ready[2]  # settle prepared it: the trigger and c_p it was made for
+            elif 0 < shift < s.ocp.horizon_samples:
                 warm = self.ocp.warm_start(self._warm, shift, current=c_p)
         t0 = time.perf_counter()
         sol = self.ocp.solve(x, warm, self._margin, current=c_p)
@@ -209,11 +250,8 @@ class Controller:
         if fallback and not candidate_sent:  # retry at the next sample; claim nothing
             decision = TriggerDecision(1, 1, None, decision.flags, decision.event_threshold_m)
         self._check_promise(cost, start_ms, c_p)
-        self.records.append(
-            TriggerRecord(start_ms, not fallback, solve_ms, decision.interval_samples, cost,
-                          decision.promise, lq(ctx, decision.interval_samples), fallback,
-                          soft, candidate_sent)
-        )
+        record = TriggerRecord(start_ms, not fallback, solve_ms, decision.interval_samples,
+                               cost, decision.promise, 0.0, fallback, soft, candidate_sent)
         self._prev = OcpSolution(True, "committed", states, applied, cost, solve_ms, 0)
         self._prev_time_ms = start_ms
         self._prev_decision = decision
@@ -228,16 +266,14 @@ class Controller:
         # Rule: the vehicle must be able to run a lead past t_{n+1} while it waits.
         send = min(max(decision.send_samples,
                        decision.interval_samples + self.min_interval), len(applied))
-        traj = self._trajectory(start_ms, codes[: 3 * send], decision, next_ms)
-        self._committed[traj.trajectory_id] = (start_ms, states, applied[:send],
-                                               int(decision.flags))
-        self._vehicle_buffer.load(start_ms, applied[:send])
-        if len(self._committed) > 8:
-            del self._committed[next(iter(self._committed))]
+        traj = self._trajectory(start_ms, codes[: 3 * send], decision, next_ms, state)
+        self._unsettled = (record, ctx, traj.trajectory_id, start_ms, states, applied[:send],
+                           int(decision.flags), next_ms, c_p, not fallback)
         return traj
 
     def committed_states(self, trajectory_id: int) -> np.ndarray | None:
         """x_hat of a plan sent (one of the last 8), as the bounds assume it, or None."""
+        self.settle()
         plan = self._committed.get(trajectory_id)
         return None if plan is None else plan[1]
 

@@ -236,12 +236,15 @@ def run_controller(scenario: Scenario, transport: TransportOptions, keys: Keys,
     # copy (its own warm-start state, the same functions), as the fleet controller does
     proto = Ocp(scenario, opts.solver)
 
+    target = vehicle_sysid(keys.vehicle_id)
+
     def new_controller() -> Controller:
-        return Controller(scenario, policy, opts.solver, lead_ms=opts.lead_ms,
-                          ocp=copy.copy(proto))
+        c = Controller(scenario, policy, opts.solver, lead_ms=opts.lead_ms,
+                       ocp=copy.copy(proto))
+        c.target_system = target  # its answers name the vehicle
+        return c
 
     controller = new_controller()
-    target = vehicle_sysid(keys.vehicle_id)
     run_id = 0
     report = ControllerReport(policy=policy.name)
     refused: Counter[str] = Counter()
@@ -282,13 +285,13 @@ def run_controller(scenario: Scenario, transport: TransportOptions, keys: Keys,
         lead = state.lead_ms or opts.lead_ms  # the state's own lead; --lead-ms for v1 states
         if lead != controller.lead_ms:
             set_lead(controller, lead, period)
-        before = controller.solves
+        before = len(controller.records)
         try:
             reply = controller.on_state(state)
             if reply is None:
                 return
             if (reply.target_system, reply.run_id, reply.request_id) != (
-                    target, state.run_id, state.request_id):  # not named yet: name it
+                    target, state.run_id, state.request_id):  # a repeat's answer: rename it
                 reply = replace(reply, target_system=target, run_id=state.run_id,
                                 request_id=state.request_id)
             out = codec.encode(reply)
@@ -307,9 +310,10 @@ def run_controller(scenario: Scenario, transport: TransportOptions, keys: Keys,
             report.trajectories_sent += 1
             report.bytes_sent += len(again)
             sender.send(again)
-        if opts.log_triggers and controller.records:
+        controller.settle()  # the answer is on its way: the rest of its work now
+        if opts.log_triggers and len(controller.records) > before:
             rec = controller.records[-1]
-            line = {"t_s": rec.time_ms / 1000, "solved": controller.solves > before,
+            line = {"t_s": rec.time_ms / 1000, "solved": rec.solved,
                     "solve_ms": round(rec.solve_ms, 3), "interval_samples":
                     rec.interval_samples, "cost": round(rec.cost, 3)}
             print(json.dumps(line), file=sys.stderr, flush=True)
