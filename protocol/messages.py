@@ -82,6 +82,31 @@ _ALL_FLAGS = int(TrajectoryFlags.DUAL_MODE | TrajectoryFlags.EVENT_CHECK
 _UINT8 = 0xFF
 _INT_ONLY = {int}
 _INT8_MAX = 0x7F  # int8 fields use [-127, 127], symmetric
+_FLOAT32X3 = struct.Struct("<fff")
+_INT8S = [struct.Struct(f"<{3 * n}b") for n in range(MAX_SAMPLES_PER_FRAME + 1)]  # codes
+_checked_codes: list[tuple[int, ...]] = [()]  # the last codes found plain: immutable ints
+
+
+def _plain_codes(codes: Any) -> bool:
+    """True only if ``_check_codes`` would keep ``codes`` as they are: a tuple of at most
+    77 samples of plain ints in [-127, 127]."""
+    if codes is _checked_codes[0]:
+        return True
+    if type(codes) is not tuple:
+        return False
+    n, rest = divmod(len(codes), 3)
+    if rest or n > MAX_SAMPLES_PER_FRAME:
+        return False
+    if n:
+        if set(map(type, codes)) != _INT_ONLY:
+            return False
+        try:
+            if b"\x80" in _INT8S[n].pack(*codes):  # -128; struct refuses the rest
+                return False
+        except struct.error:
+            return False
+    _checked_codes[0] = codes
+    return True
 
 
 class InvalidMessage(LocalProtocolError):
@@ -106,6 +131,11 @@ def _uint(obj: Any, name: str, maximum: int, minimum: int = 0) -> None:
         _set(obj, name, value)
     if not minimum <= value <= maximum:
         raise InvalidMessage(name, f"{value} is outside [{minimum}, {maximum}]")
+
+
+def _uint_ok(value: Any, maximum: int, minimum: int = 0) -> bool:
+    """True only if :func:`_uint` would keep ``value``: a plain int in range."""
+    return type(value) is int and minimum <= value <= maximum
 
 
 def _float32(obj: Any, name: str) -> None:
@@ -169,6 +199,27 @@ class VehicleState:
     current_error_bound_c: int = 0
 
     def __post_init__(self) -> None:
+        # Fast path: plain ints in range, the enums' own members, finite floats; it gives what
+        # _check gives (which runs on anything else and names the field at fault).
+        d = self.__dict__
+        x, y, h = d["x_m"], d["y_m"], d["heading_rad"]
+        if (type(d["mode"]) is Mode and type(d["reason"]) is Reason
+                and type(x) is float and type(y) is float and type(h) is float
+                and math.isfinite(x) and math.isfinite(y) and math.isfinite(h)
+                and _uint_ok(d["time_ms"], _UINT32) and _uint_ok(d["run_id"], _UINT32)
+                and _uint_ok(d["trajectory_id"], _UINT16) and _uint_ok(d["request_id"], _UINT16)
+                and _uint_ok(d["lead_ms"], _UINT16) and _uint_ok(d["current_error_bound_c"], _UINT8)
+                and _uint_ok(d["current_x_cmps"], _INT8_MAX, -_INT8_MAX)
+                and _uint_ok(d["current_y_cmps"], _INT8_MAX, -_INT8_MAX)
+                and _uint_ok(d["current_heading_cradps"], _INT8_MAX, -_INT8_MAX)):
+            try:
+                d["x_m"], d["y_m"], d["heading_rad"] = _FLOAT32X3.unpack(_FLOAT32X3.pack(x, y, h))
+                return
+            except OverflowError:
+                pass
+        self._check()
+
+    def _check(self) -> None:
         _uint(self, "time_ms", _UINT32)
         for name in ("x_m", "y_m", "heading_rad"):
             _float32(self, name)
@@ -241,6 +292,22 @@ class InputTrajectory:
         return len(self.codes) // 3
 
     def __post_init__(self) -> None:
+        # Fast path, as VehicleState's: what passes it, _check keeps as it is.
+        d = self.__dict__
+        flags, codes, start, period, nxt = (d["flags"], d["codes"], d["start_ms"],
+                                            d["period_ms"], d["next_trigger_ms"])
+        if (type(flags) is TrajectoryFlags and not int(flags) & ~_ALL_FLAGS
+                and _uint_ok(d["trajectory_id"], _UINT16, 1) and _uint_ok(start, _UINT32)
+                and _uint_ok(period, _UINT16, 1) and _uint_ok(nxt, _UINT32)
+                and _uint_ok(d["event_threshold_cm"], _UINT16)
+                and _uint_ok(d["target_system"], _UINT8) and _uint_ok(d["run_id"], _UINT32)
+                and _uint_ok(d["request_id"], _UINT16) and _plain_codes(codes)
+                and (nxt == start if not codes
+                     else start < nxt <= start + len(codes) // 3 * period)):
+            return
+        self._check()
+
+    def _check(self) -> None:
         _uint(self, "trajectory_id", _UINT16, minimum=1)
         _uint(self, "start_ms", _UINT32)
         _uint(self, "period_ms", _UINT16, minimum=1)

@@ -24,10 +24,13 @@ Guarantees of :func:`quantize` (tested in tests/test_protocol_packing.py):
 
 from __future__ import annotations
 
+import struct
+from typing import Any
+
 import numpy as np
 
 from .errors import LocalProtocolError
-from .messages import CODE_MAX
+from .messages import _INT8S, CODE_MAX, MAX_SAMPLES_PER_FRAME
 
 __all__ = ["code_values", "dequantize", "quantize", "quantize_values", "sample_norms"]
 
@@ -43,6 +46,38 @@ def _values(codes: np.ndarray, box: np.ndarray) -> np.ndarray:
     """:func:`code_values` of int codes for a checked box (no checks, the same arithmetic:
     np.minimum(np.maximum(.)) is np.clip's definition, the float product the same)."""
     return np.minimum(np.maximum(codes * (box / CODE_MAX), -box), box)
+
+
+# Per box, tables of what _values and its square give for each code: a code's entry for
+# component j is at code + _OFFSETS[j]. Looking a code up gives the very float _values computes.
+_OFFSETS = np.array([128, 384, 640])
+_Tables = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+_TABLES: dict[bytes, _Tables] = {}
+
+
+def _tables(box: Any) -> _Tables | None:
+    """(box, box / 127, values, squares, -|values|) of a box; None where ``_check_box``
+    refuses it, or box / 127 underflows to 0: the general code runs then (and raises)."""
+    try:
+        b = np.asarray(box, dtype=np.float64)
+    except Exception:  # noqa: BLE001 - _check_box says what is wrong
+        return None
+    if b.shape != (3,):
+        return None
+    key = b.tobytes()
+    tables = _TABLES.get(key)
+    if tables is None:
+        scale = b / CODE_MAX
+        if not (np.isfinite(b).all() and (b > 0).all() and (scale > 0).all()):
+            return None
+        v = _values(np.repeat(np.arange(-128.0, 128.0)[:, None], 3, axis=1), b).T.ravel()
+        tables = (b.copy(), scale, v, v * v, -np.abs(v))
+        for t in tables:
+            t.setflags(write=False)
+        if len(_TABLES) >= 64:
+            _TABLES.clear()
+        _TABLES[key] = tables
+    return tables
 
 
 def code_values(codes: np.ndarray, box: np.ndarray) -> np.ndarray:
@@ -98,13 +133,27 @@ def quantize_values(inputs: np.ndarray, box: np.ndarray, norm_max: float
         raise LocalProtocolError("inputs contain a non-finite value")
     if not (np.isfinite(norm_max) and norm_max > 0):
         raise LocalProtocolError(f"norm_max must be positive and finite, got {norm_max!r}")
+    tables = _tables(box)
+    if tables is not None:
+        _, scale, v, sq, _ = tables
+        exact = u / scale
+        r = np.rint(exact)
+        np.minimum(np.maximum(r, -CODE_MAX, out=r), CODE_MAX, out=r)  # np.clip, no NaN here
+        codes = r.astype(np.int64)
+        idx = codes + _OFFSETS
+        s = sq.take(idx)
+        over = np.flatnonzero(np.sqrt((s[:, 0] + s[:, 1]) + s[:, 2]) > norm_max)  # as
+        if over.size:  # sample_norms sums a row (tests/test_protocol_fast.py checks that)
+            codes[over] = _pull_inside(codes[over], exact[over], tables, norm_max)
+            idx = codes + _OFFSETS
+        return tuple(codes.ravel().tolist()), v.take(idx)
     b = _check_box(box)
     exact = u / (b / CODE_MAX)
     codes = np.clip(np.rint(exact), -CODE_MAX, CODE_MAX).astype(np.int64)
     values = _values(codes, b)
     over = np.flatnonzero(sample_norms(values) > norm_max)
     if over.size:
-        codes[over] = _pull_inside(codes[over], exact[over], b, norm_max)
+        codes[over] = _pull_inside_box(codes[over], exact[over], b, norm_max)
         values[over] = _values(codes[over], b)
     return tuple(codes.ravel().tolist()), values  # Python ints, as int(c) of each gave
 
@@ -112,7 +161,7 @@ def quantize_values(inputs: np.ndarray, box: np.ndarray, norm_max: float
 _STEPS = np.arange(4)[None, :, None]  # 0..3 one-code steps, broadcast over (rows, steps, 3)
 
 
-def _pull_inside(codes: np.ndarray, exact: np.ndarray, box: np.ndarray, norm_max: float
+def _pull_inside(codes: np.ndarray, exact: np.ndarray, tables: _Tables, norm_max: float
                  ) -> np.ndarray:
     """Step codes toward zero until each sample's norm is <= norm_max (guarantees 2, 3).
 
@@ -127,7 +176,38 @@ def _pull_inside(codes: np.ndarray, exact: np.ndarray, box: np.ndarray, norm_max
     component). All of a row's up to 3 such steps are tried at once and the first that
     lands inside is kept; the rare row still outside after them (an input outside the norm
     ball) goes on one step at a time in :func:`_pull_rest`.
+
+    Values and their squares are looked up in the box's :func:`_tables`.
     """
+    b, _, _, sq, negmag = tables
+    c = codes  # a copy already (codes[over])
+    # the tiers as two keys: (zero, not rounded outward) is (0, 0), (0, 1), (1, 1) for tiers
+    # 0, 1, 2 (a zero code is never rounded outward); then by magnitude, then by component
+    keys = (negmag.take(c + _OFFSETS), np.abs(c) <= np.abs(exact), c == 0)
+    order = np.lexsort(keys)
+    # Most rows (99 % of plans on the norm bound, all their rows) are inside after their
+    # first step; the rows are over the norm, so that step is the one the trials below pick.
+    rows, first = np.arange(len(c)), order[:, 0]
+    one = c.copy()
+    one[rows, first] -= np.sign(c[rows, first])
+    s = sq.take(one + _OFFSETS)
+    if (np.sqrt((s[:, 0] + s[:, 1]) + s[:, 2]) <= norm_max).all():
+        return one
+    rank = order.argsort(axis=1)  # each component's place in the step order
+    # a zero component has sign 0: stepping it changes nothing, so no tier test is needed
+    trials = c[:, None, :] - np.sign(c)[:, None, :] * (rank[:, None, :] < _STEPS)
+    s = sq.take(trials + _OFFSETS)
+    inside = np.sqrt((s[..., 0] + s[..., 1]) + s[..., 2]) <= norm_max  # (rows, 0..3 steps)
+    out = trials[rows, inside.argmax(axis=1)]
+    if not inside[:, -1].all():
+        rest = np.flatnonzero(~inside[:, -1])
+        out[rest] = _pull_rest(trials[rest, -1], b, norm_max)
+    return out
+
+
+def _pull_inside_box(codes: np.ndarray, exact: np.ndarray, box: np.ndarray, norm_max: float
+                     ) -> np.ndarray:
+    """:func:`_pull_inside` computing the values, for a box without tables."""
     c = codes.copy()
     outward = np.abs(c) > np.abs(exact)  # rounded away from zero
     tier = np.where(outward, 0, np.where(c != 0, 1, 2))
@@ -168,6 +248,15 @@ def dequantize(codes: tuple[int, ...], box: np.ndarray) -> np.ndarray:
     Raises LocalProtocolError if the length is not a multiple of 3 or a code is outside
     [-127, 127].
     """
+    n, rest = divmod(len(codes), 3) if type(codes) is tuple else (0, 1)
+    if not rest and n <= MAX_SAMPLES_PER_FRAME:  # a frame's codes: look their values up
+        try:
+            raw = _INT8S[n].pack(*codes)
+        except struct.error:
+            raw = b"\x80"  # the general code below says what is wrong
+        tables = _tables(box) if b"\x80" not in raw else None
+        if tables is not None:
+            return tables[2].take(np.frombuffer(raw, np.int8).reshape(-1, 3) + _OFFSETS)
     c = np.asarray(codes, dtype=np.int64)
     if c.ndim != 1 or c.size % 3:
         raise LocalProtocolError(f"codes must be a flat sequence of 3n ints, got {c.shape}")
