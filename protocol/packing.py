@@ -142,7 +142,7 @@ def quantize_values(inputs: np.ndarray, box: np.ndarray, norm_max: float
         codes = r.astype(np.int64)
         idx = codes + _OFFSETS
         s = sq.take(idx)
-        over = np.flatnonzero(np.sqrt((s[:, 0] + s[:, 1]) + s[:, 2]) > norm_max)  # as
+        over = (np.sqrt((s[:, 0] + s[:, 1]) + s[:, 2]) > norm_max).nonzero()[0]  # as
         if over.size:  # sample_norms sums a row (tests/test_protocol_fast.py checks that)
             codes[over] = _pull_inside(codes[over], exact[over], tables, norm_max)
             idx = codes + _OFFSETS

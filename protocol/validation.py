@@ -24,6 +24,7 @@ __all__ = ["NORM_TOLERANCE", "ContentLimits", "check_content"]
 # very same arithmetic, so our own frames pass with zero slack; the slack only forgives a peer
 # whose float rounding differs from ours in the last bits.
 NORM_TOLERANCE = 1e-9
+_BOUNDS: dict[tuple[Any, float], list[list[int]]] = {}  # ContentLimits._bound by (box, norm_max)
 
 
 @dataclass(frozen=True)
@@ -74,6 +75,17 @@ class ContentLimits:
                            map(getitem, map(bound.__getitem__, codes[0::3]), codes[1::3])))
 
     def _build_bound(self) -> list[list[int]]:
+        """The table, shared by equal limits (each codec of a process has its own)."""
+        key = (self.box, self.norm_max)
+        bound = _BOUNDS.get(key)
+        if bound is None:
+            bound = _BOUNDS[key] = self._bound_table()
+            if len(_BOUNDS) > 64:
+                del _BOUNDS[next(iter(_BOUNDS))]
+        object.__setattr__(self, "_bound", bound)
+        return bound
+
+    def _bound_table(self) -> list[list[int]]:
         # Rule: a sample's norm is sqrt((v0*v0 + v1*v1) + v2*v2), as sample_norms sums a row
         # (tests/test_protocol_fast.py checks that), and it grows with |c2| (the value, its
         # square, a float sum and sqrt are all monotone), so a binary search over c2 finds
@@ -93,9 +105,7 @@ class ContentLimits:
             passing[:] = 0  # not symmetric: no sample passes here, the full check decides
         wrap = np.r_[0:128, 0, 127:0:-1]  # list index (code mod 256) -> magnitude
         rows = (passing - 1)[:, wrap].tolist()
-        bound = [rows[i] for i in wrap]
-        object.__setattr__(self, "_bound", bound)
-        return bound
+        return [rows[i] for i in wrap]
 
 
 def check_content(message: Message, limits: ContentLimits | None) -> None:
