@@ -205,6 +205,8 @@ class SeedRule:
         self.c = seed_constants(scenario)
 
     def decide(self, ctx: TriggerContext) -> TriggerDecision:
+        if ctx.soft_terminal:  # eq. 24 rests on a plan ending in xi_f: from one that does
+            return _soft_decision(ctx)  # not, no decrease can be claimed (nor a long wait)
         s = self.scenario
         n = len(ctx.inputs)
         horizon_s = n * s.dt

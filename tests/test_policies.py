@@ -197,3 +197,18 @@ def test_structured_rule_with_delay_compensation(seed_scenario, current) -> None
         assert h.deviation_m[k] <= bound[min(j + 1, len(bound) - 1)] + 1e-5
     lockstep = run_inprocess(s, "structured", 1, adversary=adv)
     assert r.solves >= lockstep.solves  # the delay costs triggers, it does not save them
+
+
+def test_seed_rule_claims_nothing_from_a_soft_plan(seed_scenario) -> None:
+    """10 km out, no plan reaches xi_f within the horizon: the paper's rule too must claim no
+    decrease (it used to promise one, wait 30 s open loop, and break eq. 24)."""
+    from dataclasses import replace
+
+    s = seed_scenario.with_overrides(run=replace(
+        seed_scenario.run, initial_state=(-10000.0, 3333.0, 2.0)))
+    r = run_inprocess(s, "seed", 1)
+    assert r.records and all(rec.soft_terminal and rec.promise is None for rec in r.records)
+    assert r.lyapunov_violations == 0 and r.bound_exceedances == 0
+    # re-planned every fixed_interval samples, not once per horizon
+    assert max(rec.interval_samples for rec in r.records) <= \
+        s.trigger.fixed_interval_samples
