@@ -191,12 +191,24 @@ def _zenoh_reason(exc: Exception) -> str:
     return one_line(text, 300)
 
 
-def check_lead(lead_ms: int, scenario: Scenario) -> None:
-    """The lead is a whole number of the plant's substeps (the vehicle asks on that grid)."""
+def check_lead(lead_ms: int, scenario: Scenario, source: str | None = None) -> None:
+    """The lead is a whole number of the plant's substeps (the vehicle asks on that grid) and
+    at most model.link.MAX_LEAD_PERIODS periods (a controller refuses a state with a longer
+    one: the vehicle would never get a plan). ``source`` names where a lead not given with
+    --lead-ms came from (the link's round trip)."""
+    from model.link import MAX_LEAD_PERIODS
+
+    what = source or f"--lead-ms {lead_ms}"
     substep = scenario.run.period_ms // scenario.disturbance.substeps
     if lead_ms % substep:
-        raise CliError(f"--lead-ms {lead_ms}: not a whole number of substeps "
+        raise CliError(f"{what}: not a whole number of substeps "
                        f"({substep} ms in scenario {scenario.name})")
+    period = scenario.run.period_ms
+    if lead_ms > MAX_LEAD_PERIODS * period:
+        raise CliError(f"{what}{', ' if source else ': '}over the {MAX_LEAD_PERIODS * period} "
+                       f"ms a controller plans from ({MAX_LEAD_PERIODS} periods of {period} ms "
+                       f"in scenario {scenario.name}); use a faster link or a scenario with a "
+                       "longer period")
 
 
 def link_from_args(a: argparse.Namespace, scenario: Scenario) -> LinkProfile:

@@ -51,7 +51,7 @@ from bus.transport import (
 from controller.controller import Controller
 from controller.ocp import Ocp
 from controller.policies import make_policy
-from model.link import EmulatedSender, LinkProfile
+from model.link import MAX_LEAD_PERIODS, EmulatedSender, LinkProfile
 from model.scenario import Scenario
 from protocol import (
     Codec,
@@ -110,8 +110,8 @@ class ControllerReport:
         return json.dumps(asdict(self))
 
 
-# A state outside these is not from a vehicle running this scenario: refused, never solved.
-MAX_LEAD_PERIODS = 10
+# A state outside these is not from a vehicle running this scenario: refused, never solved
+# (the lead's limit is the one the vehicle's flags are checked against: model.link).
 
 
 def plausible(state: VehicleState, scenario: Scenario) -> str | None:

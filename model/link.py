@@ -54,6 +54,12 @@ class LinkProfile:
         return steps * step_ms
 
 
+# The longest lead a controller plans over, in sample periods: the vehicle refuses to ask with
+# a longer one (bus.cli.check_lead) and the controller refuses a state that names one
+# (controller.node.plausible), so the two never disagree about it.
+MAX_LEAD_PERIODS = 10
+
+
 PRESETS: dict[str, LinkProfile] = {
     "ideal": LinkProfile("ideal"),
     # 1 km at 1500 m/s, a 400 bit/s modem (e.g. a low-rate FSK acoustic link)

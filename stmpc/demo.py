@@ -172,17 +172,23 @@ class DemoConfig:
 
 def _lead(cfg: DemoConfig) -> int:
     """Real time: ask early enough that the answer arrives over the link in time."""
+    from bus.cli import check_lead
     from model.link import parse_link
     from model.scenario import load_scenario
 
     s = load_scenario(cfg.scenario)
     profile = parse_link(cfg.link or s.link.preset, cfg.loss or s.link.loss)
-    return profile.lead_ms(s.run.period_ms // s.disturbance.substeps)
+    lead = profile.lead_ms(s.run.period_ms // s.disturbance.substeps)
+    if cfg.realtime:  # the vehicle would refuse it: say so before anything starts
+        check_lead(lead, s, f"--link {profile.name}: its round trip "
+                            f"({profile.round_trip_s():.1f} s) needs a lead of {lead} ms")
+    return lead
 
 
 def run_demo(cfg: DemoConfig) -> dict[str, Any]:
     """Run the three processes; the summary. The temporary directory (the key the demo made,
     the children's stderr) is removed on every way out, an exception or Ctrl-C included."""
+    _lead(cfg)  # a link no controller can plan over is refused before anything is made
     out_dir = Path(cfg.out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     work = Path(tempfile.mkdtemp(prefix="stmpc-demo-"))

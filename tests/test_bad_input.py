@@ -156,6 +156,15 @@ ROWS: list[tuple[str, list[str], str]] = [
     ("controller-fixed-interval-negative", ["controller", "--unsigned", "--fixed-interval",
                                             "-3"], "--fixed-interval"),
     ("replay-speed-0", ["replay", "{d}/zero.mcap", "--speed", "0"], "--speed"),
+    # a lead no controller plans over (review: the vehicle asked, the controller refused, for ever)
+    ("vehicle-lead-over-10-periods", ["vehicle", "--unsigned", "--lead-ms", "40000"],
+     "over the 10000 ms a controller plans from"),
+    ("controller-lead-over-10-periods", ["controller", "--unsigned", "--lead-ms", "10200"],
+     "--lead-ms 10200"),
+    ("vehicle-link-too-slow", ["vehicle", "--unsigned", "--realtime", "--link", "acoustic-100"],
+     "--link acoustic-100"),
+    ("demo-link-too-slow", ["demo", "--realtime", "--link", "acoustic-100"],
+     "needs a lead of"),
     # keys
     ("keygen-existing", ["keygen", "{d}/good.key"], "exists"),
     ("keygen-no-directory", ["keygen", "{d}/nodir/k.key"], "nodir"),
