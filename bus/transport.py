@@ -104,6 +104,10 @@ def zenoh_config(opts: TransportOptions):
     source = config_source(opts)
     if source:
         conf = zenoh.Config.from_file(str(Path(source)))
+        # Rule: multicast scouting (a UDP listener on every interface, which announces the
+        # node and joins any peer on the LAN) stays off unless the file itself configures it
+        if "multicast" not in Path(source).read_text(errors="replace"):
+            conf.insert_json5("scouting/multicast/enabled", "false")
     else:
         conf = zenoh.Config()
         conf.insert_json5("scouting/multicast/enabled", "false")

@@ -97,6 +97,20 @@ def test_zenoh_config_env_is_read_and_its_mode_kept(tmp_path: Path, monkeypatch)
     assert json.loads(zenoh_config(TransportOptions()).get_json("mode")) == "peer"
 
 
+def test_a_config_file_does_not_turn_multicast_scouting_back_on(tmp_path: Path) -> None:
+    """Review finding 13: with any --zenoh-config file the node opened Zenoh's multicast
+    scouting (UDP on every interface) again; only a file that configures it gets it."""
+    plain = tmp_path / "peer.json5"
+    plain.write_text('{mode: "peer"}')
+    c = zenoh_config(TransportOptions(config_file=str(plain)))
+    assert json.loads(c.get_json("scouting/multicast/enabled")) is False
+    assert json.loads(c.get_json("listen/endpoints")) == ["tcp/127.0.0.1:0"]
+    wants = tmp_path / "scouting.json5"
+    wants.write_text('{mode: "peer", scouting: {multicast: {enabled: true}}}')
+    c = zenoh_config(TransportOptions(config_file=str(wants)))
+    assert json.loads(c.get_json("scouting/multicast/enabled")) is True
+
+
 def test_a_connecting_peer_listens_on_loopback_not_all_interfaces() -> None:
     c = zenoh_config(TransportOptions(connect=("tcp/127.0.0.1:7447",)))
     assert json.loads(c.get_json("listen/endpoints")) == ["tcp/127.0.0.1:0"]
