@@ -8,7 +8,8 @@ a rotating current. A deterministic disturbance is run once (every seed would be
 run); a random one on ``seeds`` seeds. A run that raises is a crash, counted, not fatal.
 
 Prints one object: {"cells": [{"name", "start", "disturbance", "samples", "policies":
-{NAME: {"runs", "in_terminal_set", "crashes", "lyapunov_violations",
+{NAME: {"runs", "in_terminal_set", "crashes", "lyapunov_violations", "bound_exceedances",
+"plan_desyncs",
 "median": {"solves", "cost"}}}}]}. The cost median is over the runs that did not crash.
 """
 
@@ -105,7 +106,7 @@ def run_grid(name: str, base: Scenario, policies: list[str] | None = None, seeds
         seed_list = list(range(seeds)) if cell.random else [0]
         pols: dict[str, Any] = {}
         for pol in names:
-            runs, crashes, inside, viol = [], 0, 0, 0
+            runs, crashes, inside, viol, exceeded, desyncs = [], 0, 0, 0, 0, 0
             for seed in seed_list:
                 try:
                     r = run_inprocess(cell.scenario, pol, seed)
@@ -117,11 +118,15 @@ def run_grid(name: str, base: Scenario, policies: list[str] | None = None, seeds
                 runs.append(r)
                 inside += int(r.in_terminal_set)
                 viol += r.lyapunov_violations
+                exceeded += r.bound_exceedances
+                desyncs += r.plan_desyncs
             pols[pol] = {
                 "runs": len(seed_list),
                 "in_terminal_set": inside,
                 "crashes": crashes,
                 "lyapunov_violations": viol,
+                "bound_exceedances": exceeded,
+                "plan_desyncs": desyncs,
                 "median": {"solves": _median([r.solves for r in runs]),
                            "cost": _median([r.cost for r in runs])},
             }

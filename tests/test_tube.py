@@ -286,8 +286,9 @@ def test_grid_shape_on_two_cells(seed_scenario) -> None:
         assert set(c) == {"name", "start", "disturbance", "samples", "policies"}
         for p in c["policies"].values():
             assert set(p) == {"runs", "in_terminal_set", "crashes", "lyapunov_violations",
-                              "median"}
+                              "bound_exceedances", "plan_desyncs", "median"}
             assert p["crashes"] == 0 and p["in_terminal_set"] == p["runs"] == 1
+            assert p["bound_exceedances"] == p["plan_desyncs"] == p["lyapunov_violations"] == 0
 
 
 def test_scenario_current_default_is_steady() -> None:
