@@ -30,7 +30,8 @@ def _solver(a: argparse.Namespace) -> int:
 def _latency(a: argparse.Namespace) -> int:
     from stmpc.bench.latency import run_latency_bench
 
-    return _emit(run_latency_bench(scenario_arg(a.scenario), count=a.count), a.json)
+    return _emit(run_latency_bench(scenario_arg(a.scenario), count=a.count, policy=a.policy),
+                 a.json)
 
 
 def _bandwidth(a: argparse.Namespace) -> int:
@@ -118,6 +119,9 @@ def add_bench_parser(sub: Any) -> None:
 
     p = bench("latency", "state -> trajectory round trip through two real processes", _latency)
     p.add_argument("--count", type=positive_int, default=200)
+    p.add_argument("--policy", default="periodic", type=policy_name,
+                   help="the controller's rule (default periodic: a solve for every state; "
+                        "the overhead then counts the rule's own work beyond the solve)")
 
     p = bench("bandwidth", "bytes per policy from MCAP recordings of real processes", _bandwidth)
     p.add_argument("--seeds", type=positive_int, default=5)
