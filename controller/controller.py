@@ -20,6 +20,7 @@ from model.current import (
     residual_bound,
     rollout_current,
     rollout_pieces_current,
+    step_current,
 )
 from model.kinematics import local_law, wrap_angle
 from model.scenario import Scenario
@@ -329,7 +330,7 @@ class Controller:
         for k in range(len(rest), n):
             u = local_law(xk, s.K, target, c_p)
             inputs[k] = u
-            xk = rollout_current(xk, u[None, :], s.dt, c_p)[-1]
+            xk = np.array(step_current(xk, u, s.dt, c_p))  # rollout_current's one sample
         codes, applied = quantize_values(inputs, s.limits.box, s.limits.input_norm_max)
         states = rollout_current(x, applied, s.dt, c_p)
         return codes, applied, states, self.ocp.cost_of(states, applied)

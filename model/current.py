@@ -25,7 +25,7 @@ from model.kinematics import rollout
 from model.scenario import Scenario
 
 __all__ = ["enclosing_ball", "prediction_current", "residual_bound", "rollout_current",
-           "rollout_pieces_current"]
+           "rollout_pieces_current", "step_current"]
 
 
 def enclosing_ball(a: float, c: np.ndarray, b: float) -> tuple[np.ndarray, float]:
@@ -86,6 +86,33 @@ def rollout_current(x0: np.ndarray, inputs: np.ndarray, dt_s: float,
     shape (len(inputs) + 1, 3): :func:`model.kinematics.rollout` with alpha = c (c = 0 when
     None)."""
     return rollout(x0, inputs, dt_s, np.zeros(3) if current is None else current)
+
+
+_EPS = float(np.finfo(np.float64).eps)
+
+
+def step_current(x: np.ndarray, u: np.ndarray, dt_s: float, current: np.ndarray
+                 ) -> tuple[float, float, float]:
+    """One sample of :func:`rollout_current`: ``rollout_current(x, u[None], dt_s, current)[-1]``
+    bit for bit (the same operations in the same order on floats; sin and cos by numpy), at a
+    fraction of its cost for the one-sample steps of a closed loop (#11 latency)."""
+    x0, y0, h0 = float(x[0]), float(x[1]), float(x[2])
+    mu, nu, om = float(u[0]), float(u[1]), float(u[2])
+    cx, cy, ch = float(current[0]), float(current[1]), float(current[2])
+    z = (om + ch) * dt_s
+    y1 = np.pi * (z / np.pi)  # kinematics.sinc(z / pi) and sinc(z / (2 pi)), as rollout
+    y2 = np.pi * (z / (2 * np.pi))
+    y1, y2 = (y1 if y1 else _EPS), (y2 if y2 else _EPS)
+    sinc_z = float(np.sin(y1)) / y1
+    half = float(np.sin(y2)) / y2
+    big_s = dt_s * sinc_z
+    big_c = dt_s * 0.5 * z * half * half
+    bx = big_s * mu - big_c * nu
+    by = big_c * mu + big_s * nu
+    co, si = float(np.cos(h0)), float(np.sin(h0))
+    dx = co * bx - si * by + cx * dt_s
+    dy = si * bx + co * by + cy * dt_s
+    return x0 + dx, y0 + dy, h0 + z
 
 
 def rollout_pieces_current(x0: np.ndarray, durations_s: np.ndarray, inputs: np.ndarray,

@@ -250,3 +250,22 @@ def test_warm_start_stage_shift_is_the_previous_copy() -> None:
             v = rng.normal(size=width * 30 + extra)
             assert np.array_equal(Ocp._shift_stages(Stub(), v, width, shift),
                                   ref(v, width, shift, 30))
+
+
+def test_step_current_is_one_sample_of_rollout_current_bit_for_bit() -> None:
+    """The quantized candidate's closed-loop tail steps one sample at a time with
+    model.current.step_current; it must be rollout_current's very bits."""
+    from model.current import rollout_current, step_current
+
+    rng = np.random.default_rng(11)
+    for trial in range(20000):
+        x = rng.uniform(-100, 100, 3) * 10.0 ** float(rng.integers(-3, 3))
+        u = rng.uniform(-2, 2, 3)
+        if trial % 5 == 0:
+            u[2] = 0.0 if trial % 2 else -0.0  # straight: the zero of sinc
+        c = rng.uniform(-0.5, 0.5, 3) if trial % 3 else np.zeros(3)
+        if trial % 7 == 0:
+            c[2] = -u[2]  # the current cancels the turn
+        dt = float(rng.choice([0.1, 0.2, 0.25, 1.0]))
+        assert np.array_equal(np.array(step_current(x, u, dt, c)),
+                              rollout_current(x, u[None, :], dt, c)[-1]), trial
