@@ -372,6 +372,20 @@ def _check(s: Scenario) -> None:
     if s.ocp.terminal_margin < 1:
         raise ScenarioError("ocp.terminal_margin", "must be >= 1")
     positive("ocp.terminal_set_radius", s.ocp.terminal_set_radius)
+    # Inputs travel as 8-bit codes (protocol.packing: a step of limit / 127). Coarser than the
+    # local law's speed at the edge of xi_f (k r_f), a plan that brings the vehicle into xi_f
+    # rounds to zero near it: the vehicle would stop short of the target (review finding 11).
+    lim = s.limits
+    for key, step, edge in (
+            ("limits.surge_max_mps", max(lim.surge_max_mps, lim.sway_max_mps) / 127,
+             s.ocp.local_gain[0] * s.ocp.terminal_set_radius),
+            ("limits.yaw_rate_max_radps", lim.yaw_rate_max_radps / 127,
+             s.ocp.local_gain[2] * min(s.ocp.terminal_set_radius, s.terminal_heading_max_rad))):
+        if step > edge:
+            raise ScenarioError(key, f"one step of the 8-bit wire code is {step:.3g}, coarser "
+                                f"than the local law's rate at the edge of xi_f ({edge:.3g}: "
+                                "k times ocp.terminal_set_radius): plans near the target "
+                                "would round to zero")
     if not s.ocp.local_set_radius > s.ocp.terminal_set_radius:
         raise ScenarioError("ocp.local_set_radius", "must exceed ocp.terminal_set_radius")
     if s.ocp.solver not in _SOLVERS:

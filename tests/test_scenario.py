@@ -95,3 +95,22 @@ def test_link_table_is_checked() -> None:
     data["link"] = {"preset": "acoustic-400", "los": 0.1}
     with pytest.raises(ScenarioError, match="link.los"):
         parse_scenario(data)
+
+
+def test_limits_the_8_bit_wire_cannot_carry_are_refused() -> None:
+    """Review finding 11: limits of 1000 m/s make one code step 7.9 m/s, every plan near the
+    target rounds to zero and the vehicle never arrives; such a scenario is refused, named.
+    100 m/s (a step of 0.79 m/s, under the local law's 1.25 m/s at the edge of xi_f) loads."""
+    data = _seed_dict()
+    for key in ("surge_max_mps", "sway_max_mps", "input_norm_max"):
+        data["limits"][key] = 1000.0
+    with pytest.raises(ScenarioError) as err:
+        parse_scenario(data)
+    assert err.value.key == "limits.surge_max_mps" and "8-bit" in str(err.value)
+    for key in ("surge_max_mps", "sway_max_mps", "input_norm_max"):
+        data["limits"][key] = 100.0
+    parse_scenario(data)
+    data = _seed_dict()
+    data["ocp"]["terminal_set_radius"] = 1e-6  # no wire code is that fine: unreachable
+    with pytest.raises(ScenarioError, match="8-bit"):
+        parse_scenario(data)
