@@ -1,6 +1,7 @@
 """`stmpc controller --fleet`: one process, ONE Zenoh session, every vehicle that announces
-itself (a liveliness token on ``stmpc/<id>/alive/vehicle``) served by its own sans-IO
-:class:`Controller` and its own :class:`Codec` (the vehicle's key, derived from the fleet key).
+itself (a liveliness token on ``stmpc/<id>/alive/vehicle``) and proves its id (a signed whois
+answer) served by its own sans-IO :class:`Controller` and its own :class:`Codec` (the
+vehicle's key, derived from the fleet key).
 
 Scheduling (rules, stated once):
 - Earliest deadline first. A request's deadline is the wall-clock instant of the plan's start
@@ -12,10 +13,20 @@ Scheduling (rules, stated once):
   the newest is answered (the older ones are superseded: counted as ``coalesced``). An answer
   published after its deadline is counted as ``late``; both are reported per vehicle, in the
   totals, and on stderr once a second while they grow (``fleet: overload ...``).
+- Proof before anything: a token is no proof (any peer on the bus declares one, with no
+  key). On a vehicle's token the controller keeps a cheap record (its id) and asks
+  ``stmpc/<id>/whois`` (bus.identity); only an answer that verifies with the key derived for
+  the id (a freshly signed VehicleStatus, within the new-stream age window) admits the
+  vehicle: Controller, codec, publisher, a place in the admission queue. Unproved ids cost
+  a record and a query: at most ``MAX_UNVERIFIED`` of them (the oldest dropped beyond it),
+  asked again with backoff (0.5 s doubling to 4 s) while their token stays, forgotten when
+  it goes (the backoff stays short: liveliness aggregates tokens by key, so a vehicle whose
+  id a stranger's token claimed first brings no new token event, only answers); counted in the report (``unverified_ids``, ``unverified_dropped``,
+  ``unverified_waiting``). Unsigned (``--unsigned``): nothing can be proved; the token admits.
 - Admission: a vehicle is told a controller is there (its controller token, which it waits
   for before it begins its run) at a bounded rate: a token bucket of ``admit_rate`` vehicles
   per second, bursts of an eighth of a second's worth; the others wait in the order they
-  announced themselves. Unless set, the rate is ``ADMIT_SHARE`` (half) of what the workers
+  proved their ids. Unless set, the rate is ``ADMIT_SHARE`` (half) of what the workers
   can answer, measured: workers / (mean wall time of an answer, an EWMA from a 15 ms prior;
   ~64 /s on 2 cores with the tube rule), so a loaded machine admits more slowly. Every first
   request is a cold solve with under a second to its deadline, so a fleet launched at once
@@ -51,7 +62,7 @@ import time
 from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
-from bus.identity import alive_elsewhere, validate_vehicle_id
+from bus.identity import alive_elsewhere, ask_whois, validate_vehicle_id, verify_whois
 from bus.transport import CONTROLLER_SYSID, TransportOptions, zenoh_config
 from controller.controller import Controller
 from controller.ocp import Ocp
@@ -77,6 +88,9 @@ DEFAULT_FLEET_POLICY = "tube"  # the project's best sound rule (docs/theory.md)
 # can give (measured); docs/fleet.md has what was measured.
 ADMIT_SHARE = 0.5
 SERVICE_PRIOR_S = 0.015  # the wall time of an answer before any was measured
+MAX_UNVERIFIED = 4096  # ids announced by a token and not (yet) proved, kept at once
+WHOIS_RETRY_S = (0.5, 4.0)  # an unproved id is asked again after 0.5 s, doubling to 4 s
+MAX_BAD_IDS = 20  # malformed ids listed in the report and said on stderr (all are counted)
 
 
 @dataclass(frozen=True)
@@ -126,7 +140,11 @@ class FleetReport:
     totals: dict[str, Any] = field(default_factory=dict)
     max_queue: int = 0
     duplicates_refused: list[str] = field(default_factory=list)
-    bad_ids: list[str] = field(default_factory=list)
+    bad_ids: list[str] = field(default_factory=list)  # the first MAX_BAD_IDS
+    bad_id_count: int = 0
+    unverified_ids: int = 0  # tokens whose first whois query got no verified answer
+    unverified_dropped: int = 0  # unproved ids dropped past MAX_UNVERIFIED
+    unverified_waiting: int = 0  # unproved ids with a token at the end
     cpu_s: float = 0.0
     rss_mb: float = 0.0
     wall_s: float = 0.0
@@ -185,14 +203,45 @@ def set_lead(controller: Controller, lead_ms: int) -> None:
     controller.min_interval = max(1, -(-lead_ms // period))
 
 
+def _die_with_parent(parent_pid: int, inherited: list[Any]) -> None:
+    """A solver process ends with the controller (rules: a worker outlives no parent):
+    SIGKILL when its parent dies (Linux ``PR_SET_PDEATHSIG``), gone at once if the parent
+    died before that was set, SIGTERM ends it (the parent's handlers, inherited by fork, are
+    put back to the default; Ctrl-C is left to the parent, which stops its workers), and the
+    pipe ends it inherited that are not its own are closed, so its parent's death is also an
+    EOF on its pipe."""
+    import signal
+
+    for c in inherited:
+        c.close()
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        try:
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(1, signal.SIGKILL, 0, 0, 0)  # PR_SET_PDEATHSIG = 1
+        except (OSError, AttributeError):
+            pass  # no prctl: the pipe's EOF and the parent check below remain
+    if os.getppid() != parent_pid:
+        os._exit(0)
+
+
 def _shard_main(conn: Any, scenario: Scenario, policy: str, solver: str | None,
-                fixed_interval: int | None) -> None:
+                fixed_interval: int | None, parent_pid: int = 0,
+                inherited: list[Any] | None = None) -> None:
     """A solver process: the Controllers of its vehicles, one state at a time."""
+    if parent_pid:
+        _die_with_parent(parent_pid, inherited or [])
     proto = Ocp(scenario, solver)
     controllers: dict[str, tuple[int, Controller]] = {}
     totals: dict[str, list[int]] = {}  # vehicle -> [violations, checks] of its past runs
     while True:
-        msg = conn.recv()
+        try:
+            msg = conn.recv()
+        except (EOFError, OSError):
+            return  # the controller is gone
         if msg[0] == "stop":
             return
         _, vid, state, lead = msg
@@ -221,12 +270,18 @@ def _shard_main(conn: Any, scenario: Scenario, policy: str, solver: str | None,
 class _Shard:
     """The main process's end of one solver process (used by one worker thread only)."""
 
-    def __init__(self, ctx: Any, scenario: Scenario, opts: FleetOptions) -> None:
+    def __init__(self, ctx: Any, scenario: Scenario, opts: FleetOptions,
+                 others: list[_Shard] | None = None) -> None:
         self.conn, child = ctx.Pipe()
+        # the child closes the ends it inherits and does not use: this pipe's parent end and
+        # those of the shards started before it (fork copies them all)
+        inherited = [self.conn, *(o.conn for o in others or [])]
         self.proc = ctx.Process(target=_shard_main, args=(child, scenario, opts.policy,
-                                                          opts.solver, opts.fixed_interval),
+                                                          opts.solver, opts.fixed_interval,
+                                                          os.getpid(), inherited),
                                 daemon=True, name="stmpc-solver")
         self.proc.start()
+        child.close()  # the parent's copy of the child's end: EOF reaches the parent too
 
     def solve(self, vid: str, state: VehicleState, lead: int) -> tuple[Any, ...]:
         self.conn.send(("state", vid, state, lead))
@@ -292,7 +347,8 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
         import multiprocessing
 
         ctx = multiprocessing.get_context("fork")
-        shards = [_Shard(ctx, scenario, opts) for _ in range(workers)]
+        for _ in range(workers):
+            shards.append(_Shard(ctx, scenario, opts, list(shards)))
     admitted = [0]
     service = {"ewma_s": SERVICE_PRIOR_S}
     npending = [0]  # vehicles with a request waiting (under cv)
@@ -314,6 +370,18 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
 
     def on_alive(sample: Any) -> None:
         events.put(("alive", vid_of(sample.key_expr), sample.kind == zenoh.SampleKind.PUT, 0.0))
+
+    # ids announced by a token, not proved yet: id -> [queries asked, query open]
+    unverified: collections.OrderedDict[str, list[Any]] = collections.OrderedDict()
+    retry_heap: list[tuple[float, str]] = []  # (when, id): ask an unproved id again
+
+    def ask_who(vid: str) -> None:
+        entry = unverified[vid]
+        entry[0] += 1
+        entry[1] = True
+        ask_whois(session, vid,
+                  lambda frame: events.put(("whois", vid, frame, 0.0)),
+                  lambda: events.put(("whois_done", vid, entry, 0.0)))
 
     def deadline(state: VehicleState, arrival: float, lead_ms: int) -> float:
         start_ms = -(-(state.time_ms + lead_ms) // period) * period
@@ -483,12 +551,6 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
             """A vehicle announced itself: check its id, have its Controller built."""
             if vid in building:
                 return
-            try:
-                validate_vehicle_id(vid)
-            except ValueError as exc:  # (IdentityError is one)
-                report.bad_ids.append(vid)
-                print(f"stmpc: controller --fleet: {exc}; not served", file=sys.stderr)
-                return
             ctrl_key = f"stmpc/{vid}/alive/controller"
             if alive_elsewhere(session, ctrl_key, timeout_s=0.5):
                 report.duplicates_refused.append(vid)
@@ -497,6 +559,47 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
                 return
             building.add(vid)
             build_q.put(vid)
+
+        def announced(vid: str) -> None:
+            """A token for an id not served: a record, and a whois query (or, unsigned, the
+            token admits)."""
+            if vid in building or vid in unverified:
+                return
+            try:
+                validate_vehicle_id(vid)
+            except ValueError as exc:  # (IdentityError is one)
+                report.bad_id_count += 1
+                if len(report.bad_ids) < MAX_BAD_IDS:
+                    report.bad_ids.append(vid)
+                    print(f"stmpc: controller --fleet: {exc}; not served", file=sys.stderr)
+                return
+            if fleet_key is None:
+                admit(vid)
+                return
+            if len(unverified) >= MAX_UNVERIFIED:
+                unverified.popitem(last=False)  # the oldest: it had the longest to answer
+                report.unverified_dropped += 1
+            unverified[vid] = [0, False]
+            ask_who(vid)
+
+        def whois(vid: str, frame: bytes) -> None:
+            """An answer to a whois query: the vehicle is admitted if it verifies."""
+            if vid not in unverified or vid in served:
+                return
+            assert fleet_key is not None
+            if verify_whois(frame, derive_key(fleet_key, vid)):
+                del unverified[vid]
+                admit(vid)
+
+        def whois_done(vid: str, entry: list[Any], now: float) -> None:
+            """A whois query is over; an id still unproved is asked again later."""
+            if unverified.get(vid) is not entry:
+                return  # proved, or gone, meanwhile
+            entry[1] = False
+            if entry[0] == 1:
+                report.unverified_ids += 1
+            wait = min(WHOIS_RETRY_S[1], WHOIS_RETRY_S[0] * 2 ** (entry[0] - 1))
+            heapq.heappush(retry_heap, (now + wait, vid))
 
         def serve(vid: str, controller: Controller) -> None:
             """Its Controller is built: publisher, codec, and the token the vehicle waits for."""
@@ -574,11 +677,17 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
                 s = served.get(vid)
                 if value:
                     if s is None:
-                        admit(vid)
+                        announced(vid)
                     else:
                         s.present = True
                 elif s is not None:
                     s.present, s.absent_since = False, now
+                else:
+                    unverified.pop(vid, None)  # its token went: nothing left of it
+            elif kind == "whois":
+                whois(vid, value)
+            elif kind == "whois_done":
+                whois_done(vid, value, now)
 
             elif kind in ("state", "status"):
                 s = served.get(vid)
@@ -627,6 +736,11 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
                                 _push(s)    # the older entry finds nothing pending)
             if admitting:
                 pump()
+            while retry_heap and retry_heap[0][0] <= now:
+                _, rvid = heapq.heappop(retry_heap)
+                entry = unverified.get(rvid)
+                if entry is not None and not entry[1]:
+                    ask_who(rvid)
             if kind in ("state", "status") and now - last_check < 0.2:
                 continue  # the checks below every 0.2 s, not per frame (O(N) each)
             last_check = now
@@ -673,6 +787,7 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
             cv.notify_all()
         for t in threads:
             t.join(timeout=10.0)
+        report.unverified_waiting = len(unverified)
         report.admission_waits = len(waits)
         report.admission_wait_max_s = round(max(waits, default=0.0), 3)
         report.admission_wait_mean_s = round(sum(waits) / len(waits), 3) if waits else 0.0

@@ -7,7 +7,9 @@ import json
 import sys
 from typing import Any
 
-__all__ = ["add_fleet_parsers"]
+__all__ = ["DEFAULT_LEAD_MS", "add_fleet_parsers"]
+
+DEFAULT_LEAD_MS = 200  # fleet-sim's initial lead in real time (then adaptive)
 
 
 def add_fleet_parsers(sub: Any) -> None:
@@ -56,7 +58,7 @@ def departure(text: str) -> tuple[float, float]:
 
 
 def add_fleet_sim_parser(sub: Any) -> None:
-    from bus.args import positive_float
+    from bus.args import positive_float, uint16_ms
     from bus.cli import add_node_flags
     from bus.transport import add_transport_flags
 
@@ -67,7 +69,9 @@ def add_fleet_sim_parser(sub: Any) -> None:
     p.add_argument("--first-seed", type=int, default=0)
     p.add_argument("--realtime", action="store_true")
     p.add_argument("--time-scale", type=float, default=1.0)
-    p.add_argument("--lead-ms", type=int, default=200)
+    p.add_argument("--lead-ms", type=uint16_ms, default=None,
+                   help="real time: the initial lead (default 200; a whole number of the "
+                        "scenario's substeps)")
     p.add_argument("--no-stagger", action="store_true",
                    help="start every vehicle at once (real time; the worst case)")
     p.add_argument("--launch-window", type=positive_float, default=None, metavar="S",
@@ -82,7 +86,7 @@ def add_fleet_sim_parser(sub: Any) -> None:
 
 
 def fleet_sim_main(a: Any) -> int:
-    from bus.cli import scenario_arg, stop_on_signals
+    from bus.cli import check_lead, scenario_arg, stop_on_signals
     from bus.transport import options_from_args
 
     if not 1 <= a.vehicles <= 65535:
@@ -96,10 +100,15 @@ def fleet_sim_main(a: Any) -> int:
     except ValueError as exc:
         print(f"stmpc: fleet-sim: --prefix: {exc}", file=sys.stderr)
         return 2
-    stop = stop_on_signals()
     scenario = scenario_arg(a.scenario)
+    if a.lead_ms is not None or a.realtime:  # checked as the vehicle's (bus.cli.check_lead)
+        check_lead(DEFAULT_LEAD_MS if a.lead_ms is None else a.lead_ms, scenario,
+                   None if a.lead_ms is not None else
+                   f"the default lead ({DEFAULT_LEAD_MS} ms)")
+    stop = stop_on_signals()
     opts = FleetSimOptions(vehicles=a.vehicles, prefix=a.prefix, first_seed=a.first_seed,
-                           realtime=a.realtime, time_scale=a.time_scale, lead_ms=a.lead_ms,
+                           realtime=a.realtime, time_scale=a.time_scale,
+                           lead_ms=DEFAULT_LEAD_MS if a.lead_ms is None else a.lead_ms,
                            key_path=a.key, unsigned=a.unsigned, stagger=not a.no_stagger,
                            launch_window_s=a.launch_window, depart=a.depart,
                            full=a.full)

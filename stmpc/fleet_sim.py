@@ -25,7 +25,10 @@ copies went out), split into ``start_retries`` (before the first plan was accept
 ``retries_after_start``; ``first_plan_timeouts`` counts vehicles that got no first plan in
 time and were flagged in failsafe (vehicle_sim.runner).
 
-Refused loudly at start-up (one line, exit 2): an id of ours already alive on the bus.
+Refused loudly at start-up (one line, exit 2): an id of ours a live vehicle proves it holds
+(a signed whois answer, :mod:`bus.identity`); an id claimed by a token alone is one warning
+line, and the fleet starts. Every vehicle answers whois (one queryable, ``stmpc/*/whois``,
+declared before the tokens).
 """
 
 from __future__ import annotations
@@ -38,7 +41,13 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
-from bus.identity import MAX_VEHICLE_SYSID, IdentityError, alive_elsewhere, validate_vehicle_id
+from bus.identity import (
+    MAX_VEHICLE_SYSID,
+    IdentityError,
+    WhoisAnswerer,
+    check_duplicates,
+    validate_vehicle_id,
+)
 from bus.transport import TransportOptions, zenoh_config
 from model.scenario import Scenario
 from protocol import Message, Reason, VehicleState, VehicleStatus, derive_key, load_key
@@ -133,12 +142,12 @@ def run_fleet_sim(scenario: Scenario, transport: TransportOptions, opts: FleetSi
             heapq.heappush(heap, (d, i))
 
     with zenoh.open(zenoh_config(transport)) as session:
-        taken = sorted({vid_of(k) for k in alive_elsewhere(session, "stmpc/*/alive/vehicle")}
-                       & set(ids))
-        if taken:
-            raise IdentityError(f"vehicle id {taken[0]!r} is already on the bus "
-                                f"({len(taken)} of ours are); refusing to start a second "
-                                "vehicle with it")
+        keys = None if fleet_key is None else {vid: derive_key(fleet_key, vid) for vid in ids}
+        check_duplicates(session, sorted(ids), keys, "fleet-sim")
+        whois = WhoisAnswerer()  # every vehicle answers who holds its id (before its token)
+        for i, vid in enumerate(ids):
+            whois.add(vid, None if keys is None else keys[vid], fleet_sysid(i))
+        whois.declare(session, "stmpc/*/whois")
         session.declare_subscriber("stmpc/*/trajectory", on_frame)
         for i, vid in enumerate(ids):
             lead = opts.lead_ms if opts.realtime else 0
@@ -164,7 +173,7 @@ def run_fleet_sim(scenario: Scenario, transport: TransportOptions, opts: FleetSi
                         h.retries += 1  # a request after the first plan, asked again
                 h.pubs[type(msg)].put(frame)
 
-            key = None if fleet_key is None else derive_key(fleet_key, vid)
+            key = None if keys is None else keys[vid]
             runner = VehicleRunner(scenario, vopts, send, key=key, system_id=fleet_sysid(i))
             token = session.liveliness().declare_token(f"stmpc/{vid}/alive/vehicle")
             box.append(_Hosted(vid, runner, state_pub, status_pub, token))
@@ -252,6 +261,7 @@ def run_fleet_sim(scenario: Scenario, transport: TransportOptions, opts: FleetSi
                         h.departed = True
                         h.runner.stopped = True
                         h.token.undeclare()
+                        whois.remove(h.id)
             while heap and heap[0][0] <= now:
                 d, i = heapq.heappop(heap)
                 h = hosted[i]

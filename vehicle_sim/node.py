@@ -13,7 +13,7 @@ import time
 from typing import Any
 
 from bus.args import CliError
-from bus.identity import IdentityError, refuse_duplicate, vehicle_sysid
+from bus.identity import IdentityError, WhoisAnswerer, refuse_duplicate, vehicle_sysid, whois_key
 from bus.transport import Keys, TransportOptions, close_quietly, controllers_alive, zenoh_config
 from model.link import EmulatedSender
 from model.scenario import Scenario
@@ -72,15 +72,19 @@ def run_vehicle(scenario: Scenario, transport: TransportOptions, keys: Keys,
         def send(msg: Message, frame: bytes) -> None:
             senders[type(msg)].send(frame)
 
-        runner = VehicleRunner(scenario, opts, send, key=key,
-                               system_id=vehicle_sysid(keys.vehicle_id))  # #11: per vehicle
+        sysid = vehicle_sysid(keys.vehicle_id)
+        runner = VehicleRunner(scenario, opts, send, key=key, system_id=sysid)  # #11: per vehicle
         session.declare_subscriber(keys.trajectory, on_frame)
         session.liveliness().declare_subscriber(keys.controller_alive, on_liveliness,
                                                 history=True)
-        try:  # #11: a second vehicle with this id is refused before it says it is alive
-            refuse_duplicate(session, keys.vehicle_alive, keys.vehicle_id)
+        try:  # #11: a second vehicle with this id is refused before it says it is alive, on
+            # proof only (a signed whois answer; bus.identity): a token alone is a warning
+            refuse_duplicate(session, keys.vehicle_alive, keys.vehicle_id, vehicle_key=key)
         except IdentityError as exc:
             raise CliError(str(exc)) from None
+        whois = WhoisAnswerer()  # before the token: whoever sees it can ask who holds it
+        whois.add(keys.vehicle_id, key, sysid)
+        whois.declare(session, whois_key(keys.vehicle_id))
         token = session.liveliness().declare_token(keys.vehicle_alive)
 
         def handle(item: tuple[str, Any]) -> None:

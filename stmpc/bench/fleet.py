@@ -138,11 +138,19 @@ def run_fleet_once(vehicles: int, time_scale: float = 1.0, lead_ms: int = 200,
                        "router": router_rss}}
 
 
+def check_bench_lead(lead_ms: int, scenario: str) -> None:
+    """--lead-ms as fleet-sim checks it (CliError, one line, before any process starts)."""
+    from bus.cli import check_lead, scenario_arg
+
+    check_lead(lead_ms, scenario_arg(scenario))
+
+
 def run_fleet_bench(vehicles: list[int], time_scale: float = 1.0, lead_ms: int = 200,
                     scenario: str = "seed", progress: Any = None,
                     launch_window_s: float | None = None,
                     processes: bool = True, policy: str = DEFAULT_FLEET_POLICY,
                     stagger: bool = True) -> dict[str, Any]:
+    check_bench_lead(lead_ms, scenario)
     if progress is not None:
         progress(describe(vehicles, time_scale, policy,
                           launch_window_s if stagger else 0.0, processes, lead_ms))
@@ -180,6 +188,7 @@ def run_overload(vehicles: int, time_scale: float, lead_ms: int = 200,
     Recovery: half the fleet leaves ``depart_s`` simulated seconds after the first start
     (None: nobody leaves); the figures of the vehicles that stayed, and the late answers
     after the departure."""
+    check_bench_lead(lead_ms, scenario)
     depart = None if depart_s is None else (0.5, depart_s)
     if progress is not None:
         progress(describe(vehicles, time_scale, policy,
