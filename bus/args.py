@@ -6,7 +6,8 @@ the same way (:class:`Parser` overrides ``error`` for every subparser); a check 
 than one flag (or the scenario) raises :class:`CliError` from the command, which
 :func:`run_main` turns into that line. Anything else that escapes a command is a bug, reported
 as ``stmpc: <command>: internal error: ...`` with status 1 and no traceback (``STMPC_DEBUG=1``
-shows it).
+shows it). A stdout nobody reads any more (``stmpc report RUN.mcap | head -3``) ends the command
+quietly with status 141 (128 + SIGPIPE, as ``cat`` killed by the pipe); Ctrl-C is 130.
 
 The ``type=`` functions below raise ``argparse.ArgumentTypeError`` with the reason, so argparse
 names the flag: ``stmpc: vehicle: argument --loss: must lie in [0, 1), got 1.5``.
@@ -20,8 +21,8 @@ import ipaddress
 import math
 import os
 import re
+import select
 import signal
-import stat
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -106,22 +107,62 @@ def _die_with_parent() -> None:
         os.kill(os.getpid(), signal.SIGTERM)  # delivered once the signals are unblocked
 
 
+def _stdout_closed() -> bool:
+    """Whether nobody reads our stdout any more (``stmpc report RUN.mcap | head -3`` once head
+    has exited): on Linux the write end of a pipe without a reader polls POLLERR."""
+    try:
+        poller = select.poll()
+        poller.register(sys.stdout.fileno(), select.POLLOUT)
+        return any(events & (select.POLLERR | select.POLLHUP) for _, events in poller.poll(0))
+    except (OSError, ValueError, AttributeError):  # no stdout, or not a file
+        return False
+
+
+def _quiet_stdout() -> None:
+    """Point stdout at /dev/null, so the interpreter's last flush of what is still buffered
+    raises nothing ("Exception ignored ... BrokenPipeError") at exit."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+    except (OSError, ValueError, AttributeError):
+        pass
+
+
+STDOUT_CLOSED_STATUS = 141  # 128 + SIGPIPE: what a shell reports for `yes | head -1`'s yes
+
+
 def run_main(parser: argparse.ArgumentParser, argv: list[str] | None = None) -> int:
-    """Parse ``argv``, run the command; the exit status. See the module docstring."""
+    """Parse ``argv``, run the command; the exit status. See the module docstring.
+
+    Rule: a closed stdout (the reader of a pipe gone: ``stmpc report RUN.mcap | head -3``)
+    ends the command quietly, status 141 as a process killed by SIGPIPE has, nothing on
+    stderr; a BrokenPipeError from anything else is a bug like any other exception. Ctrl-C
+    (SIGINT) is status 130, while the arguments are parsed too (a scenario loads then).
+    """
     _die_with_parent()
     # A parent (stmpc.demo.spawn_node) may start us with SIGINT/SIGTERM blocked, so that a
     # Ctrl-C cannot fall between fork and its bookkeeping; pending signals arrive here.
     signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
-    args = parser.parse_args(argv)
-    command = getattr(args, "_command", "")
+    command = ""
     try:
-        return int(args.func(args) or 0)
+        try:
+            args = parser.parse_args(argv)
+        finally:  # --help (and a usage error) end in SystemExit: what they wrote goes out now
+            sys.stdout.flush()
+        command = getattr(args, "_command", "")
+        status = int(args.func(args) or 0)
+        sys.stdout.flush()  # a closed pipe shows here, not at the interpreter's exit
+        return status
     except KeyboardInterrupt:
         return 130
     except CliError as exc:
         _say(command, str(exc))
         return 2
     except Exception as exc:  # the safety net: a bug, not bad input
+        if isinstance(exc, BrokenPipeError) and _stdout_closed():
+            _quiet_stdout()
+            return STDOUT_CLOSED_STATUS
         if os.environ.get("STMPC_DEBUG") == "1":
             raise
         _say(command, f"internal error: {type(exc).__name__}: {exc} (STMPC_DEBUG=1 shows where)")
@@ -274,20 +315,16 @@ def listen_endpoint(text: str) -> str:
 
 def open_regular(path: str, what: str = "file") -> int:
     """A read-only descriptor on ``path`` if it is a regular file; OSError-free: raises
-    ValueError naming the path. Opened non-blocking, so a FIFO or a device is refused at once
-    instead of hanging the open (the caller closes the descriptor)."""
+    ValueError naming the path. The check is protocol.keys.open_regular's, the one every file
+    read goes through (keys, scenarios, recordings, Zenoh configs): a FIFO or a device is
+    refused at once, never waited on (the caller closes the descriptor)."""
+    from protocol.errors import LocalProtocolError
+    from protocol.keys import open_regular as check
+
     try:
-        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_NOCTTY | os.O_CLOEXEC)
-    except OSError as exc:
-        raise ValueError(f"{path}: cannot open the {what}: {exc.strerror}") from None
-    mode = os.fstat(fd).st_mode
-    if not stat.S_ISREG(mode):
-        os.close(fd)
-        kind = ("a directory" if stat.S_ISDIR(mode) else "a FIFO" if stat.S_ISFIFO(mode)
-                else "not a regular file")
-        raise ValueError(f"{path}: is {kind}, not a {what}" if kind != "not a regular file"
-                         else f"{path}: not a regular file, so not a {what}")
-    return fd
+        return check(path, what)
+    except LocalProtocolError as exc:
+        raise ValueError(str(exc)) from None
 
 
 def regular_file(what: str) -> Callable[[str], str]:

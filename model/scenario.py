@@ -11,6 +11,7 @@ vehicle and the controller, which load the same file, cannot disagree about them
 from __future__ import annotations
 
 import math
+import os
 import tomllib
 from dataclasses import MISSING, dataclass, field, fields, replace
 from functools import cached_property
@@ -429,14 +430,44 @@ def parse_scenario(data: dict[str, Any]) -> Scenario:
     return scenario
 
 
+MAX_SCENARIO_BYTES = 1 << 20  # 1 MiB; the bundled scenarios are under 3 kB
+
+
+def _read_scenario_file(path: Path) -> str:
+    """The text of the scenario file ``path``: a regular file (the check every file flag
+    goes through, protocol.keys.open_regular: a FIFO or a device is refused at once, never
+    read or waited on) of at most MAX_SCENARIO_BYTES. Not UTF-8: UnicodeDecodeError."""
+    from protocol.errors import LocalProtocolError
+    from protocol.keys import open_regular
+
+    try:
+        fd = open_regular(path, "scenario file")
+    except LocalProtocolError as exc:
+        # the callers name the path already ("argument --scenario: PATH: scenario: ...")
+        raise ScenarioError("scenario", str(exc).removeprefix(f"{path}: ")) from None
+    data = b""
+    try:
+        size = os.fstat(fd).st_size
+        if size <= MAX_SCENARIO_BYTES:
+            with os.fdopen(os.dup(fd), "rb") as f:
+                data = f.read(MAX_SCENARIO_BYTES + 1)  # the file may have grown since
+            size = max(size, len(data))
+    except OSError as exc:
+        raise ScenarioError("scenario", f"cannot read {path}: {exc.strerror}") from None
+    finally:
+        os.close(fd)
+    if size > MAX_SCENARIO_BYTES:
+        raise ScenarioError("scenario", f"{size} bytes, more than a scenario file may hold "
+                            f"({MAX_SCENARIO_BYTES} bytes)")
+    # as Path.read_text did: universal newlines
+    return data.decode("utf-8").replace("\r\n", "\n").replace("\r", "\n")
+
+
 def load_scenario(name_or_path: str | Path) -> Scenario:
     """Load a scenario by bundled name (``"seed"``) or by path to a TOML file."""
     path = Path(name_or_path)
     if path.suffix == ".toml" or path.exists():
-        try:
-            text = path.read_text()
-        except OSError as exc:
-            raise ScenarioError("scenario", f"cannot read {path}: {exc.strerror}") from exc
+        text = _read_scenario_file(path)
     else:
         res = resources.files("model.scenarios").joinpath(f"{name_or_path}.toml")
         if not res.is_file():

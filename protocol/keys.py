@@ -4,6 +4,14 @@
 no moment at which another user could open it, and it never overwrites a key by accident.
 ``load_key`` refuses a file of the wrong length or one that its group or others can read or
 write: a key anyone can read signs nothing.
+
+Rule for paths (``stmpc keygen`` and every flag that names a file to read): only a regular file
+is read or replaced. :func:`open_regular` is the one check that reads use (the key, the
+scenario, a recording, a Zenoh config): a FIFO, a device or a directory is refused at once,
+never opened for reading or waited on. ``generate_key(overwrite=True)`` replaces an existing
+regular file and nothing else: a device node, a FIFO, a socket or a directory is refused, and
+so is a symbolic link (the link is left alone, and so is what it points at: name the file
+itself to replace it).
 """
 
 from __future__ import annotations
@@ -17,17 +25,65 @@ from pathlib import Path
 from .codec import KEY_LEN
 from .errors import LocalProtocolError
 
-__all__ = ["derive_key", "generate_key", "load_key"]
+__all__ = ["derive_key", "generate_key", "load_key", "open_regular"]
+
+
+def _kind(mode: int) -> str:
+    """What a file that is not regular is, for the one-line refusal."""
+    return ("a directory" if stat.S_ISDIR(mode) else
+            "a FIFO" if stat.S_ISFIFO(mode) else
+            "a character device" if stat.S_ISCHR(mode) else
+            "a block device" if stat.S_ISBLK(mode) else
+            "a socket" if stat.S_ISSOCK(mode) else
+            "a symbolic link" if stat.S_ISLNK(mode) else "a special file")
+
+
+def open_regular(path: str | os.PathLike[str], what: str = "file") -> int:
+    """A read-only descriptor on ``path`` if it names a regular file (a symbolic link to one
+    is followed); else LocalProtocolError naming the path and what it is. The caller closes it.
+
+    Rule: a device is never opened (stat first: opening one can have effects, and reading
+    /dev/zero never ends), and the open is non-blocking: a FIFO with no writer would otherwise
+    block it for ever, deaf to signals (the open is retried after each handler). The fstat
+    after the open checks the file opened, not whatever the path names by then. On a regular
+    file the flags change nothing.
+    """
+    try:
+        if not stat.S_ISREG(mode := os.stat(path).st_mode):
+            raise LocalProtocolError(f"{path}: not a regular file ({_kind(mode)}), so not a {what}")
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_NOCTTY | os.O_CLOEXEC)
+    except OSError as exc:
+        raise LocalProtocolError(
+            f"{path}: cannot open the {what}: {exc.strerror or exc}") from None
+    if not stat.S_ISREG(mode := os.fstat(fd).st_mode):  # swapped since the stat
+        os.close(fd)
+        raise LocalProtocolError(f"{path}: not a regular file ({_kind(mode)}), so not a {what}")
+    return fd
 
 
 def generate_key(path: str | os.PathLike[str], *, overwrite: bool = False) -> Path:
     """Write a new 32-byte key from ``os.urandom`` to ``path`` (mode 0600); return the path.
 
-    Refuses an existing file unless ``overwrite=True`` (then the old file is replaced, and the
-    new one is still created 0600 rather than inheriting the old mode).
+    Refuses an existing file unless ``overwrite=True``; then an existing regular file is
+    replaced (the new one still created 0600 rather than inheriting the old mode), and
+    anything else (a symbolic link, a directory, a FIFO, a device, a socket) is refused,
+    left as it was. An empty path names no file and is refused.
     """
+    if not os.fspath(path):
+        raise LocalProtocolError("the key file's path is empty; name the file to write")
     target = Path(path)
-    if overwrite:
+    try:
+        mode: int | None = os.lstat(target).st_mode
+    except FileNotFoundError:
+        mode = None
+    except OSError as exc:
+        raise LocalProtocolError(f"{target}: cannot create the key file: {exc.strerror}"
+                                 ) from None
+    if mode is not None and not stat.S_ISREG(mode):
+        raise LocalProtocolError(
+            f"{target}: not a regular file ({_kind(mode)}); refusing to replace it with a key"
+            + (" (name the file it points to)" if stat.S_ISLNK(mode) else ""))
+    if overwrite and mode is not None:
         try:
             target.unlink()
         except FileNotFoundError:
@@ -38,7 +94,7 @@ def generate_key(path: str | os.PathLike[str], *, overwrite: bool = False) -> Pa
         fd = os.open(target, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
     except FileExistsError:
         raise LocalProtocolError(
-            f"{target}: file exists; refusing to overwrite a key (pass overwrite=True)"
+            f"{target}: file exists; refusing to overwrite a key"
         ) from None
     except OSError as exc:
         raise LocalProtocolError(f"{target}: cannot create the key file: {exc}") from None
@@ -60,20 +116,9 @@ def load_key(path: str | os.PathLike[str]) -> bytes:
     can be read or written by its group or others, or does not hold exactly 32 bytes.
     """
     source = Path(path)
-    try:
-        # O_NONBLOCK: opening a FIFO for reading would otherwise wait for a writer, for ever
-        # and deaf to signals (the open is retried after each handler); here it returns at
-        # once and the fstat below refuses it. On a regular file the flag changes nothing.
-        fd = os.open(source, os.O_RDONLY | os.O_NONBLOCK | os.O_NOCTTY | os.O_CLOEXEC)
-    except OSError as exc:
-        raise LocalProtocolError(
-            f"{source}: cannot open the key file: {exc.strerror or exc}") from None
+    fd = open_regular(source, "key file")
     try:
         info = os.fstat(fd)  # the file we opened, not whatever the path points at later
-        if not stat.S_ISREG(info.st_mode):
-            kind = ("a directory" if stat.S_ISDIR(info.st_mode) else
-                    "a FIFO" if stat.S_ISFIFO(info.st_mode) else "a special file")
-            raise LocalProtocolError(f"{source}: not a regular file ({kind}), not a key file")
         if info.st_mode & 0o077:
             raise LocalProtocolError(
                 f"{source}: mode {stat.S_IMODE(info.st_mode):04o} lets group or others access "

@@ -87,10 +87,13 @@ def cmd_keygen(a: argparse.Namespace) -> int:
     from protocol import generate_key
     from protocol.errors import LocalProtocolError
 
+    if not a.path:
+        raise CliError("PATH: empty; name the file to write the key in")
     if os.path.isdir(a.path):
         raise CliError(f"{a.path}: is a directory, not a key file to write")
-    if not a.force and os.path.lexists(a.path):
-        raise CliError(f"{a.path}: file exists; refusing to overwrite a key (--force replaces it)")
+    if not a.force and os.path.isfile(a.path) and not os.path.islink(a.path):
+        raise CliError(f"{a.path}: file exists; refusing to overwrite a key (--force replaces "
+                       "a regular file)")
     try:
         generate_key(a.path, overwrite=a.force)
     except LocalProtocolError as exc:
@@ -136,7 +139,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     k = sub.add_parser("keygen", help="write a 32-byte MAVLink signing key (mode 0600)")
     k.add_argument("path")
-    k.add_argument("--force", action="store_true")
+    k.add_argument("--force", action="store_true",
+                   help="replace an existing regular file (never a symbolic link, a device, a "
+                        "FIFO, a socket or a directory: those are refused, left as they are)")
     k.set_defaults(func=cmd_keygen)
 
     add_vehicle_parser(sub)
@@ -145,12 +150,37 @@ def build_parser() -> argparse.ArgumentParser:
     add_logs_parsers(sub)
     add_fleet_parsers(sub)  # fleet-sim, router (#11)
     add_bridge_parsers(sub)  # foxglove, gcs (#12)
+    _check_when_parsed(sub)
     return p
+
+
+def _check_when_parsed(sub: Any) -> None:
+    """Flags registered elsewhere whose value was checked only once the command ran, after a
+    session or a process had started; here they get the check of their kind, when parsed
+    (one line, exit 2, nothing started):
+
+    - ``record --key``: a key file as the nodes load it (bus.cli.key_file: 32 bytes, mode
+      0600), not only a regular file: a 5-byte or a 0644 key was refused with ``internal
+      error``, exit 1, the session up;
+    - ``demo --vehicles``: 1..65535 as fleet-sim accepts (stmpc.fleet_demo.fleet_size): a
+      million started the router, the recorder and the controller before fleet-sim refused.
+    """
+    from bus.cli import key_file
+    from stmpc.fleet_demo import fleet_size
+
+    for command, flag, check in (("record", "--key", key_file),
+                                 ("demo", "--vehicles", fleet_size)):
+        parser = sub.choices.get(command)
+        # argparse keeps no public map from a flag to its action; this one is stable
+        action = parser._option_string_actions.get(flag) if parser is not None else None
+        if action is not None:
+            action.type = check
 
 
 def main(argv: list[str] | None = None) -> int:
     """Exit status: 0 done, 1 a run that failed or an internal error, 2 bad input (one line
-    `stmpc: <command>: <what>: <why>` on stderr, see bus.args), 130 interrupted."""
+    `stmpc: <command>: <what>: <why>` on stderr, see bus.args), 130 interrupted, 141 stdout
+    closed by its reader (`stmpc report RUN.mcap | head -3`: quiet, as a process SIGPIPE ends)."""
     return run_main(build_parser(), argv)
 
 

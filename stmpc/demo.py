@@ -11,6 +11,7 @@ exit path (done, failed, interrupted).
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import select
@@ -22,17 +23,22 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Concatenate, ParamSpec, TypeVar
 
 from bus.args import PARENT_PID_ENV, output_dir, port, positive_float, probability
 from bus.cli import key_file, link_preset, node_seed, scenario_name
 from controller.cli import policy_name
 from stmpc.bridges.cli import mavlink_endpoint, server_port
 
-__all__ = ["DemoFailed", "add_demo_parser", "free_port", "run_demo", "spawn_node"]
+__all__ = ["DemoFailed", "add_demo_parser", "free_port", "in_private_work_dir",
+           "private_work_dir", "run_demo", "spawn_node"]
+
+P = ParamSpec("P")
+R = TypeVar("R")
 
 
 class DemoFailed(RuntimeError):
@@ -185,17 +191,57 @@ def _lead(cfg: DemoConfig) -> int:
     return lead
 
 
+@contextmanager
+def private_work_dir(prefix: str) -> Iterator[Path]:
+    """A new directory only we can enter (``tempfile.mkdtemp``: mode 0700, under TMPDIR) for
+    a run's signing key and its children's stderr, removed on every way out: done, an
+    exception, Ctrl-C, and SIGTERM, which takes the Ctrl-C path meanwhile (as in
+    :func:`run_guarded`; the previous handler is put back after).
+
+    Rule: no secret left on disk. What the user named (``--key PATH``, the recording in
+    ``--out``) lives elsewhere and stays. Signals are held while the directory is removed, so a
+    second Ctrl-C cannot cut the removal short.
+    """
+    main = threading.current_thread() is threading.main_thread()
+    previous = signal.getsignal(signal.SIGTERM) if main else None
+    if main:
+        signal.signal(signal.SIGTERM, _interrupt)
+    try:
+        work = Path(tempfile.mkdtemp(prefix=prefix))
+        try:
+            yield work
+        finally:
+            held = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+            try:
+                shutil.rmtree(work, ignore_errors=True)
+            finally:
+                signal.pthread_sigmask(signal.SIG_SETMASK, held)
+    finally:
+        if main:
+            signal.signal(signal.SIGTERM, signal.SIG_DFL if previous is None else previous)
+
+
+def in_private_work_dir(prefix: str) -> Callable[[Callable[Concatenate[Path, P], R]],
+                                                 Callable[P, R]]:
+    """Decorator: the function runs in a :func:`private_work_dir`, given as its first
+    argument (callers do not pass it)."""
+    def wrap(run: Callable[Concatenate[Path, P], R]) -> Callable[P, R]:
+        @functools.wraps(run)
+        def wrapped(*args: P.args, **kwargs: P.kwargs) -> R:
+            with private_work_dir(prefix) as work:
+                return run(work, *args, **kwargs)
+        return wrapped
+    return wrap
+
+
 def run_demo(cfg: DemoConfig) -> dict[str, Any]:
     """Run the three processes; the summary. The temporary directory (the key the demo made,
     the children's stderr) is removed on every way out, an exception or Ctrl-C included."""
     _lead(cfg)  # a link no controller can plan over is refused before anything is made
     out_dir = Path(cfg.out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    work = Path(tempfile.mkdtemp(prefix="stmpc-demo-"))
-    try:
+    with private_work_dir("stmpc-demo-") as work:
         return _run_demo(cfg, out_dir, work)
-    finally:
-        shutil.rmtree(work, ignore_errors=True)
 
 
 def _run_demo(cfg: DemoConfig, out_dir: Path, work: Path) -> dict[str, Any]:

@@ -12,27 +12,42 @@ import argparse
 import json
 import signal
 import sys
-import tempfile
 from pathlib import Path
 from typing import Any
 
+from bus.args import positive_int
 from stmpc.demo import (
     Child,
     _await_ready,
     _finish,
     _stop,
     free_port,
+    in_private_work_dir,
     run_guarded,
     spawn_node,
 )
 
-__all__ = ["cmd_fleet_demo", "run_fleet_demo"]
+__all__ = ["MAX_FLEET_VEHICLES", "cmd_fleet_demo", "fleet_size", "run_fleet_demo"]
+
+MAX_FLEET_VEHICLES = 65535  # what `stmpc fleet-sim --vehicles` accepts (stmpc/fleet_cli.py)
 
 
-def run_fleet_demo(a: argparse.Namespace) -> dict[str, Any]:
+def fleet_size(text: str) -> int:
+    """``type=`` for demo --vehicles: 1..MAX_FLEET_VEHICLES, refused when parsed (before, the
+    demo started the router, the recorder and the controller, and then fleet-sim refused)."""
+    value = positive_int(text)
+    if value > MAX_FLEET_VEHICLES:
+        raise argparse.ArgumentTypeError(
+            f"must be 1..{MAX_FLEET_VEHICLES} (what one fleet simulator runs), got {value}")
+    return value
+
+
+@in_private_work_dir("stmpc-fleet-demo-")
+def run_fleet_demo(work: Path, a: argparse.Namespace) -> dict[str, Any]:
+    """The summary. ``work`` (the fleet key the demo made, the children's stderr) is removed
+    on every way out (stmpc.demo.private_work_dir); a ``--key`` the user named stays."""
     from protocol import generate_key
 
-    work = Path(tempfile.mkdtemp(prefix="stmpc-fleet-demo-"))
     key = Path(a.key) if a.key else work / "fleet.key"
     if not key.exists():
         generate_key(str(key))

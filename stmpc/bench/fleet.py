@@ -27,14 +27,13 @@ import json
 import os
 import signal
 import subprocess
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
 
 from controller.fleet import DEFAULT_FLEET_POLICY
 from protocol import generate_key
-from stmpc.demo import Child, free_port, spawn_node
+from stmpc.demo import Child, free_port, in_private_work_dir, spawn_node
 from stmpc.fleet_sim import DEFAULT_LAUNCH_WINDOW_S
 
 __all__ = ["run_fleet_bench", "run_fleet_once"]
@@ -71,13 +70,13 @@ def describe(vehicles: list[int] | int, time_scale: float, policy: str,
             f"{'processes' if processes else 'threads'}")
 
 
-def run_fleet_once(vehicles: int, time_scale: float = 1.0, lead_ms: int = 200,
+@in_private_work_dir("stmpc-fleet-")  # the key, the children's stderr: removed at exit
+def run_fleet_once(work: Path, vehicles: int, time_scale: float = 1.0, lead_ms: int = 200,
                    scenario: str = "seed", policy: str = DEFAULT_FLEET_POLICY,
                    stagger: bool = True, launch_window_s: float | None = None,
                    processes: bool = True,
                    depart: tuple[float, float] | None = None) -> dict[str, Any]:
     """One run; returns the processes' reports (``sim``, ``controller``) and the figures."""
-    work = Path(tempfile.mkdtemp(prefix="stmpc-fleet-"))
     key = work / "fleet.key"
     generate_key(str(key))
     endpoint = f"tcp/127.0.0.1:{free_port()}"

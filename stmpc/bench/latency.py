@@ -11,7 +11,6 @@ from __future__ import annotations
 import queue
 import signal
 import statistics
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -33,7 +32,7 @@ from protocol import (
     generate_key,
     load_key,
 )
-from stmpc.demo import free_port, spawn_node
+from stmpc.demo import _stop, free_port, in_private_work_dir, spawn_node
 from stmpc.simulate import run_inprocess
 from model.buffer import TrajectoryBuffer
 
@@ -44,11 +43,11 @@ def _percentile(values: list[float], q: float) -> float:
     return float(np.percentile(np.array(values), q))
 
 
-def run_latency_bench(scenario: Scenario, count: int = 200, policy: str = "periodic",
-                      timeout_s: float = 10.0) -> dict[str, Any]:
+@in_private_work_dir("stmpc-latency-")  # the key, the controller's stderr: removed at exit
+def run_latency_bench(work: Path, scenario: Scenario, count: int = 200,
+                      policy: str = "periodic", timeout_s: float = 10.0) -> dict[str, Any]:
     import zenoh
 
-    work = Path(tempfile.mkdtemp(prefix="stmpc-latency-"))
     key_path = work / "key"
     generate_key(str(key_path))
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -104,6 +103,9 @@ def run_latency_bench(scenario: Scenario, count: int = 200, policy: str = "perio
                 (start_ms if k == 0 else rtt_ms).append((time.perf_counter() - t0) * 1e3)
                 if k:
                     wire_ms.append((t1 - t0) * 1e3)
+        except BaseException:  # Ctrl-C, SIGTERM, a timeout: no report to wait 30 s for
+            _stop([ctrl])  # SIGINT, then SIGKILL after 5 s (a controller still starting
+            raise  # may miss the SIGINT), so the key's directory goes with it
         finally:
             ctrl.proc.send_signal(signal.SIGINT)
             out, _ = ctrl.proc.communicate(timeout=30)
