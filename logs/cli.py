@@ -66,15 +66,25 @@ def _read(path: str) -> Any:
 
 def cmd_replay(a: argparse.Namespace) -> int:
     """Exit status with --verify: 0 the same decisions, 1 a difference, 2 nothing to verify
-    (no messages, or no trajectory recorded nor recomputed: an OK would say nothing)."""
+    (no messages, or no trajectory recorded nor recomputed: an OK would say nothing) or a
+    damaged file. A fleet recording is verified per vehicle (--vehicle-id: that one only)."""
     rec = _read(a.path)
+    if rec.damage:  # what is left of a damaged file is neither replayed nor verified (#12)
+        raise CliError(f"{a.path}: {rec.damage_line()}; not "
+                       f"{'verified' if a.verify else 'replayed'}")
     if a.verify:
-        from logs.replay import verify_recording
+        from logs.replay import recorded_vehicles, verify_recording, verify_vehicles
 
         if not rec.frames:
             raise CliError(f"{a.path}: 0 messages recorded; nothing to verify")
         try:
-            result = verify_recording(rec)
+            vehicles = recorded_vehicles(rec)
+            if a.vehicle_id is None and len(vehicles) > 1:
+                result = verify_vehicles(rec)
+            elif a.vehicle_id is None:
+                result = verify_recording(rec, vehicles[0] if vehicles else None)
+            else:
+                result = verify_vehicles(rec, a.vehicle_id).results[a.vehicle_id]
         except ValueError as exc:  # no scenario or policy in the metadata, a bad scenario
             raise CliError(f"{a.path}: {exc}") from None
         if a.json:
@@ -119,6 +129,11 @@ def cmd_report(a: argparse.Namespace) -> int:
         sys.stdout.write(json.dumps(out) + "\n")
     else:
         print_report(out)
+    if out["damage"]:  # the report of what is left is out; the file is damaged: exit 2 (#7)
+        from logs.reader import describe_damage
+
+        sys.stdout.flush()
+        raise CliError(f"{a.path}: {describe_damage(out['damage'])}")
     return 0
 
 
@@ -157,7 +172,8 @@ def add_logs_parsers(sub: Any) -> None:
                    help="wait up to this long for a subscriber before publishing")
     p.add_argument("--json", action="store_true")
     add_transport_flags(p, listens=False)
-    p.set_defaults(func=cmd_replay)
+    # --verify: no --vehicle-id = every vehicle in the file; given = that one only
+    p.set_defaults(func=cmd_replay, vehicle_id=None)
 
     q = sub.add_parser("report", help="messages, bytes and figures from a recording")
     q.add_argument("path", metavar="RUN.mcap", type=recording_file)

@@ -1,29 +1,50 @@
 """Read a recording back: raw frames in log-time order, the metadata record, the summary.
 
-A finished file is read through its summary (the ``mcap`` seeking reader). A file whose writer
-was killed has no summary and ends in a torn record; it is read linearly and the messages up to
-the last whole chunk are returned, with ``complete = False``.
+A finished file is read through its summary's indexes. A file whose writer was killed has no
+summary and ends in a torn record; it is read linearly and the messages up to the last whole
+chunk are returned, with ``complete = False``.
+
+Damage (review #12): every chunk is checked against its CRC (and, read through the summary,
+against its index entry), the summary against the footer's CRC, the data section against
+DataEnd's CRC where the writer wrote one. A damaged part is skipped and named in
+``Recording.damage`` (``complete`` is then False); the rest is returned. Nothing a damaged
+record holds can raise anything but :class:`RecordingError` (review #7).
 """
 
 from __future__ import annotations
 
 import json
 import struct
+import zlib
 from collections import Counter
 from dataclasses import dataclass, field
+from io import BytesIO
 from pathlib import Path
 from typing import Any
 
-from mcap.exceptions import McapError
-from mcap.reader import make_reader
-from mcap.records import Channel, Footer, Message, Metadata, Schema, Statistics
-from mcap.stream_reader import StreamReader
+from mcap.data_stream import ReadDataStream
+from mcap.exceptions import EndOfFile, McapError
+from mcap.opcode import Opcode
+from mcap.records import (
+    Channel,
+    Chunk,
+    ChunkIndex,
+    DataEnd,
+    Footer,
+    Header,
+    Message,
+    Metadata,
+    MetadataIndex,
+    Schema,
+    Statistics,
+)
+from mcap.stream_reader import CRCValidationError, breakup_chunk
 from mcap.writer import MCAP0_MAGIC
 
 from logs.channels import MESSAGE_ENCODING, TO_CONTROLLER, TO_VEHICLE, decode_frame, direction
 from protocol import Message as ProtocolMessage
 
-__all__ = ["Frame", "Recording", "RecordingError", "read_recording"]
+__all__ = ["Frame", "Recording", "RecordingError", "describe_damage", "read_recording"]
 
 
 class RecordingError(ValueError):
@@ -65,7 +86,9 @@ class Recording:
     views : messages on the Foxglove view channels (logs.foxglove), per topic.
     metadata : the ``stmpc`` metadata record (scenario, policy, seed, versions, ...).
     statistics : the summary's Statistics record; None for a file that was not finished.
-    complete : False if the file ends without a footer (its writer was killed).
+    complete : False if the file ends without a footer (its writer was killed) or is damaged.
+    damage : each damaged part of the file that was skipped ("chunk at byte 4242: CRC
+        mismatch"); empty for an intact file, also one whose writer was killed.
     """
 
     path: Path
@@ -77,6 +100,11 @@ class Recording:
     topics: dict[int, str] = field(default_factory=dict)  # channel id -> topic
     statistics: Statistics | None = None
     complete: bool = True
+    damage: list[str] = field(default_factory=list)
+
+    def damage_line(self) -> str | None:
+        """One line naming the damage (None for an intact file)."""
+        return describe_damage(self.damage) if self.damage else None
 
     def statistics_match(self) -> bool | None:
         """Whether the summary's Statistics (message count, per channel) agree with the
@@ -111,62 +139,291 @@ class Recording:
         return self.metadata.get("scenario_toml")
 
     def versions(self) -> dict[str, Any]:
-        text = self.metadata.get("versions")
-        return json.loads(text) if text else {}
+        """The versions the recorder wrote ({} if none, or not a JSON object: the reader
+        then names the metadata record as damaged)."""
+        return _versions(self.metadata.get("versions"))
+
+
+def _versions(text: str | None) -> dict[str, Any]:
+    try:
+        got = json.loads(text) if text else {}
+    except (ValueError, RecursionError):  # JSONDecodeError; "[[[[...": too deep
+        return {}
+    return got if isinstance(got, dict) else {}
+
+
+def _versions_ok(text: str | None) -> bool:
+    if not text:
+        return True
+    try:
+        return isinstance(json.loads(text), dict)
+    except (ValueError, RecursionError):
+        return False
+
+
+def describe_damage(damage: list[str]) -> str:
+    """``corrupt recording (the first damaged part; and N more)``."""
+    more = f"; and {len(damage) - 1} more" if len(damage) > 1 else ""
+    return f"corrupt recording ({damage[0]}{more})"
 
 
 def read_recording(path: str | Path) -> Recording:
-    """Read ``path``; raises RecordingError if it is not an MCAP file at all."""
+    """Read ``path``; raises RecordingError if it is not an MCAP file at all, or if nothing in
+    it can be read. A damaged file is read as far as it can be: see :attr:`Recording.damage`."""
     p = Path(path)
     with p.open("rb") as f:
         if f.read(len(MCAP0_MAGIC)) != MCAP0_MAGIC:
             raise RecordingError(f"{p}: not an MCAP file (no magic)")
         f.seek(0)
+        data = f.read()
+    return _Scan(p, memoryview(data)).read()
+
+
+_FOOTER_SIZE = 1 + 8 + 8 + 8 + 4  # opcode, length, summary_start, summary_offset_start, crc
+_DATA_END_SIZE = 1 + 8 + 4
+# what a damaged record can raise while it is parsed (a length cut short, a bad UTF-8 string,
+# a count that runs past its record, a CRC that does not match, ...)
+_PARSE_ERRORS = (McapError, ValueError, struct.error, EOFError, IndexError, KeyError, TypeError,
+                 OverflowError, MemoryError)
+
+
+def _why(exc: BaseException) -> str:
+    if isinstance(exc, CRCValidationError):
+        return "CRC mismatch"
+    if isinstance(exc, EndOfFile):
+        return "a field runs past the end of its record"
+    if isinstance(exc, UnicodeDecodeError):
+        return "a string is not UTF-8"
+    return f"unreadable ({type(exc).__name__})"
+
+
+def _parse(opcode: int, content: memoryview) -> Any:
+    stream = ReadDataStream(BytesIO(content))
+    kind = _RECORDS.get(opcode)
+    if kind is None:
+        return None  # an opcode this reader does not know: skipped, as the spec says
+    record = kind.read(stream, len(content)) if kind is Message else kind.read(stream)
+    return record
+
+
+_RECORDS: dict[int, Any] = {
+    Opcode.HEADER: Header, Opcode.FOOTER: Footer, Opcode.SCHEMA: Schema,
+    Opcode.CHANNEL: Channel, Opcode.MESSAGE: Message, Opcode.CHUNK: Chunk,
+    Opcode.CHUNK_INDEX: ChunkIndex, Opcode.STATISTICS: Statistics, Opcode.METADATA: Metadata,
+    Opcode.METADATA_INDEX: MetadataIndex, Opcode.DATA_END: DataEnd,
+}
+
+
+class _Scan:
+    """One pass over a file's bytes; every record that fails to parse or to match its CRC is
+    named in ``damage`` and skipped.
+
+    A finished file (footer and closing magic in place) whose summary matches its CRC is read
+    through the summary's indexes: each chunk is checked against its CRC and its index entry,
+    and the data section against DataEnd's CRC when the writer computed one. Any other file is
+    read record by record; where a record cannot be delimited the scan stops: at the end of a
+    file whose writer was killed that is the torn tail (not damage), anywhere else damage.
+    """
+
+    def __init__(self, path: Path, buf: memoryview) -> None:
+        self.path = path
+        self.buf = buf
+        self.n = len(buf)
+        self.damage: list[str] = []
+        self.channels: dict[int, Channel] = {}
+        self.messages: list[tuple[int, int, int, Message]] = []  # (log_time, chunk, index, m)
+        self.metadata: dict[str, str] | None = None
+        self.statistics: Statistics | None = None
+        self.footer: Footer | None = None
+        self._before_data = 0  # damage found before the data section was read
+
+    # -- helpers ------------------------------------------------------------------------
+    def _record_at(self, pos: int, end: int) -> tuple[int, memoryview, int] | None:
+        """(opcode, content, next position) of the record at ``pos``, or None if it does not
+        fit before ``end``."""
+        if end - pos < 9:
+            return None
+        opcode, length = struct.unpack_from("<BQ", self.buf, pos)
+        stop = pos + 9 + length
+        if stop > end:
+            return None
+        return opcode, self.buf[pos + 9:stop], stop
+
+    def _chunk(self, pos: int, content: memoryview, index: ChunkIndex | None = None) -> None:
         try:
-            reader = make_reader(f)
-            summary = reader.get_summary()
-        except (McapError, StopIteration, ValueError, OSError, struct.error):
-            summary = None
-        if summary is not None:
-            rec = Recording(p, statistics=summary.statistics)
-            for channel in summary.channels.values():
-                rec.channels[channel.topic] = _channel_info(channel)
-                rec.topics[channel.id] = channel.topic
-            for _, channel, message in reader.iter_messages(log_time_order=True):
-                _add(rec, channel, message)
-            for meta in reader.iter_metadata():
-                if meta.name == "stmpc":
-                    rec.metadata = dict(meta.metadata)
-            return rec
-        f.seek(0)
-        return _read_linear(p, f)
-
-
-def _read_linear(path: Path, f: Any) -> Recording:
-    """The recovery path: every whole record up to where the file breaks off."""
-    rec = Recording(path, complete=False)
-    channels: dict[int, Channel] = {}
-    messages: list[tuple[Channel, Message]] = []
-    try:
-        for record in StreamReader(f, skip_magic=False).records:
-            if isinstance(record, Schema):
-                continue
+            chunk = Chunk.read(ReadDataStream(BytesIO(content)))
+            if index is not None and (
+                    index.chunk_length != 9 + len(content)
+                    or index.compression != chunk.compression
+                    or index.uncompressed_size != chunk.uncompressed_size
+                    or index.message_start_time != chunk.message_start_time
+                    or index.message_end_time != chunk.message_end_time):
+                self.damage.append(f"chunk at byte {pos}: disagrees with its index")
+                return
+            records = breakup_chunk(chunk, validate_crc=True)
+        except _PARSE_ERRORS as exc:
+            self.damage.append(f"chunk at byte {pos}: {_why(exc)}")
+            return
+        for i, record in enumerate(records):
             if isinstance(record, Channel):
-                channels[record.id] = record
-                rec.channels[record.topic] = _channel_info(record)
-                rec.topics[record.id] = record.topic
-            elif isinstance(record, Message) and record.channel_id in channels:
-                messages.append((channels[record.channel_id], record))
-            elif isinstance(record, Metadata) and record.name == "stmpc":
-                rec.metadata = dict(record.metadata)
-            elif isinstance(record, Footer):
-                rec.complete = True
-    except (McapError, struct.error):
-        pass  # the torn tail: a record cut short (EndOfFile) or its opcode/length cut short
-    messages.sort(key=lambda cm: cm[1].log_time)
-    for channel, message in messages:
-        _add(rec, channel, message)
-    return rec
+                self.channels.setdefault(record.id, record)
+            elif isinstance(record, Message):
+                self.messages.append((record.log_time, pos, i, record))
+
+    def _metadata(self, record: Metadata, pos: int) -> None:
+        if record.name == "stmpc":
+            self.metadata = dict(record.metadata)
+            if not _versions_ok(self.metadata.get("versions")):  # a file without data CRC
+                self.damage.append(f"metadata at byte {pos}: 'versions' is not a JSON object")
+
+    def _data_crc(self, pos: int, crc: int) -> None:
+        """DataEnd at ``pos`` says ``crc`` (0: the writer computed none) for bytes 0..pos."""
+        if crc and zlib.crc32(self.buf[:pos]) != crc and len(self.damage) == self._before_data:
+            # (damage already found in the data section explains the mismatch)
+            self.damage.append("data section: CRC mismatch (a record outside the chunks)")
+
+    def _tail(self) -> Footer | None:
+        """The footer, if the file ends in one and the closing magic."""
+        n = self.n
+        if n < len(MCAP0_MAGIC) * 2 + _FOOTER_SIZE or self.buf[n - 8:] != MCAP0_MAGIC:
+            return None
+        pos = n - 8 - _FOOTER_SIZE
+        opcode, length = struct.unpack_from("<BQ", self.buf, pos)
+        if opcode != Opcode.FOOTER or length != _FOOTER_SIZE - 9:
+            return None
+        footer = Footer.read(ReadDataStream(BytesIO(self.buf[pos + 9:n - 8])))
+        return footer
+
+    # -- the two paths -------------------------------------------------------------------
+    def read(self) -> Recording:
+        self.footer = self._tail()
+        summary = self._summary() if self.footer is not None else None
+        if summary is not None:
+            self._indexed(*summary)
+        else:
+            self._linear()
+        return self._recording(summary)
+
+    def _summary(self) -> tuple[list[ChunkIndex], list[MetadataIndex], int] | None:
+        """(chunk indexes, metadata indexes, where the data section ends) from a summary that
+        matches its CRC; None (and the damage said) if there is none or it is damaged."""
+        footer = self.footer
+        assert footer is not None
+        footer_pos = self.n - 8 - _FOOTER_SIZE
+        start = footer.summary_start or footer_pos
+        if not len(MCAP0_MAGIC) <= start <= footer_pos:
+            self.damage.append("footer: points outside the file")
+            return None
+        if footer.summary_crc and zlib.crc32(self.buf[start:self.n - 8 - 4]) \
+                != footer.summary_crc:
+            self.damage.append(f"summary section at byte {start}: CRC mismatch")
+            return None
+        if not footer.summary_start:
+            return None  # no summary: read linearly (nothing damaged)
+        chunks: list[ChunkIndex] = []
+        metas: list[MetadataIndex] = []
+        pos = start
+        try:
+            while pos < footer_pos:
+                got = self._record_at(pos, footer_pos)
+                if got is None:
+                    raise EndOfFile()
+                opcode, content, pos = got
+                record = _parse(opcode, content)
+                if isinstance(record, Channel):
+                    self.channels[record.id] = record
+                elif isinstance(record, ChunkIndex):
+                    chunks.append(record)
+                elif isinstance(record, MetadataIndex):
+                    metas.append(record)
+                elif isinstance(record, Statistics):
+                    self.statistics = record
+        except _PARSE_ERRORS as exc:
+            self.damage.append(f"summary section at byte {start}: {_why(exc)}")
+            self.channels.clear()
+            self.statistics = None
+            return None
+        return chunks, metas, start
+
+    def _indexed(self, chunks: list[ChunkIndex], metas: list[MetadataIndex],
+                 summary_start: int) -> None:
+        self._before_data = len(self.damage)
+        for index in sorted(chunks, key=lambda c: c.chunk_start_offset):
+            pos = index.chunk_start_offset
+            got = self._record_at(pos, summary_start) if pos >= 8 else None
+            if got is None or got[0] != Opcode.CHUNK:
+                self.damage.append(f"chunk at byte {pos}: not where its index says")
+                continue
+            self._chunk(pos, got[1], index)
+        for index in sorted(metas, key=lambda m: m.offset):
+            got = self._record_at(index.offset, summary_start) if index.offset >= 8 else None
+            try:
+                if got is None or got[0] != Opcode.METADATA:
+                    raise EndOfFile()
+                record = _parse(Opcode.METADATA, got[1])
+            except _PARSE_ERRORS as exc:
+                self.damage.append(f"metadata at byte {index.offset}: {_why(exc)}")
+                continue
+            self._metadata(record, index.offset)
+        # DataEnd sits right before the summary; its CRC covers everything before it
+        pos = summary_start - _DATA_END_SIZE
+        got = self._record_at(pos, summary_start) if pos >= 8 else None
+        if got is None or got[0] != Opcode.DATA_END:
+            self.damage.append(f"data end record at byte {pos}: missing")
+            return
+        self._data_crc(pos, struct.unpack_from("<I", got[1])[0])
+
+    def _linear(self) -> None:
+        self._before_data = len(self.damage)
+        end = self.n
+        pos = len(MCAP0_MAGIC)
+        first = True
+        while pos < end:
+            got = self._record_at(pos, end)
+            if got is None:
+                if self.footer is not None:
+                    self.damage.append(f"record at byte {pos}: its length runs past the file")
+                return  # else the torn tail of a file whose writer was killed
+            opcode, content, nxt = got
+            if first and opcode != Opcode.HEADER:
+                self.damage.append(f"record at byte {pos}: not a header")
+                return
+            first = False
+            if opcode == Opcode.CHUNK:
+                self._chunk(pos, content)
+            else:
+                try:
+                    record = _parse(opcode, content)
+                except _PARSE_ERRORS as exc:
+                    self.damage.append(f"record at byte {pos} (opcode {opcode}): {_why(exc)}")
+                    record = None
+                if isinstance(record, Channel):
+                    self.channels.setdefault(record.id, record)
+                elif isinstance(record, Message):
+                    self.messages.append((record.log_time, pos, 0, record))
+                elif isinstance(record, Metadata):
+                    self._metadata(record, pos)
+                elif isinstance(record, DataEnd):
+                    self._data_crc(pos, record.data_section_crc)
+                elif isinstance(record, Footer):
+                    return
+            pos = nxt
+
+    def _recording(self, summary: Any) -> Recording:
+        rec = Recording(self.path, statistics=self.statistics if summary is not None else None,
+                        damage=self.damage,
+                        complete=self.footer is not None and not self.damage)
+        if self.metadata is not None:
+            rec.metadata = self.metadata
+        for channel in self.channels.values():
+            rec.channels[channel.topic] = _channel_info(channel)
+            rec.topics[channel.id] = channel.topic
+        self.messages.sort(key=lambda m: m[:3])
+        for *_, message in self.messages:
+            channel = self.channels.get(message.channel_id)
+            if channel is not None:
+                _add(rec, channel, message)
+        return rec
 
 
 def _channel_info(channel: Channel) -> dict[str, str]:

@@ -14,7 +14,12 @@ single sample could make a replay wait for decades; and a file whose log times a
 each trajectory it makes with the recorded trajectory of the same rank: trigger times and
 flags equal, codes within ±1 (one quantization step: a solver on another machine may round the
 other way). Pairing by rank, not by log time, because the recorder hears the two directions on
-different links.
+different links. A fleet recording (several ``stmpc/<id>/...`` vehicles) is verified per
+vehicle (:func:`verify_vehicles`): each vehicle's states go to a controller of its own and
+its recomputed trajectories are compared with that vehicle's recorded ones, as the fleet
+controller keeps one Controller per vehicle (review #10). A damaged recording
+(:attr:`logs.reader.Recording.damage`) is not verified: what is left of it would blame the
+controller for the file's damage (review #12).
 """
 
 from __future__ import annotations
@@ -31,8 +36,9 @@ from bus.transport import TransportOptions, quiet_session, zenoh_config
 from logs.reader import Recording
 from protocol import InputTrajectory, VehicleState
 
-__all__ = ["CODE_TOLERANCE", "AbsurdTimes", "Difference", "VerifyResult", "check_log_times",
-           "replay", "verify_recording"]
+__all__ = ["CODE_TOLERANCE", "AbsurdTimes", "Difference", "FleetVerifyResult", "VerifyResult",
+           "check_log_times", "recorded_vehicles", "replay", "verify_recording",
+           "verify_vehicles"]
 
 CODE_TOLERANCE = 1  # codes: one quantization step
 MAX_SPAN_S = 7 * 86400.0  # a week of recording, at most
@@ -143,6 +149,8 @@ class Difference:
 
 @dataclass
 class VerifyResult:
+    """One vehicle's verification (``vehicle``: its id; None when the frames were not split)."""
+
     ok: bool
     scenario: str
     policy: str
@@ -155,6 +163,7 @@ class VerifyResult:
     complete_recording: bool
     difference: Difference | None = None
     notes: list[str] = field(default_factory=list)
+    vehicle: str | None = None
 
     def to_dict(self) -> dict[str, Any]:
         out = asdict(self)
@@ -166,9 +175,82 @@ class VerifyResult:
                 f"{self.states} states, {self.compared} trajectories compared "
                 f"(recorded {self.trajectories_recorded}, recomputed "
                 f"{self.trajectories_recomputed}), max code difference {self.max_code_diff}")
+        if self.vehicle is not None:
+            head = head.replace("replay --verify:", f"replay --verify: vehicle {self.vehicle},", 1)
         tail = "OK: same decisions" if self.ok else (
             "DIFFERENT: " + (self.difference.describe() if self.difference else "?"))
         return "\n".join([head, *self.notes, tail])
+
+
+@dataclass
+class FleetVerifyResult:
+    """Each vehicle of a fleet recording verified on its own (``results``: per vehicle id)."""
+
+    results: dict[str, VerifyResult]
+
+    @property
+    def ok(self) -> bool:
+        return all(r.ok for r in self.results.values())
+
+    def total(self, name: str) -> int:
+        return sum(getattr(r, name) for r in self.results.values())
+
+    @property
+    def compared(self) -> int:
+        return self.total("compared")
+
+    @property
+    def states(self) -> int:
+        return self.total("states")
+
+    def first_difference(self) -> tuple[str, Difference] | None:
+        for vid, r in self.results.items():
+            if r.difference is not None:
+                return vid, r.difference
+        return None
+
+    def to_dict(self) -> dict[str, Any]:
+        one = next(iter(self.results.values()))
+        first = self.first_difference()
+        return {
+            "ok": self.ok, "scenario": one.scenario, "policy": one.policy,
+            "vehicles": {vid: r.to_dict() for vid, r in self.results.items()},
+            **{name: self.total(name) for name in (
+                "states", "trajectories_recorded", "trajectories_recomputed", "compared")},
+            "max_code_diff": max(r.max_code_diff for r in self.results.values()),
+            "complete_recording": one.complete_recording,
+            "difference": {"vehicle": first[0], **asdict(first[1])} if first else None,
+        }
+
+    def describe(self) -> str:
+        lines = [r.describe() for r in self.results.values()]
+        n = len(self.results)
+        lines.append(f"replay --verify: {n} vehicles, " + (
+            "OK: same decisions for each" if self.ok else
+            f"DIFFERENT for {sum(not r.ok for r in self.results.values())} of {n}"))
+        return "\n".join(lines)
+
+
+def recorded_vehicles(rec: Recording) -> list[str]:
+    """The vehicle ids (``stmpc/<id>/state`` and ``.../trajectory`` keys) in ``rec``, sorted."""
+    from logs.report import vehicle_of
+    from logs.verdict import split_refused
+
+    return sorted({vehicle_of(f.key) for f in rec.frames
+                   if f.key.rsplit("/", 1)[-1] in ("state", "trajectory")
+                   and split_refused(f.key) is None and vehicle_of(f.key)})
+
+
+def verify_vehicles(rec: Recording, vehicle: str | None = None) -> FleetVerifyResult:
+    """Verify each vehicle of ``rec`` (only ``vehicle`` if given) against a controller of its
+    own; ValueError if ``vehicle`` is not in the recording."""
+    vehicles = recorded_vehicles(rec)
+    if vehicle is not None:
+        if vehicle not in vehicles:
+            raise ValueError(f"no vehicle {vehicle!r} in the recording (it holds "
+                             f"{', '.join(vehicles) or 'none'})")
+        vehicles = [vehicle]
+    return FleetVerifyResult({vid: verify_recording(rec, vid) for vid in vehicles})
 
 
 def _scenario_of(rec: Recording) -> Any:
@@ -234,11 +316,21 @@ def _summary(t: InputTrajectory) -> str:
             f"{t.next_trigger_ms} count {t.count}")
 
 
-def verify_recording(rec: Recording) -> VerifyResult:
-    """Re-run the controller on ``rec``'s states; see the module docstring."""
+def verify_recording(rec: Recording, vehicle: str | None = None) -> VerifyResult:
+    """Re-run the controller on ``rec``'s states (only vehicle ``vehicle``'s if given: its
+    ``stmpc/<vehicle>/...`` frames); see the module docstring. ValueError (one line) for a
+    damaged recording, or one that names no scenario or policy."""
     from controller.controller import Controller
     from controller.policies import make_policy
 
+    if rec.damage:
+        raise ValueError(f"{rec.damage_line()}; not verified")
+    if vehicle is not None:
+        from dataclasses import replace
+
+        from logs.report import vehicle_of
+
+        rec = replace(rec, frames=[f for f in rec.frames if vehicle_of(f.key) == vehicle])
     scenario = _scenario_of(rec)
     policy_name = rec.metadata.get("policy") or ""
     if not policy_name:
@@ -250,7 +342,7 @@ def verify_recording(rec: Recording) -> VerifyResult:
     lead = _lead_ms(rec, states, recorded, notes)
     ctl = Controller(scenario, make_policy(policy_name, scenario), lead_ms=lead)
     result = VerifyResult(True, scenario.name, policy_name, lead, len(states), len(recorded), 0,
-                          0, 0, rec.complete, notes=notes)
+                          0, 0, rec.complete, notes=notes, vehicle=vehicle)
     if not rec.complete:
         notes.append("note: the recording was not finished (its recorder was killed)")
     from controller.node import set_lead
@@ -269,6 +361,12 @@ def verify_recording(rec: Recording) -> VerifyResult:
         if result.difference is not None:
             continue  # keep counting, report the first difference only
         if index >= len(recorded):
+            if not rec.complete:  # the file ends (its recorder was killed) before the answer
+                result.trajectories_recomputed -= 1
+                notes.append(f"note: the recording ends before trajectory #{index} "
+                             f"(t = {state.time_ms / 1000:g} s); the states after it are not "
+                             "verified")
+                break
             result.difference = Difference(state.time_ms, index, "trajectory", None,
                                            _summary(new))
             continue

@@ -168,6 +168,7 @@ def report_recording(path: str | Path, *, out_dir: str | Path | None = None,
     out: dict[str, Any] = {
         "path": str(rec.path),
         "complete": rec.complete,
+        "damage": list(rec.damage),  # damaged parts skipped (logs.reader); [] if intact
         "metadata": {k: v for k, v in rec.metadata.items()
                      if k not in ("scenario_toml", "versions")},
         "versions": rec.versions(),
@@ -195,7 +196,8 @@ def report_recording(path: str | Path, *, out_dir: str | Path | None = None,
         "undecoded": sum(1 for f in rec.frames if f.decode() is None),
         "figures": [],
     }
-    if figures and scenario is not None and samples and single:  # (a fleet: no figures yet)
+    # (a fleet: no figures yet; a damaged file: none of what is left)
+    if figures and scenario is not None and samples and single and not rec.damage:
         target = Path(out_dir) if out_dir is not None else rec.path.with_name(
             rec.path.stem + "-report")
         out["figures"] = _figures(rec, scenario, samples, target)
@@ -252,10 +254,18 @@ def _figures(rec: Recording, scenario: Any, samples: int, out_dir: Path) -> list
                         subtitle=subtitle, note=note)
 
 
+def _state(r: dict[str, Any]) -> str:
+    if r.get("damage"):
+        return " (DAMAGED: what is left)"
+    return "" if r["complete"] else " (NOT FINISHED: recovered)"
+
+
 def print_report(r: dict[str, Any]) -> None:
     meta = r["metadata"]
     print(f"{r['path']}: scenario {meta.get('scenario', '?')}, policy {meta.get('policy', '?')},"
-          f" seed {meta.get('seed', '?')}{'' if r['complete'] else ' (NOT FINISHED: recovered)'}")
+          f" seed {meta.get('seed', '?')}{_state(r)}")
+    for part in r.get("damage", []):
+        print(f"  DAMAGED, skipped: {part}")
     print(f"  duration {r['duration_s']:g} s ({r['duration_source']}); log span "
           f"{r['log_span_s']:.3f} s wall")
     print(f"  {'key':<28}{'direction':<15}{'messages':>9}{'bytes':>8}{'B/s':>9}")

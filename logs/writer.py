@@ -102,6 +102,7 @@ class McapLog:
             self._file,
             chunk_size=CHUNK_SIZE if _FINALIZE_CHUNK else 0,
             compression=CompressionType.NONE,  # chunks are small; frames are mostly entropy
+            enable_data_crcs=True,  # DataEnd's CRC: damage outside the chunks is found too
         )
         self._lock = threading.Condition()
         self._deadline: float | None = None
