@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import stat
 import sys
 import threading
 from datetime import datetime
+from pathlib import Path
 from typing import Any
 
 from bus.args import (
@@ -25,12 +28,40 @@ from controller.cli import policy_name
 __all__ = ["add_logs_parsers"]
 
 
+def record_out(text: str) -> str:
+    """``type=`` for record --out: a file to write in a directory that exists. Nothing is made
+    (review #14: ``--out /nonexistent/x.mcap`` made /nonexistent at the root)."""
+    output_file(text)  # not a directory; a directory we can write in
+    parent = Path(text).parent
+    if not parent.is_dir():
+        raise argparse.ArgumentTypeError(f"{text}: no directory {parent}")
+    return text
+
+
+def _check_overwrite(out: str, force: bool) -> None:
+    """CliError if ``out`` exists, unless ``force`` and it is a regular file (review #14:
+    record replaced an existing recording silently; --force never replaces a device, a FIFO
+    or a link)."""
+    try:
+        st = os.lstat(out)
+    except FileNotFoundError:
+        return
+    except OSError as exc:
+        raise CliError(f"{out}: cannot check: {exc.strerror}") from None
+    if not force:
+        raise CliError(f"{out}: file exists; refusing to overwrite a recording (pass --force)")
+    if not stat.S_ISREG(st.st_mode):
+        raise CliError(f"{out}: exists and is not a regular file; --force replaces only a "
+                       "regular file")
+
+
 def cmd_record(a: argparse.Namespace) -> int:
     from logs.recorder import recording_metadata, run_recorder
 
     check_zenoh_config(a.zenoh_config)
     keys = Keys(a.vehicle_id)
     out = a.out or f"runs/record-{datetime.now().strftime('%Y%m%d-%H%M%S')}.mcap"
+    _check_overwrite(out, a.force)
     meta = recording_metadata(a.scenario, a.policy, a.seed, keys)
     if a.lead_ms is not None:
         meta["lead_ms"] = str(a.lead_ms)
@@ -47,9 +78,14 @@ def cmd_record(a: argparse.Namespace) -> int:
             except OSError:  # nobody reads any more (the demo was stopped)
                 pass
         threading.Thread(target=announce, daemon=True).start()
-    summary = run_recorder(out, options_from_args(a), keys, meta=meta,
-                           until_vehicle_leaves=a.until_vehicle_leaves, stop=stop, ready=ready,
-                           max_unflushed_s=a.max_unflushed_s, key_path=a.key)
+    try:
+        summary = run_recorder(out, options_from_args(a), keys, meta=meta,
+                               until_vehicle_leaves=a.until_vehicle_leaves, stop=stop,
+                               ready=ready, max_unflushed_s=a.max_unflushed_s, key_path=a.key,
+                               overwrite=a.force)
+    except FileExistsError:  # made by someone else since the check above
+        raise CliError(f"{out}: file exists; refusing to overwrite a recording "
+                       "(pass --force)") from None
     sys.stdout.write(json.dumps(summary) + "\n")
     sys.stdout.flush()
     return 0
@@ -139,8 +175,11 @@ def cmd_report(a: argparse.Namespace) -> int:
 
 def add_logs_parsers(sub: Any) -> None:
     r = sub.add_parser("record", help="record every sample on stmpc/** to an MCAP file")
-    r.add_argument("--out", default=None, metavar="PATH", type=output_file,
-                   help="the .mcap file to write")
+    r.add_argument("--out", default=None, metavar="PATH", type=record_out,
+                   help="the .mcap file to write, in a directory that exists; an existing "
+                        "file is refused unless --force")
+    r.add_argument("--force", action="store_true",
+                   help="overwrite an existing --out file (a regular file only)")
     r.add_argument("--scenario", default=None, type=scenario_name,
                    help="for the metadata (and replay --verify)")
     r.add_argument("--policy", default=None, type=policy_name, help="for the metadata")

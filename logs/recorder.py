@@ -127,7 +127,8 @@ def run_recorder(path: str | Path, transport: TransportOptions, keys: Keys, *,
                  meta: dict[str, str], until_vehicle_leaves: bool = False,
                  stop: threading.Event | None = None, ready: threading.Event | None = None,
                  max_unflushed_s: float = 0.5, linger_s: float = 2.0, quiet_s: float = 0.2,
-                 key_path: str | None = None, grace_s: float = 30.0) -> dict[str, Any]:
+                 key_path: str | None = None, grace_s: float = 30.0,
+                 overwrite: bool = True) -> dict[str, Any]:
     """Record until ``stop`` is set (`stmpc record` sets it on SIGINT and SIGTERM), or the
     vehicle leaves, or KeyboardInterrupt; the file is finished in every case.
 
@@ -144,7 +145,8 @@ def run_recorder(path: str | Path, transport: TransportOptions, keys: Keys, *,
     judge_lock = threading.Lock()  # Zenoh calls back from several threads; a codec is not
     meta = {**meta, "verified": "signatures" if judge else ""}
 
-    with McapLog(path, metadata=meta, box=_box(meta), max_unflushed_s=max_unflushed_s) as log:
+    with McapLog(path, metadata=meta, box=_box(meta), max_unflushed_s=max_unflushed_s,
+                 overwrite=overwrite) as log:
 
         def on_sample(sample: Any) -> None:
             log_time = time.time_ns()

@@ -88,7 +88,7 @@ class McapLog:
     def __init__(self, path: str | Path, *, metadata: dict[str, str] | None = None,
                  box: np.ndarray | None = None, max_unflushed_s: float = 0.5,
                  mirrors: bool = True, views: bool = True,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] = time.monotonic, overwrite: bool = True) -> None:
         if max_unflushed_s <= 0:
             raise ValueError("max_unflushed_s must be > 0")
         self.path = Path(path)
@@ -97,7 +97,9 @@ class McapLog:
         self._mirrors = mirrors
         self._max_unflushed_s = max_unflushed_s
         self._clock = clock
-        self._file: BinaryIO = self.path.open("wb")
+        # overwrite=False: FileExistsError rather than replace a file (stmpc record without
+        # --force, review #14)
+        self._file: BinaryIO = self.path.open("wb" if overwrite else "xb")
         self._writer = Writer(
             self._file,
             chunk_size=CHUNK_SIZE if _FINALIZE_CHUNK else 0,

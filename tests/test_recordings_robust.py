@@ -8,6 +8,8 @@ findings 7, 10, 12, 14).
   it, and `replay --verify` refuses the file (exit 2) instead of blaming the controller.
 * `replay --verify` on a fleet recording verifies each vehicle against a controller of its
   own; `--vehicle-id` picks one.
+* `record --out` refuses an existing file without `--force`, and a directory that does not
+  exist (nothing is made).
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ from __future__ import annotations
 import contextlib
 import io
 import json
+import os
 import random
 import struct
 import subprocess
@@ -224,3 +227,41 @@ def test_verify_a_fleet_recording_per_vehicle(tmp_path: Path) -> None:
     rc, out, err = _run("replay", str(mcap), "--verify", "--vehicle-id", "auv7")
     assert rc == 2 and "no vehicle 'auv7' in the recording (it holds auv1, auv2)" in \
         _one_line(err, "replay")
+
+
+# -- record --out -------------------------------------------------------------------------
+
+def _record(*args: str) -> subprocess.CompletedProcess[str]:
+    # a refusal must come before any session: a regression shows up as the timeout
+    return subprocess.run([sys.executable, "-m", "stmpc.cli", "record", "--connect",
+                           f"tcp/127.0.0.1:{free_port()}", *args], capture_output=True,
+                          text=True, timeout=30, cwd=ROOT, check=False)
+
+
+def test_record_refuses_to_overwrite_without_force(tmp_path: Path) -> None:
+    existing = tmp_path / "existing.mcap"
+    existing.write_bytes(b"\x89MCAP0\r\n a recording")
+    done = _record("--out", str(existing))
+    assert done.returncode == 2 and done.stdout == ""
+    assert _one_line(done.stderr, "record") == (
+        f"stmpc: record: {existing}: file exists; refusing to overwrite a recording "
+        "(pass --force)")
+    assert existing.read_bytes() == b"\x89MCAP0\r\n a recording"
+    os.symlink(existing, tmp_path / "link.mcap")
+    done = _record("--out", str(tmp_path / "link.mcap"), "--force")
+    assert done.returncode == 2 and "not a regular file" in _one_line(done.stderr, "record")
+    # and the writer itself, as record calls it: never replaces a file it was not told to
+    from logs.writer import McapLog
+
+    with pytest.raises(FileExistsError):
+        McapLog(existing, overwrite=False)
+    assert existing.read_bytes() == b"\x89MCAP0\r\n a recording"
+
+
+def test_record_refuses_a_directory_that_does_not_exist(tmp_path: Path) -> None:
+    missing = tmp_path / "no" / "such"
+    done = _record("--out", str(missing / "x.mcap"))
+    assert done.returncode == 2 and done.stdout == ""
+    line = _one_line(done.stderr, "record")
+    assert f"{missing / 'x.mcap'}: no directory {missing}" in line
+    assert not (tmp_path / "no").exists()
