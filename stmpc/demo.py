@@ -282,7 +282,7 @@ def _run_demo(cfg: DemoConfig, out_dir: Path, work: Path) -> dict[str, Any]:
                 name = Path(cfg.scenario).stem  # a scenario given as a path: its file name
                 mcap_path = out_dir / f"{name}-{cfg.policy}-seed{cfg.seed}.mcap"
                 spawn_node("recorder", [
-                    "record", "--connect", endpoint, "--out", str(mcap_path),
+                    "record", "--connect", endpoint, "--out", str(mcap_path), "--force",
                     "--scenario", cfg.scenario, "--policy", cfg.policy, "--seed", str(cfg.seed),
                     "--until-vehicle-leaves", "--print-ready",
                     "--key", str(key),  # verifies every frame; never written to the file

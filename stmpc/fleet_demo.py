@@ -61,7 +61,7 @@ def run_fleet_demo(work: Path, a: argparse.Namespace) -> dict[str, Any]:
         router = spawn_node("router", ["router", "--listen", endpoint], work, children)
         _await_ready(router, 30.0)
         if mcap is not None:
-            rec = spawn_node("recorder", ["record", *client, "--out", str(mcap), "--scenario",
+            rec = spawn_node("recorder", ["record", *client, "--out", str(mcap), "--force", "--scenario",
                                           a.scenario, "--policy", a.policy, "--print-ready"],
                              work, children)
             _await_ready(rec, 30.0)
