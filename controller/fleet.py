@@ -19,9 +19,11 @@ Scheduling (rules, stated once):
   the id (a freshly signed VehicleStatus, within the new-stream age window) admits the
   vehicle: Controller, codec, publisher, a place in the admission queue. Unproved ids cost
   a record and a query: at most ``MAX_UNVERIFIED`` of them (the oldest dropped beyond it),
-  asked again with backoff (0.5 s doubling to 4 s) while their token stays, forgotten when
-  it goes (the backoff stays short: liveliness aggregates tokens by key, so a vehicle whose
-  id a stranger's token claimed first brings no new token event, only answers); counted in the report (``unverified_ids``, ``unverified_dropped``,
+  asked again while their token stays (0.5 s doubling to 4 s, and no more than
+  ``WHOIS_RETRY_RATE`` queries a second for all of them together: 3000 ids are each asked
+  every 30 s), forgotten when it goes. Asked again because liveliness aggregates tokens by
+  key: a vehicle whose id a stranger's token claimed first brings no new token event, only
+  answers. Counted in the report (``unverified_ids``, ``unverified_dropped``,
   ``unverified_waiting``). Unsigned (``--unsigned``): nothing can be proved; the token admits.
 - Admission: a vehicle is told a controller is there (its controller token, which it waits
   for before it begins its run) at a bounded rate: a token bucket of ``admit_rate`` vehicles
@@ -90,6 +92,7 @@ ADMIT_SHARE = 0.5
 SERVICE_PRIOR_S = 0.015  # the wall time of an answer before any was measured
 MAX_UNVERIFIED = 4096  # ids announced by a token and not (yet) proved, kept at once
 WHOIS_RETRY_S = (0.5, 4.0)  # an unproved id is asked again after 0.5 s, doubling to 4 s
+WHOIS_RETRY_RATE = 100.0  # ... and at most this many of them a second, all ids together
 MAX_BAD_IDS = 20  # malformed ids listed in the report and said on stderr (all are counted)
 
 
@@ -598,7 +601,8 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
             entry[1] = False
             if entry[0] == 1:
                 report.unverified_ids += 1
-            wait = min(WHOIS_RETRY_S[1], WHOIS_RETRY_S[0] * 2 ** (entry[0] - 1))
+            wait = max(min(WHOIS_RETRY_S[1], WHOIS_RETRY_S[0] * 2 ** (entry[0] - 1)),
+                       len(unverified) / WHOIS_RETRY_RATE)
             heapq.heappush(retry_heap, (now + wait, vid))
 
         def serve(vid: str, controller: Controller) -> None:
