@@ -18,10 +18,16 @@ from bus.args import (
     output_dir,
     output_file,
     positive_float,
-    regular_file,
     uint16_ms,
 )
-from bus.cli import check_zenoh_config, node_seed, recording_file, scenario_name, stop_on_signals
+from bus.cli import (
+    check_zenoh_config,
+    key_file,
+    node_seed,
+    recording_file,
+    scenario_name,
+    stop_on_signals,
+)
 from bus.transport import Keys, add_transport_flags, options_from_args
 from controller.cli import policy_name
 
@@ -193,7 +199,7 @@ def add_logs_parsers(sub: Any) -> None:
                    help="for the metadata: the controller's delay compensation (for --verify)")
     r.add_argument("--max-unflushed-s", type=positive_float, default=0.5,
                    help="longest a message waits in memory before it is on disk")
-    r.add_argument("--key", default=None, metavar="FILE", type=regular_file("key"),
+    r.add_argument("--key", default=None, metavar="FILE", type=key_file,
                    help="fleet key: verify every frame (refused ones are recorded apart and "
                         "never counted by report); the key is never written to the file")
     add_transport_flags(r, listens=False)

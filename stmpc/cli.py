@@ -150,31 +150,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_logs_parsers(sub)
     add_fleet_parsers(sub)  # fleet-sim, router (#11)
     add_bridge_parsers(sub)  # foxglove, gcs (#12)
-    _check_when_parsed(sub)
     return p
-
-
-def _check_when_parsed(sub: Any) -> None:
-    """Flags registered elsewhere whose value was checked only once the command ran, after a
-    session or a process had started; here they get the check of their kind, when parsed
-    (one line, exit 2, nothing started):
-
-    - ``record --key``: a key file as the nodes load it (bus.cli.key_file: 32 bytes, mode
-      0600), not only a regular file: a 5-byte or a 0644 key was refused with ``internal
-      error``, exit 1, the session up;
-    - ``demo --vehicles``: 1..65535 as fleet-sim accepts (stmpc.fleet_demo.fleet_size): a
-      million started the router, the recorder and the controller before fleet-sim refused.
-    """
-    from bus.cli import key_file
-    from stmpc.fleet_demo import fleet_size
-
-    for command, flag, check in (("record", "--key", key_file),
-                                 ("demo", "--vehicles", fleet_size)):
-        parser = sub.choices.get(command)
-        # argparse keeps no public map from a flag to its action; this one is stable
-        action = parser._option_string_actions.get(flag) if parser is not None else None
-        if action is not None:
-            action.type = check
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -23,12 +23,12 @@ def add_fleet_parsers(sub: Any) -> None:
 def _add_demo_vehicles(sub: Any) -> None:
     """`stmpc demo --vehicles N`: N > 1 runs stmpc.fleet_demo (the one-vehicle demo is
     untouched; registered here so that stmpc.demo and stmpc.fleet_demo import no circle)."""
-    from bus.args import positive_int
+    from stmpc.fleet_demo import fleet_size
 
     demo = sub.choices.get("demo")
     if demo is None:
         return
-    demo.add_argument("--vehicles", type=positive_int, default=1,
+    demo.add_argument("--vehicles", type=fleet_size, default=1,
                       help="N > 1: a router, one fleet controller, N vehicles in one fleet "
                            "simulator, and the recorder")
     one = demo.get_default("func")
