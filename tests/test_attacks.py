@@ -196,15 +196,17 @@ def test_more_than_65535_ignored_trajectories_saturate_the_status(seed_scenario,
                 pc.pub.put(relay.encode(traj))
             pc.injected += copies
 
+    end = None
     try:
         pc.run(after_answer, timeout_s=120)
+        # the END status and the token's going away travel apart (pub/sub, liveliness): wait
+        # for the status before the session closes (it was lost now and then: a flaky test)
+        while end is None or end.reason != Reason.END:
+            end = statuses.get(timeout=30)
     finally:
         pc.close()
     r = nodes.report(v)
     assert r["ignored"] == copies and r["samples"] == seed_scenario.run.samples
-    end = None
-    while end is None or end.reason != Reason.END:
-        end = statuses.get(timeout=10)
     assert end.trajectories_ignored == 65535 and end.failsafe_entries == 0
 
 
