@@ -154,7 +154,9 @@ def test_a_demo_killed_with_sigkill_takes_its_nodes_with_it(tmp_path: Path) -> N
     key = tmp_path / "marker.key"
     demo = subprocess.Popen([sys.executable, "-m", "stmpc.cli", "demo", "--realtime",
                              "--out", str(tmp_path / "runs"), "--key", str(key)],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            # SIGKILLed, the demo cannot remove its work dir: keep it in ours
+                            env={**os.environ, "TMPDIR": str(tmp_path)})
     marker = str(key)
     deadline = time.monotonic() + 60
     while len(_pids_with(marker)) < 4 and time.monotonic() < deadline:  # demo + 3 nodes
