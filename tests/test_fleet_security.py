@@ -15,7 +15,9 @@ credentials (review findings 1, 2, 6 and 7's fleet items).
 from __future__ import annotations
 
 import os
+import select
 import signal
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -199,12 +201,29 @@ def _gone(pid: int) -> bool:
 
 
 def _wait(cond: Any, timeout_s: float) -> bool:
+    """``cond`` over a process's state or output (/proc, a stderr file), re-read every 50 ms
+    until it holds or ``timeout_s`` passes."""
     deadline = time.monotonic() + timeout_s
+    tick = threading.Event()  # never set: a bounded wait between two reads
     while time.monotonic() < deadline:
         if cond():
             return True
-        time.sleep(0.05)
+        tick.wait(0.05)
     return bool(cond())
+
+
+def _exits(pid: int, timeout_s: float) -> bool:
+    """Whether process ``pid`` (not our child) ends within ``timeout_s``: its pidfd turns
+    readable when it does, so this waits on the exit itself."""
+    try:
+        fd = os.pidfd_open(pid)
+    except ProcessLookupError:
+        return True
+    try:
+        ready, _, _ = select.select([fd], [], [], timeout_s)
+        return bool(ready) or _gone(pid)
+    finally:
+        os.close(fd)
 
 
 def _catches(pid: int, signum: int) -> bool:
@@ -232,7 +251,7 @@ def test_solver_processes_die_with_a_sigkilled_controller(fleet) -> None:
         os.kill(ctrl.proc.pid, signal.SIGKILL)
         ctrl.proc.wait(timeout=30)
         for w in workers:
-            assert _wait(lambda w=w: _gone(w), 30), "a solver process outlived its controller"
+            assert _exits(w, 30), "a solver process outlived its controller"
     finally:
         for w in workers:  # (the old code's orphans: not left behind)
             if not _gone(w):
@@ -249,7 +268,7 @@ def test_sigterm_ends_a_solver_process_itself(fleet) -> None:
             assert _wait(lambda w=w: not _catches(w, signal.SIGTERM), 30), \
                 "a solver process catches SIGTERM"
         os.kill(workers[0], signal.SIGTERM)
-        assert _wait(lambda: _gone(workers[0]), 30), "a solver process ignored SIGTERM"
+        assert _exits(workers[0], 30), "a solver process ignored SIGTERM"
         assert ctrl.proc.poll() is None and not _gone(workers[1])  # it died, nobody else
     finally:
         for w in workers:
