@@ -91,3 +91,23 @@ def listen_bus(endpoint: str, key_path: Path, keys: Keys | None = None) -> Itera
             lambda s: listener.frames.put((time.monotonic(), str(s.key_expr),
                                            s.payload.to_bytes())))
         yield listener
+
+
+def await_key_and_child(proc: Any, root: Path, pattern: str, timeout_s: float) -> list[Path]:
+    """The key files matching ``root/pattern`` once one exists and a child's stderr file
+    (``controller.stderr``) sits beside it, or [] if ``proc`` ended first or ``timeout_s``
+    passed: a bounded wait on the command itself between two looks, never a sleep."""
+    import subprocess
+
+    deadline = time.monotonic() + timeout_s
+    keys: list[Path] = []
+    while time.monotonic() < deadline:
+        keys = list(root.glob(pattern))
+        if keys and list(keys[0].parent.glob("controller.stderr")):
+            return keys
+        try:
+            proc.wait(timeout=0.1)
+            return []
+        except subprocess.TimeoutExpired:
+            continue
+    return []

@@ -20,6 +20,8 @@ from pathlib import Path
 
 import pytest
 
+from tests.procs import await_key_and_child
+
 ROOT = Path(__file__).resolve().parents[1]
 SEED = (ROOT / "model/scenarios/seed.toml").read_text()
 TIMEOUT_S = 60.0  # generous for a loaded machine; a passing row takes well under a second
@@ -302,17 +304,7 @@ def test_demo_stopped_removes_its_key_and_children(tmp_path: Path, sig: signal.S
     demo = subprocess.Popen([sys.executable, "-m", "stmpc.cli", "demo", "--realtime",
                              "--no-record", "--out", str(tmp_path / "runs")], cwd=tmp_path,
                             env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    keys: list[Path] = []
-    deadline = time.monotonic() + TIMEOUT_S
-    while time.monotonic() < deadline:  # until the key exists and a child has started
-        keys = list((tmp_path / "tmp").glob("stmpc-demo-*/signing.key"))
-        if keys and list(keys[0].parent.glob("controller.stderr")):
-            break
-        try:
-            demo.wait(timeout=0.1)  # a bounded wait on the demo itself, not a sleep
-            break
-        except subprocess.TimeoutExpired:
-            continue
+    keys = await_key_and_child(demo, tmp_path / "tmp", "stmpc-demo-*/signing.key", TIMEOUT_S)
     assert demo.poll() is None and keys, demo.communicate(timeout=10)
     demo.send_signal(sig)
     _, err = demo.communicate(timeout=TIMEOUT_S)

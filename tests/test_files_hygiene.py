@@ -21,11 +21,12 @@ import socket
 import stat
 import subprocess
 import sys
-import time
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+
+from tests.procs import await_key_and_child
 
 ROOT = Path(__file__).resolve().parents[1]
 SEED = ROOT / "model/scenarios/seed.toml"
@@ -267,17 +268,7 @@ def test_sigterm_removes_the_key(tmp_path: Path, argv: list[str], pattern: str) 
     proc = subprocess.Popen([sys.executable, "-m", "stmpc.cli", *argv], cwd=tmp_path, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             stdin=subprocess.DEVNULL)
-    keys: list[Path] = []
-    deadline = time.monotonic() + TIMEOUT_S
-    while time.monotonic() < deadline:  # until the key exists and a child has started
-        keys = list(tmp.glob(pattern))
-        if keys and list(keys[0].parent.glob("controller.stderr")):
-            break
-        try:
-            proc.wait(timeout=0.1)  # a bounded wait on the command itself, not a sleep
-            break
-        except subprocess.TimeoutExpired:
-            continue
+    keys = await_key_and_child(proc, tmp, pattern, TIMEOUT_S)
     assert proc.poll() is None and keys, proc.communicate(timeout=30)
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=TIMEOUT_S)
