@@ -237,14 +237,14 @@ def in_private_work_dir(prefix: str) -> Callable[[Callable[Concatenate[Path, P],
 def run_demo(cfg: DemoConfig) -> dict[str, Any]:
     """Run the three processes; the summary. The temporary directory (the key the demo made,
     the children's stderr) is removed on every way out, an exception or Ctrl-C included."""
-    _lead(cfg)  # a link no controller can plan over is refused before anything is made
+    lead = _lead(cfg)  # a link no controller can plan over is refused before anything is made
     out_dir = Path(cfg.out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     with private_work_dir("stmpc-demo-") as work:
-        return _run_demo(cfg, out_dir, work)
+        return _run_demo(cfg, out_dir, work, lead)
 
 
-def _run_demo(cfg: DemoConfig, out_dir: Path, work: Path) -> dict[str, Any]:
+def _run_demo(cfg: DemoConfig, out_dir: Path, work: Path, lead: int) -> dict[str, Any]:
     from protocol import generate_key
 
     key = Path(cfg.key) if cfg.key else work / "signing.key"
@@ -266,7 +266,6 @@ def _run_demo(cfg: DemoConfig, out_dir: Path, work: Path) -> dict[str, Any]:
     children: list[Child] = []
     try:
         vehicle_args = ["vehicle", *common, *link, "--seed", str(cfg.seed), "--listen", endpoint]
-        lead = _lead(cfg)
         if cfg.realtime:
             # no --lead-ms: the vehicle starts from the link's lead and sizes it to the
             # measured round trip; the controller plans over each state's lead (#11, #13)
