@@ -15,15 +15,18 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(BIN)/stmpc demo --policy tube
 
+# two workers, one per core; each test file runs whole on one worker (its fixtures once)
+PYTEST := $(BIN)/python -m pytest -q -n 2 --dist loadfile
+
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(PYTEST)
 
 test-slow: $(STAMP)
 	$(BIN)/python -m pytest -q -m slow
 
 # the suite as a busy CI machine runs it: four busy loops (tests/stress.py) beside it
 test-loaded: $(STAMP)
-	$(BIN)/python tests/stress.py --loops 4 -- $(BIN)/python -m pytest -q
+	$(BIN)/python tests/stress.py --loops 4 -- $(PYTEST)
 
 figures: $(STAMP)
 	$(BIN)/stmpc figures --scenario seed --out docs/figures

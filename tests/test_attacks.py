@@ -120,7 +120,10 @@ def test_answers_for_another_vehicle_run_or_request_are_refused_and_counted(seed
 # -- the failsafe latch: a vehicle in failsafe keeps asking, backing off, until answered -------
 
 def test_failsafe_keeps_asking_with_backoff_until_a_fresh_plan(seed_scenario, nodes) -> None:
-    v = nodes.vehicle("--realtime", "--time-scale", "0.1", "--seed", "0")
+    # 0.25 wall s per vehicle s: the answer to a retry is a solve, and on a loaded host it must
+    # still land before the vehicle's next retry (0.1 left it tens of wall ms)
+    scale = 0.25
+    v = nodes.vehicle("--realtime", "--time-scale", str(scale), "--seed", "0")
     pc = played(seed_scenario, nodes)
     try:
         start = pc.next_state(30)
@@ -144,10 +147,10 @@ def test_failsafe_keeps_asking_with_backoff_until_a_fresh_plan(seed_scenario, no
     r = nodes.report(v)
     assert ["FAILSAFE", "MPC", "trajectory"] in [t[1:] for t in r["transitions"]]
     # The waits are in vehicle time; a host that polled late (max_lag_ms, wall, measured by
-    # the vehicle) sends a retry that much later in vehicle time too, at 0.1 wall s per s.
+    # the vehicle) sends a retry that much later in vehicle time too, at `scale` wall s per s.
     period, substep = 1000, 200
     cap = MAX_BACKOFF_PERIODS * period
-    lag = r["max_lag_ms"] / 0.1 + substep
+    lag = r["max_lag_ms"] / scale + substep
     gaps = np.diff([failsafe.time_ms, *(s.time_ms for s in retries)])
     assert all(g > 0 for g in gaps)
     # it backs off (doubling from the measured timeout: under load that may start at the cap)

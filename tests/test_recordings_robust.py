@@ -95,7 +95,7 @@ def _without_data_crc(data: bytes) -> bytes:
 @pytest.mark.parametrize("old_style", [False, True], ids=["data-crc", "no-data-crc"])
 def test_a_broken_metadata_string_is_a_corrupt_recording(demo: Path, tmp_path: Path,
                                                          old_style: bool) -> None:
-    """The review's bad/flipped.mcap: a byte of the metadata record that is not UTF-8 ended in
+    """A file with a byte of the metadata record that is not UTF-8 ended in
     `internal error: UnicodeDecodeError` (exit 1) from both commands."""
     data = demo.read_bytes()
     data = _without_data_crc(data) if old_style else data
@@ -112,7 +112,7 @@ def test_a_broken_metadata_string_is_a_corrupt_recording(demo: Path, tmp_path: P
 
 
 def test_a_damaged_chunk_is_named_and_never_verified(demo: Path, tmp_path: Path) -> None:
-    """The review's bad/zeroed.mcap: 200 bytes zeroed inside the chunk were reported
+    """A file with 200 bytes zeroed inside the chunk were reported
     `complete: true` and `replay --verify` passed on what was left (or said "difference")."""
     data = demo.read_bytes()
     lay = _layout(data)
@@ -136,7 +136,7 @@ def test_a_damaged_chunk_is_named_and_never_verified(demo: Path, tmp_path: Path)
 
 
 def test_seeded_corruptions_never_end_in_an_internal_error(demo: Path, tmp_path: Path) -> None:
-    """A small fixed sweep (the review's /tmp/review/sweep.py, seeded): flipped bytes, a
+    """A small fixed sweep (seeded): flipped bytes, a
     flipped byte, zeroed runs, truncations. Before: 17 of 210 ended in `internal error`."""
     orig = demo.read_bytes()
     rng = random.Random(20261218)
@@ -202,7 +202,7 @@ def test_a_killed_recorder_is_not_a_difference(demo: Path, tmp_path: Path) -> No
 # -- fleet recordings ---------------------------------------------------------------------
 
 def test_verify_a_fleet_recording_per_vehicle(tmp_path: Path) -> None:
-    """The review's demo3 file: `replay --verify` replayed three vehicles' states as one run
+    """A three-vehicle recording: `replay --verify` replayed three vehicles' states as one run
     ("difference" at index 2, start_ms 7000 vs 0) and ignored --vehicle-id."""
     done = subprocess.run([sys.executable, "-m", "stmpc.cli", "demo", "--vehicles", "2",
                            "--out", str(tmp_path), "--port", str(free_port()), "--json"],

@@ -98,7 +98,7 @@ def test_link_table_is_checked() -> None:
 
 
 def test_limits_the_8_bit_wire_cannot_carry_are_refused() -> None:
-    """Review finding 11: limits of 1000 m/s make one code step 7.9 m/s, every plan near the
+    """Limits of 1000 m/s make one code step 7.9 m/s, every plan near the
     target rounds to zero and the vehicle never arrives; such a scenario is refused, named.
     100 m/s (a step of 0.79 m/s, under the local law's 1.25 m/s at the edge of xi_f) loads."""
     data = _seed_dict()

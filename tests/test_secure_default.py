@@ -98,7 +98,7 @@ def test_zenoh_config_env_is_read_and_its_mode_kept(tmp_path: Path, monkeypatch)
 
 
 def test_a_config_file_does_not_turn_multicast_scouting_back_on(tmp_path: Path) -> None:
-    """Review finding 13: with any --zenoh-config file the node opened Zenoh's multicast
+    """With any --zenoh-config file the node opened Zenoh's multicast
     scouting (UDP on every interface) again; only a file that configures it gets it."""
     plain = tmp_path / "peer.json5"
     plain.write_text('{mode: "peer"}')

@@ -8,6 +8,8 @@ with its common dialect). A tool that cannot be installed makes its test skip wi
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
 import os
 import shutil
@@ -32,11 +34,28 @@ MAVPROXY = ["mavproxy==1.8.75", "pyserial", "defusedxml", "pynmeagps"]
 JS = Path(__file__).resolve().parent / "js"
 
 
+@contextlib.contextmanager
+def _installing(name: str):
+    """One installer at a time per tool: the suite's workers share the cache."""
+    CACHE.mkdir(parents=True, exist_ok=True)
+    with open(CACHE / f"{name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
+
+
 def node_modules() -> Path:
     """A directory with the pinned npm packages installed (skips the test if it cannot be)."""
     node, npm = shutil.which("node"), shutil.which("npm")
     if node is None or npm is None:
         pytest.skip("node/npm not installed: cannot run the @mcap/core and ws-protocol clients")
+    with _installing("npm"):
+        return _npm_install(npm)
+
+
+def _npm_install(npm: str) -> Path:
     root = CACHE / "npm"
     stamp = root / "installed.json"
     if stamp.exists() and json.loads(stamp.read_text()) == NPM_PACKAGES:
@@ -68,6 +87,12 @@ def mavproxy() -> list[str]:
     """The command that starts MAVProxy (headless: --no-deps beside this venv's pymavlink)."""
     target = CACHE / "mavproxy"
     script = target / "bin" / "mavproxy.py"
+    with _installing("mavproxy"):
+        _pip_install_mavproxy(target, script)
+    return [sys.executable, str(script)]
+
+
+def _pip_install_mavproxy(target: Path, script: Path) -> None:
     if not script.exists():
         try:
             out = subprocess.run(
@@ -78,7 +103,6 @@ def mavproxy() -> list[str]:
             pytest.skip("pip install mavproxy timed out (240 s)")
         if out.returncode != 0 or not script.exists():
             pytest.skip(f"pip install mavproxy failed: {out.stderr.strip()[-300:]}")
-    return [sys.executable, str(script)]
 
 
 def mavproxy_env() -> dict[str, str]:
