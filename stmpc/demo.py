@@ -292,7 +292,8 @@ def _run_demo(cfg: DemoConfig, out_dir: Path, work: Path, lead: int) -> dict[str
     key = Path(cfg.key) if cfg.key else work / "signing.key"
     if not key.exists():
         generate_key(str(key))
-    verify_key = write_verify_key(work / "verify.key", load_key(key))  # for the recorder
+    # the recorder's and the bridges': public, it verifies attestations and signs nothing
+    verify_key = write_verify_key(work / "verify.key", load_key(key))
     endpoint = f"tcp/127.0.0.1:{cfg.port or free_port()}"
     zconf: dict[str, list[str]] = {}
     if cfg.secure:  # bus.tls: a CA and a certificate per role, in the directory removed after
@@ -337,7 +338,7 @@ def _run_demo(cfg: DemoConfig, out_dir: Path, work: Path, lead: int) -> dict[str
                     "--key", str(verify_key),  # public: verifies attestations, signs nothing
                     *zconf.get("recorder", [])], work, registry=children)
                 _await_ready(children[-1], 30.0, watch=(children[0],))  # before anyone publishes
-        bridges = start_bridges(cfg, endpoint, work, children, zconf, key)
+        bridges = start_bridges(cfg, endpoint, work, children, zconf, verify_key)
         if stand_in:
             stand_in.start(work, children)
         ctrl_args = ["controller", *common, *link, "--policy", cfg.policy, "--connect", endpoint,
@@ -546,7 +547,8 @@ def start_bridges(cfg: DemoConfig, endpoint: str, work: Path, children: list[Chi
     else the caller stops it (SIGINT) when the run is over. A ``--wait-client`` bridge is
     waited on for ``cfg.foxglove_wait_s`` (None: until a client subscribes); then the
     mission starts without a client (one line on stderr), the bridge still serving. With
-    ``key`` each bridge verifies every frame with it (shows only those that verify)."""
+    ``key`` (a verify key, protocol.attest) each bridge shows only frames a controller
+    attested; without, ``--unverified``."""
     from stmpc.bridges.launch import BridgeFailed, BridgeLines
 
     out = []

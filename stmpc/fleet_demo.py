@@ -81,7 +81,8 @@ def run_fleet_demo(work: Path, a: argparse.Namespace) -> dict[str, Any]:
     key = Path(a.key) if a.key else work / "fleet.key"
     if not key.exists():
         generate_key(str(key))
-    verify_key = write_verify_key(work / "verify.key", load_key(key))  # for the recorder
+    # the recorder's and the bridges': public, it verifies attestations and signs nothing
+    verify_key = write_verify_key(work / "verify.key", load_key(key))
     endpoint = f"tcp/127.0.0.1:{a.port or free_port()}"
     client = ["--mode", "client", "--connect", endpoint]
     out_dir = Path(a.out)
@@ -102,7 +103,8 @@ def run_fleet_demo(work: Path, a: argparse.Namespace) -> dict[str, Any]:
                 work, children)
             _await_ready(rec, 30.0)
         # the bridges follow the whole bus and are stopped once the fleet is done
-        bridges = start_bridges(cfg, endpoint, work, children, key=key, follow_vehicle=False)
+        bridges = start_bridges(cfg, endpoint, work, children, key=verify_key,
+                                follow_vehicle=False)
         rt = ["--realtime", "--time-scale", str(a.time_scale)] if a.realtime else []
         ctrl = spawn_node("controller", [
             "controller", "--fleet", "--scenario", a.scenario, "--policy", a.policy,

@@ -5,9 +5,10 @@
   its RSS stay small, and it keeps at most 8 refused frames per reason while counting all.
 * ``mcap_bomb``: `stmpc report` refuses each hostile file in one line, exit 2, within
   200 MB; the reader refuses them by its budget (deterministic), not by a clock.
-* ``bridge_forgery``: `stmpc gcs` and `stmpc foxglove` with the key show none of the forged
-  frames (a stock pymavlink receiver, MAVProxy, and the real Foxglove ws client see none),
-  count them, and tell the operator (STATUSTEXT; a Foxglove Log warning).
+* ``bridge_forgery``: `stmpc gcs` and `stmpc foxglove` with the verify key show none of the
+  forged frames, some attested by the attacker's own key (a stock pymavlink receiver,
+  MAVProxy, and the real Foxglove ws client see none), count them, and tell the operator
+  (STATUSTEXT; a Foxglove Log warning).
 * ``token_flood``: 10 000 keyless tokens; the real vehicle is still served.
 """
 
@@ -77,15 +78,37 @@ def test_the_reader_budget_is_what_refuses_them(tmp_path: Path) -> None:
 
 
 def test_an_unverified_gate_would_show_forged_frames() -> None:
-    """The contrast: what --unverified does (every frame through), and what the key does."""
-    from stmpc.bridges.verify import key_verifier
+    """The contrast: what --unverified does (every frame through), and what the verify key
+    does: the recorder's judge (logs.verdict), holding only the controller's public key."""
+    import os
 
-    assert FrameGate(None).admit("stmpc/auv1/state", b"anything")
-    gate = FrameGate(lambda k, f: "bad_signature")
-    assert not gate.admit("stmpc/auv1/state", b"x") and gate.refused_total == 1
-    assert gate.news() == "refused 1 unverified frames (bad_signature 1)"
+    from stmpc.logs.verdict import Judge
+    from stmpc.protocol.attest import Attester, Verifier
+
+    assert [r.data for r in FrameGate(None).offer("stmpc/auv1/state", b"anything", 0)] == [
+        b"anything"]
+    assert FrameGate(None).offer("stmpc/auv1/attest", b"x" * 97, 0) == []  # never shown
+    attester = Attester(os.urandom(32))
+    t = [0.0]
+    gate = FrameGate(Judge(Verifier([attester.public_key]), hold_s=5.0, clock=lambda: t[0]))
+    genuine, forged = b"genuine state frame", b"forged state frame"
+    # a state: the frame first, its attestation when the controller verified it
+    assert gate.offer("stmpc/auv1/state", genuine, 1) == [] and gate.pending()
+    shown = gate.offer("stmpc/auv1/attest", attester.attest("stmpc/auv1/state", genuine), 2)
+    assert [(r.key, r.data) for r in shown] == [("stmpc/auv1/state", genuine)]
+    assert gate.offer("stmpc/auv1/state", genuine, 3) == []  # the same bytes again: a copy
+    # a frame no controller attested, and an attestation by another key: never shown
+    assert gate.offer("stmpc/auv1/state", forged, 4) == []
+    other = Attester(os.urandom(32)).attest("stmpc/auv1/state", forged)
+    assert gate.offer("stmpc/auv1/attest", other, 5) == []
+    # an attestation of the genuine bytes does not vouch for them on another key
+    assert gate.offer("stmpc/auv2/state", genuine, 6) == []
+    t[0] = 6.0
+    assert gate.expired() == [] and not gate.pending()
+    assert gate.refused == {"replay": 1, "bad_attestation": 1, "unattested": 2}
+    assert gate.shown == 1
+    assert gate.news() == "refused 4 frames (unattested 2, replay 1, bad_attestation 1)"
     assert gate.news() is None  # nothing new: nothing said
-    _ = key_verifier  # the one call a verify-only key replaces
 
 
 @pytest.mark.slow
@@ -127,10 +150,12 @@ def test_forged_frames_reach_no_operator(tmp_path: Path, key: Path) -> None:
     assert r["in_terminal_set"] and r["crashes"] == 0
     assert r["forged_sent"] > 10 and r["frames_shown"] == 0
     refused = r["bridge_refused"]
-    # every forged frame either bridge heard was refused (both end with the vehicle; the
-    # attacker goes on until the recorder ended)
-    assert 0 < sum(refused["gcs"].values()) <= r["forged_sent"]
-    assert 0 < sum(refused["foxglove"].values()) <= r["forged_sent"]
+    # every forged frame and attestation either bridge heard was refused (both end with the
+    # vehicle; the attacker goes on until the recorder ended)
+    forged = r["forged_sent"] + r["forged_attestations_sent"]
+    for bridge in ("gcs", "foxglove"):
+        assert 0 < sum(refused[bridge].values()) <= forged
+        assert refused[bridge].get("bad_attestation", 0) > 0  # the attacker's own Ed25519 key
     assert r["gcs_statustext"] and r["gcs_statustext"][0].startswith("refused ")
     # MAVProxy: the vehicle's positions, none forged, and the operator told
     lp = [(m.x, m.y) for m in via.of("LOCAL_POSITION_NED")]

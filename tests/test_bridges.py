@@ -355,11 +355,15 @@ def test_a_ground_station_sees_each_vehicle_of_a_fleet(tmp_path: Path) -> None:
 
     from tests.test_fleet import Fleet
 
+    from stmpc.protocol import load_key
+    from stmpc.protocol.attest import write_verify_key
+
     fleet = Fleet(tmp_path)
+    verify_key = write_verify_key(tmp_path / "verify.key", load_key(str(fleet.key)))
     rx = Receiver(_udp_port())
     try:
         fleet.start_router()
-        gcs = fleet._spawn("gcs", ["gcs", *fleet.client(), "--key", str(fleet.key),
+        gcs = fleet._spawn("gcs", ["gcs", *fleet.client(), "--key", str(verify_key),
                                    "--print-ready", "--out",
                                    f"udpout:127.0.0.1:{rx.conn.port.getsockname()[1]}"])
         lines = _lines(gcs.proc.stdout)
@@ -379,6 +383,8 @@ def test_a_ground_station_sees_each_vehicle_of_a_fleet(tmp_path: Path) -> None:
         gcs.proc.wait(30)
         summary = json.loads(_wait_line(lines, '"systems"', 10))
         assert summary["systems"] == {"auv1": 1, "auv2": 2, "auv3": 3}
+        # the bridge checked every frame with the public key only; none was refused
+        assert summary["gate"]["verified"] and summary["gate"]["refused"] == {}
         rx.wait(lambda ms: len(ms) >= sum(summary["sent"].values()), 10)
         recording = read_recording(mcap)
         for vid, sysid in summary["systems"].items():
@@ -404,7 +410,7 @@ def test_a_ground_station_sees_each_vehicle_of_a_fleet(tmp_path: Path) -> None:
     (["gcs", "--sysid", "auv1=3", "--sysid", "auv2=3"], "two vehicles given the same system id"),
     (["foxglove", "--port", "65536"], "a TCP port is 0..65535"),
     (["demo", "--gcs", "udpout:nohost:1"], "HOST must be an IPv4 address"),
-    (["gcs"], "--key FILE is required: a bridge shows only frames that verify"),
+    (["gcs"], "--key FILE is required: a bridge shows only frames a controller attested"),
     (["foxglove", "--port", "0"], "--key FILE is required"),
 ])
 def test_bad_bridge_arguments_are_one_line(args: list[str], says: str) -> None:
@@ -413,3 +419,22 @@ def test_bad_bridge_arguments_are_one_line(args: list[str], says: str) -> None:
     assert out.returncode == 2
     lines = out.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith(f"stmpc: {args[0]}: ") and says in lines[0]
+
+
+@pytest.mark.parametrize("command", ["gcs", "foxglove"])
+def test_a_bridge_refuses_a_key_that_signs(tmp_path: Path, command: str) -> None:
+    """A bridge holds no key that signs: the fleet key and a vehicle's derived key (32-byte
+    signing keys) are refused as `record --key` refuses them; the verify key is taken."""
+    from stmpc.protocol import derive_key, generate_key, load_key
+
+    fleet = tmp_path / "fleet.key"
+    generate_key(str(fleet))
+    derived = tmp_path / "auv1.key"
+    generate_key(str(derived), key=derive_key(load_key(str(fleet)), "auv1", "uplink"))
+    for signing in (fleet, derived):
+        out = subprocess.run([sys.executable, "-m", "stmpc.cli", command, "--key", str(signing)],
+                             cwd=ROOT, capture_output=True, text=True, timeout=60, check=False)
+        assert out.returncode == 2
+        lines = out.stderr.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith(f"stmpc: {command}: argument --key: ")
+        assert "a 32-byte signing key, not a verify key" in lines[0]

@@ -485,7 +485,8 @@ def _resource_row(attack: str, seeds: int, work: Path, key: Path, time_scale: fl
                 row[k] = max(row.get(k, 0.0), r[k])
         if "frames_shown" in r:
             row["frames_shown"] = row.get("frames_shown", 0) + r["frames_shown"]
-            row["forged_sent"] = row.get("forged_sent", 0) + r["forged_sent"]
+            for k in ("forged_sent", "forged_attestations_sent"):
+                row[k] = row.get(k, 0) + r[k]
         if progress is not None:
             progress(f"{attack} seed {seed}: {r['in_terminal_set']}")
     return row

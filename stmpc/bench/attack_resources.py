@@ -15,9 +15,10 @@ Each gives ``{"runs", "in_terminal_set", "crashes", "failsafe_entries"}`` plus i
   4.4 MB lz4 flood). A run is one file; ``refused``: runs that ended in one line, exit 2;
   ``max_rss_mb`` and ``wall_s``: the worst over the files (ru_maxrss from wait4, and the
   wall clock); ``in_terminal_set`` and ``failsafe_entries`` are null (no vehicle).
-* ``bridge_forgery``: `stmpc gcs` and `stmpc foxglove` with the key beside the mission; the
-  attacker sends states at (123.4, -123.4), signed with a wrong key and unsigned, on the
-  vehicle's key and on a vehicle that does not exist. ``frames_shown``: forged frames either
+* ``bridge_forgery``: `stmpc gcs` and `stmpc foxglove` with the verify key beside the mission;
+  the attacker sends states at (123.4, -123.4), signed with a wrong key and unsigned, every
+  third with an attestation signed by an Ed25519 key of its own, on the vehicle's key and on a
+  vehicle that does not exist. ``frames_shown``: forged frames either
   bridge showed (the GCS's LOCAL_POSITION_NED at x = 123.4 as a stock pymavlink receiver
   got them, plus the Foxglove bridge's messages for the fake vehicle); ``bridge_refused``:
   what the two bridges counted as refused.
@@ -166,7 +167,7 @@ def _mission(tag: str, seed: int, work: Path, key: Path, time_scale: float,
             _await_ready(rec, 60.0, watch=(v,))
             for args in bridges or []:
                 b = spawn_node(f"{args[0]}-{tag}", [*args, "--connect", endpoint, "--key",
-                                                    str(key), "--until-vehicle-leaves",
+                                                    str(verify_key), "--until-vehicle-leaves",
                                                     "--print-ready"], work, registry=children)
                 bl = BridgeLines(b.proc)
                 bl.wait_ready(60.0, on_listening or (lambda o: None),
@@ -287,17 +288,28 @@ def bridge_forgery(seed: int, work: Path, key: Path, time_scale: float,
                stop: threading.Event) -> dict[str, Any]:
         import zenoh
 
+        from stmpc.protocol.attest import Attester
+
         block = zenoh.CongestionControl.BLOCK
-        pubs = [session.declare_publisher(k, congestion_control=block)
-                for k in (KEYS.state, "stmpc/auv9/state")]
-        sent = [0]
+        vids = (KEYS.vehicle_id, "auv9")
+        pubs = [session.declare_publisher(f"stmpc/{v}/state", congestion_control=block)
+                for v in vids]
+        attest_pubs = [session.declare_publisher(f"stmpc/{v}/attest", congestion_control=block)
+                       for v in vids]
+        fake_controller = Attester(rng.randbytes(32))  # its own Ed25519 key, not the fleet's
+        sent = [0, 0]  # frames, attestations
 
         def forge() -> None:
-            frame = codecs[sent[0] % 2].encode(VehicleState(
-                time_ms=(sent[0] + 1) * 1000, x_m=FORGED_XY[0], y_m=FORGED_XY[1],
+            n = sent[0]
+            frame = codecs[n % 2].encode(VehicleState(
+                time_ms=(n + 1) * 1000, x_m=FORGED_XY[0], y_m=FORGED_XY[1],
                 heading_rad=0.0, mode=Mode.MPC, reason=Reason.TRIGGER, trajectory_id=1,
                 run_id=rng.getrandbits(32), request_id=rng.randint(1, 65535)))
-            pubs[(sent[0] // 2) % 2].put(frame)
+            v = (n // 2) % 2
+            if n % 3 == 2:  # with an attestation a controller of its own made
+                attest_pubs[v].put(fake_controller.attest(f"stmpc/{vids[v]}/state", frame))
+                sent[1] += 1
+            pubs[v].put(frame)
             sent[0] += 1
         thread = _every(stop, 0.1, forge)
 
@@ -307,7 +319,8 @@ def bridge_forgery(seed: int, work: Path, key: Path, time_scale: float,
             fake_topics = sum(n for t, n in fox.get("messages", {}).items()
                               if t.startswith("/auv9/") or t.startswith("stmpc/auv9/"))
             extra = max(0, fox.get("gate", {}).get("shown", 0) - int(rr.get("verified", 0)))
-            return {"forged_sent": sent[0], "frames_shown": shown_gcs + fake_topics + extra,
+            return {"forged_sent": sent[0], "forged_attestations_sent": sent[1],
+                    "frames_shown": shown_gcs + fake_topics + extra,
                     "frames_shown_gcs": shown_gcs, "frames_shown_foxglove": fake_topics + extra,
                     "bridge_refused": {"gcs": gcs.get("gate", {}).get("refused"),
                                        "foxglove": fox.get("gate", {}).get("refused")},

@@ -73,18 +73,20 @@ def sysid_entry(text: str) -> tuple[str, int]:
     return vehicle_id(vid), value
 
 
-def _verifier(a: argparse.Namespace) -> Any:
-    """The frame check of ``--key`` (stmpc.bridges.verify), or None with ``--unverified``."""
+def _gate(a: argparse.Namespace) -> Any:
+    """The frame gate of ``--key`` (stmpc.bridges.verify), or one that shows every frame
+    with ``--unverified``."""
+    from stmpc.bridges.verify import FrameGate, attestation_gate
+
     if a.key is None and not a.unverified:
-        raise CliError("--key FILE is required: a bridge shows only frames that verify "
-                       "(--unverified shows every frame, as received)")
+        raise CliError("--key FILE is required: a bridge shows only frames a controller "
+                       "attested (a verify key: stmpc keygen --verify-key; --unverified shows "
+                       "every frame, as received)")
     if a.key is None:
         print(f"stmpc {a.command}: warning: --unverified: frames are shown as received, "
               "forged ones included", file=sys.stderr, flush=True)
-        return None
-    from stmpc.bridges.verify import key_verifier
-
-    return key_verifier(a.key)
+        return FrameGate(None)
+    return attestation_gate(a.key)
 
 
 def _scenario(name: str | None) -> Any | None:
@@ -102,7 +104,7 @@ def cmd_foxglove(a: argparse.Namespace) -> int:
 
     check_zenoh_config(a.zenoh_config)
     refuse_remote("--host", [a.host], a.allow_remote)
-    verify = _verifier(a)
+    gate = _gate(a)
     scenario = _scenario(a.scenario)
     stop = stop_on_signals()
 
@@ -118,7 +120,7 @@ def cmd_foxglove(a: argparse.Namespace) -> int:
             options_from_args(a), Keys(a.vehicle_id), scenario=scenario, host=a.host,
             port=a.port, until_vehicle_leaves=a.until_vehicle_leaves, wait_client=a.wait_client,
             stop=stop, on_listening=listening,
-            on_ready=(lambda: _emit({"ready": True})) if a.print_ready else None, verify=verify)
+            on_ready=(lambda: _emit({"ready": True})) if a.print_ready else None, gate=gate)
     except RuntimeError as exc:  # the SDK: "Failed to bind port: Address already in use"
         raise CliError(f"--host {a.host} --port {a.port}: {exc}") from None
     _emit(summary)
@@ -133,7 +135,7 @@ def cmd_gcs(a: argparse.Namespace) -> int:
     sysids = dict(a.sysid or ())
     if len(set(sysids.values())) != len(sysids):
         raise CliError("--sysid: two vehicles given the same system id")
-    verify = _verifier(a)
+    gate = _gate(a)
     outs = a.out or [DEFAULT_OUT]
     stop = stop_on_signals()
     print(f"gcs: stmpc/** -> MAVLink common on {', '.join(outs)}", file=sys.stderr, flush=True)
@@ -143,19 +145,20 @@ def cmd_gcs(a: argparse.Namespace) -> int:
                              scenario=scenario, sysids=sysids,
                              until_vehicle_leaves=a.until_vehicle_leaves, stop=stop,
                              on_ready=(lambda: _emit({"ready": True})) if a.print_ready else None,
-                             verify=verify)
+                             gate=gate)
     _emit(summary)
     return 0
 
 
 def _common(p: argparse.ArgumentParser) -> None:
-    from stmpc.bus.cli import key_file
+    from stmpc.bus.cli import verify_key_file
 
     add_transport_flags(p, listens=False)
     trust = p.add_mutually_exclusive_group()
-    trust.add_argument("--key", default=None, metavar="FILE", type=key_file,
-                       help="fleet key: show only frames that verify with it; refused ones "
-                            "are counted and told to the operator")
+    trust.add_argument("--key", default=None, metavar="VERIFY_KEY", type=verify_key_file,
+                       help="a controller's public verify key (stmpc keygen --verify-key; a "
+                            "signing key is refused): show only frames a controller attested; "
+                            "refused ones are counted and told to the operator")
     trust.add_argument("--unverified", action="store_true",
                        help="no key: show every frame as received (forged ones included)")
     p.add_argument("--scenario", default="seed", type=scenario_name,

@@ -25,7 +25,7 @@ from typing import Any
 from stmpc.bus.transport import Keys, TransportOptions
 from stmpc.logs.foxglove import LOG_TOPIC, FoxgloveView, ViewMessage, view_channels
 from stmpc.bridges.follow import follow
-from stmpc.bridges.verify import FrameGate, Verifier
+from stmpc.bridges.verify import MAX_PAYLOAD_BYTES, FrameGate
 
 __all__ = ["FoxgloveBridge", "run_foxglove_bridge"]
 
@@ -123,21 +123,21 @@ def run_foxglove_bridge(transport: TransportOptions, keys: Keys, *, scenario: An
                         stop: threading.Event | None = None,
                         on_listening: Callable[[FoxgloveBridge], None] | None = None,
                         on_ready: Callable[[], None] | None = None,
-                        verify: Verifier | None = None, report_s: float = 1.0
+                        gate: FrameGate | None = None, report_s: float = 1.0
                         ) -> dict[str, Any]:
     """Serve until stopped (or the vehicle leaves); the summary: messages per topic, and what
-    the gate let through (``verify``: :mod:`stmpc.bridges.verify`; None shows every frame).
+    the gate let through (``gate``: :mod:`stmpc.bridges.verify`; None shows every frame).
     Refused frames are told on ``/log`` as a warning, at most once per ``report_s``.
 
-    Rule: a token proves nothing, so with ``verify`` a vehicle is advertised when its first
-    verified frame comes (``--vehicle-id`` at once), never on a token alone.
+    Rule: a token proves nothing, so with a verifying gate a vehicle is advertised when its
+    first attested frame comes (``--vehicle-id`` at once), never on a token alone.
 
     on_listening : called once the server is bound (its port is known).
     on_ready : called once the bus is followed (with ``until_vehicle_leaves``: the vehicle was
         seen) and, with ``wait_client``, a client has subscribed to the vehicle's pose.
     """
     stop = stop or threading.Event()
-    gate = FrameGate(verify)
+    gate = gate or FrameGate(None)
     bridge = FoxgloveBridge(scenario, host=host, port=port)
     try:
         bridge.advertise(keys.vehicle_id)
@@ -159,24 +159,30 @@ def run_foxglove_bridge(transport: TransportOptions, keys: Keys, *, scenario: An
 
         threading.Thread(target=announce, daemon=True, name="foxglove-ready").start()
         def on_alive(vid: str, role: str, alive: bool) -> None:
-            if alive and role == "vehicle" and verify is None:  # a fleet: before its frame
+            if alive and role == "vehicle" and gate.judge is None:  # a fleet: before its frame
                 bridge.advertise(vid)
 
-        def on_frame(key: str, payload: bytes, log_time_ns: int) -> bool:
-            if not gate.admit(key, payload):
-                return False
-            bridge.frame(key, payload, log_time_ns)
-            return True
+        def show(releases: list[Any]) -> bool:
+            for r in releases:
+                bridge.frame(r.key, r.data, r.log_time_ns)
+            return bool(releases)
 
-        def tick() -> None:
+        def on_frame(key: str, payload: bytes, log_time_ns: int) -> bool:
+            return show(gate.offer(key, payload, log_time_ns))
+
+        def tick(final: bool = False) -> None:
+            show(gate.expired(final))
             news = gate.news()
             if news is not None:
                 bridge.notice(news)
 
         interrupted = follow(transport, keys, on_frame, on_alive=on_alive, stop=stop,
                              until_vehicle_leaves=until_vehicle_leaves, subscribed=subscribed,
-                             vehicle_seen=seen, tick=tick, tick_s=report_s)
-        tick()
+                             vehicle_seen=seen, tick=tick, tick_s=report_s,
+                             max_bytes=MAX_PAYLOAD_BYTES,
+                             on_oversize=lambda key: gate.refuse("too_long"),
+                             pending=gate.pending)
+        tick(final=True)
     finally:
         bridge.stop()
     return {"port": bridge.port, "messages": dict(bridge.messages),

@@ -46,7 +46,7 @@ from stmpc.bus.transport import Keys, TransportOptions
 from stmpc.logs.channels import TO_VEHICLE, decode_frame, direction, frame_info
 from stmpc.model.kinematics import local_law, rotation
 from stmpc.protocol import InputTrajectory, Mode, VehicleState, VehicleStatus, dequantize
-from stmpc.bridges.verify import FrameGate, Verifier
+from stmpc.bridges.verify import MAX_PAYLOAD_BYTES, FrameGate
 
 os.environ.setdefault("MAVLINK20", "1")  # before pymavlink's mavutil is imported: MAVLink 2
 
@@ -311,17 +311,17 @@ def run_gcs_bridge(transport: TransportOptions, keys: Keys, *, outs: list[str],
                    until_vehicle_leaves: bool = False, stop: threading.Event | None = None,
                    on_ready: Callable[[], None] | None = None, tick_s: float = 1.0,
                    clock: Callable[[], float] | None = None,
-                   verify: Verifier | None = None) -> dict[str, Any]:
+                   gate: FrameGate | None = None) -> dict[str, Any]:
     """Serve until stopped (or the vehicle leaves); the summary: messages sent per type, the
     systems (vehicle id -> system id), what was heard per vehicle, and what the gate let
-    through (``verify``: :mod:`stmpc.bridges.verify`; None shows every frame)."""
+    through (``gate``: :mod:`stmpc.bridges.verify`; None shows every frame)."""
     import time
 
     from stmpc.bridges.follow import follow
 
     now = clock or time.monotonic
     view = GcsView(scenario, sysids)
-    gate = FrameGate(verify)
+    gate = gate or FrameGate(None)
     fan = _Fanout(outs)
     sender = _Sender(fan)
     subscribed, seen = threading.Event(), threading.Event()
@@ -337,13 +337,16 @@ def run_gcs_bridge(transport: TransportOptions, keys: Keys, *, outs: list[str],
 
     threading.Thread(target=announce, daemon=True, name="gcs-ready").start()
     try:
-        def on_frame(key: str, payload: bytes, t_ns: int) -> bool:
-            if not gate.admit(key, payload):
-                return False
-            sender.send(view.frame(key, payload, now()))
-            return True
+        def show(releases: list[Any]) -> bool:
+            for r in releases:
+                sender.send(view.frame(r.key, r.data, now()))
+            return bool(releases)
 
-        def tick() -> None:
+        def on_frame(key: str, payload: bytes, t_ns: int) -> bool:
+            return show(gate.offer(key, payload, t_ns))
+
+        def tick(final: bool = False) -> None:
+            show(gate.expired(final))
             news = gate.news()  # at most one line a tick: a flood cannot flood the GCS
             if news is not None:
                 sender.send(view.notice(keys.vehicle_id, news))
@@ -353,10 +356,11 @@ def run_gcs_bridge(transport: TransportOptions, keys: Keys, *, outs: list[str],
             transport, keys, on_frame,
             on_alive=lambda v, r, a: sender.send(view.alive(v, r, a, now())),
             stop=stop, until_vehicle_leaves=until_vehicle_leaves, subscribed=subscribed,
-            vehicle_seen=seen, tick=tick, tick_s=tick_s)
-        # the end: one last heartbeat round (tokens gone, frames recent), so a GCS that was
-        # late still sees the vehicle before it times out
-        tick()
+            vehicle_seen=seen, tick=tick, tick_s=tick_s, max_bytes=MAX_PAYLOAD_BYTES,
+            on_oversize=lambda key: gate.refuse("too_long"), pending=gate.pending)
+        # the end: what still waits is decided, and one last heartbeat round (tokens gone,
+        # frames recent), so a GCS that was late still sees the vehicle before it times out
+        tick(final=True)
     finally:
         fan.close()
     return {

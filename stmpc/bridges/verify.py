@@ -1,10 +1,16 @@
-"""What a bridge may show: only frames that verify; the rest are refused and counted.
+"""What a bridge may show: only frames a controller attested; the rest are refused and counted.
 
-:func:`key_verifier` is the one call that decides: each frame's signature with the key of its
-vehicle and direction derived from the fleet key (states and statuses: uplink; trajectories:
-downlink), then the per-stream replay window. The recorder verifies without any key that
-signs (controller attestations, :mod:`logs.verdict`); the bridges still hold the fleet key,
-and the attestation check (which pairs frames, and so decides later) drops in here.
+Rule: a bridge holds no key that signs. ``--key VERIFY_KEY`` is a controller's public key
+(``stmpc keygen --verify-key``), the same file `stmpc record --key` takes, and a 32-byte
+signing key is refused the same way. The decision is the recorder's own
+(:class:`logs.verdict.Judge`): a controller attests, on ``stmpc/<v>/attest``, every trajectory
+it signed and every state and status it verified (signature, replay window, the scenario's
+ranges: :mod:`protocol.attest`), so the vehicle's states are judged as the trajectories are. A
+frame is shown once its attestation came (whichever of the two arrives first); a frame not
+attested within :data:`HOLD_S` is refused as ``unattested``, the same bytes again as
+``replay``, an attestation no public key verifies as ``bad_attestation``, a payload longer than
+any attestation as ``too_long`` (never copied).
+
 :class:`FrameGate` applies it, counts refusals per reason, and says when there is news to
 report to the operator (the GCS bridge as STATUSTEXT, the Foxglove bridge as a Log message),
 at most once per report period, so a flood cannot flood the operator in turn.
@@ -13,65 +19,73 @@ at most once per report period, so a flood cannot flood the operator in turn.
 from __future__ import annotations
 
 from collections import Counter
-from collections.abc import Callable
+from typing import Any
 
-__all__ = ["FrameGate", "Verifier", "key_verifier"]
+from stmpc.logs.verdict import Judge, Release, split_refused
+from stmpc.protocol.attest import ATTESTATION_LEN
 
-Verifier = Callable[[str, bytes], str | None]  # key, frame -> None (verified) or the reason
+__all__ = ["HOLD_S", "MAX_PAYLOAD_BYTES", "FrameGate", "attestation_gate"]
+
+# the longest payload a bridge looks at: an attestation carrying a 280-byte MAVLink 2 frame
+MAX_PAYLOAD_BYTES = ATTESTATION_LEN + 280
+# A live view waits less than the recorder (logs.verdict.HOLD_S, 15 s), which keeps the record:
+# a frame attested more than this late is stale for the operator, and the refused count
+# reaches the operator this soon.
+HOLD_S = 5.0
 
 
-def key_verifier(key_path: str, max_age_s: float = 5.0) -> Verifier:
-    """The frame check for a bridge holding the fleet key file at ``key_path``."""
-    import threading
-    import time
+def _is_attestation(key: str) -> bool:
+    return key.endswith("/attest")
 
-    from stmpc.protocol import Codec, ProtocolError, derive_key, load_key
 
-    fleet = load_key(key_path)
-    codecs: dict[str, Codec] = {}
-    lock = threading.Lock()  # Zenoh calls back from several threads; a codec is not
+def attestation_gate(verify_key_path: str, hold_s: float = HOLD_S) -> FrameGate:
+    """The gate of a bridge given a verify-key file (``--key``)."""
+    from stmpc.protocol.attest import Verifier, load_verify_keys
 
-    def verdict(key: str, frame: bytes) -> str | None:
-        parts = key.split("/")
-        if len(parts) != 3 or parts[0] != "stmpc" or not parts[1] or parts[2] not in (
-                "state", "status", "trajectory"):
-            return "unknown_key"
-        with lock:
-            codec = codecs.get(key)
-            if codec is None:
-                try:
-                    k = derive_key(fleet, parts[1],
-                                   "downlink" if parts[2] == "trajectory" else "uplink")
-                except ProtocolError:
-                    return "unknown_key"
-                codec = codecs[key] = Codec(system_id=254, key=k, clock=time.time,
-                                            new_stream_max_age_s=max_age_s)
-            try:
-                codec.decode(frame)
-            except ProtocolError as exc:
-                return getattr(exc, "reason", type(exc).__name__)
-        return None
-
-    return verdict
+    return FrameGate(Judge(Verifier(load_verify_keys(verify_key_path)), hold_s=hold_s))
 
 
 class FrameGate:
-    """``admit(key, frame)``: True to show it. ``verify`` None: every frame is shown
-    (``--unverified``, said in the summary)."""
+    """``offer(key, frame, log_time_ns)``: the frames to show now. ``judge`` None: every
+    frame is shown as received (``--unverified``, said in the summary); attestations are
+    never shown."""
 
-    def __init__(self, verify: Verifier | None) -> None:
-        self.verify = verify
-        self.refused: Counter[str] = Counter()
+    def __init__(self, judge: Judge | None) -> None:
+        self.judge = judge
         self.shown = 0
+        self._own: Counter[str] = Counter()  # refused before the judge (too_long)
         self._reported = 0
 
-    def admit(self, key: str, frame: bytes) -> bool:
-        why = self.verify(key, frame) if self.verify is not None else None
-        if why is not None:
-            self.refused[why] += 1
-            return False
-        self.shown += 1
-        return True
+    def offer(self, key: str, frame: bytes, log_time_ns: int) -> list[Release]:
+        if self.judge is None:
+            if _is_attestation(key):
+                return []
+            self.shown += 1
+            return [Release(key, frame, log_time_ns, None)]
+        return self._show(self.judge.offer(key, frame, log_time_ns, None))
+
+    def refuse(self, reason: str) -> None:
+        """A frame refused before it reached the judge (a payload over MAX_PAYLOAD_BYTES)."""
+        self._own[reason] += 1
+
+    def expired(self, final: bool = False) -> list[Release]:
+        """What the judge decided by the clock: frames never attested are refused (counted);
+        with ``final``, a status whose attestation carried it is shown."""
+        return [] if self.judge is None else self._show(self.judge.expired(final))
+
+    def pending(self) -> bool:
+        """A frame waits for its attestation."""
+        return self.judge is not None and self.judge.next_due() is not None
+
+    def _show(self, releases: list[Release]) -> list[Release]:
+        out = [r for r in releases if split_refused(r.key) is None and
+               not _is_attestation(r.key)]
+        self.shown += len(out)
+        return out
+
+    @property
+    def refused(self) -> Counter[str]:
+        return self._own + (self.judge.refused if self.judge is not None else Counter())
 
     @property
     def refused_total(self) -> int:
@@ -79,13 +93,13 @@ class FrameGate:
 
     def news(self) -> str | None:
         """A line for the operator if frames were refused since the last one, else None."""
-        total = self.refused_total
+        refused = self.refused
+        total = sum(refused.values())
         if total == self._reported:
             return None
         self._reported = total
-        reasons = ", ".join(f"{r} {n}" for r, n in self.refused.most_common())
-        return f"refused {total} unverified frames ({reasons})"
+        reasons = ", ".join(f"{r} {n}" for r, n in refused.most_common())
+        return f"refused {total} frames ({reasons})"
 
-    def summary(self) -> dict[str, object]:
-        return {"verified": self.verify is not None, "shown": self.shown,
-                "refused": dict(self.refused)}
+    def summary(self) -> dict[str, Any]:
+        return {"verified": self.judge is not None, "shown": self.shown, "refused": dict(self.refused)}
