@@ -37,6 +37,7 @@ __all__ = [
     "check_lead",
     "check_zenoh_config",
     "key_file",
+    "vehicle_key_file",
     "link_from_args",
     "link_preset",
     "node_seed",
@@ -77,13 +78,20 @@ def stop_on_signals() -> threading.Event:
     return stop
 
 
-def add_node_flags(p: argparse.ArgumentParser) -> None:
-    """Scenario, signing and link flags of the vehicle and the controller."""
+def add_node_flags(p: argparse.ArgumentParser, *, vehicle: bool = False) -> None:
+    """Scenario, signing and link flags of the vehicle and the controller. ``vehicle``: its
+    ``--key`` also takes the vehicle's own key file (``stmpc keygen --derive``)."""
     p.add_argument("--scenario", default="seed", type=scenario_name,
                    help="scenario: a preset name (seed, current, ...) or a TOML file "
                         "(model/scenarios)")
-    p.add_argument("--key", default=None, metavar="FILE", type=key_file,
-                   help="32-byte signing key file (mode 0600)")
+    if vehicle:
+        p.add_argument("--key", default=None, metavar="FILE", type=vehicle_key_file,
+                       help="this vehicle's own key file (stmpc keygen --derive VEHICLE "
+                            "FLEET_KEY OUT; no fleet key needed), or the 32-byte fleet key "
+                            "file (mode 0600)")
+    else:
+        p.add_argument("--key", default=None, metavar="FILE", type=key_file,
+                       help="32-byte fleet key file (mode 0600)")
     p.add_argument("--unsigned", action="store_true", help="no signing (tests of refusal only)")
     p.add_argument("--link", default=None, type=link_preset,
                    help="link preset for frames this node sends")
@@ -151,6 +159,23 @@ def key_file(text: str) -> str:
             "itself")
     try:
         load_key(text)
+    except LocalProtocolError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
+
+
+def vehicle_key_file(text: str) -> str:
+    """``type=`` for the vehicle's --key: a vehicle's own key file or a fleet key file
+    (protocol.keys.read_key_file); a symbolic link is refused as for --key."""
+    from stmpc.protocol.errors import LocalProtocolError
+    from stmpc.protocol.keys import read_key_file
+
+    if os.path.islink(text):
+        raise argparse.ArgumentTypeError(
+            f"{text}: is a symbolic link (to {os.path.realpath(text)}); give the key file "
+            "itself")
+    try:
+        read_key_file(text)
     except LocalProtocolError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
     return text

@@ -160,19 +160,21 @@ def write_verify_key(path: str | os.PathLike[str], fleet_key: bytes,
 def load_verify_keys(path: str | os.PathLike[str]) -> list[bytes]:
     """The public keys in a verify-key file; LocalProtocolError naming the path otherwise.
 
-    A 32-byte binary file is a fleet key (it can sign): refused, with the command that makes
-    the verify key from it."""
-    from .keys import open_regular
+    A 32-byte binary file (a fleet key, or one derived key) or a vehicle's key file can sign:
+    refused, with the command that makes the verify key."""
+    from .keys import VEHICLE_KEY_TAG, open_regular
 
     fd = open_regular(path, "verify key")
     try:
         data = os.read(fd, 64 * 1024)
     finally:
         os.close(fd)
-    if len(data) == KEY_LEN and not data.startswith(_FILE_TAG.encode()):
+    vehicle = data.startswith(VEHICLE_KEY_TAG.encode())
+    if vehicle or len(data) == KEY_LEN and not data.startswith(_FILE_TAG.encode()):
         raise LocalProtocolError(
-            f"{path}: a 32-byte signing key, not a verify key; a verifier holds no key that "
-            f"signs: run `stmpc keygen --verify-key {path} OUT` and pass OUT")
+            f"{path}: {'a vehicle' if vehicle else 'a 32-byte'} signing key, not a verify key; "
+            f"a verifier holds no key that signs: run `stmpc keygen --verify-key "
+            f"{'FLEET_KEY' if vehicle else path} OUT` and pass OUT")
     try:
         text = data.decode("ascii")
     except UnicodeDecodeError:

@@ -25,8 +25,11 @@ from pathlib import Path
 from .codec import KEY_LEN
 from .errors import LocalProtocolError
 
-__all__ = ["DIRECTIONS", "DOWNLINK", "UPLINK", "derive_key", "generate_key", "load_key",
-           "open_regular"]
+__all__ = ["DIRECTIONS", "DOWNLINK", "UPLINK", "VEHICLE_KEY_TAG", "derive_key", "generate_key",
+           "load_key", "load_vehicle_keys", "open_regular", "read_key_file",
+           "write_vehicle_key"]
+
+VEHICLE_KEY_TAG = "stmpc-vehicle-key v1"
 
 
 def _kind(mode: int) -> str:
@@ -72,10 +75,15 @@ def generate_key(path: str | os.PathLike[str], *, overwrite: bool = False,
     anything else (a symbolic link, a directory, a FIFO, a device, a socket) is refused,
     left as it was. An empty path names no file and is refused.
     """
-    if not os.fspath(path):
-        raise LocalProtocolError("the key file's path is empty; name the file to write")
     if key is not None and len(key) != KEY_LEN:
         raise LocalProtocolError(f"a key is exactly {KEY_LEN} bytes, got {len(key)}")
+    return _write_secret(path, os.urandom(KEY_LEN) if key is None else bytes(key), overwrite)
+
+
+def _write_secret(path: str | os.PathLike[str], data: bytes, overwrite: bool) -> Path:
+    """``data`` to a new file at ``path``, mode 0600 (the rules of :func:`generate_key`)."""
+    if not os.fspath(path):
+        raise LocalProtocolError("the key file's path is empty; name the file to write")
     target = Path(path)
     try:
         mode: int | None = os.lstat(target).st_mode
@@ -105,10 +113,9 @@ def generate_key(path: str | os.PathLike[str], *, overwrite: bool = False,
         raise LocalProtocolError(f"{target}: cannot create the key file: {exc}") from None
     try:
         os.fchmod(fd, 0o600)  # the umask may have cleared bits, never added them; be explicit
-        data = os.urandom(KEY_LEN) if key is None else bytes(key)
         written = os.write(fd, data)
-        if written != KEY_LEN:
-            raise LocalProtocolError(f"{target}: short write ({written} of {KEY_LEN} bytes)")
+        if written != len(data):
+            raise LocalProtocolError(f"{target}: short write ({written} of {len(data)} bytes)")
     finally:
         os.close(fd)
     return target
@@ -121,6 +128,21 @@ def load_key(path: str | os.PathLike[str]) -> bytes:
     can be read or written by its group or others, or does not hold exactly 32 bytes.
     """
     source = Path(path)
+    data = _read_secret(source, KEY_LEN + 1)
+    if data.startswith(VEHICLE_KEY_TAG.encode()):
+        raise LocalProtocolError(
+            f"{source}: one vehicle's key file (stmpc keygen --derive), not the fleet key: "
+            "only `stmpc vehicle` takes it")
+    if len(data) != KEY_LEN:
+        raise LocalProtocolError(
+            f"{source}: holds {len(data)}{'+' if len(data) > KEY_LEN else ''} bytes, "
+            f"a key is exactly {KEY_LEN}"
+        )
+    return data
+
+
+def _read_secret(source: Path, limit: int) -> bytes:
+    """At most ``limit`` bytes of a key file that only its owner can access."""
     fd = open_regular(source, "key file")
     try:
         info = os.fstat(fd)  # the file we opened, not whatever the path points at later
@@ -129,15 +151,9 @@ def load_key(path: str | os.PathLike[str]) -> bytes:
                 f"{source}: mode {stat.S_IMODE(info.st_mode):04o} lets group or others access "
                 "the key; run chmod 600 on it"
             )
-        data = os.read(fd, KEY_LEN + 1)
+        return os.read(fd, limit)
     finally:
         os.close(fd)
-    if len(data) != KEY_LEN:
-        raise LocalProtocolError(
-            f"{source}: holds {len(data)}{'+' if len(data) > KEY_LEN else ''} bytes, "
-            f"a key is exactly {KEY_LEN}"
-        )
-    return data
 
 
 UPLINK = "uplink"  # what a vehicle signs: its states, statuses and whois answers
@@ -175,3 +191,55 @@ def derive_key(fleet_key: bytes, vehicle_id: str, direction: str,
         raise LocalProtocolError("derive_key: a controller id has no ':'")
     info = f"stmpc-link-key:v2:{direction}:{vehicle_id}:{controller_id}".encode()
     return hmac.new(fleet_key, info, hashlib.sha256).digest()
+
+
+def write_vehicle_key(path: str | os.PathLike[str], fleet_key: bytes, vehicle_id: str, *,
+                      overwrite: bool = False) -> Path:
+    """One vehicle's key file: everything ``stmpc vehicle --vehicle-id VEHICLE`` needs, and
+    nothing another vehicle or a controller could sign with. One line, mode 0600::
+
+        stmpc-vehicle-key v1 <vehicle id> <uplink key, 64 hex> <downlink key, 64 hex>
+
+    The uplink key signs its states and statuses, the downlink key verifies its trajectories
+    (:func:`derive_key`). With it, the vehicle holds no fleet key: it can sign no other
+    vehicle's frames, and no trajectory that passes a controller's or another vehicle's check.
+    """
+    if not vehicle_id or any(c.isspace() for c in vehicle_id):
+        raise LocalProtocolError(f"vehicle id {vehicle_id!r}: empty or with whitespace")
+    up = derive_key(fleet_key, vehicle_id, UPLINK)
+    down = derive_key(fleet_key, vehicle_id, DOWNLINK)
+    line = f"{VEHICLE_KEY_TAG} {vehicle_id} {up.hex()} {down.hex()}\n"
+    return _write_secret(path, line.encode(), overwrite)
+
+
+def read_key_file(path: str | os.PathLike[str]) -> tuple[str, bytes, bytes] | bytes:
+    """What a key file holds: the fleet key (32 bytes), or one vehicle's key file as
+    ``(vehicle id, uplink key, downlink key)`` (:func:`write_vehicle_key`); LocalProtocolError
+    naming the path for anything else."""
+    source = Path(path)
+    data = _read_secret(source, 1024)
+    if not data.startswith(VEHICLE_KEY_TAG.encode()):
+        return load_key(source)
+    bad = LocalProtocolError(f"{source}: not a line `{VEHICLE_KEY_TAG} VEHICLE HEX64 HEX64`")
+    try:
+        tag_v, tag_n, vid, up, down = data.decode("ascii").split()
+        keys = bytes.fromhex(up), bytes.fromhex(down)
+    except ValueError:
+        raise bad from None
+    if f"{tag_v} {tag_n}" != VEHICLE_KEY_TAG or any(len(k) != KEY_LEN for k in keys):
+        raise bad
+    return vid, keys[0], keys[1]
+
+
+def load_vehicle_keys(path: str | os.PathLike[str], vehicle_id: str) -> tuple[bytes, bytes]:
+    """(uplink, downlink) keys of ``vehicle_id``: from its own key file
+    (:func:`write_vehicle_key`), or derived from a fleet key file. A vehicle key file made for
+    another vehicle is refused, naming both ids."""
+    held = read_key_file(path)
+    if isinstance(held, bytes):
+        return derive_key(held, vehicle_id, UPLINK), derive_key(held, vehicle_id, DOWNLINK)
+    vid, up, down = held
+    if vid != vehicle_id:
+        raise LocalProtocolError(
+            f"{path}: the key file of vehicle {vid}, not of {vehicle_id} (--vehicle-id)")
+    return up, down

@@ -102,10 +102,11 @@ def cmd_fuzz(a: argparse.Namespace) -> int:
 
 
 def cmd_keygen(a: argparse.Namespace) -> int:
-    """``keygen PATH``: a new random key; ``keygen --derive VEHICLE KEYFILE OUT``: the key
-    VEHICLE's frames of one direction are signed with (protocol.derive_key; ``--direction``,
-    uplink by default: its states and statuses), for stock MAVLink tools; ``keygen
-    --verify-key KEYFILE PATH``: the controllers' public verify key."""
+    """``keygen PATH``: a new random key; ``keygen --derive VEHICLE KEYFILE OUT``: VEHICLE's
+    own key file, all `stmpc vehicle` needs (protocol.keys.write_vehicle_key); with
+    ``--direction``: the one key VEHICLE's frames of that direction are signed with
+    (protocol.derive_key), for stock MAVLink tools; ``keygen --verify-key KEYFILE PATH``: the
+    controllers' public verify key."""
     from stmpc.protocol import derive_key, generate_key, load_key
     from stmpc.protocol.errors import LocalProtocolError
 
@@ -130,7 +131,9 @@ def cmd_keygen(a: argparse.Namespace) -> int:
             raise CliError(f"--derive: {path}: is KEYFILE itself; the fleet key stays as it is")
         try:
             vehicle = validate_vehicle_id(vehicle)
-            derived = derive_key(load_key(fleet_key), vehicle, a.direction)
+            fleet = load_key(fleet_key)
+            if a.direction is not None:  # one raw key, for a stock MAVLink tool
+                derived = derive_key(fleet, vehicle, a.direction)
         except (ValueError, LocalProtocolError) as exc:
             raise CliError(f"--derive: {exc}") from None
     elif a.path is None:
@@ -146,7 +149,12 @@ def cmd_keygen(a: argparse.Namespace) -> int:
         raise CliError(f"{path}: file exists; refusing to overwrite a key (--force replaces "
                        "a regular file)")
     try:
-        generate_key(path, overwrite=a.force, key=derived)
+        if a.derive is not None and a.direction is None:  # the vehicle's own key file
+            from stmpc.protocol.keys import write_vehicle_key
+
+            write_vehicle_key(path, fleet, vehicle, overwrite=a.force)
+        else:
+            generate_key(path, overwrite=a.force, key=derived)
     except LocalProtocolError as exc:
         raise CliError(str(exc)) from None
     print(path)
@@ -204,18 +212,20 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("path", nargs="?", default=None,
                    help="the file to write a new random key in (the fleet key file)")
     k.add_argument("--derive", nargs=3, default=None, metavar=("VEHICLE", "KEYFILE", "OUT"),
-                   help="write to OUT the key that VEHICLE's frames are signed with, derived "
-                        "from the fleet key in KEYFILE (HMAC-SHA256, docs/protocol.md#keys): "
-                        "the secret key a stock MAVLink tool verifies that vehicle with")
-    k.add_argument("--direction", choices=["uplink", "downlink"], default="uplink",
-                   help="with --derive: uplink (the vehicle's states and statuses, the "
-                        "default) or downlink (its trajectories)")
+                   help="write to OUT VEHICLE's own key file, derived from the fleet key in "
+                        "KEYFILE (HMAC-SHA256, docs/protocol.md#keys): its uplink and downlink "
+                        "keys, all `stmpc vehicle --key` needs (no fleet key on the vehicle)")
+    k.add_argument("--direction", choices=["uplink", "downlink"], default=None,
+                   help="with --derive: write instead the one 32-byte key of that direction, "
+                        "the secret a stock MAVLink tool verifies that vehicle's frames with: "
+                        "uplink (its states and statuses) or downlink (its trajectories)")
     k.add_argument("--force", action="store_true",
                    help="replace an existing regular file (never a symbolic link, a device, a "
                         "FIFO, a socket or a directory: those are refused, left as they are)")
     k.add_argument("--verify-key", default=None, metavar="FLEET_KEY",
                    help="instead, write to PATH the controllers' public verify key derived from "
-                        "FLEET_KEY (for record --key; it signs nothing, so it is no secret)")
+                        "FLEET_KEY (for record, gcs and foxglove --key; it signs nothing, so it is "
+                        "no secret)")
     k.set_defaults(func=cmd_keygen)
 
     add_vehicle_parser(sub)

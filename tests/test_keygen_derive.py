@@ -1,8 +1,9 @@
-"""`stmpc keygen --derive VEHICLE KEYFILE OUT` writes the key a stock MAVLink tool verifies
-that vehicle's frames with: a real demo is recorded, and pymavlink (a dialect module stock
-mavgen generates from protocol/stmpc.xml here, its own signature check) verifies every frame
-the recording holds on ``stmpc/auv1/``; with the fleet key itself, or another vehicle's key,
-it verifies none."""
+"""`stmpc keygen --derive VEHICLE KEYFILE OUT --direction D` writes the key a stock MAVLink
+tool verifies that vehicle's frames with: a real demo is recorded, and pymavlink (a dialect
+module stock mavgen generates from protocol/stmpc.xml here, its own signature check) verifies
+every frame the recording holds on ``stmpc/auv1/``; with the fleet key itself, or another
+vehicle's key, it verifies none. Without ``--direction`` it writes the vehicle's own key
+file, the only key a real vehicle process needs."""
 
 from __future__ import annotations
 
@@ -102,7 +103,7 @@ def test_another_vehicles_key_verifies_none(recording: tuple[Path, Path, dict[st
                                             tmp_path: Path) -> None:
     base, fleet_key, summary = recording
     assert _stmpc("keygen", "--derive", "auv2", str(fleet_key), str(tmp_path / "auv2.key"),
-                  cwd=base).returncode == 0
+                  "--direction", "uplink", cwd=base).returncode == 0
     frames = _frames(base / summary["mcap"], "stmpc/auv1/state")
     assert frames
     assert _verified(_stock_dialect(tmp_path), frames, (tmp_path / "auv2.key").read_bytes()) == 0
@@ -124,3 +125,59 @@ def test_bad_derive_arguments_are_one_line_and_exit_2(tmp_path: Path, argv: list
     assert out.stderr.startswith("stmpc: keygen: ") and fragment in out.stderr, out.stderr
     assert (tmp_path / "fleet.key").read_bytes() == fleet
     assert not (tmp_path / "x.key").exists() and not (tmp_path / "y.key").exists()
+
+
+def test_a_vehicle_runs_on_its_own_key_file(tmp_path: Path) -> None:
+    """`keygen --derive VEHICLE FLEET OUT` (no --direction) writes the vehicle's only key: a
+    real vehicle process given that file and no fleet key completes the run with a real
+    controller holding the fleet key, every frame accepted both ways."""
+    from stmpc.protocol import derive_key, load_key
+    from stmpc.protocol.keys import VEHICLE_KEY_TAG, load_vehicle_keys
+    from tests.procs import Nodes
+
+    nodes = Nodes(tmp_path)
+    own = tmp_path / "auv1-vehicle.key"
+    out = _stmpc("keygen", "--derive", "auv1", str(nodes.key), str(own), cwd=tmp_path)
+    assert out.returncode == 0 and out.stderr == "", out.stderr
+    assert own.stat().st_mode & 0o777 == 0o600
+    assert own.read_bytes().startswith(VEHICLE_KEY_TAG.encode())
+    fleet = load_key(str(nodes.key))
+    assert load_vehicle_keys(own, "auv1") == (derive_key(fleet, "auv1", "uplink"),
+                                               derive_key(fleet, "auv1", "downlink"))
+    assert fleet.hex() not in own.read_text()
+    try:
+        v = spawn_vehicle(nodes, own)
+        c = nodes.controller()
+        vr, cr = nodes.report(v), nodes.report(c)
+    finally:
+        nodes.close()
+    assert vr["in_terminal_set"] and vr["accepted"] > 0 and vr["refused"] == {}, vr
+    assert cr["trajectories_sent"] >= vr["accepted"] and cr["refused"] == {}, cr
+
+
+def spawn_vehicle(nodes: Any, key: Path) -> Any:
+    """The vehicle of ``nodes`` with ``key`` as its only key (no fleet key in its argv)."""
+    from stmpc.demo import spawn_node
+
+    child = spawn_node("vehicle", ["vehicle", "--key", str(key), "--listen", nodes.endpoint],
+                       nodes.tmp)
+    nodes.children.append(child)
+    return child
+
+
+@pytest.mark.parametrize(("argv", "fragment"), [
+    (["controller", "--key", "auv1.key"], "one vehicle's key file (stmpc keygen --derive), "
+                                           "not the fleet key: only `stmpc vehicle` takes it"),
+    (["vehicle", "--key", "auv1.key", "--vehicle-id", "auv2"],
+     "auv1.key: the key file of vehicle auv1, not of auv2 (--vehicle-id)"),
+    (["record", "--key", "auv1.key"], "a vehicle signing key, not a verify key"),
+    (["gcs", "--key", "auv1.key"], "a vehicle signing key, not a verify key"),
+])
+def test_a_vehicle_key_file_goes_to_its_vehicle_only(tmp_path: Path, argv: list[str],
+                                                     fragment: str) -> None:
+    assert _stmpc("keygen", "fleet.key", cwd=tmp_path).returncode == 0
+    assert _stmpc("keygen", "--derive", "auv1", "fleet.key", "auv1.key",
+                  cwd=tmp_path).returncode == 0
+    out = _stmpc(*argv, cwd=tmp_path, timeout=60)
+    assert out.returncode == 2 and out.stderr.count("\n") == 1, out.stderr
+    assert out.stderr.startswith(f"stmpc: {argv[0]}: ") and fragment in out.stderr, out.stderr

@@ -22,7 +22,7 @@ __all__ = ["add_vehicle_parser", "vehicle_main"]
 
 def add_vehicle_parser(sub: Any) -> argparse.ArgumentParser:
     v = sub.add_parser("vehicle", help="the vehicle simulator process")
-    add_node_flags(v)
+    add_node_flags(v, vehicle=True)
     v.add_argument("--seed", type=node_seed, default=0, help="disturbance seed")
     v.add_argument("--realtime", action="store_true", help="wall clock instead of lockstep")
     v.add_argument("--lead-ms", type=uint16_ms, default=None,
@@ -72,6 +72,14 @@ def vehicle_main(a: argparse.Namespace) -> int:
     scenario = scenario_arg(a.scenario)
     if a.key is None and not a.unsigned:
         raise CliError("a signing key is required (--key FILE, or --unsigned)")
+    if a.key is not None:  # a vehicle's own key file names its vehicle: this one?
+        from stmpc.protocol.errors import LocalProtocolError
+        from stmpc.protocol.keys import load_vehicle_keys
+
+        try:
+            load_vehicle_keys(a.key, a.vehicle_id)
+        except LocalProtocolError as exc:
+            raise CliError(f"--key: {exc}") from None
     substep_ms = scenario.run.period_ms // scenario.disturbance.substeps
     link = link_from_args(a, scenario)
     # without --lead-ms the lead starts from the link profile and adapts to

@@ -17,8 +17,8 @@ from stmpc.bus.identity import IdentityError, WhoisAnswerer, refuse_duplicate, v
 from stmpc.bus.transport import Keys, TransportOptions, close_quietly, controllers_alive, zenoh_config
 from stmpc.model.link import EmulatedSender
 from stmpc.model.scenario import Scenario
-from stmpc.protocol import Message, Mode, VehicleState, VehicleStatus, derive_key, load_key
-from stmpc.protocol.keys import DOWNLINK, UPLINK
+from stmpc.protocol import Message, Mode, VehicleState, VehicleStatus
+from stmpc.protocol.keys import load_vehicle_keys
 from stmpc.vehicle_sim.runner import VehicleOptions, VehicleReport, VehicleRunner
 
 if TYPE_CHECKING:
@@ -32,15 +32,14 @@ class _Never(Exception):
 
 
 def _keys(opts: VehicleOptions, keys: Keys) -> tuple[bytes | None, bytes | None]:
-    """The vehicle's two keys, derived from the fleet key file and its id: the uplink key it
-    signs with, and the downlink key its trajectories must verify with."""
+    """The vehicle's two keys: the uplink key it signs with, and the downlink key its
+    trajectories must verify with; from its own key file (``stmpc keygen --derive``), or
+    derived from the fleet key file and its id (protocol.keys.load_vehicle_keys)."""
     if opts.unsigned:
         return None, None
     if opts.key_path is None:
         raise SystemExit("vehicle: a signing key is required (--key FILE, or --unsigned)")
-    fleet = load_key(opts.key_path)
-    return (derive_key(fleet, keys.vehicle_id, UPLINK),
-            derive_key(fleet, keys.vehicle_id, DOWNLINK))
+    return load_vehicle_keys(opts.key_path, keys.vehicle_id)
 
 
 def run_vehicle(scenario: Scenario, transport: TransportOptions, keys: Keys,
