@@ -279,7 +279,7 @@ def bridge_forgery(seed: int, work: Path, key: Path, time_scale: float,
                    ) -> dict[str, Any]:
     """One ``bridge_forgery`` run. ``gcs_outs``: more UDP endpoints for the GCS bridge (a
     real ground station); ``on_listening``: each bridge's listening line (the Foxglove
-    server's port, for a real client), before the mission starts."""
+    server's port, for a real client; the mission then starts once that client subscribed)."""
     rng = random.Random(seed)
     codecs = _codecs()
     rx = _GcsReceiver()
@@ -330,7 +330,10 @@ def bridge_forgery(seed: int, work: Path, key: Path, time_scale: float,
     try:
         outs = [x for u in (f"udpout:127.0.0.1:{rx.port}", *gcs_outs) for x in ("--out", u)]
         return _mission(f"bridge_forgery-{seed}", seed, work, key, time_scale, attack,
-                        bridges=[["gcs", *outs], ["foxglove", "--port", "0"]],
+                        # a real client on the Foxglove server: the mission waits for it
+                        # (the server keeps no history)
+                        bridges=[["gcs", *outs], ["foxglove", "--port", "0",
+                                                  *(["--wait-client"] if on_listening else [])]],
                         on_listening=on_listening)
     finally:
         rx.close()
