@@ -18,6 +18,7 @@ at most once per report period, so a flood cannot flood the operator in turn.
 
 from __future__ import annotations
 
+import time
 from collections import Counter
 from typing import Any
 
@@ -55,6 +56,7 @@ class FrameGate:
         self.shown = 0
         self._own: Counter[str] = Counter()  # refused before the judge (too_long)
         self._reported = 0
+        self._wait_ms = [0.0, 0.0]  # receipt -> shown (wall): the longest, the sum
 
     def offer(self, key: str, frame: bytes, log_time_ns: int) -> list[Release]:
         if self.judge is None:
@@ -80,6 +82,10 @@ class FrameGate:
     def _show(self, releases: list[Release]) -> list[Release]:
         out = [r for r in releases if split_refused(r.key) is None and
                not _is_attestation(r.key)]
+        now_ns = time.time_ns()
+        for r in out:
+            wait_ms = max(0.0, (now_ns - r.log_time_ns) / 1e6)
+            self._wait_ms = [max(self._wait_ms[0], wait_ms), self._wait_ms[1] + wait_ms]
         self.shown += len(out)
         return out
 
@@ -102,4 +108,9 @@ class FrameGate:
         return f"refused {total} frames ({reasons})"
 
     def summary(self) -> dict[str, Any]:
-        return {"verified": self.judge is not None, "shown": self.shown, "refused": dict(self.refused)}
+        out: dict[str, Any] = {"verified": self.judge is not None, "shown": self.shown,
+                               "refused": dict(self.refused)}
+        if self.judge is not None and self.shown:  # how long a frame waited for its attestation
+            out["attestation_wait_ms"] = {"max": round(self._wait_ms[0], 1),
+                                          "mean": round(self._wait_ms[1] / self.shown, 1)}
+        return out
