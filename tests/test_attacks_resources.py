@@ -152,10 +152,11 @@ def test_forged_frames_reach_no_operator(tmp_path: Path, key: Path) -> None:
     refused = r["bridge_refused"]
     # every forged frame and attestation either bridge heard was refused (both end with the
     # vehicle; the attacker goes on until the recorder ended)
-    forged = r["forged_sent"] + r["forged_attestations_sent"]
+    forged = r["forged_sent"] + r["forged_attestations_sent"] + 1  # and the big put
     for bridge in ("gcs", "foxglove"):
         assert 0 < sum(refused[bridge].values()) <= forged
         assert refused[bridge].get("bad_attestation", 0) > 0  # the attacker's own Ed25519 key
+        assert refused[bridge].get("too_long") == 1  # the 1 MB put, never copied
     assert r["gcs_statustext"] and r["gcs_statustext"][0].startswith("refused ")
     # MAVProxy: the vehicle's positions, none forged, and the operator told
     lp = [(m.x, m.y) for m in via.of("LOCAL_POSITION_NED")]

@@ -18,7 +18,7 @@ Each gives ``{"runs", "in_terminal_set", "crashes", "failsafe_entries"}`` plus i
 * ``bridge_forgery``: `stmpc gcs` and `stmpc foxglove` with the verify key beside the mission;
   the attacker sends states at (123.4, -123.4), signed with a wrong key and unsigned, every
   third with an attestation signed by an Ed25519 key of its own, on the vehicle's key and on a
-  vehicle that does not exist. ``frames_shown``: forged frames either
+  vehicle that does not exist, and one 1 MB put on the vehicle's state key (``too_long``). ``frames_shown``: forged frames either
   bridge showed (the GCS's LOCAL_POSITION_NED at x = 123.4 as a stock pymavlink receiver
   got them, plus the Foxglove bridge's messages for the fake vehicle); ``bridge_refused``:
   what the two bridges counted as refused.
@@ -53,6 +53,7 @@ BIG_PUT_BYTES = 100 * 1024 * 1024
 BIG_PUTS = 6
 TOKENS = 10_000
 FORGED_XY = (123.4, -123.4)
+BRIDGE_BIG_PUT_BYTES = 1_000_000  # under the nodes' 1 MiB cap on a Zenoh message
 
 
 def _peak_rss_mb(pid: int) -> float:
@@ -298,6 +299,7 @@ def bridge_forgery(seed: int, work: Path, key: Path, time_scale: float,
                        for v in vids]
         fake_controller = Attester(rng.randbytes(32))  # its own Ed25519 key, not the fleet's
         sent = [0, 0]  # frames, attestations
+        pubs[0].put(bytes(BRIDGE_BIG_PUT_BYTES))  # one payload no frame can be: never copied
 
         def forge() -> None:
             n = sent[0]

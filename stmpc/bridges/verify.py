@@ -1,8 +1,8 @@
 """What a bridge may show: only frames a controller attested; the rest are refused and counted.
 
 Rule: a bridge holds no key that signs. ``--key VERIFY_KEY`` is a controller's public key
-(``stmpc keygen --verify-key``), the same file `stmpc record --key` takes, and a 32-byte
-signing key is refused the same way. The decision is the recorder's own
+(``stmpc keygen --verify-key``), the same file `stmpc record --key` takes, and a signing key
+(the fleet key, a derived key, a vehicle's key file) is refused the same way. The decision is the recorder's own
 (:class:`logs.verdict.Judge`): a controller attests, on ``stmpc/<v>/attest``, every trajectory
 it signed and every state and status it verified (signature, replay window, the scenario's
 ranges: :mod:`protocol.attest`), so the vehicle's states are judged as the trajectories are. A
