@@ -11,12 +11,13 @@ nothing there, the promise (eq. 24) was made for another instant, so none is cla
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import replace
 
 from stmpc.controller.policies import TriggerContext, TriggerDecision, TriggerPolicy
 from stmpc.model.tdma import snap_interval
 
-__all__ = ["SlotPolicy"]
+__all__ = ["GrantPolicy", "SlotPolicy"]
 
 
 class SlotPolicy:
@@ -44,6 +45,45 @@ class SlotPolicy:
             return replace(d, send_samples=send)
         self.snapped += 1
         kept = [c for c in d.certified if c[0] == m]
+        if kept:
+            self.kept += 1
+            return replace(d, interval_samples=m, promise=kept[0][1],
+                           switch_sample=kept[0][2], send_samples=send)
+        return replace(d, interval_samples=m, promise=None, send_samples=send)
+
+
+class GrantPolicy:
+    """A trigger policy on a demand-assigned channel (``model.dtdma``): no cycle to snap to.
+    The interval is at least ``min_samples`` (the shortest lead a grant gives: the next
+    request is measured no earlier than this plan's start) and at most ``samples_cap`` less
+    the current lead (one broadcast carries the plan and the lead past it); the plan sent covers the interval and ``lead_samples`` past
+    it where a broadcast carries that. The promise rule is :class:`SlotPolicy`'s."""
+
+    def __init__(self, inner: TriggerPolicy, min_samples: int, lead_samples: int,
+                 samples_cap: int, current_lead: Callable[[], int] = lambda: 0) -> None:
+        self.inner = inner
+        self.name = inner.name
+        self.dual_mode = inner.dual_mode
+        self.tracks = bool(getattr(inner, "tracks", False))
+        self.min_samples = max(1, min_samples)
+        self.lead_samples = lead_samples
+        self.samples_cap = samples_cap
+        # the lead of the request being answered, in samples: the controller sends that many
+        # inputs past the interval, so the interval leaves room for them in one broadcast
+        self.current_lead = current_lead
+        self.snapped = 0
+        self.kept = 0
+
+    def decide(self, ctx: TriggerContext) -> TriggerDecision:
+        d = self.inner.decide(ctx)
+        room = max(1, self.samples_cap - self.current_lead())
+        m = min(max(d.interval_samples, self.min_samples), room)
+        send = min(max(d.send_samples, m + self.lead_samples), self.samples_cap)
+        if m == d.interval_samples:
+            return replace(d, send_samples=send)
+        self.snapped += 1
+        # a shorter interval the rule certified keeps its promise; a longer one has none
+        kept = [c for c in d.certified if c[0] == m] if m < d.interval_samples else []
         if kept:
             self.kept += 1
             return replace(d, interval_samples=m, promise=kept[0][1],

@@ -20,8 +20,13 @@ Presets (slot, guard, frame limit) after real modems and their practice:
   on the air) at 300 m (0.2 s of travel), 0.2 s guard; three uplink slots (a 4 s cycle).
 - ``short-10k``: 0.2 s slots of <= 128 B (a 10 kbit/s class short-range modem: 0.1 s on the
   air, 45 m of travel, 0.05 s guard); four uplink slots (a 1 s cycle: one sample).
-- ``whoi-fsk-32``: 4 s slots of one 32 B frame (Micro-Modem FH-FSK, 80 bit/s): too small for
-  a signed stmpc state (53 B); listed because it is what the thinnest modems carry.
+- ``whoi-fsk-32``: 4 s slots of one 32 B frame (a Micro-Modem FH-FSK class, 100 bit/s): too
+  small for a signed stmpc state (53 B); listed because it is what the thinnest modems carry.
+
+Bit rates (``bit_rate_bps``, used by the demand-assigned MAC of ``model.dtdma``): goby-10s
+128 bit/s (a 128 B frame is 8 s on the air), whoi-psk-1s 5.4 kbit/s, short-10k 10 kbit/s,
+whoi-fsk-32 100 bit/s; what a slot holds beyond a full frame's airtime, travel and guard is
+the modem's per-packet overhead (``acquisition_s``: 0.33, 0.22, 0.018, 0.27 s).
 
 Timing rules that follow (``snap_interval``): a request sent in uplink slot j of a cycle is
 answered in that cycle's downlink slot, so a plan can start (and the next trigger t_{n+1} can
@@ -50,12 +55,27 @@ class TdmaProfile:
     frames_per_slot: int = 1  # MAVLink frames per slot (packed into the modem frame)
     delay_s: float = 0.0  # propagation, one way
     uplink_slots: int = 1  # per cycle, then one downlink slot
+    bit_rate_bps: float = 0.0  # the modem's rate; 0: a full frame fills the slot exactly
 
     def __post_init__(self) -> None:
         if self.slot_s <= 0 or self.guard_s < 0 or self.frame_bytes <= 0:
             raise ValueError("slot_s > 0, guard_s >= 0 and frame_bytes > 0 are required")
         if self.delay_s + self.guard_s >= self.slot_s:
             raise ValueError("a slot must outlast its propagation delay and guard time")
+        if self.bit_rate_bps < 0 or self.acquisition_s < -1e-9:
+            raise ValueError("a full frame's airtime, travel and guard must fit a slot")
+
+    @property
+    def rate_bps(self) -> float:
+        if self.bit_rate_bps:
+            return self.bit_rate_bps
+        return 8.0 * self.frame_bytes / (self.slot_s - self.delay_s - self.guard_s)
+
+    @property
+    def acquisition_s(self) -> float:
+        """What the slot holds beyond a full frame's airtime, travel and guard: the modem's
+        per-packet overhead (detection, preamble), paid by every transmission."""
+        return self.slot_s - self.guard_s - self.delay_s - 8.0 * self.frame_bytes / self.rate_bps
 
     @property
     def cycle_s(self) -> float:
@@ -68,13 +88,16 @@ class TdmaProfile:
 
 PRESETS: dict[str, TdmaProfile] = {
     "goby-10s": TdmaProfile("goby-10s", slot_s=10.0, guard_s=1.0, frame_bytes=128,
-                            frames_per_slot=2, delay_s=0.67, uplink_slots=1),
+                            frames_per_slot=2, delay_s=0.67, uplink_slots=1, bit_rate_bps=128.0),
     "whoi-psk-1s": TdmaProfile("whoi-psk-1s", slot_s=1.0, guard_s=0.2, frame_bytes=256,
-                               frames_per_slot=4, delay_s=0.2, uplink_slots=3),
+                               frames_per_slot=4, delay_s=0.2, uplink_slots=3,
+                               bit_rate_bps=5400.0),
     "short-10k": TdmaProfile("short-10k", slot_s=0.2, guard_s=0.05, frame_bytes=128,
-                             frames_per_slot=2, delay_s=0.03, uplink_slots=4),
+                             frames_per_slot=2, delay_s=0.03, uplink_slots=4,
+                             bit_rate_bps=10_000.0),
     "whoi-fsk-32": TdmaProfile("whoi-fsk-32", slot_s=4.0, guard_s=0.5, frame_bytes=32,
-                               frames_per_slot=1, delay_s=0.67, uplink_slots=1),
+                               frames_per_slot=1, delay_s=0.67, uplink_slots=1,
+                               bit_rate_bps=100.0),
 }
 
 

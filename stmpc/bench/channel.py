@@ -19,6 +19,7 @@ principle; the first failure is where it stops, and the JSON says which N failed
 
 from __future__ import annotations
 
+import copy
 import math
 import os
 import time
@@ -26,19 +27,27 @@ from dataclasses import replace
 from typing import Any
 
 from stmpc.controller.controller import Controller
+from stmpc.controller.ocp import Ocp
 from stmpc.controller.fleet import set_lead
 from stmpc.controller.policies import make_policy
-from stmpc.controller.slots import SlotPolicy
+from stmpc.controller.slots import GrantPolicy, SlotPolicy
+from stmpc.model.dtdma import DemandChannel, max_part_samples, min_lead_s, occupancy_s
 from stmpc.model.scenario import Scenario
-from stmpc.model.tdma import PRESETS, TdmaChannel, TdmaProfile, max_samples
-from stmpc.protocol import Codec, ContentLimits, InputTrajectory, VehicleState, derive_key
+from stmpc.model.tdma import BYTES_PER_SAMPLE, PRESETS, TdmaChannel, TdmaProfile, max_samples
+from stmpc.protocol import (Codec, ContentLimits, InputTrajectory, VehicleState, VehicleStatus,
+                            derive_key, wire_size)
+from stmpc.protocol.broadcast import NO_GRANT, PART_BYTES, unpack_broadcast
+from stmpc.protocol.errors import RemoteProtocolError
+from stmpc.protocol.wire import CRC_LEN, HEADER_LEN, LAYOUTS, SIGNATURE_LEN
 from stmpc.simulate import check_sub_bounds, plan_desync
 from stmpc.vehicle_sim.vehicle import Vehicle
 
-__all__ = ["DEFAULT_PRESET", "POLICIES", "run_channel_bench", "run_shared_channel"]
+__all__ = ["DEFAULT_PRESET", "MACS", "POLICIES", "brief", "run_channel_bench",
+           "run_demand_channel", "run_shared_channel"]
 
 DEFAULT_PRESET = "whoi-psk-1s"
 POLICIES = ("tube", "structured", "periodic", "fixed")
+MACS = ("tdma", "dtdma")
 
 
 def run_shared_channel(scenario: Scenario, policy: str, seeds: list[int],
@@ -82,6 +91,7 @@ def run_shared_channel(scenario: Scenario, policy: str, seeds: list[int],
     unreserved = 0
     pending: list[tuple[float, int, int, bytes]] = []
     started = [False] * n
+    sent_bytes = [0] * n  # per vehicle, both ways: its frames and the frames to it
     g = 0
     while not all(v.done for v in vehicles):
         now = g * tick
@@ -91,6 +101,7 @@ def run_shared_channel(scenario: Scenario, policy: str, seeds: list[int],
             if arrival > now + 1e-9:
                 keep.append((arrival, owner, dest, frame))
                 continue
+            sent_bytes[owner if dest < 0 else dest] += len(frame)
             if dest < 0:  # at the controller, from vehicle `owner`
                 msg = ccodecs[owner].decode(frame)
                 if not isinstance(msg, VehicleState):
@@ -132,19 +143,214 @@ def run_shared_channel(scenario: Scenario, policy: str, seeds: list[int],
                 channel.send(i, vcodecs[i].encode(msg), key=key)
         pending += channel.advance(now)
         g += 1
-    runs = []
-    for v, c in zip(vehicles, controllers, strict=True):
-        checked, exceeded = check_sub_bounds(scenario, v.history, c.bounds_sub,
-                                             c.lead_bounds_sub, late_starts=v.late_starts)
-        runs.append({"in_terminal_set": bool(scenario.in_terminal_set(v.history.states[v.k])),
-                     "late": v.late, "dry_samples": v.dry_samples,
-                     "plan_desyncs": desyncs[len(runs)],
-                     "bound_checks": checked, "bound_exceedances": exceeded,
-                     "eq24_checks": c.lyapunov_checks, "eq24_violations": c.lyapunov_violations})
-    return {"runs": runs, "dropped": channel.dropped, "superseded": channel.superseded,
+    runs = _runs(scenario, vehicles, controllers, desyncs)
+    return {"runs": runs, "sent_bytes": sent_bytes, "dropped": channel.dropped,
+            "superseded": channel.superseded,
             "slots_used": channel.slots_used,
             "carried_bytes": channel.carried_bytes, "cycle_s": cycle, "unreserved": unreserved,
             "snapped": sum(c.policy.snapped for c in controllers)}
+
+
+def run_demand_channel(scenario: Scenario, policy: str, seeds: list[int],
+                       profile: TdmaProfile, mac_seed: int = 0) -> dict[str, Any]:
+    """N = len(seeds) vehicles on one demand-assigned channel (``model.dtdma``).
+
+    Vehicle i begins at i TDMA cycles of the preset (one START a cycle, as on fixed TDMA: a
+    fleet launched in turn) and sends its START in a slot booked for it at launch; the master
+    answers in the first broadcast to come and, with every answer, grants the vehicle's next
+    uplink: the latest slot whose broadcast is heard by t_{n+1}, one already booked first (else
+    an earlier trigger, else a later one the plan still covers, else the earliest slot at the
+    plan's end: a late answer; failing all, the request waits for a contention slot). The
+    vehicle reads its grant in its part of the broadcast and asks that many whole samples
+    before t_{n+1}. Every policy's interval is at least the shortest lead a grant gives
+    (:class:`controller.slots.GrantPolicy`), ``periodic`` included."""
+    n = len(seeds)
+    period_s = scenario.dt
+    period_ms = scenario.run.period_ms
+    tick = period_s / scenario.disturbance.substeps
+    up_bytes = _max_frame(VehicleState)
+    lead_min = max(1, math.ceil(min_lead_s(profile, up_bytes) / period_s - 1e-9))
+    cap = min(max_part_samples(profile), scenario.ocp.horizon_samples)
+    status_bytes = _max_frame(VehicleStatus)
+    # a contention slot every 5 of its lengths at most (<= 20 % of the medium), whole samples
+    every = math.ceil(5 * occupancy_s(profile, status_bytes) / period_s - 1e-9) * period_s
+    launch_ms = round(profile.cycle_s * 1000)  # one START a TDMA cycle, as on fixed TDMA
+    start_lead_ms = (lead_min + 1) * period_ms
+    sub_ms = period_ms // scenario.disturbance.substeps
+    # vehicle i joins after contention slot i, on the substep grid
+    join_ms = -(-round(occupancy_s(profile, status_bytes) * 1000) // sub_ms) * sub_ms
+    fleet_key = os.urandom(32)
+    limits = ContentLimits.from_limits(scenario.limits, scenario.ocp.horizon_samples)
+    epoch = time.time()  # signing stamps: this run's epoch plus simulated time
+    sim = [0.0]
+
+    def clock() -> float:
+        return epoch + sim[0]
+
+    vehicles, controllers, vcodecs, ccodecs, offsets_ms = [], [], [], [], []
+    for i, seed in enumerate(seeds):
+        vehicles.append(Vehicle(scenario, seed, lead_ms=start_lead_ms, slotted=True))
+        pol = GrantPolicy(make_policy(policy, scenario), lead_min, lead_min + 2, cap)
+        controllers.append(Controller(scenario, pol, lead_ms=start_lead_ms,
+                                      ocp=copy.copy(_ocp(scenario))))
+        pol.current_lead = lambda c=controllers[-1]: c.min_interval
+        up = derive_key(fleet_key, f"auv{i + 1}", "uplink")
+        down = derive_key(fleet_key, f"auv{i + 1}", "downlink")
+        vcodecs.append(Codec(system_id=i % 250 + 1, key=up, verify_key=down, clock=clock,
+                             limits=limits))
+        ccodecs.append(Codec(system_id=255, key=down, verify_key=up, clock=clock,
+                             limits=limits))
+        offsets_ms.append(i * launch_ms + join_ms)
+
+    def encode(i: int, msg: object, t_s: float) -> bytes:
+        sim[0] = t_s
+        return ccodecs[i].encode(msg)  # type: ignore[arg-type]
+
+    channel = DemandChannel(profile, n, encode, up_bytes, every, status_bytes,
+                            seed=mac_seed)
+    for i in range(n):
+        channel.join(i, offsets_ms[i] / 1000)
+    desyncs = [0] * n
+    refused = [0]
+    unreserved = [0]
+    by_tag: dict[int, list[int]] = {}
+    for i in range(n):
+        by_tag.setdefault(i % 250 + 1, []).append(i)
+
+    def heard(arrival: float, owner: int, dest: int, data: bytes) -> None:
+        sim[0] = arrival
+        if dest == -1:  # the master hears vehicle `owner`
+            try:
+                msg = ccodecs[owner].decode(data)
+            except RemoteProtocolError:
+                refused[0] += 1
+                return
+            if not isinstance(msg, VehicleState):
+                return
+            set_lead(controllers[owner], msg.lead_ms)
+            reply = controllers[owner].on_state(msg)
+            if reply is None:
+                return
+            reply = replace(reply, target_system=owner % 250 + 1, run_id=msg.run_id,
+                            request_id=msg.request_id)
+            if reply.count:
+                reply = _grant(channel, owner, reply, offsets_ms[owner], period_ms,
+                               unreserved)
+            channel.answer(owner, reply, part_bytes_of(reply), arrival)
+            return
+        try:
+            parts = unpack_broadcast(data)
+        except RemoteProtocolError:
+            refused[0] += 1
+            return
+        for part in parts:
+            for i in by_tag.get(part.tag, []):
+                try:
+                    traj = vcodecs[i].decode(part.frame)
+                except RemoteProtocolError:
+                    refused[0] += 1
+                    continue
+                if not isinstance(traj, InputTrajectory) or not vehicles[i].receive(traj):
+                    continue
+                desyncs[i] += int(plan_desync(vehicles[i], controllers[i], traj) > 1e-9)
+                if part.grant != NO_GRANT:  # ask the whole samples before t_{n+1} it names
+                    vehicles[i].lead_ms = -(-part.grant * 10 // period_ms) * period_ms
+
+    started = [False] * n
+    left = [False] * n
+    g = 0
+    while not all(v.done for v in vehicles):
+        now = g * tick
+        now_ms = round(now * 1000)
+        channel.advance(now, heard)
+        sim[0] = now
+        for i, v in enumerate(vehicles):
+            if v.done and not left[i]:
+                left[i] = True
+                channel.leave(i)
+            if v.done or now_ms < offsets_ms[i]:
+                continue
+            out = [] if started[i] else v.begin()
+            started[i] = True
+            out += v.substep()
+            for msg in out:
+                # latest-value queues: a newer state or status replaces the one still queued
+                key = "state" if isinstance(msg, VehicleState) else "status"
+                channel.send(i, vcodecs[i].encode(msg), key=key)
+        g += 1
+    runs = _runs(scenario, vehicles, controllers, desyncs)
+    return {"runs": runs, "sent_bytes": channel.sent_bytes, "dropped": channel.dropped,
+            "refused": refused[0], "collisions": channel.collisions,
+            "contention_frames": channel.contention_frames, "broadcasts": channel.broadcasts,
+            "parts": channel.parts, "grants_unused": channel.grants_unused,
+            "overflowed": channel.overflowed, "unreserved": unreserved[0],
+            "late_grants": channel.late_grants, "contention_taken": channel.contention_taken,
+            "airtime_used_s": channel.airtime_used_s, "lead_min_samples": lead_min,
+            "samples_cap": cap, "contention_every_s": every,
+            "snapped": sum(c.policy.snapped for c in controllers)}
+
+
+_OCPS: dict[int, tuple[Scenario, Ocp]] = {}
+
+
+def _ocp(scenario: Scenario) -> Ocp:
+    """One built OCP per scenario, shared by the controllers of every run (each holds a
+    copy with its own warm start, as the fleet controller's do: its CasADi functions are
+    built once; one thread calls them)."""
+    key = id(scenario)
+    if key not in _OCPS or _OCPS[key][0] is not scenario:
+        _OCPS.clear()
+        _OCPS[key] = (scenario, Ocp(scenario))
+    return _OCPS[key][1]
+
+
+def _max_frame(kind: type) -> int:
+    """The largest signed frame of a message kind."""
+    lay = next(lay for lay in LAYOUTS.values() if lay.kind is kind)
+    return HEADER_LEN + lay.max_len + CRC_LEN + SIGNATURE_LEN
+
+
+def part_bytes_of(msg: InputTrajectory) -> int:
+    return wire_size(msg, signed=True) - HEADER_LEN - CRC_LEN - SIGNATURE_LEN + PART_BYTES
+
+
+def _grant(channel: DemandChannel, i: int, reply: InputTrajectory, offset_ms: int,
+           period_ms: int, unreserved: list[int]) -> InputTrajectory:
+    """Grant vehicle i's next uplink for ``reply``'s next trigger; move t_{n+1} to the
+    nearest instant a grant exists for if need be (earlier first, then later while the plan
+    covers it). The answer is booked at its own size plus 2 samples."""
+    need = part_bytes_of(reply) + 2 * BYTES_PER_SAMPLE
+    start, wanted = reply.start_ms, reply.next_trigger_ms
+    end = start + reply.count * reply.period_ms
+    order = list(range(wanted, start, -period_ms)) + \
+        list(range(wanted + period_ms, end + 1, period_ms))
+    for due in order:
+        # any lead that leaves the request after this plan's start (the vehicle tracks it)
+        us = channel.grant(i, (offset_ms + due) / 1000, need, (offset_ms + start) / 1000,
+                           math.inf, period_ms / 1000)
+        if us is not None:
+            if due != wanted:
+                reply = replace(reply, next_trigger_ms=due)
+            return reply
+    # none by any trigger the plan covers: the earliest slot, at the plan's end (a late answer)
+    if channel.grant_late(i, (offset_ms + end) / 1000, need, (offset_ms + start) / 1000) \
+            is not None:
+        return replace(reply, next_trigger_ms=end)
+    unreserved[0] += 1
+    return reply
+
+
+def _runs(scenario: Scenario, vehicles: list[Vehicle], controllers: list[Controller],
+          desyncs: list[int]) -> list[dict[str, Any]]:
+    runs = []
+    for v, c, d in zip(vehicles, controllers, desyncs, strict=True):
+        checked, exceeded = check_sub_bounds(scenario, v.history, c.bounds_sub,
+                                             c.lead_bounds_sub, late_starts=v.late_starts)
+        runs.append({"in_terminal_set": bool(scenario.in_terminal_set(v.history.states[v.k])),
+                     "late": v.late, "dry_samples": v.dry_samples, "plan_desyncs": d,
+                     "bound_checks": checked, "bound_exceedances": exceeded,
+                     "eq24_checks": c.lyapunov_checks, "eq24_violations": c.lyapunov_violations})
+    return runs
 
 
 def _reserve(channel: TdmaChannel, i: int, reply: InputTrajectory, offset_ms: int,
@@ -172,46 +378,99 @@ def _reserve(channel: TdmaChannel, i: int, reply: InputTrajectory, offset_ms: in
 
 
 def _carried(scenario: Scenario, policy: str, profile: TdmaProfile, draws: int,
-             max_vehicles: int) -> dict[str, Any]:
+             max_vehicles: int, mac: str = "tdma") -> dict[str, Any]:
+    """The largest N carried (every vehicle in xi_f and 0 dry samples in every trial at N),
+    trying N = 1, 2, ... up to the first N not carried. Bits per vehicle-mission (both ways,
+    every transmission) over the trials at the largest N carried (N = 1 if none); dry samples
+    and vehicles in xi_f of the trial that failed (of the last trial where none failed)."""
+    run = run_shared_channel if mac == "tdma" else run_demand_channel
     best = 0
     failed_at = None
     checks = {"bound_checks": 0, "bound_exceedances": 0, "eq24_checks": 0,
               "eq24_violations": 0, "late_plans": 0,
               "plan_desyncs": 0}  # over every run made for this policy
+    bits: list[int] = []
+    last: list[dict[str, Any]] = []
     for n in range(1, max_vehicles + 1):
         trials = math.ceil(draws / n)
         ok = True
+        at_n: list[int] = []
         for r in range(trials):
-            res = run_shared_channel(scenario, policy, list(range(r * n, (r + 1) * n)), profile)
-            for run in res["runs"]:
+            res = run(scenario, policy, list(range(r * n, (r + 1) * n)), profile)
+            for one in res["runs"]:
                 for key in checks:
-                    checks[key] += run["late" if key == "late_plans" else key]
+                    checks[key] += one["late" if key == "late_plans" else key]
+            at_n += [8 * b for b in res["sent_bytes"]]
+            last = res["runs"]
             # carried: in xi_f at the end, and never out of plan on the way (a vehicle that
             # sat in failsafe for want of a slot was not carried, even if it got there)
-            if not all(run["in_terminal_set"] and run["dry_samples"] == 0
-                       for run in res["runs"]):
+            if not all(one["in_terminal_set"] and one["dry_samples"] == 0
+                       for one in res["runs"]):
                 ok = False
                 break
+        if ok or n == 1:
+            bits = at_n
         if not ok:
             failed_at = n
             break
         best = n
-    return {"vehicles_carried": best, "first_failure_at": failed_at, **checks}
+    out = {"vehicles_carried": best,
+           "bits_per_vehicle_mission": round(sum(bits) / len(bits)) if bits else 0,
+           "dry_samples": sum(one["dry_samples"] for one in last),
+           "in_terminal_set": sum(one["in_terminal_set"] for one in last),
+           "first_failure_at": failed_at, **checks}
+    if best == 0:
+        one = last[0]
+        out["reason"] = (f"N = 1 is not carried: {'in' if one['in_terminal_set'] else 'not in'}"
+                         f" xi_f at the end, {one['dry_samples']} dry samples, "
+                         f"{one['late']} late plans")
+    return out
+
+
+def _infeasible(profile: TdmaProfile, mac: str, horizon: int) -> str | None:
+    """Why no vehicle can be carried on this preset at all, or None."""
+    state = _max_frame(VehicleState)
+    if state > profile.frame_bytes:
+        return (f"the largest signed state ({state} B) does not fit one "
+                f"{profile.frame_bytes} B frame")
+    if mac == "tdma":
+        return None
+    cap = min(max_part_samples(profile), horizon)
+    if cap < 1:
+        return f"no plan sample fits one {profile.frame_bytes} B broadcast"
+    return None
+
+
+JSON_KEYS = ("vehicles_carried", "bits_per_vehicle_mission", "dry_samples", "in_terminal_set")
 
 
 def run_channel_bench(scenario: Scenario, preset: str | None = None, seeds: int = 20,
                       max_vehicles: int = 32,
                       policies: tuple[str, ...] = POLICIES,
-                      progress: Any = None) -> dict[str, Any]:
+                      progress: Any = None, mac: str = "tdma") -> dict[str, Any]:
     name = preset or DEFAULT_PRESET
     if name not in PRESETS:
         raise ValueError(f"unknown TDMA preset {name!r} (known: {', '.join(PRESETS)})")
+    if mac not in MACS:
+        raise ValueError(f"unknown MAC {mac!r} (known: {', '.join(MACS)})")
     profile = PRESETS[name]
     out: dict[str, Any] = {}
+    why = _infeasible(profile, mac, scenario.ocp.horizon_samples)
     for p in policies:
-        r = _carried(scenario, p, profile, seeds, max_vehicles)
+        if why is not None:
+            r: dict[str, Any] = {"vehicles_carried": 0, "bits_per_vehicle_mission": 0,
+                                 "dry_samples": 0, "in_terminal_set": 0, "reason": why}
+        else:
+            r = _carried(scenario, p, profile, seeds, max_vehicles, mac)
         if progress is not None:
-            progress(f"channel {name}: {p}: {r['vehicles_carried']} vehicles carried "
-                     f"(first failure at N = {r['first_failure_at']})")
-        out[p] = {k: v for k, v in r.items() if k != "first_failure_at"}
-    return {"preset": name, "scenario": scenario.name, "policies": out}
+            progress(f"channel {name} {mac} {scenario.name}: {p}: {r['vehicles_carried']} "
+                     f"vehicles carried (first failure at N = {r.get('first_failure_at')})")
+        out[p] = r
+    return {"preset": name, "scenario": scenario.name, "mac": mac, "policies": out}
+
+
+def brief(result: dict[str, Any]) -> dict[str, Any]:
+    """The --json form: per policy the four figures (and the reason when none is carried)."""
+    return {**result, "policies": {
+        p: {k: r[k] for k in (*JSON_KEYS, "reason") if k in r}
+        for p, r in result["policies"].items()}}

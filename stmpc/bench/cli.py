@@ -107,24 +107,55 @@ def _fleet(a: argparse.Namespace) -> int:
 
 
 def _channel(a: argparse.Namespace) -> int:
-    from stmpc.bench.channel import POLICIES, run_channel_bench
+    from stmpc.bench.channel import DEFAULT_PRESET, POLICIES, brief, run_channel_bench
 
-    with bar(len(POLICIES), "bench channel", unit="policy") as b:
-        out = run_channel_bench(scenario_arg(a.scenario), preset=a.preset, seeds=a.seeds,
-                                max_vehicles=a.max_vehicles, progress=stepper(b))
-    return _emit(out, a.json)
+    from stmpc.controller.cli import policies_arg
+
+    presets = sorted(TDMA_PRESETS) if a.preset == "all" else [a.preset or DEFAULT_PRESET]
+    scenarios = list(CHANNEL_SCENARIOS) if a.scenario == "all" else [a.scenario]
+    policies = tuple(policies_arg(a.policy)) if a.policy else POLICIES
+    rows = []
+    with bar(len(presets) * len(scenarios) * len(policies), "bench channel",
+             unit="policy") as b:
+        for preset in presets:
+            for name in scenarios:
+                out = run_channel_bench(scenario_arg(name), preset=preset, seeds=a.seeds,
+                                        max_vehicles=a.max_vehicles, progress=stepper(b),
+                                        mac=a.mac, policies=policies)
+                rows.append(brief(out) if a.json else out)
+    one = a.preset != "all" and a.scenario != "all"
+    if a.json:
+        sys.stdout.write(json.dumps(rows[0] if one else rows) + "\n")
+        sys.stdout.flush()
+        return 0
+    return _emit(rows[0] if one else {"rows": rows}, False)
+
+
+CHANNEL_SCENARIOS = ("seed", "current", "rotating", "gusty")
+
+
+def _channel_scenario(text: str) -> str:
+    return text if text == "all" else scenario_name(text)
+
+
+def _channel_preset(text: str) -> str:
+    if text != "all" and text not in TDMA_PRESETS:
+        raise argparse.ArgumentTypeError(
+            f"unknown TDMA preset {text!r} (known: all, {', '.join(sorted(TDMA_PRESETS))})")
+    return text
 
 
 def add_bench_parser(sub: Any) -> None:
     b = sub.add_parser("bench", help="benchmarks (print figures, never assert)")
     benches = b.add_subparsers(dest="bench", required=True, metavar="NAME")
 
-    def bench(name: str, help_: str, func: Any, *, scenario: bool = True) -> argparse.ArgumentParser:
+    def bench(name: str, help_: str, func: Any, *, scenario: bool = True,
+              scenario_help: str = "scenario: a preset name (seed, current, ...) or a TOML "
+                                   "file (model/scenarios)",
+              scenario_type: Any = scenario_name) -> argparse.ArgumentParser:
         p = benches.add_parser(name, help=help_)
         if scenario:
-            p.add_argument("--scenario", default="seed", type=scenario_name,
-                           help="scenario: a preset name (seed, current, ...) or a TOML file "
-                                "(model/scenarios)")
+            p.add_argument("--scenario", default="seed", type=scenario_type, help=scenario_help)
         p.add_argument("--json", action="store_true", help="print one JSON object")
         p.set_defaults(func=func)
         return p
@@ -196,12 +227,21 @@ def add_bench_parser(sub: Any) -> None:
     p.add_argument("--no-departure", action="store_true",
                    help="--overload: nobody leaves")
 
-    p = bench("channel", "vehicles one TDMA acoustic channel carries to xi_f", _channel)
+    p = bench("channel", "vehicles one acoustic channel carries to xi_f", _channel,
+              scenario_help="scenario: a preset name or a TOML file, or `all` (seed, current, "
+                            "rotating, gusty: a JSON list)", scenario_type=_channel_scenario)
     # a fleet on one acoustic channel is at sea: a steady current each vehicle estimates
     # (the seed's worst-case random disturbance and the rotating/gusty currents: --scenario)
     p.set_defaults(scenario="current")
-    p.add_argument("--preset", default=None, choices=sorted(TDMA_PRESETS),
-                   help="a TDMA preset (model.tdma.PRESETS; default whoi-psk-1s)")
+    p.add_argument("--preset", default=None, type=_channel_preset,
+                   help="a TDMA preset (model.tdma.PRESETS; default whoi-psk-1s), or `all` "
+                        "(a JSON list)")
+    p.add_argument("--policy", default=None, type=policy_list,
+                   help="trigger policies, a comma list (default: tube, structured, periodic, "
+                        "fixed)")
+    p.add_argument("--mac", default="tdma", choices=("tdma", "dtdma"),
+                   help="tdma: fixed cycles (the baseline); dtdma: demand-assigned, the shore "
+                        "grants slots at trigger times (model.dtdma)")
     p.add_argument("--seeds", type=positive_int, default=20,
                    help="disturbance seeds per fleet size")
     p.add_argument("--max-vehicles", type=positive_int, default=32,
