@@ -299,13 +299,23 @@ class DemandChannel:
         self.late_grants += 1
         return us
 
-    def join(self, vehicle: int, at_s: float) -> float:
-        """Book the slot a vehicle joins in (its START): the first free one from ``at_s``
-        (the master launches the fleet, so it knows when each vehicle begins). Returns its
-        start."""
+    def join(self, vehicle: int, at_s: float, due_s: float, part_bytes: int) -> float:
+        """Book the slot a vehicle joins in (its START: the master launches the fleet, so it
+        knows when each vehicle begins), the first free one from ``at_s``, and a place for its
+        answer in a broadcast after it, heard by ``due_s`` where the medium allows. Returns the
+        slot's start."""
         up = occupancy_s(self.profile, self.up_bytes)
         us = self._earliest_fit(up, at_s)
-        g = _Grant(us, us + up, vehicle, None, math.nan)
+        b = next((b for b in self.bookings if isinstance(b, _Broadcast)
+                  and b.start >= us + up - _EPS and self._arrival_full(b.start) <= due_s + _EPS
+                  and b.booked + part_bytes <= self.profile.frame_bytes), None)
+        if b is None:
+            bs = self._earliest_fit(self._full(), us + up)
+            b = _Broadcast(bs, bs + self._full(), CONTAINER_BYTES)
+            self._book(b)
+        b.members[vehicle] = part_bytes
+        b.booked += part_bytes
+        g = _Grant(us, us + up, vehicle, b, math.nan)
         self._book(g)
         self.grants[vehicle] = g
         return us

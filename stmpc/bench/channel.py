@@ -33,7 +33,8 @@ from stmpc.controller.policies import make_policy
 from stmpc.controller.slots import GrantPolicy, SlotPolicy
 from stmpc.model.dtdma import DemandChannel, max_part_samples, min_lead_s, occupancy_s
 from stmpc.model.scenario import Scenario
-from stmpc.model.tdma import BYTES_PER_SAMPLE, PRESETS, TdmaChannel, TdmaProfile, max_samples
+from stmpc.model.tdma import (BYTES_PER_SAMPLE, PRESETS, TRAJECTORY_FRAME_BYTES, TdmaChannel,
+                             TdmaProfile, max_samples)
 from stmpc.protocol import (Codec, ContentLimits, InputTrajectory, VehicleState, VehicleStatus,
                             derive_key, wire_size)
 from stmpc.protocol.broadcast import NO_GRANT, PART_BYTES, unpack_broadcast
@@ -159,8 +160,8 @@ def run_demand_channel(scenario: Scenario, policy: str, seeds: list[int],
     fleet launched in turn) and sends its START in a slot booked for it at launch; the master
     answers in the first broadcast to come and, with every answer, grants the vehicle's next
     uplink: the latest slot whose broadcast is heard by t_{n+1}, one already booked first (else
-    an earlier trigger, else a later one the plan still covers, else the earliest slot at the
-    plan's end: a late answer; failing all, the request waits for a contention slot). The
+    an earlier trigger, never a later one, else the earliest slot at the plan's end: a late
+    answer; failing all, the request waits for a contention slot). The
     vehicle reads its grant in its part of the broadcast and asks that many whole samples
     before t_{n+1}. Every policy's interval is at least the shortest lead a grant gives
     (:class:`controller.slots.GrantPolicy`), ``periodic`` included."""
@@ -208,8 +209,10 @@ def run_demand_channel(scenario: Scenario, policy: str, seeds: list[int],
 
     channel = DemandChannel(profile, n, encode, up_bytes, every, status_bytes,
                             seed=mac_seed)
-    for i in range(n):
-        channel.join(i, offsets_ms[i] / 1000)
+    start_part = PART_BYTES + TRAJECTORY_FRAME_BYTES - 25 + BYTES_PER_SAMPLE * cap
+    for i in range(n):  # each START's slot and its answer's place, booked at launch
+        channel.join(i, offsets_ms[i] / 1000, (offsets_ms[i] + start_lead_ms) / 1000,
+                     start_part)
     desyncs = [0] * n
     refused = [0]
     unreserved = [0]
@@ -316,15 +319,15 @@ def part_bytes_of(msg: InputTrajectory) -> int:
 
 def _grant(channel: DemandChannel, i: int, reply: InputTrajectory, offset_ms: int,
            period_ms: int, unreserved: list[int]) -> InputTrajectory:
-    """Grant vehicle i's next uplink for ``reply``'s next trigger; move t_{n+1} to the
-    nearest instant a grant exists for if need be (earlier first, then later while the plan
-    covers it). The answer is booked at its own size plus 2 samples."""
+    """Grant vehicle i's next uplink for ``reply``'s next trigger; move t_{n+1} earlier to
+    the nearest instant a grant exists for if need be; failing that, the earliest slot at the
+    plan's end (a late answer). The answer is booked at its own size plus 2 samples."""
     need = part_bytes_of(reply) + 2 * BYTES_PER_SAMPLE
     start, wanted = reply.start_ms, reply.next_trigger_ms
     end = start + reply.count * reply.period_ms
-    order = list(range(wanted, start, -period_ms)) + \
-        list(range(wanted + period_ms, end + 1, period_ms))
-    for due in order:
+    # the rule's trigger or an earlier one: the MAC never moves a trigger later than the rule
+    # decided (that would stretch every rule, periodic too, to what the channel allows)
+    for due in range(wanted, start, -period_ms):
         # any lead that leaves the request after this plan's start (the vehicle tracks it)
         us = channel.grant(i, (offset_ms + due) / 1000, need, (offset_ms + start) / 1000,
                            math.inf, period_ms / 1000)
