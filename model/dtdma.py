@@ -131,7 +131,7 @@ class DemandChannel:
     grants_unused: int = 0
     overflowed: int = 0  # answers moved to a later broadcast for want of room
     contention_taken: int = 0  # contention slots given to a grant or a broadcast
-    late_grants: int = 0  # grants whose answer cannot be heard by its trigger
+    polls: int = 0  # requests no grant could answer in time, polled at the first free slot
     dropped: int = 0
 
     def __post_init__(self) -> None:
@@ -275,28 +275,22 @@ class DemandChannel:
         self.grants[vehicle] = g
         return us
 
-    def grant_late(self, vehicle: int, due_s: float, part_bytes: int,
-                   not_before_s: float) -> float | None:
-        """No grant answers by ``due_s``: the earliest uplink from ``not_before_s`` that starts
-        before ``due_s`` (over contention slots if need be) and the earliest broadcast after
-        it. Its answer is late (the vehicle runs dry until it is heard), not lost."""
+    def poll(self, vehicle: int, at_s: float) -> float:
+        """No grant answers in time: poll the vehicle at the first free slot from ``at_s``
+        (over contention slots if need be), with no broadcast booked: its answer goes in the
+        first broadcast to come and is late (the vehicle runs dry until it is heard), but the
+        vehicle is heard. Counted in ``polls``."""
         up = occupancy_s(self.profile, self.up_bytes)
         self._take_contention = True
         try:
-            us = self._earliest_fit(up, not_before_s)
-            if us >= due_s - _EPS:
-                return None
-            bs = self._earliest_fit(self._full(), us + up)
+            us = self._earliest_fit(up, at_s)
         finally:
             self._take_contention = False
         self._take(us, us + up)
-        self._take(bs, bs + self._full())
-        b = _Broadcast(bs, bs + self._full(), CONTAINER_BYTES + part_bytes, {vehicle: part_bytes})
-        self._book(b)
-        g = _Grant(us, us + up, vehicle, b, due_s)
+        g = _Grant(us, us + up, vehicle, None, math.nan)
         self._book(g)
         self.grants[vehicle] = g
-        self.late_grants += 1
+        self.polls += 1
         return us
 
     def join(self, vehicle: int, at_s: float, due_s: float, part_bytes: int) -> float:
@@ -460,7 +454,7 @@ class DemandChannel:
         for v, frame in chosen:
             g = self.grants.get(v)
             # the grant: the slot's start, in 10 ms before the trigger the signed plan names
-            grant = NO_GRANT if g is None else \
+            grant = NO_GRANT if g is None or math.isnan(g.due_s) else \
                 min(NO_GRANT - 1, math.ceil((g.due_s - g.start) / 0.01 - _EPS))
             parts.append(Part(self.tag(v), frame, grant))
         for v, msg in late:

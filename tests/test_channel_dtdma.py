@@ -179,7 +179,7 @@ def test_vehicles_on_a_demand_channel_reach_xi_f_within_their_bounds(seed_scenar
     assert all(r["in_terminal_set"] and r["dry_samples"] == 0 for r in runs)
     assert sum(r["bound_checks"] for r in runs) > 100
     assert sum(r["bound_exceedances"] for r in runs) == 0
-    assert out["refused"] == 0 and out["dropped"] == 0 and out["unreserved"] == 0
+    assert out["refused"] == 0 and out["dropped"] == 0
     assert out["parts"] > out["broadcasts"]  # answers shared a header
     again = run_demand_channel(seed_scenario, "tube", [0, 1, 2], WHOI)
     assert again["sent_bytes"] == out["sent_bytes"]  # deterministic
@@ -206,6 +206,16 @@ def test_bench_channel_json_is_the_schema_and_says_why_none_is_carried() -> None
     thin = _cli("--preset", "whoi-fsk-32", "--scenario", "seed", "--mac", "tdma", "--json")
     assert all(r["vehicles_carried"] == 0 and "does not fit" in r["reason"]
                for r in thin["policies"].values())
+    slow = _cli("--preset", "goby-10s", "--scenario", "seed", "--mac", "dtdma", "--json")
+    assert all(r["vehicles_carried"] == 0 and "15 samples of lead" in r["reason"]
+               for r in slow["policies"].values())  # 128 bit/s: no plan fits its lead
+
+
+def test_bench_channel_all_scenarios_is_a_list_of_rows() -> None:
+    rows = _cli("--preset", "whoi-fsk-32", "--scenario", "all", "--mac", "dtdma", "--json")
+    assert isinstance(rows, list)
+    assert [r["scenario"] for r in rows] == ["seed", "current", "rotating", "gusty"]
+    assert all(r["preset"] == "whoi-fsk-32" and r["mac"] == "dtdma" for r in rows)
 
 
 def test_bench_channel_refuses_an_unknown_mac_in_one_line() -> None:

@@ -160,8 +160,8 @@ def run_demand_channel(scenario: Scenario, policy: str, seeds: list[int],
     fleet launched in turn) and sends its START in a slot booked for it at launch; the master
     answers in the first broadcast to come and, with every answer, grants the vehicle's next
     uplink: the latest slot whose broadcast is heard by t_{n+1}, one already booked first (else
-    an earlier trigger, never a later one, else the earliest slot at the plan's end: a late
-    answer; failing all, the request waits for a contention slot). The
+    an earlier trigger, never a later one; else a poll at the first free slot once the vehicle
+    asks at the plan's end: a late answer). The
     vehicle reads its grant in its part of the broadcast and asks that many whole samples
     before t_{n+1}. Every policy's interval is at least the shortest lead a grant gives
     (:class:`controller.slots.GrantPolicy`), ``periodic`` included."""
@@ -238,7 +238,7 @@ def run_demand_channel(scenario: Scenario, policy: str, seeds: list[int],
                             request_id=msg.request_id)
             if reply.count:
                 reply = _grant(channel, owner, reply, offsets_ms[owner], period_ms,
-                               unreserved)
+                               msg.lead_ms, unreserved)
             channel.answer(owner, reply, part_bytes_of(reply), arrival)
             return
         try:
@@ -287,7 +287,7 @@ def run_demand_channel(scenario: Scenario, policy: str, seeds: list[int],
             "contention_frames": channel.contention_frames, "broadcasts": channel.broadcasts,
             "parts": channel.parts, "grants_unused": channel.grants_unused,
             "overflowed": channel.overflowed, "unreserved": unreserved[0],
-            "late_grants": channel.late_grants, "contention_taken": channel.contention_taken,
+            "polls": channel.polls, "contention_taken": channel.contention_taken,
             "airtime_used_s": channel.airtime_used_s, "lead_min_samples": lead_min,
             "samples_cap": cap, "contention_every_s": every,
             "snapped": sum(c.policy.snapped for c in controllers)}
@@ -318,10 +318,11 @@ def part_bytes_of(msg: InputTrajectory) -> int:
 
 
 def _grant(channel: DemandChannel, i: int, reply: InputTrajectory, offset_ms: int,
-           period_ms: int, unreserved: list[int]) -> InputTrajectory:
+           period_ms: int, lead_ms: int, unreserved: list[int]) -> InputTrajectory:
     """Grant vehicle i's next uplink for ``reply``'s next trigger; move t_{n+1} earlier to
-    the nearest instant a grant exists for if need be; failing that, the earliest slot at the
-    plan's end (a late answer). The answer is booked at its own size plus 2 samples."""
+    the nearest instant a grant exists for if need be; failing that, poll the vehicle when it
+    asks at the plan's end (a late answer, counted in ``unreserved``). The answer is booked at
+    its own size plus 2 samples."""
     need = part_bytes_of(reply) + 2 * BYTES_PER_SAMPLE
     start, wanted = reply.start_ms, reply.next_trigger_ms
     end = start + reply.count * reply.period_ms
@@ -335,12 +336,11 @@ def _grant(channel: DemandChannel, i: int, reply: InputTrajectory, offset_ms: in
             if due != wanted:
                 reply = replace(reply, next_trigger_ms=due)
             return reply
-    # none by any trigger the plan covers: the earliest slot, at the plan's end (a late answer)
-    if channel.grant_late(i, (offset_ms + end) / 1000, need, (offset_ms + start) / 1000) \
-            is not None:
-        return replace(reply, next_trigger_ms=end)
+    # none in time: the vehicle asks at the plan's end with its lead as it is (no grant in its
+    # part); poll it then, at the first free slot (a late answer, not a lost vehicle)
+    channel.poll(i, (offset_ms + end - lead_ms) / 1000)
     unreserved[0] += 1
-    return reply
+    return replace(reply, next_trigger_ms=end)
 
 
 def _runs(scenario: Scenario, vehicles: list[Vehicle], controllers: list[Controller],
@@ -430,7 +430,8 @@ def _carried(scenario: Scenario, policy: str, profile: TdmaProfile, draws: int,
     return out
 
 
-def _infeasible(profile: TdmaProfile, mac: str, horizon: int) -> str | None:
+def _infeasible(profile: TdmaProfile, mac: str, horizon: int,
+                period_s: float) -> str | None:
     """Why no vehicle can be carried on this preset at all, or None."""
     state = _max_frame(VehicleState)
     if state > profile.frame_bytes:
@@ -439,8 +440,11 @@ def _infeasible(profile: TdmaProfile, mac: str, horizon: int) -> str | None:
     if mac == "tdma":
         return None
     cap = min(max_part_samples(profile), horizon)
-    if cap < 1:
-        return f"no plan sample fits one {profile.frame_bytes} B broadcast"
+    lead = max(1, math.ceil(min_lead_s(profile, state) / period_s - 1e-9))
+    if cap < 2 * lead:
+        return (f"a request and its answer take {min_lead_s(profile, state):.1f} s on the air "
+                f"({lead} samples of lead), a plan covers its interval and the lead past it "
+                f"(>= {2 * lead} samples), one {profile.frame_bytes} B broadcast carries {cap}")
     return None
 
 
@@ -458,7 +462,7 @@ def run_channel_bench(scenario: Scenario, preset: str | None = None, seeds: int 
         raise ValueError(f"unknown MAC {mac!r} (known: {', '.join(MACS)})")
     profile = PRESETS[name]
     out: dict[str, Any] = {}
-    why = _infeasible(profile, mac, scenario.ocp.horizon_samples)
+    why = _infeasible(profile, mac, scenario.ocp.horizon_samples, scenario.dt)
     for p in policies:
         if why is not None:
             r: dict[str, Any] = {"vehicles_carried": 0, "bits_per_vehicle_mission": 0,
