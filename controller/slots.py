@@ -56,8 +56,10 @@ class GrantPolicy:
     """A trigger policy on a demand-assigned channel (``model.dtdma``): no cycle to snap to.
     The interval is at least ``min_samples`` (the shortest lead a grant gives: the next
     request is measured no earlier than this plan's start) and at most ``samples_cap`` less
-    the current lead (one broadcast carries the plan and the lead past it); the plan sent covers the interval and ``lead_samples`` past
-    it where a broadcast carries that. The promise rule is :class:`SlotPolicy`'s."""
+    the current lead (one broadcast carries the plan and the lead past it); the plan sent
+    covers the interval and ``lead_samples`` past it where a broadcast carries that. The
+    promise rule is :class:`SlotPolicy`'s: a shorter interval the rule certified keeps its
+    promise, a longer one has none."""
 
     def __init__(self, inner: TriggerPolicy, min_samples: int, lead_samples: int,
                  samples_cap: int, current_lead: Callable[[], int] = lambda: 0) -> None:

@@ -42,10 +42,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from stmpc.model.tdma import TRAJECTORY_FRAME_BYTES, BYTES_PER_SAMPLE, TdmaProfile
+from stmpc.model.tdma import BYTES_PER_SAMPLE, TRAJECTORY_FRAME_BYTES, TdmaProfile
 from stmpc.protocol.broadcast import CONTAINER_BYTES, NO_GRANT, PART_BYTES, Part, pack_broadcast
 
-__all__ = ["DemandChannel", "max_part_samples", "min_lead_s", "occupancy_s"]
+__all__ = ["DemandChannel", "airtime_s", "max_part_samples", "min_lead_s", "occupancy_s"]
 
 _EPS = 1e-9
 _MAX_BACKOFF_EXP = 3
@@ -53,7 +53,8 @@ _SIGNED_OVERHEAD = 25  # header, CRC and signature of one signed MAVLink 2 frame
 
 
 def airtime_s(p: TdmaProfile, nbytes: int) -> float:
-    return p.acquisition_s + 8.0 * nbytes / p.bit_rate_bps
+    """From a transmission's start to its last bit: the modem's overhead, then the bytes."""
+    return p.acquisition_s + 8.0 * nbytes / p.rate_bps
 
 
 def occupancy_s(p: TdmaProfile, nbytes: int) -> float:
@@ -80,10 +81,6 @@ class _Broadcast:
     members: dict[int, int] = field(default_factory=dict)  # vehicle -> bytes booked
     answers: dict[int, object] = field(default_factory=dict)  # vehicle -> message
 
-    @property
-    def kind(self) -> str:
-        return "down"
-
 
 @dataclass
 class _Grant:
@@ -92,10 +89,6 @@ class _Grant:
     vehicle: int
     broadcast: _Broadcast | None
     due_s: float  # the trigger its answer is for
-
-    @property
-    def kind(self) -> str:
-        return "up"
 
 
 @dataclass

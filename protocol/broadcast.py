@@ -35,8 +35,8 @@ from dataclasses import dataclass
 from .errors import MalformedFrame
 from .wire import CRC_LEN, HEADER, HEADER_LEN, IFLAG_SIGNED, LAYOUTS, MAGIC_V2, SIGNATURE_LEN, crc16
 
-__all__ = ["CONTAINER_BYTES", "MAGIC", "NO_GRANT", "PART_BYTES", "Part", "pack_broadcast", "part_bytes",
-           "unpack_broadcast"]
+__all__ = ["CONTAINER_BYTES", "MAGIC", "NO_GRANT", "PART_BYTES", "Part", "pack_broadcast",
+           "part_bytes", "unpack_broadcast"]
 
 MAGIC = 0xB5
 NO_GRANT = 0xFFFF

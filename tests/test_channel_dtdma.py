@@ -15,7 +15,7 @@ from stmpc.model.dtdma import DemandChannel, airtime_s, max_part_samples, min_le
     occupancy_s
 from stmpc.model.tdma import PRESETS
 from stmpc.protocol import Codec, InputTrajectory, TrajectoryFlags, derive_key
-from stmpc.protocol.broadcast import CONTAINER_BYTES, PART_BYTES, Part, \
+from stmpc.protocol.broadcast import CONTAINER_BYTES, NO_GRANT, PART_BYTES, Part, \
     pack_broadcast, part_bytes, unpack_broadcast
 from stmpc.protocol.errors import BadSignature, MalformedFrame
 
@@ -224,3 +224,33 @@ def test_bench_channel_refuses_an_unknown_mac_in_one_line() -> None:
                           check=False)
     assert proc.returncode == 2 and proc.stderr.count("\n") == 1
     assert proc.stderr.startswith("stmpc: ") and "Traceback" not in proc.stderr
+
+
+def test_a_request_no_grant_answers_in_time_is_polled_at_the_first_free_slot() -> None:
+    ch = _channel(2)
+    u0 = ch.grant(0, due_s=10.0, part_bytes=40, not_before_s=7.0, max_lead_s=5.0,
+                  sample_s=1.0)
+    assert u0 is not None
+    b0 = ch.grants[0].broadcast
+    # vehicle 1 asks when vehicle 0's slot starts: its poll takes the first free slot after
+    us = ch.poll(1, at_s=u0)
+    up = occupancy_s(WHOI, 62)
+    assert us >= u0 + up - 1e-9 and ch.polls == 1
+    assert us + up <= b0.start + 1e-9 or us >= b0.end - 1e-9  # on a free stretch
+    heard: list[tuple[float, int, int, bytes]] = []
+    ch.send(0, b"\xfd" + b"s" * 52, key="state")
+    ch.send(1, b"\xfd" + b"t" * 52, key="state")
+
+    def on_heard(arrival: float, owner: int, dest: int, data: bytes) -> None:
+        heard.append((arrival, owner, dest, data))
+        if dest == -1:
+            ch.answer(owner, _plan(owner), 40, now_s=arrival)
+
+    ch.advance(30.0, on_heard)
+    downs = [h for h in heard if h[2] == -2]
+    tags = [p.tag for d in downs for p in unpack_broadcast(d[3])]
+    assert sorted(tags) == [1, 2]  # both answered, the polled one in the first broadcast after
+    late = next(d for d in downs if any(p.tag == 2 for p in unpack_broadcast(d[3])))
+    assert late[0] > us
+    (part,) = [p for p in unpack_broadcast(late[3]) if p.tag == 2]
+    assert part.grant == NO_GRANT  # a poll names no slot: the vehicle keeps its lead

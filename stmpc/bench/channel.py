@@ -35,8 +35,8 @@ from stmpc.model.dtdma import DemandChannel, max_part_samples, min_lead_s, occup
 from stmpc.model.scenario import Scenario
 from stmpc.model.tdma import (BYTES_PER_SAMPLE, PRESETS, TRAJECTORY_FRAME_BYTES, TdmaChannel,
                              TdmaProfile, max_samples)
-from stmpc.protocol import (Codec, ContentLimits, InputTrajectory, VehicleState, VehicleStatus,
-                            derive_key, wire_size)
+from stmpc.protocol import (Codec, ContentLimits, InputTrajectory, Mode, VehicleState,
+                            VehicleStatus, derive_key, wire_size)
 from stmpc.protocol.broadcast import NO_GRANT, PART_BYTES, unpack_broadcast
 from stmpc.protocol.errors import RemoteProtocolError
 from stmpc.protocol.wire import CRC_LEN, HEADER_LEN, LAYOUTS, SIGNATURE_LEN
@@ -349,8 +349,10 @@ def _runs(scenario: Scenario, vehicles: list[Vehicle], controllers: list[Control
     for v, c, d in zip(vehicles, controllers, desyncs, strict=True):
         checked, exceeded = check_sub_bounds(scenario, v.history, c.bounds_sub,
                                              c.lead_bounds_sub, late_starts=v.late_starts)
+        first = next((t[0] for t in v.transitions if t[2] == Mode.MPC), None)
         runs.append({"in_terminal_set": bool(scenario.in_terminal_set(v.history.states[v.k])),
                      "late": v.late, "dry_samples": v.dry_samples, "plan_desyncs": d,
+                     "first_plan_sample": first,
                      "bound_checks": checked, "bound_exceedances": exceeded,
                      "eq24_checks": c.lyapunov_checks, "eq24_violations": c.lyapunov_violations})
     return runs
@@ -394,6 +396,7 @@ def _carried(scenario: Scenario, policy: str, profile: TdmaProfile, draws: int,
               "plan_desyncs": 0}  # over every run made for this policy
     bits: list[int] = []
     last: list[dict[str, Any]] = []
+    dropped = 0
     for n in range(1, max_vehicles + 1):
         trials = math.ceil(draws / n)
         ok = True
@@ -404,7 +407,7 @@ def _carried(scenario: Scenario, policy: str, profile: TdmaProfile, draws: int,
                 for key in checks:
                     checks[key] += one["late" if key == "late_plans" else key]
             at_n += [8 * b for b in res["sent_bytes"]]
-            last = res["runs"]
+            last, dropped = res["runs"], res["dropped"]
             # carried: in xi_f at the end, and never out of plan on the way (a vehicle that
             # sat in failsafe for want of a slot was not carried, even if it got there)
             if not all(one["in_terminal_set"] and one["dry_samples"] == 0
@@ -424,9 +427,12 @@ def _carried(scenario: Scenario, policy: str, profile: TdmaProfile, draws: int,
            "first_failure_at": failed_at, **checks}
     if best == 0:
         one = last[0]
-        out["reason"] = (f"N = 1 is not carried: {'in' if one['in_terminal_set'] else 'not in'}"
-                         f" xi_f at the end, {one['dry_samples']} dry samples, "
-                         f"{one['late']} late plans")
+        first = one["first_plan_sample"]
+        ran = "no plan ran" if first is None else f"the first plan ran from sample {first}"
+        out["reason"] = (f"N = 1 is not carried: {ran} (of {scenario.run.samples} samples); "
+                         f"{'in' if one['in_terminal_set'] else 'not in'} xi_f at the end, "
+                         f"{one['dry_samples']} dry samples, {one['late']} late plans, "
+                         f"frames dropped as larger than the channel carries: {dropped}")
     return out
 
 
