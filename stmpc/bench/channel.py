@@ -161,9 +161,8 @@ def run_demand_channel(scenario: Scenario, policy: str, seeds: list[int],
     answers in the first broadcast to come and, with every answer, grants the vehicle's next
     uplink: the latest slot whose broadcast is heard by t_{n+1}, one already booked first (else
     an earlier trigger, never a later one; else a poll at the first free slot once the vehicle
-    asks at the plan's end: a late answer). The
-    vehicle reads its grant in its part of the broadcast and asks that many whole samples
-    before t_{n+1}. Every policy's interval is at least the shortest lead a grant gives
+    asks at the plan's end: a late answer). The vehicle reads its grant in its part of the
+    broadcast and asks that many whole samples before t_{n+1}. Every policy's interval is at least the shortest lead a grant gives
     (:class:`controller.slots.GrantPolicy`), ``periodic`` included."""
     n = len(seeds)
     period_s = scenario.dt
@@ -178,7 +177,8 @@ def run_demand_channel(scenario: Scenario, policy: str, seeds: list[int],
     launch_ms = round(profile.cycle_s * 1000)  # one START a TDMA cycle, as on fixed TDMA
     start_lead_ms = (lead_min + 1) * period_ms
     sub_ms = period_ms // scenario.disturbance.substeps
-    # vehicle i joins after contention slot i, on the substep grid
+    # each vehicle begins a contention slot's length into its launch cycle (on the substep
+    # grid): past the contention slot there, where the cycle is a whole number of them
     join_ms = -(-round(occupancy_s(profile, status_bytes) * 1000) // sub_ms) * sub_ms
     fleet_key = os.urandom(32)
     limits = ContentLimits.from_limits(scenario.limits, scenario.ocp.horizon_samples)
