@@ -15,7 +15,7 @@ from typing import Protocol
 
 import numpy as np
 
-from stmpc.model.feedback import scales
+from stmpc.model.feedback import scales_vw
 from stmpc.model.kinematics import path_error
 from stmpc.model.scenario import Scenario
 from stmpc.protocol import TrajectoryFlags
@@ -311,6 +311,9 @@ class StructuredRule:
         self.scenario = scenario
         s = scenario
         self._target = np.array(s.run.target_state)
+        # (Q, diag P, R) diagonals, built once (Scenario.P is computed at each access)
+        self._weights = (np.array(s.ocp.state_weights), np.diag(s.P),
+                         np.array(s.ocp.input_weights))
         # Local law contraction per sample: heading exactly |1 - k3 dt|; position
         # ||I - k M(omega)|| with |omega dt| <= omega_bar dt, maximised on a grid.
         k, k3 = s.ocp.local_gain[0], s.ocp.local_gain[2]
@@ -467,13 +470,16 @@ class StructuredRule:
         """The largest m whose rotated candidate (section 4.4 (b)) is feasible and costs at
         most Psi S(m') more than the plan, for every m' <= m, under deviation bounds b_pos,
         b_head (and the joint bound beta on ||(e_pos, e_heading)||, if given) at the samples
-        since the measurement."""
+        since the measurement.
+
+        Every interval m (rows) and switch sample k_f (columns, k_f >= m) at once: the
+        arithmetic of each cell is that of one m at a time (tests/test_decide_fast.py keeps
+        that loop and compares bits); m stops at the first row that fails."""
         s = self.scenario
         n = len(ctx.inputs)
         lead_s = ctx.lead_s
         min_m = max(1, math.ceil(lead_s / s.dt - 1e-9))
-        q = np.array(s.ocp.state_weights)
-        p = np.diag(s.P)
+        q, p, r_w = self._weights
         e_hat = path_error(ctx.states, self._target)
         costs = stage_costs(ctx)
         energy = np.sum(p * e_hat * e_hat, axis=1)  # E(x_hat_k)
@@ -484,68 +490,72 @@ class StructuredRule:
         planar_max = min(s.limits.surge_max_mps, s.limits.sway_max_mps)
         weighted = s.dt * q * e_hat[:-1]
         prefix = np.vstack([np.zeros((1, 3)), np.cumsum(weighted, axis=0)])  # sum_{k<j}
-        m_ok = 0
-        promise = None
-        switch = None
-        certified: list[tuple[int, float, int]] = []
         c = np.asarray(ctx.current, dtype=float)
-        r_w = np.array(s.ocp.input_weights)
         ff_cc = float(c @ (r_w * c))  # c^T R c (R rotation-invariant: r1 = r2)
         ff_rc = float(np.max(s.ocp.local_gain)) * float(np.linalg.norm(r_w * c))
-        for m in range(min_m, n + 1):
-            # The next measurement comes m samples after this one, lead_s before plan time
-            # m dt; from it the next plan is predicted over the lead with these same
-            # (unrotated) inputs, so a heading error turns into position error meanwhile.
-            if cand is not None:  # the candidate's start: bounds given (a tracked next lead)
-                bp, bh, bj = float(cand[0][m]), float(cand[1][m]), float(cand[2][m])
-            else:
-                bh = float(b_head[m])
-                lead_run = float(run[m] - np.interp(m * s.dt - lead_s, plan_t, run))
-                bp = float(b_pos[m]) + bh * lead_run
-                bj = math.inf if beta is None else float(beta[m]) + bh * lead_run
-            bh = min(bh, bj)
-            bp = min(bp, bj)
-            kf = np.arange(m, n + 1)
-            worst = self._local_region(e_hat[kf], bp, bh)
-            worst = np.minimum(worst, np.linalg.norm(e_hat[kf], axis=1) + bj)  # NaN stays
-            steps = n + m - kf
-            reach = worst * self.contraction**steps <= self.terminal_radius
-            # no planned speed over the rotation's limit in [m, k): k up to the first one
-            over = np.flatnonzero(speed[m:] > planar_max + 1e-12)
-            rotated_ok = kf <= (m + int(over[0]) if len(over) else n)
-            valid = reach & rotated_ok  # NaN compares False
-            if not np.any(valid):
-                break
-            g = prefix[kf] - prefix[m] + p * e_hat[kf]
-            w_xy = (kf - m) * s.dt * max(q[0], q[1]) + max(p[0], p[1])
-            w_h = (kf - m) * s.dt * q[2] + p[2]
-            extra = 2 * (bp * np.linalg.norm(g[:, :2], axis=1) + bh * np.abs(g[:, 2]))
-            extra += w_xy * bp * bp + w_h * bh * bh
-            if beta is not None:  # the joint bound: max over ||e|| <= bj
-                joint = 2 * bj * np.linalg.norm(g, axis=1) + np.maximum(w_xy, w_h) * bj * bj
-                extra = np.minimum(extra, joint)
-            extra += energy[kf] - tail[kf]
-            # with a current fed forward the local law pays for it every sample: u = R^T
-            # (-K e - c) adds dt (2 e^T K R c + c^T R c) to each stage beyond Assumption 2's
-            # decrease (theory 4.5); ||e|| <= worst contraction^j along the tail
-            if ff_cc > 0:
-                js = np.arange(n)[None, :]
-                live = js < steps[:, None]
-                geo = np.where(live, self.contraction ** js, 0.0).sum(axis=1)
-                extra += s.dt * (2 * ff_rc * np.nan_to_num(worst, nan=0.0) * geo
-                                 + ff_cc * live.sum(axis=1))
-            masked = np.where(valid, extra, np.inf)
-            best = float(np.min(masked))
-            best_kf = int(kf[int(np.argmin(masked))])
-            gained = float(np.sum(costs[:m]))
-            if best > s.trigger.psi * gained:
-                break
-            if abs(float(e_hat[m, 2])) + bh >= math.pi:
-                break  # the heading error may re-wrap by t_{n+1}: J* may jump (theory 6)
-            m_ok = m
-            promise = gained - best
-            switch = best_kf
-            certified.append((m, promise, switch))
+        ms = np.arange(min_m, n + 1)
+        mc = ms[:, None]  # rows: the interval m; columns: the switch sample k_f = 0..n
+        kf = np.arange(n + 1)[None, :]
+        # The next measurement comes m samples after this one, lead_s before plan time
+        # m dt; from it the next plan is predicted over the lead with these same
+        # (unrotated) inputs, so a heading error turns into position error meanwhile.
+        if cand is not None:  # the candidate's start: bounds given (a tracked next lead)
+            bp, bh, bj = cand[0][ms], cand[1][ms], cand[2][ms]
+        else:
+            bh = b_head[ms]
+            lead_run = run[ms] - np.interp(ms * s.dt - lead_s, plan_t, run)
+            bp = b_pos[ms] + bh * lead_run
+            bj = np.full(len(ms), math.inf) if beta is None else beta[ms] + bh * lead_run
+        bh = np.minimum(bh, bj)
+        bp = np.minimum(bp, bj)
+        bpc, bhc, bjc = bp[:, None], bh[:, None], bj[:, None]
+        # the local region: worst ||x_hat_k + e - x_d|| over admissible e, NaN outside
+        e_xy = np.linalg.norm(e_hat[:, :2], axis=1)
+        e_h = np.abs(e_hat[:, 2])
+        worst = np.hypot(e_xy + bpc, e_h + bhc)
+        inside = (worst <= s.ocp.local_set_radius) & (
+            s.ocp.local_gain[2] * (e_h + bhc) <= s.limits.yaw_rate_max_radps)
+        worst = np.where(inside, worst, np.nan)
+        worst = np.minimum(worst, np.linalg.norm(e_hat, axis=1) + bjc)  # NaN stays
+        steps = n + mc - kf
+        reach = worst * self.contraction**steps <= self.terminal_radius
+        # no planned speed over the rotation's limit in [m, k): k up to the first one
+        first_over = np.empty(n + 1, dtype=int)
+        first_over[n] = k_over = n
+        for k, fast in zip(range(n - 1, -1, -1), (speed > planar_max + 1e-12)[::-1].tolist()):
+            k_over = k if fast else k_over
+            first_over[k] = k_over
+        valid = reach & (kf <= first_over[ms][:, None]) & (kf >= mc)  # NaN compares False
+        g = prefix[None, :, :] - prefix[ms][:, None, :] + p * e_hat[None, :, :]
+        w_xy = (kf - mc) * s.dt * max(q[0], q[1]) + max(p[0], p[1])
+        w_h = (kf - mc) * s.dt * q[2] + p[2]
+        extra = 2 * (bpc * np.linalg.norm(g[..., :2], axis=2) + bhc * np.abs(g[..., 2]))
+        extra += w_xy * bpc * bpc + w_h * bhc * bhc
+        if beta is not None:  # the joint bound: max over ||e|| <= bj
+            joint = 2 * bjc * np.linalg.norm(g, axis=2) + np.maximum(w_xy, w_h) * bjc * bjc
+            extra = np.minimum(extra, joint)
+        extra += energy - tail
+        # with a current fed forward the local law pays for it every sample: u = R^T
+        # (-K e - c) adds dt (2 e^T K R c + c^T R c) to each stage beyond Assumption 2's
+        # decrease (theory 4.5); ||e|| <= worst contraction^j along the tail
+        if ff_cc > 0:
+            js = np.arange(n)[None, :]
+            counts = np.arange(2 * n + 1)[:, None]  # every value steps takes, k_f >= m
+            live = js < counts
+            geo = np.where(live, self.contraction ** js, 0.0).sum(axis=1)[steps.clip(0)]
+            extra += s.dt * (2 * ff_rc * np.nan_to_num(worst, nan=0.0) * geo
+                             + ff_cc * live.sum(axis=1)[steps.clip(0)])
+        masked = np.where(valid, extra, np.inf)
+        best = np.min(masked, axis=1)
+        best_kf = np.argmin(masked, axis=1)
+        gained = np.array([np.add.reduce(costs[:m]) for m in ms.tolist()])  # as np.sum
+        ok = (np.any(valid, axis=1) & ~(best > s.trigger.psi * gained)
+              # the heading error may re-wrap by t_{n+1}: J* may jump (theory 6)
+              & ~(np.abs(e_hat[ms, 2]) + bh >= math.pi))
+        rows = len(ms) if ok.all() else int(np.argmin(ok))  # up to the first failure
+        certified = [(int(ms[i]), float(gained[i] - best[i]), int(best_kf[i]))
+                     for i in range(rows)]
+        m_ok, promise, switch = certified[-1] if certified else (0, None, None)
         m = max(m_ok, min_m)
         send = min(m + s.trigger.reserve_samples, n)
         # beta(j dt) for j samples since the measurement (what the vehicle can observe)
@@ -619,8 +629,8 @@ class TubeRule(StructuredRule):
         s = self.scenario
         lim = s.limits
         dt = s.dt
-        k3 = self.gain[2]
-        k = self.gain[0]
+        k3 = float(self.gain[2])
+        k = float(self.gain[0])
         n = len(inputs)
         per = self.substeps
         planar_max = min(lim.surge_max_mps, lim.sway_max_mps)
@@ -649,63 +659,102 @@ class TubeRule(StructuredRule):
             decay = math.exp(-dt / tl)
             lag_h_dt = tl * (1.0 - decay)
             st = lag0
+        # The recursion runs on the sample's last substep alone (Python floats: the same
+        # IEEE arithmetic as the array rows); the substeps inside each sample, which nothing
+        # downstream of that sample depends on, are filled in at once after it.
+        int_p_end, int_j_end = int_p[:, -1].tolist(), int_j[:, -1].tolist()
+        tau_end = float(tau[-1])
+        if lagged:
+            lag_pp_end, lag_pw_end, lag_h_end = (float(lag_pp[-1]), lag_pw[:, -1].tolist(),
+                                                 float(lag_h[-1]))
+        ub, w_max = lim.input_norm_max, lim.yaw_rate_max_radps
+        k_dt_end = self.gain[0] * self.scenario.dt
+        sp_end = {0.0: 1.0}  # sigma_p at the sample's end, by feedback share s_p
+        share_of: dict[float, int] = {}  # each distinct s_p: its row of sigma_p below
+        which = []
+        cols = []  # per sample: what its substeps' rows are made of
         bp, bh, bj = b0
-        out = [np.array([[bp, bh, bj]])]
-        for i in range(n):
-            u = inputs[i]
+        for i, (u0, u1, u2) in enumerate(inputs.tolist()):
             v = float(speeds[i])
-            w = abs(float(u[2]))
-            r = residuals[i]
-            rotated = v <= planar_max + 1e-12 and float(np.linalg.norm(u)) <= (
-                lim.input_norm_max + 1e-12)
+            w = abs(u2)
+            r = float(residuals[i])
+            rotated = v <= planar_max + 1e-12 and math.sqrt(float(inputs[i].dot(inputs[i]))) <= (
+                ub + 1e-12)
             if rotated:
-                s_p, s_h = scales(u, k * bp, k3 * bh, lim)
+                s_p, s_h = scales_vw(v, w, k * bp, k3 * bh, ub, planar_max, w_max)
             else:
                 s_p = s_h = 0.0
             a_h = s_h * k3 * bh  # yaw feedback the vehicle is sure to apply (at |e| = b_h)
             # the most yaw feedback it may apply (its own share at a smaller error)
-            cap = max(0.0, min(lim.yaw_rate_max_radps,
-                               math.sqrt(max(lim.input_norm_max**2 - v * v, 0.0))) - w)
+            cap = max(0.0, min(w_max, math.sqrt(max(ub**2 - v * v, 0.0))) - w)
             dw = min(k3 * bh, cap) if rotated else 0.0
-            # every substep tau of the sample at once (rows)
-            res_p = r * int_p[i]
-            res_j = r * int_j[i]
-            # the yaw feedback turns the body within the sample; the midpoint rotation
-            # cancels its first order at the sample's end (theory 4.5)
-            couple = (v * dw * tau * (dt - tau) / 2 + v * dw * dw * dt * dt * tau / 8
-                      if rotated else v * bh * tau)
+            res_p = r * int_p_end[i]
+            res_j = r * int_j_end[i]
+            ep = ew = 0.0
             if lagged:
                 # the command's step at this sample's start (theory 4.7): the plan's own
                 # step, the change of the pair's rotation (the heading error moves
                 # continuously; half the yaw feedback's turn on each side), and the
                 # feedback on either side, each at most what the limits leave for it
+                u = inputs[i]
                 fb = min(k * bp, max(0.0, min(math.sqrt(max(
-                    lim.input_norm_max**2 - w * w, 0.0)), planar_max) - v)) if rotated else 0.0
+                    ub**2 - w * w, 0.0)), planar_max) - v)) if rotated else 0.0
                 turn = min(st.turn_prev, bh + st.bh_prev) + (st.dw_prev + dw) * dt / 2
                 du = u - st.u_prev
                 ep = (st.ep + math.hypot(du[0], du[1]) + min(v, st.v_prev) * turn
                       + fb + st.fb_prev)
                 ew = st.ew + abs(float(du[2])) + dw + st.dw_prev
-                lag_pos = ep * lag_pp + ew * lag_pw[i]
+                lag_pos = ep * lag_pp_end + ew * lag_pw_end[i]
                 res_p = res_p + lag_pos
-                res_j = res_j + lag_pos + ew * lag_h
+                res_j = res_j + lag_pos + ew * lag_h_end
                 # how far the heading error can move over this sample: the residual, the
                 # yaw-rate error, the yaw feedback
                 st = LagState(ep * decay, ew * decay, u, v if rotated else math.inf, fb, dw,
                               r * dt + ew * lag_h_dt + dw * dt, bh)
-            a = (s_p * self.gain[0] * self.scenario.dt * fr)[:, None]
-            sp = np.max(np.sqrt((1 - a * zsinc) ** 2 + (a * zc) ** 2), axis=1)
-            nh = bh - a_h * tau + r * tau
+            sp = sp_end.get(s_p)
+            if sp is None:
+                a = s_p * k_dt_end * float(fr[-1])
+                sp = sp_end[s_p] = float(np.max(np.sqrt((1 - a * zsinc[-1]) ** 2
+                                                        + (a * zc[-1]) ** 2)))
+            # the yaw feedback turns the body within the sample; the midpoint rotation
+            # cancels its first order at the sample's end (theory 4.5)
+            couple = (v * dw * tau_end * (dt - tau_end) / 2 + v * dw * dw * dt * dt * tau_end / 8
+                      if rotated else v * bh * tau_end)
+            nh = bh - a_h * tau_end + r * tau_end
             if lagged:
-                nh = nh + ew * lag_h
-            sh = (bh - a_h * tau) / bh if bh > 0 else np.ones(per)
-            rows = np.column_stack([sp * bp + res_p + couple, nh,
-                                    np.maximum(sp, sh) * bj + res_j + couple])
-            out.append(rows)
-            bp, bh, bj = (float(x) for x in rows[-1])
+                nh = nh + ew * lag_h_end
+            sh = (bh - a_h * tau_end) / bh if bh > 0 else 1.0
+            which.append(share_of.setdefault(s_p, len(share_of)))
+            cols.append((bp, bh, bj, a_h, r, v, dw, rotated, ep, ew))
+            bp, bh, bj = sp * bp + res_p + couple, nh, max(sp, sh) * bj + res_j + couple
         if lagged:
             self.last_lag = st
-        return np.vstack(out)
+        # every substep of every sample: rows (samples) x columns (substeps)
+        bp, bh, bj, a_h, r, v, dw, rot, ep, ew = (
+            c[:, None] for c in np.array(cols, dtype=float).reshape(n, 10).T)
+        rotated = rot > 0
+        # sigma_p once per distinct feedback share (most samples share 0 or 1)
+        a = (np.array(list(share_of), dtype=float)[:, None] * k_dt_end * fr)[:, :, None]
+        sp = np.max(np.sqrt((1 - a * zsinc) ** 2 + (a * zc) ** 2), axis=2)[
+            np.array(which, dtype=int)]
+        res_p = r * int_p
+        res_j = r * int_j
+        if lagged:
+            lag_pos = ep * lag_pp + ew * lag_pw
+            res_p = res_p + lag_pos
+            res_j = res_j + lag_pos + ew * lag_h
+        couple = np.where(rotated, v * dw * tau * (dt - tau) / 2 + v * dw * dw * dt * dt * tau / 8,
+                          v * bh * tau)
+        nh = bh - a_h * tau + r * tau
+        if lagged:
+            nh = nh + ew * lag_h
+        sh = np.where(bh > 0, (bh - a_h * tau) / np.where(bh > 0, bh, 1.0), 1.0)
+        out = np.empty((n * per + 1, 3))
+        out[0] = b0
+        out[1:, 0] = (sp * bp + res_p + couple).ravel()
+        out[1:, 1] = nh.ravel()
+        out[1:, 2] = (np.maximum(sp, sh) * bj + res_j + couple).ravel()
+        return out
 
     def decide(self, ctx: TriggerContext) -> TriggerDecision:
         flags = _flags(True) | TrajectoryFlags.TRACK

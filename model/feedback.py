@@ -12,7 +12,7 @@ import numpy as np
 
 from stmpc.model.scenario import Limits
 
-__all__ = ["scales"]
+__all__ = ["scales", "scales_vw"]
 
 
 def scales(u_plan: np.ndarray, g_xy: float, g_h: float, limits: Limits) -> tuple[float, float]:
@@ -24,11 +24,16 @@ def scales(u_plan: np.ndarray, g_xy: float, g_h: float, limits: Limits) -> tuple
     the planar share with (v + s_p g_xy)^2 + (|omega| + a_h)^2 <= u_bar^2 and v + s_p g_xy <=
     min(mu_bar, nu_bar). Both are monotone in (g_xy, g_h): feedback on a smaller error gets
     at least the shares computed from a bound on it (the rule uses this)."""
-    v = float(np.hypot(u_plan[0], u_plan[1]))
-    w = abs(float(u_plan[2]))
-    ub = limits.input_norm_max
-    planar_max = min(limits.surge_max_mps, limits.sway_max_mps)
-    cap = max(0.0, min(limits.yaw_rate_max_radps, math.sqrt(max(ub * ub - v * v, 0.0))) - w)
+    return scales_vw(float(np.hypot(u_plan[0], u_plan[1])), abs(float(u_plan[2])), g_xy, g_h,
+                     limits.input_norm_max, min(limits.surge_max_mps, limits.sway_max_mps),
+                     limits.yaw_rate_max_radps)
+
+
+def scales_vw(v: float, w: float, g_xy: float, g_h: float, ub: float, planar_max: float,
+              yaw_rate_max: float) -> tuple[float, float]:
+    """:func:`scales` from the plan's planar speed v and |yaw rate| w and the limits as
+    floats (the same arithmetic; the tube rule calls it once per plan sample)."""
+    cap = max(0.0, min(yaw_rate_max, math.sqrt(max(ub * ub - v * v, 0.0))) - w)
     s_h = 1.0 if g_h <= 0 else min(1.0, cap / g_h)
     a_h = s_h * g_h
     room = min(math.sqrt(max(ub * ub - (w + a_h) ** 2, 0.0)), planar_max) - v
