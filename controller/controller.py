@@ -13,7 +13,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from stmpc.controller.ocp import Ocp, OcpSolution
+from stmpc.controller.ocp import Ocp, OcpSolution, shared_ocp
 from stmpc.controller.policies import TriggerContext, TriggerDecision, TriggerPolicy, lq
 from stmpc.model.buffer import TrajectoryBuffer
 from stmpc.model.current import (
@@ -93,9 +93,9 @@ class Controller:
         # with one request in flight, the next cannot leave before this plan has started
         self.min_interval = max(1, -(-lead_ms // period))
         self.policy = policy
-        # a fleet controller passes a copy of one built Ocp (its CasADi functions
-        # shared, its warm-start state its own) instead of building one per vehicle
-        self.ocp = Ocp(scenario, solver) if ocp is None else ocp
+        # one built Ocp per thread and problem, copied (its CasADi functions shared, its
+        # warm-start state its own): a fleet's vehicles do not each build one
+        self.ocp = shared_ocp(scenario, solver) if ocp is None else ocp
         self._records: list[TriggerRecord] = []
         self.lyapunov_violations = 0
         self.lyapunov_checks = 0

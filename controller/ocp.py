@@ -40,9 +40,12 @@ gaps) to 1e-6. Every exception the solver raises is a failed solve, never an exc
 
 from __future__ import annotations
 
+import copy
 import math
+import threading
 import time
 from dataclasses import dataclass, field, replace
+from collections import OrderedDict
 from typing import Any, Self
 
 import casadi as ca
@@ -59,6 +62,7 @@ __all__ = [
     "Ocp",
     "OcpSolution",
     "WarmStart",
+    "shared_ocp",
     "sinc_coefficients",
 ]
 
@@ -737,3 +741,29 @@ def _steps(
 
 def _replace(sol: OcpSolution, **changes: object) -> OcpSolution:
     return replace(sol, **changes)  # type: ignore[arg-type]
+
+
+_BUILT: OrderedDict[tuple[Any, ...], Ocp] = OrderedDict()
+_BUILT_MAX = 8  # problems kept built (a test session loads many scenarios)
+
+
+def shared_ocp(scenario: Scenario, solver: str | None = None) -> Ocp:
+    """An Ocp for ``scenario`` whose CasADi functions are built once per thread and problem.
+
+    Building the NLP and its solvers costs ~50-100 ms; every vehicle of a scenario poses the
+    same problem, so each Controller takes a shallow copy of one built Ocp: the functions
+    are shared, the warm-start state (rebound, never mutated in place) is the copy's own.
+    The key is everything the NLP is built from: the scenario (a frozen, hashable value)
+    and the solver; and the thread, since CasADi functions must not be called from two
+    threads at once."""
+    name = scenario.ocp.solver if solver is None else solver
+    key = (threading.get_ident(), scenario, name)
+    proto = _BUILT.get(key)
+    if proto is None:
+        proto = _BUILT[key] = Ocp(scenario, name)
+        while len(_BUILT) > _BUILT_MAX:
+            _BUILT.popitem(last=False)
+    else:
+        _BUILT.move_to_end(key)
+    return copy.copy(proto)
+

@@ -336,10 +336,12 @@ class StructuredRule:
 
     def deviation_bounds(self, inputs: np.ndarray, m: int, h_s: float | None = None,
                          a: float | None = None, lag_e0: tuple[float, float] | None = None,
-                         b0: tuple[float, float] = (0.0, 0.0)
+                         b0: tuple[float, float] = (0.0, 0.0), at: np.ndarray | None = None
                          ) -> tuple[np.ndarray, np.ndarray]:
         """(b_pos, b_heading) at j = 0..m pieces of h_s seconds (default one sample) after
-        the measurement, inputs piecewise constant per piece; shape (m + 1,) each.
+        the measurement, inputs piecewise constant per piece; shape (m + 1,) each, or at the
+        pieces ``at`` alone (each is a sum over the pieces before it, computed for the
+        wanted j only; the same bits as the whole array indexed).
         ``a``: the bound on ||alpha - c_p|| (default alpha_bar). ``lag_e0``: a lagged
         vehicle's (planar, yaw) ||nu - inputs[0]|| at the start (theory 4.7; None:
         kinematic): its velocity error then adds to the residual, E_i exp(-t / tau) in piece
@@ -350,20 +352,23 @@ class StructuredRule:
         s = self.scenario
         a = s.alpha_bar if a is None else a
         dt = s.dt if h_s is None else h_s
+        at = np.arange(m + 1) if at is None else np.asarray(at, dtype=int)
         speed = np.linalg.norm(inputs[:m, :2], axis=1)
-        b_heading = a * dt * np.arange(m + 1)
+        b_heading = a * dt * at
         u = np.linspace(0.0, 1.0, self._QUAD + 1)
         run_to = np.concatenate([[0.0], np.cumsum(speed * dt)])
         # d[j, i, :]: distance still to run, from a point inside piece i to the end of
-        # piece j-1 (j = 1..m, i < j); the integrand sqrt(1 + d^2) per piece, trapezoid.
-        j = np.arange(1, m + 1)[:, None, None]
+        # piece j-1 (j in at, j >= 1; i < j); the integrand sqrt(1 + d^2) per piece, trapezoid.
+        rows = at[at > 0]
+        j = rows[:, None, None]
         i = np.arange(m)[None, :, None]
         d = (run_to[j] - run_to[i + 1]) + speed[i] * dt * (1.0 - u[None, None, :])
         y = np.sqrt(1.0 + d * d)
         per_piece = np.trapezoid(y, dx=dt / self._QUAD, axis=2)
-        below = np.arange(m)[None, :] < np.arange(1, m + 1)[:, None]
+        below = np.arange(m)[None, :] < rows[:, None]
         per_piece = np.where(below, per_piece, 0.0)
-        b_pos = np.concatenate([[0.0], a * per_piece.sum(axis=1)])
+        b_pos = np.zeros(len(at))
+        b_pos[at > 0] = a * per_piece.sum(axis=1)
         if lag_e0 is not None:
             tau = self.lag_tau
             ep, ew = lag_errors(inputs[:m], lag_e0, dt, tau)
@@ -374,14 +379,15 @@ class StructuredRule:
             lag_piece = (ep[None, :] * np.trapezoid(np.broadcast_to(wgt, d.shape),
                                                     dx=dt / self._QUAD, axis=2)
                          + ew[None, :] * np.trapezoid(wgt * d, dx=dt / self._QUAD, axis=2))
-            b_pos[1:] += np.where(below, lag_piece, 0.0).sum(axis=1)
-            b_heading[1:] += np.cumsum(ew * tau * (1.0 - math.exp(-dt / tau)))
+            b_pos[at > 0] += np.where(below, lag_piece, 0.0).sum(axis=1)
+            turned = np.cumsum(ew * tau * (1.0 - math.exp(-dt / tau)))
+            b_heading[at > 0] += turned[rows - 1]
             decay = math.exp(-dt / tau)
             self.last_lag_end = ((float(ep[-1]) * decay, float(ew[-1]) * decay) if m
                                  else lag_e0)
         if b0[0] or b0[1]:
             # a heading error at the start turns every planned displacement after it
-            b_pos = b_pos + b0[0] + b0[1] * run_to[: m + 1]
+            b_pos = b_pos + b0[0] + b0[1] * run_to[at]
             b_heading = b_heading + b0[1]
         return b_pos, b_heading
 
@@ -408,21 +414,10 @@ class StructuredRule:
         lead_pieces = [np.repeat(u[None, :], round(d / h), axis=0)
                        for d, u in zip(ctx.lead_durations_s, ctx.lead_inputs, strict=True)]
         fine = np.vstack([*lead_pieces, np.repeat(ctx.inputs, per, axis=0)])
-        bp, bh = self.deviation_bounds(fine, n * per, h, a=a, lag_e0=e0(fine),
-                                       b0=ctx.measurement_error)
         # index m: m samples after this measurement, i.e. at the next measurement (which
         # comes lead_s before plan time m dt)
-        idx = np.arange(n + 1) * per
-        return bp[idx], bh[idx]
-
-    def _local_region(self, e: np.ndarray, bp: float, bh: float) -> np.ndarray:
-        """Worst ||x_hat_k + e - x_d|| over admissible e, NaN where outside the local region."""
-        s = self.scenario
-        worst = np.hypot(np.linalg.norm(e[:, :2], axis=1) + bp, np.abs(e[:, 2]) + bh)
-        ok = (worst <= s.ocp.local_set_radius) & (
-            s.ocp.local_gain[2] * (np.abs(e[:, 2]) + bh) <= s.limits.yaw_rate_max_radps
-        )
-        return np.where(ok, worst, np.nan)
+        return self.deviation_bounds(fine, n * per, h, a=a, lag_e0=e0(fine),
+                                     b0=ctx.measurement_error, at=np.arange(n + 1) * per)
 
     def decide(self, ctx: TriggerContext) -> TriggerDecision:
         if ctx.soft_terminal:  # no decrease can be claimed from a plan outside xi_f
