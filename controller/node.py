@@ -379,6 +379,7 @@ def run_controller(scenario: Scenario, transport: TransportOptions, keys: Keys,
         else:
             report.wakeups += 1
         states: list[VehicleState] = []
+        verified: list[bytes] = []  # state frames verified in this batch
         stop_now = False
         for kind, value in items:
             if kind == "stop":
@@ -406,7 +407,10 @@ def run_controller(scenario: Scenario, transport: TransportOptions, keys: Keys,
                         msg = codec.decode(value, context=in_range)
                 except ProtocolError:
                     continue
-                attest(keys.status if kind == "status" else keys.state, value)
+                if kind == "status":
+                    attest(keys.status, value)
+                else:  # attested once answered: the recorder's, not the round trip's
+                    verified.append(value)
                 if kind == "status":
                     if isinstance(msg, VehicleStatus) and msg.reason == Reason.END:
                         ended = end_attested[0] = True
@@ -420,18 +424,22 @@ def run_controller(scenario: Scenario, transport: TransportOptions, keys: Keys,
                         report.repeats += 1  # a copy of a request: answered already
                     else:
                         states.append(msg)
-        if stop_now:
-            return True
-        if len(states) > 1:
-            report.coalesced += len(states) - 1
-            print(json.dumps({"overload": {"coalesced": len(states) - 1,
-                                           "coalesced_total": report.coalesced}}),
-                  file=sys.stderr, flush=True)
-        if states:
-            answer(states[-1])
-            answered.append((states[-1].run_id, states[-1].request_id))
-            del answered[:-8]
-        return False
+        try:
+            if stop_now:
+                return True
+            if len(states) > 1:
+                report.coalesced += len(states) - 1
+                print(json.dumps({"overload": {"coalesced": len(states) - 1,
+                                               "coalesced_total": report.coalesced}}),
+                      file=sys.stderr, flush=True)
+            if states:
+                answer(states[-1])
+                answered.append((states[-1].run_id, states[-1].request_id))
+                del answered[:-8]
+            return False
+        finally:
+            for frame in verified:
+                attest(keys.state, frame)
 
     session = zenoh.open(zenoh_config(transport))
     try:

@@ -187,12 +187,12 @@ def lq(ctx: TriggerContext, m: int) -> float:
 
 
 def _flags(dual: bool, event: bool = False) -> TrajectoryFlags:
-    f = TrajectoryFlags.NONE
-    if dual:
-        f |= TrajectoryFlags.DUAL_MODE
-    if event:
-        f |= TrajectoryFlags.EVENT_CHECK
-    return f
+    return _FLAGS[dual, event]
+
+
+_FLAGS = {(d, e): TrajectoryFlags.NONE | (TrajectoryFlags.DUAL_MODE if d else TrajectoryFlags.NONE)
+          | (TrajectoryFlags.EVENT_CHECK if e else TrajectoryFlags.NONE)
+          for d in (False, True) for e in (False, True)}  # enum arithmetic is slow
 
 
 def _eq24(ctx: TriggerContext, m: int) -> float:

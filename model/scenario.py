@@ -308,14 +308,14 @@ class Scenario:
             self.navigation, speed, self.disturbance.bound, self.dt / self.disturbance.substeps)
         return planar + heading
 
-    @property
+    @cached_property  # frozen: computed once (the rules read it per decision)
     def alpha_bar(self) -> float:
         """The bound the rules and the estimator take on the disturbance as the vehicle's
         state (its estimate) sees it: ``disturbance.bound`` plus :attr:`apparent_rate`."""
         a = self.apparent_rate
         return self.disturbance.bound + a if a else self.disturbance.bound
 
-    @property
+    @cached_property  # frozen: computed once (the rules read it per decision)
     def residual_bar(self) -> float:
         """w_bar as the estimate sees it: ``disturbance.residual_bound`` plus the apparent
         rate (the current itself is the water's, seen through the same estimate)."""
