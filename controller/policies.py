@@ -455,8 +455,8 @@ class StructuredRule:
         # from the plan's start on: the bound at plan substep j is at lead_sub + j; the lead's
         # own from the measurement (empty without a lead)
         joint = np.hypot(bp, bh)
-        return (tuple(float(v) for v in joint[lead_sub:]),
-                tuple(float(v) for v in joint[:lead_sub + 1]) if lead_sub else ())
+        return (tuple(joint[lead_sub:].tolist()),
+                tuple(joint[:lead_sub + 1].tolist()) if lead_sub else ())
 
     def _choose(self, ctx: TriggerContext, b_pos: np.ndarray, b_head: np.ndarray,
                 beta: np.ndarray | None, flags: TrajectoryFlags,
@@ -559,7 +559,7 @@ class StructuredRule:
         hyp = np.hypot(b_pos[:last], b_head[:last])
         if beta is not None:
             hyp = np.minimum(hyp, beta[:last])
-        bound = tuple(float(v) for v in hyp)
+        bound = tuple(hyp.tolist())
         return TriggerDecision(m, send, promise, flags, bound_m=bound, certified=tuple(certified),
                                switch_sample=switch if promise is not None else None)
 
@@ -814,8 +814,8 @@ class TubeRule(StructuredRule):
         d = self._choose(ctx, b[:, 0], b[:, 1], b[:, 2], flags, cand=cand)
         last = min(len(sub), (d.interval_samples + math.ceil(ctx.lead_s / s.dt - 1e-9)) * per
                    + 1)
-        return replace(d, bound_sub=tuple(float(v) for v in self.last_bound_sub[:last]),
-                       lead_bound_sub=tuple(float(v) for v in self.last_lead_sub))
+        return replace(d, bound_sub=tuple(self.last_bound_sub[:last].tolist()),
+                       lead_bound_sub=tuple(self.last_lead_sub.tolist()))
 
 
 def _soft_decision(ctx: TriggerContext, flags: TrajectoryFlags | None = None
