@@ -350,8 +350,9 @@ class Controller:
         xs = rollout_current(x, rest, s.dt, c_p)
         xk = xs[-1]
         target = np.array(s.run.target_state)
+        gain = s.K  # built once (Scenario.K makes a new array)
         for k in range(len(rest), n):
-            u = local_law(xk, s.K, target, c_p)
+            u = local_law(xk, gain, target, c_p)
             inputs[k] = u
             xk = np.array(step_current(xk, u, s.dt, c_p))  # rollout_current's one sample
         codes, applied = quantize_values(inputs, s.limits.box, s.limits.input_norm_max)
