@@ -663,13 +663,12 @@ class TubeRule(StructuredRule):
             lag_pp_end, lag_pw_end, lag_h_end = (float(lag_pp[-1]), lag_pw[:, -1].tolist(),
                                                  float(lag_h[-1]))
         ub, w_max = lim.input_norm_max, lim.yaw_rate_max_radps
-        k_dt_end = self.gain[0] * self.scenario.dt
         sp_end = {0.0: 1.0}  # sigma_p at the sample's end, by feedback share s_p
         share_of: dict[float, int] = {}  # each distinct s_p: its row of sigma_p below
         which = []
         cols = []  # per sample: what its substeps' rows are made of
         bp, bh, bj = b0
-        for i, (u0, u1, u2) in enumerate(inputs.tolist()):
+        for i, u2 in enumerate(inputs[:, 2].tolist()):
             v = float(speeds[i])
             w = abs(u2)
             r = float(residuals[i])
@@ -708,7 +707,7 @@ class TubeRule(StructuredRule):
                               r * dt + ew * lag_h_dt + dw * dt, bh)
             sp = sp_end.get(s_p)
             if sp is None:
-                a = s_p * k_dt_end * float(fr[-1])
+                a = s_p * self.gain[0] * dt * float(fr[-1])  # as the rows below
                 sp = sp_end[s_p] = float(np.max(np.sqrt((1 - a * zsinc[-1]) ** 2
                                                         + (a * zc[-1]) ** 2)))
             # the yaw feedback turns the body within the sample; the midpoint rotation
@@ -729,7 +728,8 @@ class TubeRule(StructuredRule):
             c[:, None] for c in np.array(cols, dtype=float).reshape(n, 10).T)
         rotated = rot > 0
         # sigma_p once per distinct feedback share (most samples share 0 or 1)
-        a = (np.array(list(share_of), dtype=float)[:, None] * k_dt_end * fr)[:, :, None]
+        shares = np.array(list(share_of), dtype=float)
+        a = (shares[:, None] * self.gain[0] * dt * fr)[:, :, None]
         sp = np.max(np.sqrt((1 - a * zsinc) ** 2 + (a * zc) ** 2), axis=2)[
             np.array(which, dtype=int)]
         res_p = r * int_p

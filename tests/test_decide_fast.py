@@ -23,7 +23,7 @@ from stmpc.controller.policies import (
 )
 from stmpc.model.feedback import scales
 from stmpc.model.kinematics import path_error
-from stmpc.model.scenario import load_scenario
+from stmpc.model.scenario import Scenario, load_scenario
 from stmpc.simulate import run_inprocess
 
 
@@ -331,6 +331,15 @@ class _OldTube(_Reference, TubeRule):
     pass
 
 
+def _scenario(name: str) -> Scenario:
+    """A scenario by name; "seed-0.3s": the seed with a 0.3 s sample (not a power of two, so
+    a reordered product would show)."""
+    if name == "seed-0.3s":
+        s = load_scenario("seed")
+        return s.with_overrides(run=dataclasses.replace(s.run, sample_period_s=0.3))
+    return load_scenario(name)
+
+
 def _fields(d: TriggerDecision) -> list[object]:
     return [getattr(d, f.name) for f in dataclasses.fields(d)]
 
@@ -363,9 +372,9 @@ def test_decisions_of_real_runs_are_the_same_bits(name: str, rule: str, lead_ms:
         assert _fields(new.decide(ctx)) == _fields(old.decide(ctx))
 
 
-@pytest.mark.parametrize("name", ["seed", "current", "gusty", "bluerov2"])
+@pytest.mark.parametrize("name", ["seed", "current", "gusty", "bluerov2", "seed-0.3s"])
 def test_tube_gives_the_same_bits(name: str) -> None:
-    s = load_scenario(name)
+    s = _scenario(name)
     new, old = TubeRule(s), _OldTube(s)
     rng = np.random.default_rng(7)
     for t in range(150):
@@ -385,9 +394,9 @@ def _lag_fields(st: LagState | None) -> list[object]:
     return [float(x) if np.isscalar(x) else tuple(x) for x in dataclasses.astuple(st)]
 
 
-@pytest.mark.parametrize("name", ["seed", "bluerov2"])
+@pytest.mark.parametrize("name", ["seed", "bluerov2", "seed-0.3s"])
 def test_deviation_bounds_give_the_same_bits(name: str) -> None:
-    s = load_scenario(name)
+    s = _scenario(name)
     new, old = StructuredRule(s), _OldStructured(s)
     rng = np.random.default_rng(5)
     for t in range(80):
@@ -408,12 +417,12 @@ def test_deviation_bounds_give_the_same_bits(name: str) -> None:
             assert new.last_lag_end == old.last_lag_end
 
 
-@pytest.mark.parametrize("name", ["seed", "current"])
+@pytest.mark.parametrize("name", ["seed", "current", "seed-0.3s"])
 def test_choose_gives_the_same_bits(name: str) -> None:
     """Random plans converging to the target, random bounds (with and without a joint bound,
     a given candidate start, a current fed forward, a lead): the same decision, and the
     decisions are not all alike (the comparison reaches the interesting rows)."""
-    s = load_scenario(name)
+    s = _scenario(name)
     new, old = StructuredRule(s), _OldStructured(s)
     rng = np.random.default_rng(3)
     n = s.ocp.horizon_samples
