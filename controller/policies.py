@@ -328,6 +328,8 @@ class StructuredRule:
         # a lagged vehicle: the slowest axis's time constant bounds its velocity error's
         # decay (model.lag); 0 for the kinematic vehicle (no lag terms at all)
         self.lag_tau = float(np.max(s.vehicle.tau)) if s.vehicle.lagged else 0.0
+        # its velocity loop holds the world-frame planar velocity (theory 4.9)
+        self.world = s.vehicle.world
         self.last_lag_end = (0.0, 0.0)
         self.last_lag: LagState | None = None
 
@@ -422,7 +424,9 @@ class StructuredRule:
         return np.where(ok, worst, np.nan)
 
     def decide(self, ctx: TriggerContext) -> TriggerDecision:
-        if ctx.soft_terminal:  # no decrease can be claimed from a plan outside xi_f
+        if ctx.soft_terminal or self.world:
+            # no decrease can be claimed from a plan outside xi_f; nor open loop on a
+            # world-frame velocity loop, for which no open-loop bound is derived (theory 4.9)
             return _soft_decision(ctx)
         # Open loop since the measurement: the lead's inputs, then the plan's.
         b_pos, b_head = self._bounds_since_measurement(ctx)
@@ -597,6 +601,7 @@ class TubeRule(StructuredRule):
                       0.5 * zf * np.sinc(zf / (2 * np.pi)) ** 2)
         self.last_bound_sub: np.ndarray = np.zeros(0)
         self.last_lead_sub: np.ndarray = np.zeros(0)
+        self.current_heading_radps = 0.0  # c_p's heading rate, the plan's (set by decide)
 
     def closed_loop_bounds(self, ctx: TriggerContext, b0: tuple[float, float, float],
                            lag0: LagState | None = None) -> np.ndarray:
@@ -616,6 +621,8 @@ class TubeRule(StructuredRule):
         start is at most ||u_i - u_{i-1}|| + eta_i + eta_{i-1}, and the error E_i after it
         adds E_i exp(-t / tau) to the residual over the sample. The state after the last
         sample is ``self.last_lag``."""
+        if self.world and lag0 is not None:
+            return world_tube(self, inputs, residuals, b0, lag0, self.current_heading_radps)
         s = self.scenario
         lim = s.limits
         dt = s.dt
@@ -717,6 +724,9 @@ class TubeRule(StructuredRule):
         n = len(ctx.inputs)
         lead_sub = round(ctx.lead_s / h)
         self.last_lead_sub = np.zeros(0)
+        self.current_heading_radps = float(ctx.current[2])
+        if self.world and lead_sub and not ctx.lead_tracked:
+            return _soft_decision(ctx, flags)  # open loop on a world-frame loop: no bound
         # at the measurement: the state's own error (wire rounding, navigation) and, for a
         # lagged vehicle, its velocity as sent (theory 4.7)
         mp, mh = ctx.measurement_error
@@ -772,6 +782,115 @@ class TubeRule(StructuredRule):
                    + 1)
         return replace(d, bound_sub=tuple(float(v) for v in self.last_bound_sub[:last]),
                        lead_bound_sub=tuple(float(v) for v in self.last_lead_sub))
+
+
+def world_tube(rule: TubeRule, inputs: np.ndarray, residuals: list[float],
+               b0: tuple[float, float, float], lag0: LagState, current_heading_radps: float
+               ) -> np.ndarray:
+    """The tube of a vehicle whose velocity loop holds the WORLD-frame planar velocity
+    (theory 4.9): (b_pos, b_head, beta) at every substep, shape (len * substeps + 1, 3).
+
+    The vehicle commands, at substep j of plan sample i, the plan's own mean world velocity
+    c_j over that substep plus world-frame feedback f = -s_p k e_i held over the sample
+    (model.tracking.WorldTrack). With y = v - c_j (the velocity's lead over the plan's), the
+    position error at the substep boundaries is e(t) = e_i + int y + int (alpha - c_p) (the
+    command's mean equals the plan's; no heading term), and y' = (f - y) / tau, kicked by
+    -(c_{j+1} - c_j) at each boundary. So y = f (1 - exp(-t / tau)) + z, z decaying at
+    1 / tau between kicks, and
+
+        e(t) = e_i (1 - s_p k phi(t)) + int z + int (alpha - c_p),  phi = t - g, g = tau (1 -
+        exp(-t / tau)):   b_p(t) = (1 - s_p k phi) b_p + r t + int Z,
+
+    Z the bound on |z|: Z <- Z exp(-h / tau) + |the plan's own step| (known exactly: the
+    rotation of its world velocity from one substep to the next, the change of input at a
+    sample boundary), carried into the next sample as Z exp(-h / tau) + fb (1 - exp(-dt /
+    tau)), fb the most feedback the limits leave. The yaw loop is the same with the body
+    yaw rate: b_h(t) = b_h - a_h phi + r t + Y g, Y <- Y exp(-dt / tau) + dw (1 - exp(-dt /
+    tau)) + |omega_i - omega_{i-1}|. beta takes the larger contraction. The state after
+    the last sample is ``rule.last_lag``."""
+    s = rule.scenario
+    lim = s.limits
+    dt = s.dt
+    k, k3 = float(rule.gain[0]), float(rule.gain[2])
+    per = rule.substeps
+    h = dt / per
+    tl = rule.lag_tau
+    decay_h = math.exp(-h / tl)
+    g_h = tl * (1.0 - decay_h)  # int over a substep of exp(-t / tau)
+    decay = math.exp(-dt / tl)
+    t_j = np.arange(1, per + 1) * h
+    g_t = tl * (1.0 - np.exp(-t_j / tl))  # int_0^t exp(-s / tau), per substep
+    phi = t_j - g_t  # how much of the held feedback has acted by t (through the lag)
+    planar_max = min(lim.surge_max_mps, lim.sway_max_mps)
+    st = lag0
+    if math.isinf(st.v_prev):  # a start: the velocity as sent, in the plan's heading frame
+        prev = np.asarray(st.u_prev[:2], dtype=float)
+        carry = st.ep + st.turn_prev * (float(np.hypot(*prev)) + st.ep)
+    else:
+        prev = _world_end(st.u_prev, current_heading_radps, h)
+        carry = st.ep
+    ew_carry = st.ew
+    u3_prev = float(st.u_prev[2])
+    bp, bh, bj = b0
+    out = [np.array([[bp, bh, bj]])]
+    for i in range(len(inputs)):
+        u = np.asarray(inputs[i], dtype=float)
+        v = float(math.hypot(u[0], u[1]))
+        w = abs(float(u[2]))
+        r = residuals[i]
+        if v > planar_max + 1e-12 or float(np.linalg.norm(u)) > lim.input_norm_max + 1e-12:
+            # no heading-free command fits the box: nothing is claimed from here on
+            rest = np.full(((len(inputs) - i) * per, 3), math.inf)
+            out.append(rest)
+            rule.last_lag = LagState(math.inf, math.inf, u, v, math.inf, math.inf)
+            return np.vstack(out)
+        s_p, s_h = scales(u, k * bp, k3 * bh, lim)
+        a_h = s_h * k3 * bh
+        cap = max(0.0, min(lim.yaw_rate_max_radps,
+                           math.sqrt(max(lim.input_norm_max**2 - v * v, 0.0))) - w)
+        dw = min(k3 * bh, cap)
+        fb = min(k * bp, max(0.0, min(math.sqrt(max(lim.input_norm_max**2 - w * w, 0.0)),
+                                      planar_max) - v))
+        # the plan's mean world velocity per substep, in the frame of its heading at the
+        # sample's start: sinc(z) Rot(w (j + 1/2) h) p, z = w h / 2
+        rate = float(u[2]) + current_heading_radps
+        z = rate * h / 2
+        sc = float(np.sinc(z / math.pi))
+        first = sc * _rot2(z) @ u[:2]
+        inner = 2 * sc * v * abs(math.sin(z))  # |step| between consecutive substeps
+        z_sub = np.empty(per)
+        z_sub[0] = carry + float(np.hypot(*(first - prev)))
+        for j in range(1, per):
+            z_sub[j] = z_sub[j - 1] * decay_h + inner
+        lag_pos = np.cumsum(z_sub * g_h)
+        ew = ew_carry + abs(float(u[2]) - u3_prev)
+        contr = 1.0 - s_p * k * phi
+        nh = bh - a_h * phi + r * t_j + ew * g_t
+        sh = (bh - a_h * phi) / bh if bh > 0 else np.ones(per)
+        rows = np.column_stack([contr * bp + r * t_j + lag_pos, nh,
+                                np.maximum(contr, sh) * bj + r * t_j + lag_pos + ew * g_t])
+        out.append(rows)
+        bp, bh, bj = (float(x) for x in rows[-1])
+        carry = float(z_sub[-1]) * decay_h + fb * (1.0 - decay)
+        ew_carry = ew * decay + dw * (1.0 - decay)
+        prev = _world_end(u, current_heading_radps, h)
+        u3_prev = float(u[2])
+    # the feedback's share of the velocity error is in the carry already (fb, dw: 0)
+    rule.last_lag = (LagState(carry, ew_carry, np.asarray(inputs[-1], dtype=float), 0.0)
+                     if len(inputs) else st)
+    return np.vstack(out)
+
+
+def _rot2(a: float) -> np.ndarray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, -s], [s, c]])
+
+
+def _world_end(u: np.ndarray, current_heading_radps: float, h: float) -> np.ndarray:
+    """The plan's mean world velocity over the last substep of a sample under input u, in the
+    frame of the plan's heading at the sample's END: sinc(z) Rot(-z) p, z = w h / 2."""
+    z = (float(u[2]) + current_heading_radps) * h / 2
+    return float(np.sinc(z / math.pi)) * _rot2(-z) @ np.asarray(u[:2], dtype=float)
 
 
 def _soft_decision(ctx: TriggerContext, flags: TrajectoryFlags | None = None

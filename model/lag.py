@@ -14,15 +14,27 @@ Gauss-Legendre rule on [0, h] integrates to rounding error for the step lengths 
 command at once. This is the kinematic vehicle of model.kinematics when every tau is 0
 (the plant then uses model.kinematics.step_exact itself, bit for bit).
 
+A vehicle whose autopilot holds the *world-frame* planar velocity (``[vehicle] velocity_frame
+= "world"``, as ArduSub's velocity and position controllers hold a NED velocity) obeys instead
+
+    v' = (c - v) / tau_p      (v = R(heading) nu_xy, world frame, relative to the water)
+    r' = (c3 - r) / tau_3,    heading' = r + alpha3,   p' = v + alpha_xy
+
+with the world command c held over a step: then the position has a closed form too
+(:func:`world_lag_step`), and the heading does not enter the planar motion at all.
+
 The same arithmetic serves the plant, the vehicle's current estimator (which inverts a step
 for alpha, :func:`lag_alpha`) and the tests, so they cannot disagree.
 """
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
-__all__ = ["lag_alpha", "lag_step", "lag_velocity_error_decay"]
+__all__ = ["lag_alpha", "lag_step", "lag_velocity_error_decay", "world_lag_alpha",
+           "world_lag_step"]
 
 _NODES, _WEIGHTS = np.polynomial.legendre.leggauss(16)
 _Q = (_NODES + 1.0) / 2.0  # nodes on [0, 1]
@@ -94,3 +106,42 @@ def lag_velocity_error_decay(tau: np.ndarray) -> float:
     """The slowest time constant (s): ||nu(t) - u|| <= ||nu(0) - u|| exp(-t / tau_max) with u
     held, whatever the per-axis constants (each axis decays at least that fast)."""
     return float(np.max(np.asarray(tau, dtype=float)))
+
+
+def world_lag_step(x: np.ndarray, v: np.ndarray, c: np.ndarray, h_s: float, alpha: np.ndarray,
+                   tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(x, v) after h_s seconds of a world-frame velocity loop with the command held.
+
+    x : ndarray, shape (3,)     world-frame [x_m, y_m, heading_rad]
+    v : ndarray, shape (3,)     [world-frame planar velocity relative to the water (m/s, m/s),
+                                yaw rate (rad/s)]
+    c : ndarray, shape (3,)     [world-frame planar velocity command (m/s, m/s), yaw rate
+                                command (rad/s)]
+    alpha : ndarray, shape (3,) world-frame disturbance rate (eq. 6)
+    tau : ndarray, shape (3,)   time constants (s); the planar loop uses tau[0] (== tau[1])
+
+        v(t) = c + (v0 - c) exp(-t / tau),  p(h) = p0 + c h + (v0 - c) tau (1 - exp(-h / tau))
+    """
+    x = np.asarray(x, dtype=float)
+    v = np.asarray(v, dtype=float)
+    c = np.asarray(c, dtype=float)
+    a = np.asarray(alpha, dtype=float)
+    tp, t3 = float(tau[0]), float(tau[2])
+    gp = h_s if tp <= 0 else tp * (1.0 - math.exp(-h_s / tp))  # int_0^h exp(-t / tau)
+    dp = 0.0 if tp <= 0 else math.exp(-h_s / tp)
+    d3 = 0.0 if t3 <= 0 else math.exp(-h_s / t3)
+    pos = x[:2] + c[:2] * h_s + (v[:2] - c[:2]) * (gp if tp > 0 else 0.0) + a[:2] * h_s
+    psi = float(_heading(float(x[2]), float(v[2]), float(c[2]), float(a[2]), t3,
+                         np.array([h_s]))[0])
+    x1 = np.array([pos[0], pos[1], psi])
+    v1 = np.array([c[0] + (v[0] - c[0]) * dp, c[1] + (v[1] - c[1]) * dp,
+                   c[2] + (v[2] - c[2]) * d3])
+    return x1, v1
+
+
+def world_lag_alpha(x0: np.ndarray, v0: np.ndarray, c: np.ndarray, x1: np.ndarray, h_s: float,
+                    tau: np.ndarray) -> np.ndarray:
+    """alpha held over one step of :func:`world_lag_step`, from (x0, v0) to x1 under c: its
+    exact inverse (alpha enters the position and the heading additively)."""
+    zero, _ = world_lag_step(np.asarray(x0, dtype=float), v0, c, h_s, np.zeros(3), tau)
+    return (np.asarray(x1, dtype=float) - zero) / h_s

@@ -185,11 +185,18 @@ class VehicleConfig:
     seconds (model.lag). ``bluerov2-heavy``: Fossen's 3-DOF model of that vehicle with its
     thrusters and an inner velocity loop whose designed closed-loop response is the lag
     ``lag_s`` (docs/vehicle.md). ``source`` says where the numbers come from.
+
+    ``velocity_frame``: the frame the velocity loop holds. ``body`` (default): the lag acts
+    on the body-frame velocity, the command is body-frame. ``world``: the autopilot holds the
+    world-frame planar velocity (as ArduSub's NED velocity controller does) and the vehicle
+    commands it at every substep (model.lag.world_lag_step, model.tracking.world_command);
+    ``lag`` only, with tau_surge == tau_sway (one planar loop).
     """
 
     model: str = "kinematic"
     lag_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
     source: str = ""
+    velocity_frame: str = "body"
 
     @property
     def lagged(self) -> bool:
@@ -200,18 +207,29 @@ class VehicleConfig:
     def tau(self) -> np.ndarray:
         return np.array(self.lag_s, dtype=float)
 
+    @property
+    def world(self) -> bool:
+        """The velocity loop holds the world-frame planar velocity."""
+        return self.velocity_frame == "world"
+
 
 _VEHICLE_MODELS = ("kinematic", "lag", "bluerov2-heavy")
+_VELOCITY_FRAMES = ("body", "world")
 MAX_LAG_S = 10.0  # a velocity loop slower than this is not one a sampled MPC can lean on
 
 
 def plant_override(scenario: Scenario, spec: str) -> Scenario:
     """``--plant NAME[:PARAM]``: the scenario with its ``[vehicle]`` model replaced.
 
-    ``kinematic``; ``lag:TAU`` (seconds, every axis); ``bluerov2-heavy[:TAU]`` (the inner
+    ``kinematic``; ``lag:TAU[:FRAME]`` (seconds, every axis; FRAME ``body`` (default) or
+    ``world``, the frame the velocity loop holds); ``bluerov2-heavy[:TAU]`` (the inner
     loop's time constant, every axis; default the scenario's own, else 1 s). Raises
     ScenarioError("plant", ...) for anything else."""
     name, _, param = spec.partition(":")
+    param, _, frame = param.partition(":")
+    if frame and (name != "lag" or frame not in _VELOCITY_FRAMES):
+        raise ScenarioError("plant", f"{spec!r}: only lag takes a velocity frame, one of "
+                            f"{_VELOCITY_FRAMES} (lag:0.5:world)")
     if name not in _VEHICLE_MODELS:
         raise ScenarioError("plant", f"{spec!r}: the model must be one of {_VEHICLE_MODELS}")
     if name == "kinematic":
@@ -231,7 +249,7 @@ def plant_override(scenario: Scenario, spec: str) -> Scenario:
         else:
             own = scenario.vehicle
             lag = own.lag_s if own.model == "bluerov2-heavy" else (1.0, 1.0, 1.0)
-        v = VehicleConfig(name, lag, f"--plant {spec}")
+        v = VehicleConfig(name, lag, f"--plant {spec}", frame or "body")
     out = replace(scenario, vehicle=v)
     _check_vehicle(out)
     return out
@@ -249,6 +267,14 @@ def _check_vehicle(s: Scenario) -> None:
         raise ScenarioError("vehicle.lag_s", "must be zero for the kinematic model")
     if v.model != "kinematic" and not any(v.lag_s):
         raise ScenarioError("vehicle.lag_s", f"the {v.model} model needs a time constant > 0")
+    if v.velocity_frame not in _VELOCITY_FRAMES:
+        raise ScenarioError("vehicle.velocity_frame", f"must be one of {_VELOCITY_FRAMES}")
+    if v.world and v.model != "lag":
+        raise ScenarioError("vehicle.velocity_frame", f"'world' is built for the lag model "
+                            f"only, not {v.model}")
+    if v.world and v.lag_s[0] != v.lag_s[1]:
+        raise ScenarioError("vehicle.lag_s", "a world-frame velocity loop is one planar loop: "
+                            f"tau_surge must equal tau_sway, got {v.lag_s[:2]}")
     if v.model == "bluerov2-heavy":
         from stmpc.model.bluerov2 import BlueROV2Params, box_never_saturates
 

@@ -272,15 +272,22 @@ class AutopilotPlant:
     scenario's substep), with the keep-alive and a heartbeat when due, then waits for the
     autopilot's navigation sample at or after t + h and returns it: the vehicle is paced by
     the autopilot's clock. ``stop()`` sends the zero setpoint (the failsafe's command).
+    Body-frame setpoints only (``[vehicle] velocity_frame = "world"`` is refused).
     """
+
+    world = False  # the setpoints are body-frame velocities
 
     def __init__(self, scenario: Scenario, link: Any, companion: Companion, *,
                  nav_timeout_s: float = 10.0, clock: Callable[[], float] | None = None) -> None:
         import time
 
+        if scenario.vehicle.world:
+            raise AutopilotError("a world-frame velocity loop is not built for the autopilot "
+                                 "bridge: its setpoints are body-frame")
         self.scenario = scenario
         self.link = link
         self.companion = companion
+        self.v_world = np.zeros(3)
         self.substeps = scenario.disturbance.substeps
         self.h_s = scenario.dt / self.substeps
         self.k = 0

@@ -7,7 +7,8 @@ from collections.abc import Callable
 import numpy as np
 
 from stmpc.model.kinematics import step_exact
-from stmpc.model.lag import lag_step
+from stmpc.model.kinematics import rotation
+from stmpc.model.lag import lag_step, world_lag_step
 from stmpc.model.scenario import Limits, Scenario
 from stmpc.vehicle_sim.disturbance import current_sequence, disturbance_sequence
 
@@ -35,7 +36,10 @@ class Plant:
     follows u as a first-order lag per body axis (model.lag); ``nu`` is then a state, the
     body-frame velocity relative to the water. ``bluerov2-heavy``: Fossen's 3-DOF model with
     four vectored thrusters and the inner velocity loop (vehicle_sim.dynamics), whose
-    saturated micro-steps are counted (``saturated_microsteps``).
+    saturated micro-steps are counted (``saturated_microsteps``). A ``lag`` vehicle with
+    ``velocity_frame = "world"`` holds its world-frame planar velocity instead
+    (model.lag.world_lag_step): ``substep(c)`` then takes the world-frame command
+    ``(c_x, c_y, yaw rate)``, limited as the body command it is at the substep's heading.
 
     The clock is (k, j): sample k, substep j of ``disturbance.substeps``; ``substep(u)``
     applies u over one substep, ``step(u)`` over the rest of the sample.
@@ -56,6 +60,9 @@ class Plant:
         self.lagged = scenario.vehicle.lagged
         self._tau = scenario.vehicle.tau
         self.nu = np.zeros(3)  # body-frame velocity (the vehicle starts at rest)
+        self.world = scenario.vehicle.world
+        self.v_world = np.zeros(3)  # world-frame loop: (v_x, v_y, yaw rate), relative to water
+        self.last_applied = np.zeros(3)  # its last command as the loop got it
         # bluerov2-heavy: Fossen's model with its thrusters and inner velocity loop
         # (vehicle_sim.dynamics); the plant's pose and velocity are the simulator's
         self._rov = None
@@ -73,6 +80,8 @@ class Plant:
             raise RuntimeError(f"plant stepped past the run's {samples} samples")
         alpha = self._alpha[i] if self.adversary is None else self.adversary(self._current[i])
         self.last_alpha = np.asarray(alpha, dtype=float)
+        if self.world:
+            return self._world_substep(u)
         applied = enforce_limits(u, self.scenario.limits)
         if self._rov is not None:
             self.x = self._rov.step(applied[None, :], self.h_s,
@@ -84,6 +93,27 @@ class Plant:
         else:
             self.x = step_exact(self.x, applied, self.h_s, self.last_alpha)
             self.nu = applied
+        self.j += 1
+        if self.j == self.substeps:
+            self.j = 0
+            self.k += 1
+        return self.x.copy()
+
+    def world_applied(self, c: np.ndarray) -> np.ndarray:
+        """The world-frame command as the loop gets it: within the limits as a body command
+        at the present heading (its planar norm and yaw rate are the body command's)."""
+        r = rotation(float(self.x[2]))
+        c = np.asarray(c, dtype=float)
+        body = enforce_limits(np.array([*(r[:2, :2].T @ c[:2]), c[2]]), self.scenario.limits)
+        return np.array([*(r[:2, :2] @ body[:2]), body[2]])
+
+    def _world_substep(self, c: np.ndarray) -> np.ndarray:
+        applied = self.world_applied(c)
+        self.last_applied = applied
+        self.x, self.v_world = world_lag_step(self.x, self.v_world, applied, self.h_s,
+                                              self.last_alpha, self._tau)
+        r = rotation(float(self.x[2]))
+        self.nu = np.array([*(r[:2, :2].T @ self.v_world[:2]), self.v_world[2]])
         self.j += 1
         if self.j == self.substeps:
             self.j = 0

@@ -18,7 +18,7 @@ import numpy as np
 
 from stmpc.model.current import prediction_current, rollout_current, rollout_pieces_current
 from stmpc.model.kinematics import local_law, state_error, step_exact
-from stmpc.model.lag import lag_alpha
+from stmpc.model.lag import lag_alpha, world_lag_alpha
 from stmpc.model.scenario import Scenario
 from stmpc.protocol import (
     InputTrajectory,
@@ -34,7 +34,7 @@ from stmpc.model.buffer import TrajectoryBuffer
 from stmpc.vehicle_sim.estimator import CurrentEstimator
 from stmpc.vehicle_sim.navigation import Navigator
 from stmpc.vehicle_sim.plant import Plant, enforce_limits
-from stmpc.model.tracking import rollout_tracked, track_input
+from stmpc.model.tracking import WorldTrack, rollout_tracked, track_input, track_world
 
 __all__ = ["TRANSITIONS", "Vehicle", "VehicleHistory"]
 
@@ -201,6 +201,8 @@ class Vehicle:
         self.refused_frames = 0  # set by the node from its codec's counters
         self.transitions: list[tuple[int, Mode, Mode, str]] = []
         self._u = np.zeros(3)  # input held over the current sample
+        # a world-frame velocity loop tracking a plan sample: its law (model.tracking)
+        self._world_track: WorldTrack | None = None
 
     @property
     def x(self) -> np.ndarray:
@@ -377,6 +379,7 @@ class Vehicle:
             u = self.buffer.input_at(self.time_ms)
             if u is not None:
                 self._u = u
+                self._world_track = None
         return msg
 
     def _lead_trackable(self) -> bool:
@@ -637,6 +640,31 @@ class Vehicle:
             self.time_ms + self.lead_ms >= self.next_trigger_ms)
         return due or self.buffer.input_at(self.time_ms) is None or self._estimate_moved()
 
+    def _track(self, x_hat: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, float]:
+        """The tracking law for one plan sample: the body-frame one (model.tracking.
+        track_input), or for a world-frame velocity loop its law (track_world), kept for the
+        substeps, with substep 0's command in body axes as the sample's record."""
+        gain = np.array(self.scenario.trigger.track_gain)
+        if self.plant.world:
+            wt = track_world(self.x, x_hat, u, self.scenario.limits, gain, self.plant.h_s,
+                             float(self._plan_current[2]))
+            self._world_track = wt
+            return wt.body_input(float(self.x[2])), wt.s_p
+        out, scale, _ = track_input(self.x, x_hat, u, self.scenario.limits, gain,
+                                    self.scenario.dt)
+        return out, scale
+
+    def _command(self) -> np.ndarray:
+        """What the plant gets over this substep: the held body input, or for a world-frame
+        loop the world command (the tracking law's, else the held input at this heading)."""
+        if not self.plant.world:
+            return self._u
+        if self._world_track is not None:
+            return self._world_track.command(self.plant.j)
+        c, s = math.cos(float(self.x[2])), math.sin(float(self.x[2]))
+        u = self._u
+        return np.array([c * u[0] - s * u[1], s * u[0] + c * u[1], u[2]])
+
     def _tracked(self, u: np.ndarray) -> np.ndarray:
         """TRACK: the plan's input rotated by the heading error, plus feedback within the
         margin (vehicle_sim.tracking). Not while an answer is awaited over a lead: the
@@ -646,10 +674,7 @@ class Vehicle:
             j = self.k - ref.first_k
             if 0 <= j < len(ref.inputs) and (self.awaiting_ms is not None
                                              or self.k < self._plan_start_k):
-                out, scale, _ = track_input(self.x, ref.states[j], ref.inputs[j],
-                                            self.scenario.limits,
-                                            np.array(self.scenario.trigger.track_gain),
-                                            self.scenario.dt)
+                out, scale = self._track(ref.states[j], ref.inputs[j])
                 self.track_scale.append(scale)
                 self._lead_sample = (ref, j)
                 return out
@@ -660,9 +685,7 @@ class Vehicle:
         j = self.k - self._plan_start_k
         if not 0 <= j < len(self._plan) - 1:
             return u
-        out, scale, _ = track_input(self.x, self._plan[j], u, self.scenario.limits,
-                                    np.array(self.scenario.trigger.track_gain),
-                                    self.scenario.dt)
+        out, scale = self._track(self._plan[j], u)
         self.track_scale.append(scale)
         return out
 
@@ -679,6 +702,7 @@ class Vehicle:
         out: list[VehicleState | VehicleStatus] = []
         if self.plant.j == 0:
             before = self.mode
+            self._world_track = None
             self._u = self._input()
             if self.mode == Mode.FAILSAFE and before != Mode.FAILSAFE:
                 out.append(self._state(Reason.FAILSAFE_ENTERED))
@@ -687,7 +711,9 @@ class Vehicle:
         t0_ms = self.time_ms
         before_x = self.x.copy()
         before_nu = self.plant.nu
-        self.plant.substep(self._u)
+        before_v = self.plant.v_world
+        command = self._command()
+        self.plant.substep(command)
         if self.navigated:  # what the vehicle knows of where it is now
             # while a certified plan is flown a fix may be held for the next state sent
             self._x_est, bp, bh = self.nav.update(self.time_ms / 1000.0, self.plant.x,
@@ -699,7 +725,11 @@ class Vehicle:
             self.nav_exceedances += int(math.hypot(e[0], e[1]) > bp + 1e-9
                                         or abs(e[2]) > bh + 1e-9)
         applied = enforce_limits(self._u, self.scenario.limits)
-        if self.plant.lagged:  # the velocity is a state: invert the lagged step
+        if self.plant.world:  # the world-frame loop's step, inverted
+            self.estimator.add(world_lag_alpha(before_x, before_v, self.plant.last_applied,
+                                               self.x, self.plant.h_s,
+                                               self.scenario.vehicle.tau))
+        elif self.plant.lagged:  # the velocity is a state: invert the lagged step
             self.estimator.add(lag_alpha(before_x, before_nu, applied, self.x,
                                          self.plant.h_s, self.scenario.vehicle.tau))
         else:
