@@ -172,8 +172,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="OCP solver (default: the scenario's [ocp] solver; fast: CasADi's "
                         "SQP, warm-started; ipopt: IPOPT)")
     s.add_argument("--plant", default=None, metavar="NAME[:PARAM]",
-                   help="override the scenario's [vehicle] model: kinematic, lag:TAU_S, "
-                        "bluerov2-heavy[:TAU_S]")
+                   help="override the scenario's [vehicle] model: kinematic, "
+                        "lag:TAU_S[:body|world] (world: the velocity loop holds the "
+                        "world-frame velocity), bluerov2-heavy[:TAU_S]")
     s.add_argument("--fixed-interval", type=positive_int, default=None,
                    help="m for the `fixed` policy")
     s.add_argument("--json", action="store_true", help="print one JSON object")
