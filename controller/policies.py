@@ -832,6 +832,7 @@ def world_tube(rule: TubeRule, inputs: np.ndarray, residuals: list[float],
     ew_carry = st.ew
     u3_prev = float(st.u_prev[2])
     bp, bh, bj = b0
+    q: float | None = None  # the bound on |e_heading + tau y| (from the first sample on)
     out = [np.array([[bp, bh, bj]])]
     for i in range(len(inputs)):
         u = np.asarray(inputs[i], dtype=float)
@@ -866,6 +867,16 @@ def world_tube(rule: TubeRule, inputs: np.ndarray, residuals: list[float],
         ew = ew_carry + abs(float(u[2]) - u3_prev)
         contr = 1.0 - s_p * k * phi
         nh = bh - a_h * phi + r * t_j + ew * g_t
+        if k3 * dt <= 1.0:
+            # the lag-free heading q = e + tau y obeys q' = d + rho (theory 4.9): the
+            # saturated feedback acts on it at once, and |e| <= |q| + tau |y|
+            q = bh + tl * ew if q is None else q + tl * abs(float(u[2]) - u3_prev)
+            x_q = k3 * (q - tl * ew)
+            push = math.copysign(min(abs(x_q), cap), x_q)
+            q_t = q - push * t_j + r * t_j
+            y_t = dw * (1.0 - np.exp(-t_j / tl)) + ew * np.exp(-t_j / tl)
+            nh = np.minimum(nh, q_t + tl * y_t)
+            q = float(q_t[-1])
         sh = (bh - a_h * phi) / bh if bh > 0 else np.ones(per)
         rows = np.column_stack([contr * bp + r * t_j + lag_pos, nh,
                                 np.maximum(contr, sh) * bj + r * t_j + lag_pos + ew * g_t])
