@@ -424,10 +424,10 @@ class StructuredRule:
         return np.where(ok, worst, np.nan)
 
     def decide(self, ctx: TriggerContext) -> TriggerDecision:
-        if ctx.soft_terminal or self.world:
-            # no decrease can be claimed from a plan outside xi_f; nor open loop on a
-            # world-frame velocity loop, for which no open-loop bound is derived (theory 4.9)
+        if ctx.soft_terminal:  # no decrease can be claimed from a plan outside xi_f
             return _soft_decision(ctx)
+        if self.world:  # open loop on a world-frame velocity loop: no bound (theory 4.9)
+            return _unclaimed_decision(ctx, _flags(True))
         # Open loop since the measurement: the lead's inputs, then the plan's.
         b_pos, b_head = self._bounds_since_measurement(ctx)
         d = self._choose(ctx, b_pos, b_head, None, _flags(True))
@@ -726,7 +726,7 @@ class TubeRule(StructuredRule):
         self.last_lead_sub = np.zeros(0)
         self.current_heading_radps = float(ctx.current[2])
         if self.world and lead_sub and not ctx.lead_tracked:
-            return _soft_decision(ctx, flags)  # open loop on a world-frame loop: no bound
+            return _unclaimed_decision(ctx, flags)  # open loop on a world-frame loop
         # at the measurement: the state's own error (wire rounding, navigation) and, for a
         # lagged vehicle, its velocity as sent (theory 4.7)
         mp, mh = ctx.measurement_error
@@ -902,6 +902,16 @@ def _world_end(u: np.ndarray, current_heading_radps: float, h: float) -> np.ndar
     frame of the plan's heading at the sample's END: sinc(z) Rot(-z) p, z = w h / 2."""
     z = (float(u[2]) + current_heading_radps) * h / 2
     return float(np.sinc(z / math.pi)) * _rot2(-z) @ np.asarray(u[:2], dtype=float)
+
+
+def _unclaimed_decision(ctx: TriggerContext, flags: TrajectoryFlags) -> TriggerDecision:
+    """A plan the rule has no deviation bound for (open loop on a world-frame velocity loop,
+    theory 4.9): it claims nothing, no bound and no decrease, and re-plans every
+    fixed_interval_samples."""
+    s = ctx.scenario
+    n = len(ctx.inputs)
+    m = min(s.trigger.fixed_interval_samples, n)
+    return TriggerDecision(m, min(m + s.trigger.reserve_samples, n), None, flags)
 
 
 def _soft_decision(ctx: TriggerContext, flags: TrajectoryFlags | None = None
