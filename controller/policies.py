@@ -833,6 +833,7 @@ def world_tube(rule: TubeRule, inputs: np.ndarray, residuals: list[float],
     u3_prev = float(st.u_prev[2])
     bp, bh, bj = b0
     q: float | None = None  # the bound on |e_heading + tau y| (from the first sample on)
+    qp: float | None = None  # the bound on ||e_xy + tau y_xy||
     out = [np.array([[bp, bh, bj]])]
     for i in range(len(inputs)):
         u = np.asarray(inputs[i], dtype=float)
@@ -866,6 +867,18 @@ def world_tube(rule: TubeRule, inputs: np.ndarray, residuals: list[float],
         lag_pos = np.cumsum(z_sub * g_h)
         ew = ew_carry + abs(float(u[2]) - u3_prev)
         contr = 1.0 - s_p * k * phi
+        pos = contr * bp + r * t_j + lag_pos
+        if k * dt <= 1.0:
+            # the same for the position (theory 4.9): q_p = e + tau y obeys q_p' = f + rho,
+            # f = -s k (q_p - tau y) held, kicked by tau |step| at every substep
+            kick = float(np.hypot(*(first - prev)))
+            qp = bp + tl * z_sub[0] if qp is None else qp + tl * kick
+            share = s_p if tl * z_sub[0] <= qp else 1.0  # the worst share in [s_p, 1]
+            qp_t = (qp - share * k * t_j * (qp - tl * z_sub[0]) + r * t_j
+                    + tl * inner * np.arange(per))
+            y_t = fb * (1.0 - np.exp(-t_j / tl)) + z_sub * decay_h
+            pos = np.minimum(pos, qp_t + tl * y_t)
+            qp = float(qp_t[-1])
         nh = bh - a_h * phi + r * t_j + ew * g_t
         if k3 * dt <= 1.0:
             # the lag-free heading q = e + tau y obeys q' = d + rho (theory 4.9): the
@@ -878,7 +891,7 @@ def world_tube(rule: TubeRule, inputs: np.ndarray, residuals: list[float],
             nh = np.minimum(nh, q_t + tl * y_t)
             q = float(q_t[-1])
         sh = (bh - a_h * phi) / bh if bh > 0 else np.ones(per)
-        rows = np.column_stack([contr * bp + r * t_j + lag_pos, nh,
+        rows = np.column_stack([pos, nh,
                                 np.maximum(contr, sh) * bj + r * t_j + lag_pos + ew * g_t])
         out.append(rows)
         bp, bh, bj = (float(x) for x in rows[-1])
