@@ -814,13 +814,18 @@ def world_tube(rule: TubeRule, inputs: np.ndarray, residuals: list[float],
     k, k3 = float(rule.gain[0]), float(rule.gain[2])
     per = rule.substeps
     h = dt / per
-    tl = rule.lag_tau
-    decay_h = math.exp(-h / tl)
-    g_h = tl * (1.0 - decay_h)  # int over a substep of exp(-t / tau)
-    decay = math.exp(-dt / tl)
+    tp, t3 = float(s.vehicle.tau[0]), float(s.vehicle.tau[2])  # planar, yaw (both > 0)
+    decay_h = math.exp(-h / tp)
+    g_h = tp * (1.0 - decay_h)  # int over a substep of exp(-t / tau_p)
+    decay_p = math.exp(-dt / tp)
+    decay_3 = math.exp(-dt / t3)
     t_j = np.arange(1, per + 1) * h
-    g_t = tl * (1.0 - np.exp(-t_j / tl))  # int_0^t exp(-s / tau), per substep
-    phi = t_j - g_t  # how much of the held feedback has acted by t (through the lag)
+    e_p = np.exp(-t_j / tp)
+    e_3 = np.exp(-t_j / t3)
+    g_3 = t3 * (1.0 - e_3)  # int_0^t exp(-s / tau_3), per substep
+    # how much of a held feedback has acted by t, through the planar and the yaw lag
+    phi_p = t_j - tp * (1.0 - e_p)
+    phi_3 = t_j - g_3
     planar_max = min(lim.surge_max_mps, lim.sway_max_mps)
     st = lag0
     if math.isinf(st.v_prev):  # a start: the velocity as sent, in the plan's heading frame
@@ -866,37 +871,37 @@ def world_tube(rule: TubeRule, inputs: np.ndarray, residuals: list[float],
             z_sub[j] = z_sub[j - 1] * decay_h + inner
         lag_pos = np.cumsum(z_sub * g_h)
         ew = ew_carry + abs(float(u[2]) - u3_prev)
-        contr = 1.0 - s_p * k * phi
+        contr = 1.0 - s_p * k * phi_p
         pos = contr * bp + r * t_j + lag_pos
         if k * dt <= 1.0:
             # the same for the position (theory 4.9): q_p = e + tau y obeys q_p' = f + rho,
             # f = -s k (q_p - tau y) held, kicked by tau |step| at every substep
             kick = float(np.hypot(*(first - prev)))
-            qp = bp + tl * z_sub[0] if qp is None else qp + tl * kick
-            share = s_p if tl * z_sub[0] <= qp else 1.0  # the worst share in [s_p, 1]
-            qp_t = (qp - share * k * t_j * (qp - tl * z_sub[0]) + r * t_j
-                    + tl * inner * np.arange(per))
-            y_t = fb * (1.0 - np.exp(-t_j / tl)) + z_sub * decay_h
-            pos = np.minimum(pos, qp_t + tl * y_t)
+            qp = bp + tp * z_sub[0] if qp is None else qp + tp * kick
+            share = s_p if tp * z_sub[0] <= qp else 1.0  # the worst share in [s_p, 1]
+            qp_t = (qp - share * k * t_j * (qp - tp * z_sub[0]) + r * t_j
+                    + tp * inner * np.arange(per))
+            y_t = fb * (1.0 - e_p) + z_sub * decay_h
+            pos = np.minimum(pos, qp_t + tp * y_t)
             qp = float(qp_t[-1])
-        nh = bh - a_h * phi + r * t_j + ew * g_t
+        nh = bh - a_h * phi_3 + r * t_j + ew * g_3
         if k3 * dt <= 1.0:
             # the lag-free heading q = e + tau y obeys q' = d + rho (theory 4.9): the
             # saturated feedback acts on it at once, and |e| <= |q| + tau |y|
-            q = bh + tl * ew if q is None else q + tl * abs(float(u[2]) - u3_prev)
-            x_q = k3 * (q - tl * ew)
+            q = bh + t3 * ew if q is None else q + t3 * abs(float(u[2]) - u3_prev)
+            x_q = k3 * (q - t3 * ew)
             push = math.copysign(min(abs(x_q), cap), x_q)
             q_t = q - push * t_j + r * t_j
-            y_t = dw * (1.0 - np.exp(-t_j / tl)) + ew * np.exp(-t_j / tl)
-            nh = np.minimum(nh, q_t + tl * y_t)
+            y_t = dw * (1.0 - e_3) + ew * e_3
+            nh = np.minimum(nh, q_t + t3 * y_t)
             q = float(q_t[-1])
-        sh = (bh - a_h * phi) / bh if bh > 0 else np.ones(per)
+        sh = (bh - a_h * phi_3) / bh if bh > 0 else np.ones(per)
         rows = np.column_stack([pos, nh,
-                                np.maximum(contr, sh) * bj + r * t_j + lag_pos + ew * g_t])
+                                np.maximum(contr, sh) * bj + r * t_j + lag_pos + ew * g_3])
         out.append(rows)
         bp, bh, bj = (float(x) for x in rows[-1])
-        carry = float(z_sub[-1]) * decay_h + fb * (1.0 - decay)
-        ew_carry = ew * decay + dw * (1.0 - decay)
+        carry = float(z_sub[-1]) * decay_h + fb * (1.0 - decay_p)
+        ew_carry = ew * decay_3 + dw * (1.0 - decay_3)
         prev = _world_end(u, current_heading_radps, h)
         u3_prev = float(u[2])
     # the feedback's share of the velocity error is in the carry already (fb, dw: 0)

@@ -272,6 +272,9 @@ def _check_vehicle(s: Scenario) -> None:
     if v.world and v.model != "lag":
         raise ScenarioError("vehicle.velocity_frame", f"'world' is built for the lag model "
                             f"only, not {v.model}")
+    if v.world and min(v.lag_s) <= 0:
+        raise ScenarioError("vehicle.lag_s", "a world-frame velocity loop needs every time "
+                            f"constant > 0, got {v.lag_s}")
     if v.world and v.lag_s[0] != v.lag_s[1]:
         raise ScenarioError("vehicle.lag_s", "a world-frame velocity loop is one planar loop: "
                             f"tau_surge must equal tau_sway, got {v.lag_s[:2]}")

@@ -81,6 +81,8 @@ def test_the_velocity_frame_option_is_strict() -> None:
                           "vehicle.lag_s"),
                          ({"model": "kinematic", "velocity_frame": "world"},
                           "vehicle.velocity_frame"),
+                         ({"model": "lag", "lag_s": [0.5, 0.5, 0.0], "velocity_frame": "world"},
+                          "vehicle.lag_s"),
                          ({"model": "lag", "lag_s": [0.5, 0.5, 0.5], "velocity_frame": 1},
                           "vehicle.velocity_frame")):
         with pytest.raises(ScenarioError) as err:
@@ -140,6 +142,18 @@ def test_tube_holds_its_bound_on_a_world_frame_loop(tau: float) -> None:
     assert r.plan_desyncs == 0
     st = run_inprocess(s, "structured", 1)
     assert st.in_terminal_set and st.bound_checks == 0 and st.lyapunov_checks == 0
+
+
+@pytest.mark.parametrize("lag_s", [(0.5, 0.5, 0.2), (0.3, 0.3, 1.0)])
+def test_tube_holds_its_bound_with_a_yaw_loop_of_its_own_time_constant(lag_s) -> None:
+    """The planar and the yaw loop each with its own time constant (the bound uses each)."""
+    from dataclasses import replace
+
+    s = plant_override(load_scenario("seed"), "lag:0.5:world")
+    s = replace(s, vehicle=replace(s.vehicle, lag_s=lag_s))
+    r = run_inprocess(s, "tube", 2)
+    assert r.in_terminal_set and r.bound_checks > 100
+    assert r.bound_exceedances == 0 and r.lyapunov_violations == 0
 
 
 @pytest.mark.parametrize("lead_ms", [1000, 200])
