@@ -228,8 +228,8 @@ def plant_override(scenario: Scenario, spec: str) -> Scenario:
     name, _, param = spec.partition(":")
     param, _, frame = param.partition(":")
     if frame and (name != "lag" or frame not in _VELOCITY_FRAMES):
-        raise ScenarioError("plant", f"{spec!r}: only lag takes a velocity frame, one of "
-                            f"{_VELOCITY_FRAMES} (lag:0.5:world)")
+        raise ScenarioError("plant", f"{spec!r}: a velocity frame is one of "
+                            f"{_VELOCITY_FRAMES}, and only lag takes one (lag:0.5:world)")
     if name not in _VEHICLE_MODELS:
         raise ScenarioError("plant", f"{spec!r}: the model must be one of {_VEHICLE_MODELS}")
     if name == "kinematic":

@@ -82,6 +82,7 @@ ROWS: list[tuple[str, list[str], str]] = [
     ("scenario-missing", ["simulate", "--scenario", "{d}/missing.toml"], "missing.toml"),
     ("simulate-plant-unknown", ["simulate", "--plant", "boat"], "--plant: 'boat'"),
     ("simulate-plant-lag-no-tau", ["simulate", "--plant", "lag"], "time constant"),
+    ("simulate-plant-bad-frame", ["simulate", "--plant", "lag:0.5:ned"], "velocity frame"),
     ("scenario-directory", ["simulate", "--scenario", "{d}/dir.key"], "dir.key"),
     ("scenario-unknown-preset", ["simulate", "--scenario", "nosuch"], "nosuch"),
     # seeds
