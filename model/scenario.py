@@ -272,6 +272,10 @@ def _check_vehicle(s: Scenario) -> None:
     if v.world and v.model != "lag":
         raise ScenarioError("vehicle.velocity_frame", f"'world' is built for the lag model "
                             f"only, not {v.model}")
+    if v.world and not s.navigation.perfect:
+        raise ScenarioError("vehicle.velocity_frame", "a world-frame velocity loop is derived "
+                            "for perfect navigation only (an AHRS error would turn the "
+                            "vehicle's own velocity in the estimate's frame)")
     if v.world and min(v.lag_s) <= 0:
         raise ScenarioError("vehicle.lag_s", "a world-frame velocity loop needs every time "
                             f"constant > 0, got {v.lag_s}")

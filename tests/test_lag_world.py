@@ -91,6 +91,9 @@ def test_the_velocity_frame_option_is_strict() -> None:
     ok = parse_scenario({**raw, "vehicle": {"model": "lag", "lag_s": [0.5, 0.5, 0.3],
                                             "velocity_frame": "world"}})
     assert ok.vehicle.world
+    with pytest.raises(ScenarioError) as err:  # derived for perfect navigation only
+        plant_override(load_scenario("bluerov2-nav"), "lag:0.5:world")
+    assert "navigation" in str(err.value)
 
 
 def test_the_world_law_meets_the_plan_at_every_substep_without_lag_or_residual() -> None:
