@@ -159,6 +159,21 @@ def test_tube_holds_its_bound_with_a_yaw_loop_of_its_own_time_constant(lag_s) ->
     assert r.bound_exceedances == 0 and r.lyapunov_violations == 0
 
 
+@pytest.mark.parametrize("lead_ms", [0, 1000])
+def test_tube_holds_its_bound_in_a_heading_current_on_a_world_frame_loop(lead_ms: int) -> None:
+    """A constant current with a heading rate: the world command turns at the plan's rate
+    omega + c_3, over a plan and over a tracked lead (whose reference has its own c_p)."""
+    from dataclasses import replace
+
+    from stmpc.model.scenario import DisturbanceConfig
+
+    s = plant_override(load_scenario("seed"), "lag:0.5:world")
+    s = replace(s, disturbance=DisturbanceConfig("constant", 0.5, 5, (0.3, 0.0, 0.2), "steady"))
+    r = run_inprocess(s, "tube", 0, lead_ms=lead_ms)
+    assert r.in_terminal_set and r.plan_desyncs == 0 and r.bound_checks > 100
+    assert r.bound_exceedances == 0 and r.lyapunov_violations == 0
+
+
 @pytest.mark.parametrize("lead_ms", [1000, 200])
 def test_a_lead_on_a_world_frame_loop(lead_ms: int) -> None:
     """A tracked lead (whole samples) is bounded by the world tube at every substep; an

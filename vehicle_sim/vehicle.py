@@ -640,14 +640,16 @@ class Vehicle:
             self.time_ms + self.lead_ms >= self.next_trigger_ms)
         return due or self.buffer.input_at(self.time_ms) is None or self._estimate_moved()
 
-    def _track(self, x_hat: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, float]:
-        """The tracking law for one plan sample: the body-frame one (model.tracking.
-        track_input), or for a world-frame velocity loop its law (track_world), kept for the
-        substeps, with substep 0's command in body axes as the sample's record."""
+    def _track(self, x_hat: np.ndarray, u: np.ndarray, current: np.ndarray
+               ) -> tuple[np.ndarray, float]:
+        """The tracking law for one sample of a reference predicted under ``current``: the
+        body-frame one (model.tracking.track_input), or for a world-frame velocity loop its
+        law (track_world), kept for the substeps, with substep 0's command in body axes as
+        the sample's record."""
         gain = np.array(self.scenario.trigger.track_gain)
         if self.plant.world:
             wt = track_world(self.x, x_hat, u, self.scenario.limits, gain, self.plant.h_s,
-                             float(self._plan_current[2]))
+                             float(current[2]))
             self._world_track = wt
             return wt.body_input(float(self.x[2])), wt.s_p
         out, scale, _ = track_input(self.x, x_hat, u, self.scenario.limits, gain,
@@ -674,7 +676,7 @@ class Vehicle:
             j = self.k - ref.first_k
             if 0 <= j < len(ref.inputs) and (self.awaiting_ms is not None
                                              or self.k < self._plan_start_k):
-                out, scale = self._track(ref.states[j], ref.inputs[j])
+                out, scale = self._track(ref.states[j], ref.inputs[j], ref.current)
                 self.track_scale.append(scale)
                 self._lead_sample = (ref, j)
                 return out
@@ -685,7 +687,7 @@ class Vehicle:
         j = self.k - self._plan_start_k
         if not 0 <= j < len(self._plan) - 1:
             return u
-        out, scale = self._track(self._plan[j], u)
+        out, scale = self._track(self._plan[j], u, self._plan_current)
         self.track_scale.append(scale)
         return out
 
