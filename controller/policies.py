@@ -806,8 +806,10 @@ def world_tube(rule: TubeRule, inputs: np.ndarray, residuals: list[float],
     sample boundary), carried into the next sample as Z exp(-h / tau) + fb (1 - exp(-dt /
     tau)), fb the most feedback the limits leave. The yaw loop is the same with the body
     yaw rate: b_h(t) = b_h - a_h phi + r t + Y g, Y <- Y exp(-dt / tau) + dw (1 - exp(-dt /
-    tau)) + |omega_i - omega_{i-1}|. beta takes the larger contraction. The state after
-    the last sample is ``rule.last_lag``."""
+    tau)) + |omega_i - omega_{i-1}|. Beside each, the bound on the lag-free error q = e +
+    tau y (q' = f + rho, resp. d + rho: the feedback acts on it at once) plus tau |y|, the
+    smaller taken at every substep. beta takes the larger contraction. The state after the
+    last sample is ``rule.last_lag``."""
     s = rule.scenario
     lim = s.limits
     dt = s.dt
