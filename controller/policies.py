@@ -15,7 +15,7 @@ from typing import Protocol
 
 import numpy as np
 
-from stmpc.model.feedback import scales_vw
+from stmpc.model.feedback import scales, scales_vw
 from stmpc.model.kinematics import path_error
 from stmpc.model.scenario import Scenario
 from stmpc.protocol import TrajectoryFlags
