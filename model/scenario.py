@@ -212,6 +212,13 @@ class VehicleConfig:
         """The velocity loop holds the world-frame planar velocity."""
         return self.velocity_frame == "world"
 
+    @property
+    def label(self) -> str:
+        """The plant as `--plant` names it: `kinematic`, `lag:0.5`, `lag:0.5:world`, ..."""
+        if self.model != "lag":
+            return self.model
+        return f"lag:{self.lag_s[0]:g}" + (":world" if self.world else "")
+
 
 _VEHICLE_MODELS = ("kinematic", "lag", "bluerov2-heavy")
 _VELOCITY_FRAMES = ("body", "world")

@@ -67,8 +67,7 @@ def compare_policies(
                 progress(name, seed)
     out: dict[str, Any] = {"scenario": scenario.name, "samples": scenario.run.samples,
                            "policies": {}}
-    plant = scenario.vehicle.model + (f":{scenario.vehicle.lag_s[0]:g}"
-                                      if scenario.vehicle.model == "lag" else "")
+    plant = scenario.vehicle.label
     for name in policies:
         rows = []
         for seed in seeds:

@@ -222,3 +222,12 @@ def test_tube_holds_against_the_adaptive_adversary_on_a_world_frame_loop(
     assert r.bound_exceedances == 0
     assert r.lyapunov_violations == 0
     assert _worst_ratio(r) > 0.3
+
+
+def test_the_plant_is_named_with_its_velocity_frame() -> None:
+    from stmpc.model.scenario import load_scenario, plant_override
+
+    base = load_scenario("seed")
+    names = [plant_override(base, spec).vehicle.label
+             for spec in ("kinematic", "lag:0.5", "lag:0.5:world", "lag:1:body")]
+    assert names == ["kinematic", "lag:0.5", "lag:0.5:world", "lag:1"]
