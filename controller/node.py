@@ -304,6 +304,12 @@ def run_controller(scenario: Scenario, transport: TransportOptions, keys: Keys,
         if attester is not None:  # a status goes with it: a recorder may miss the END one
             attest_pub.put(attester.attest(key_expr, frame, carry=key_expr == keys.status))
 
+    verified: list[bytes] = []  # state frames verified, not yet attested
+
+    def attest_states() -> None:
+        while verified:
+            attest(keys.state, verified.pop(0))
+
     def on_frame(sample: Any) -> None:
         # One subscriber for state and status: they share the vehicle's signing stream, and
         # two subscribers' callbacks may interleave them out of order (refused as replays).
@@ -351,6 +357,7 @@ def run_controller(scenario: Scenario, transport: TransportOptions, keys: Keys,
         report.trajectories_sent += 1
         report.bytes_sent += len(out)
         sender.send(out)
+        attest_states()  # after the send, before the answer's own: a verifier sees the state
         attest(keys.trajectory, out)
         if state.reason in (Reason.RETRY, Reason.FAILSAFE_ENTERED):
             # the vehicle lost an answer or a request: the answer goes out twice (a fresh
@@ -379,7 +386,6 @@ def run_controller(scenario: Scenario, transport: TransportOptions, keys: Keys,
         else:
             report.wakeups += 1
         states: list[VehicleState] = []
-        verified: list[bytes] = []  # state frames verified in this batch
         stop_now = False
         for kind, value in items:
             if kind == "stop":
@@ -438,8 +444,7 @@ def run_controller(scenario: Scenario, transport: TransportOptions, keys: Keys,
                 del answered[:-8]
             return False
         finally:
-            for frame in verified:
-                attest(keys.state, frame)
+            attest_states()
 
     session = zenoh.open(zenoh_config(transport))
     try:
