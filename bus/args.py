@@ -226,6 +226,16 @@ def nonneg_float(text: str) -> float:
     return value
 
 
+def controller_id(text: str) -> str:
+    """A fleet controller's id (protocol.member): 0..32 of [A-Za-z0-9_-]."""
+    from stmpc.protocol.member import validate_controller_id
+
+    try:
+        return validate_controller_id(text)
+    except ValueError as exc:
+        raise Type(str(exc)) from None
+
+
 def probability(text: str) -> float:
     """A loss rate: [0, 1). 1 would drop every frame, and nothing could be measured."""
     value = _float(text)

@@ -85,6 +85,7 @@ class TransportOptions:
     listen: tuple[str, ...] = ()
     config_file: str | None = None
     use_env: bool = True
+    open_timeout_ms: int = 2000  # Zenoh's session open (bus.timeouts: from the link)
 
 
 # Rule: every listener on loopback unless an endpoint is given. A peer's Zenoh default is
@@ -133,7 +134,7 @@ def zenoh_config(opts: TransportOptions):
         conf.insert_json5("scouting/multicast/enabled", "false")
         bound_messages(conf)
         # a frozen peer's reconnect attempt does not hold close() for 10 s (docs/zenoh)
-        conf.insert_json5("transport/unicast/open_timeout", "2000")
+        conf.insert_json5("transport/unicast/open_timeout", str(int(opts.open_timeout_ms)))
         # a peer whose link broke (its peer was frozen, restarted) is back within ~1 s, not
         # Zenoh's 1..4 s backoff: the vehicle drifts in failsafe meanwhile
         conf.insert_json5("connect/retry", "{period_init_ms: 100, period_max_ms: 1000, "
@@ -221,6 +222,10 @@ def add_transport_flags(p: argparse.ArgumentParser, *, listens: bool) -> None:
                    type=regular_file("Zenoh config"))
     p.add_argument("--vehicle-id", default="auv1", type=vehicle_id,
                    help="the vehicle's id, the <id> in the keys stmpc/<id>/... (default auv1)")
+    from stmpc.bus.args import nonneg_float
+    p.add_argument("--link-rtt-ms", type=nonneg_float, default=0.0, metavar="MS",
+                   help="the link's round trip (ms; default 0, loopback): the session open, "
+                        "whois and lease timeouts grow with it (docs/fleet.md)")
     p.add_argument("--allow-remote", action="store_true",
                    help="let --listen (or a bridge's --host) be an address other hosts can "
                         "reach; without it only loopback is accepted")
@@ -239,4 +244,7 @@ def options_from_args(a: argparse.Namespace) -> TransportOptions:
             listen = (DEFAULT_ENDPOINT,)
         else:
             connect = (DEFAULT_ENDPOINT,)
-    return TransportOptions(a.mode, connect, listen, a.zenoh_config)
+    from stmpc.bus.timeouts import LinkTimeouts
+    rtt_ms = getattr(a, "link_rtt_ms", 0.0) or 0.0
+    return TransportOptions(a.mode, connect, listen, a.zenoh_config,
+                            open_timeout_ms=LinkTimeouts(rtt_ms / 1000).open_timeout_ms)

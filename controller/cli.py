@@ -6,7 +6,7 @@ import argparse
 import sys
 from typing import Any
 
-from stmpc.bus.args import CliError, positive_float, positive_int, uint16_ms
+from stmpc.bus.args import CliError, controller_id, positive_float, positive_int, uint16_ms
 from stmpc.bus.cli import (
     add_node_flags,
     check_lead,
@@ -60,6 +60,14 @@ def add_controller_parser(sub: Any) -> argparse.ArgumentParser:
     f.add_argument("--admit-rate", type=positive_float, default=None, metavar="R",
                    help="admit at most R vehicles a second (default: half the answers a "
                         "second the workers give, measured)")
+    f.add_argument("--controller-id", type=controller_id, default="", metavar="ID",
+                   help="this controller's member id (0..32 of [A-Za-z0-9_-]; default '': "
+                        "a lone controller); every controller of one fleet needs its own")
+    f.add_argument("--standby", action="store_true",
+                   help="a member that serves vehicles only while no other member is live")
+    f.add_argument("--lease-timeout", type=positive_float, default=None, metavar="S",
+                   help="a member is dead S s after its last announcement (default: 1 s + "
+                        "half --link-rtt-ms)")
     f.add_argument("--threads", action="store_true",
                    help="solve in threads of this process instead of worker processes")
     c.set_defaults(func=controller_main)

@@ -64,7 +64,9 @@ import time
 from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
-from stmpc.bus.identity import alive_elsewhere, ask_whois, validate_vehicle_id, verify_whois
+from stmpc.bus.identity import ask_whois, validate_vehicle_id, verify_whois
+from stmpc.bus.membership import Announcer, Membership, subscribe_members
+from stmpc.bus.timeouts import LinkTimeouts
 from stmpc.bus.transport import CONTROLLER_SYSID, TransportOptions, zenoh_config
 from stmpc.controller.controller import Controller
 from stmpc.controller.ocp import Ocp
@@ -82,6 +84,7 @@ from stmpc.protocol import (
 )
 from stmpc.protocol.attest import Attester
 from stmpc.protocol.keys import DOWNLINK, UPLINK
+from stmpc.protocol.member import assign, controller_link_id, validate_controller_id
 
 __all__ = ["DEFAULT_FLEET_POLICY", "FleetOptions", "FleetReport", "bind_ocp", "pop_feasible_first", "run_fleet_controller",
            "set_lead"]
@@ -95,6 +98,7 @@ SERVICE_PRIOR_S = 0.015  # the wall time of an answer before any was measured
 MAX_UNVERIFIED = 4096  # ids announced by a token and not (yet) proved, kept at once
 WHOIS_RETRY_S = (0.5, 4.0)  # an unproved id is asked again after 0.5 s, doubling to 4 s
 WHOIS_RETRY_RATE = 100.0  # ... and at most this many of them a second, all ids together
+HELLO_RATE = 500.0  # offered proofs (statuses of vehicles not served) checked a second
 MAX_BAD_IDS = 20  # malformed ids listed in the report and said on stderr (all are counted)
 
 
@@ -116,6 +120,10 @@ class FleetOptions:
     admit_rate: float = 0.0  # vehicles admitted per second (0: ADMIT_SHARE of the measured
     # answer rate; see the module docstring, "Admission")
     processes: bool = True  # solve in one process per worker (no GIL between them)
+    controller_id: str = ""  # this member's id (protocol.member); "" the default, lone one
+    standby: bool = False  # a member that serves only when no other member is live
+    link_rtt_s: float = 0.0  # the link's round trip: whois and lease timeouts (bus.timeouts)
+    lease_s: float | None = None  # the lease timeout, configured (None: derived)
 
 
 @dataclass
@@ -158,6 +166,12 @@ class FleetReport:
     admission_wait_max_s: float = 0.0
     admission_wait_mean_s: float = 0.0
     admit_rate_min: float = 0.0  # the lowest admission rate used (vehicles/s)
+    controller_id: str = ""
+    not_held_states: int = 0  # states of vehicles another member holds (not answered)
+    held_at_end: int = 0  # vehicles this member held at the end
+    members: list[list[Any]] = field(default_factory=list)  # [s, live members] per change
+    membership: dict[str, int] = field(default_factory=dict)  # announcements counted
+    proved_by_hello: int = 0  # vehicles proved by the proof they offered (no query)
     late_at_s: list[float] = field(default_factory=list)  # when each late answer went out
     answered_at_s: list[float] = field(default_factory=list)  # when each answer went out
     started_at_unix: float = 0.0  # time.time() at t = 0 of late_at_s and answered_at_s
@@ -249,7 +263,9 @@ def _shard_main(conn: Any, scenario: Scenario, policy: str, solver: str | None,
             return  # the controller is gone
         if msg[0] == "stop":
             return
-        _, vid, state, lead = msg
+        _, vid, state, lead, reset = msg
+        if reset:
+            controllers.pop(vid, None)  # regained after another member served it: fresh
         run, c = controllers.get(vid, (None, None))
         if c is None or (state.run_id and run != state.run_id):
             if c is not None:
@@ -288,8 +304,9 @@ class _Shard:
         self.proc.start()
         child.close()  # the parent's copy of the child's end: EOF reaches the parent too
 
-    def solve(self, vid: str, state: VehicleState, lead: int) -> tuple[Any, ...]:
-        self.conn.send(("state", vid, state, lead))
+    def solve(self, vid: str, state: VehicleState, lead: int,
+              reset: bool = False) -> tuple[Any, ...]:
+        self.conn.send(("state", vid, state, lead, reset))
         return self.conn.recv()
 
     def close(self) -> None:
@@ -326,6 +343,8 @@ class _Served:
         self.ctrl_run = 0  # the run its Controller serves (thread mode)
         self.figures = VehicleFigures(vehicle_id)
         self.built_at = 0.0
+        self.last_state_at = -1e18  # monotonic s of its last state this member took
+        self.reset = False  # its Controller starts afresh on the next solve
 
 
 def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: FleetOptions,
@@ -338,11 +357,16 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
     if fleet_key is None and not opts.unsigned:
         raise SystemExit("stmpc: controller --fleet: a fleet key is required (--key FILE)")
     limits = ContentLimits.from_limits(scenario.limits, scenario.ocp.horizon_samples)
-    attester = None if fleet_key is None else Attester(fleet_key)  # shore-side (node.py)
+    cid = validate_controller_id(opts.controller_id)
+    attester = None if fleet_key is None else Attester(fleet_key, cid)  # shore-side (node.py)
+    timeouts = LinkTimeouts(opts.link_rtt_s, opts.lease_s)
+    view = None if fleet_key is None else Membership(fleet_key, timeouts, self_id=cid,
+                                                      self_standby=opts.standby)
+    print(timeouts.describe(f"controller --fleet {cid or '-'}"), file=sys.stderr, flush=True)
     BLOCK = zenoh.CongestionControl.BLOCK  # attestations are reliable, as the node's are
     period = scenario.run.period_ms
     workers = opts.workers or os.cpu_count() or 1
-    report = FleetReport(workers=workers)
+    report = FleetReport(workers=workers, controller_id=cid)
     served: dict[str, _Served] = {}
     events: queue.Queue[tuple[str, str, Any, float]] = queue.Queue()
     # one EDF heap per worker: a vehicle is served by one worker (its shard), so its
@@ -388,7 +412,7 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
         entry[1] = True
         ask_whois(session, vid,
                   lambda frame: events.put(("whois", vid, frame, 0.0)),
-                  lambda: events.put(("whois_done", vid, entry, 0.0)))
+                  lambda: events.put(("whois_done", vid, entry, 0.0)), timeout_s=timeouts.whois_s)
 
     def deadline(state: VehicleState, arrival: float, lead_ms: int) -> float:
         start_ms = -(-(state.time_ms + lead_ms) // period) * period
@@ -445,8 +469,9 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
 
     def _solve(s: _Served, state: VehicleState) -> tuple[Any, Any]:
         """(reply or None, (time_ms, solve_ms) of a solve or None), here or in the shard."""
+        reset, s.reset = s.reset, False
         if shards:
-            reply, rec, viol, checks, err = shards[s.shard].solve(s.id, state, s.lead)
+            reply, rec, viol, checks, err = shards[s.shard].solve(s.id, state, s.lead, reset)
             if err is not None:
                 n = s.figures.refused.get("solve_error", 0) + 1
                 s.figures.refused["solve_error"] = n
@@ -455,8 +480,10 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
                           file=sys.stderr, flush=True)
             s.figures.lyapunov_violations, s.figures.lyapunov_checks = viol, checks
             return reply, rec
+        if reset and s.controller is not None:
+            s.controller = new_controller(s.lead)
         if s.controller is None or (state.run_id and s.ctrl_run != state.run_id):
-            if s.controller is not None and s.ctrl_run:  # a new run: a fresh Controller
+            if s.controller is not None and s.ctrl_run and not reset:  # a new run: fresh
                 s.figures.lyapunov_violations += s.controller.lyapunov_violations
                 s.figures.lyapunov_checks += s.controller.lyapunov_checks
                 s.controller = new_controller(s.lead)
@@ -483,7 +510,7 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
         with s.lock:
             frame = s.codec.encode(reply)
         s.pub.put(frame)
-        if attester is not None:
+        if attester is not None:  # (s.pub: its own key and stream, see serve)
             session.put(f"stmpc/{s.id}/attest", attester.attest(f"stmpc/{s.id}/trajectory",
                                                                  frame), congestion_control=BLOCK)
         s.figures.trajectories_sent += 1
@@ -515,6 +542,8 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
         session.declare_subscriber("stmpc/*/state", on_state)
         session.declare_subscriber("stmpc/*/status", on_status)
         session.liveliness().declare_subscriber("stmpc/*/alive/vehicle", on_alive, history=True)
+        if view is not None:
+            subscribe_members(session, view, lambda: events.put(("members", "", None, 0.0)))
         threads = [threading.Thread(target=worker, args=(i,), name=f"solve{i}", daemon=True)
                    for i in range(workers)]
         for t in threads:
@@ -561,12 +590,9 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
             """A vehicle announced itself: check its id, have its Controller built."""
             if vid in building:
                 return
-            ctrl_key = f"stmpc/{vid}/alive/controller"
-            if alive_elsewhere(session, ctrl_key, timeout_s=0.5):
-                report.duplicates_refused.append(vid)
-                print(f"stmpc: controller --fleet: {vid!r} already has a controller "
-                      f"({ctrl_key} is alive); not served", file=sys.stderr)
-                return
+            # Rule: another controller's token for this vehicle is no reason to refuse it
+            # (a keyless peer declares one in a line of code); which member drives it is
+            # the lease's to say, and the vehicle fences (vehicle_sim.lease)
             building.add(vid)
             build_q.put(vid)
 
@@ -615,8 +641,9 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
         def serve(vid: str, controller: Controller) -> None:
             """Its Controller is built: publisher, codec, and the token the vehicle waits for."""
             building.discard(vid)
-            key = None if fleet_key is None else derive_key(fleet_key, vid, DOWNLINK)
+            key = None if fleet_key is None else derive_key(fleet_key, vid, DOWNLINK, cid)
             codec = Codec(system_id=CONTROLLER_SYSID, key=key, clock=time.time,
+                          link_id=controller_link_id(cid),
                           require_signed=key is not None, limits=limits,
                           verify_key=None if fleet_key is None else derive_key(
                               fleet_key, vid, UPLINK))
@@ -643,6 +670,8 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
             burst = max(1.0, rate / 8)
             bucket["tokens"] = min(burst, bucket["tokens"] + (now - bucket["at"]) * rate)
             bucket["at"] = now
+            if view is not None and announcer is None:
+                return  # no vehicle starts before this member can serve it (announced)
             while admitting and bucket["tokens"] >= 1.0:
                 s = admitting.popleft()
                 if served.get(s.id) is not s:
@@ -671,6 +700,45 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
             if transport.mode != "client":
                 return True
             return bool(list(session.info.routers_zid()))
+
+        # Membership: this member announces itself once it has had the time to prove the
+        # vehicles already on the bus (one whois timeout): a member that vehicles are
+        # assigned to can answer them. Until then it serves nobody.
+        announce_at = time.monotonic() + (timeouts.whois_s if view is not None else 0.0)
+        announcer: Announcer | None = None
+        live: frozenset[str] = frozenset()
+        held_cache: dict[str, bool] = {}
+
+        def holds(vid: str) -> bool:
+            """This member holds vid's lease in its own view (the vehicle decides by its
+            own; where they differ, the vehicle refuses the plan: vehicle_sim.lease)."""
+            if view is None:
+                return True
+            h = held_cache.get(vid)
+            if h is None:
+                h = held_cache[vid] = announcer is not None and assign(vid, live) == cid
+            return h
+
+        hello = {"tokens": HELLO_RATE, "at": time.monotonic()}
+
+        def prove_by_hello(vid: str, frame: bytes) -> None:
+            """A status from a vehicle not served: its offered proof (a whois answer)."""
+            if fleet_key is None or vid in building or vid in served:
+                return
+            try:
+                validate_vehicle_id(vid)
+            except ValueError:
+                return
+            now = time.monotonic()  # a bounded CPU for keyless statuses: HELLO_RATE a second
+            hello["tokens"] = min(HELLO_RATE, hello["tokens"] + (now - hello["at"]) * HELLO_RATE)
+            hello["at"] = now
+            if hello["tokens"] < 1.0:
+                return
+            hello["tokens"] -= 1.0
+            if verify_whois(frame, derive_key(fleet_key, vid, UPLINK)):
+                unverified.pop(vid, None)
+                report.proved_by_hello += 1
+                admit(vid)
 
         last_log = last_check = time.monotonic()
         logged = (0, 0)
@@ -701,17 +769,25 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
                 whois(vid, value)
             elif kind == "whois_done":
                 whois_done(vid, value, now)
+            elif kind == "members":
+                pass  # re-read below
 
             elif kind in ("state", "status"):
                 s = served.get(vid)
                 if s is None:
+                    if kind == "status":
+                        prove_by_hello(vid, value)
                     continue  # not (yet) admitted: its token comes first
+                mine = holds(vid)
+                if kind == "state" and not mine:
+                    report.not_held_states += 1
+                    continue  # another member's to answer
                 try:
                     with s.lock:
                         msg = s.codec.decode(value)
                 except ProtocolError:
                     continue
-                if attester is not None:  # (a status goes with it: protocol.attest)
+                if attester is not None and mine:  # (a status goes with it: protocol.attest)
                     session.put(f"stmpc/{vid}/attest", attester.attest(
                         f"stmpc/{vid}/{kind}", value, carry=kind == "status"),
                         congestion_control=BLOCK)  # never dropped: the recorder needs each
@@ -721,6 +797,9 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
                         ended_runs += 1
                 elif isinstance(msg, VehicleState):
                     s.figures.states += 1
+                    if now - s.last_state_at > timeouts.lease_timeout_s:
+                        s.reset = True  # (re)gained: what its Controller held is another's
+                    s.last_state_at = now
                     if s.figures.sysid == 0:
                         s.figures.sysid = value[5]  # MAVLink 2 header: the sender's system id
                     with cv:
@@ -753,6 +832,19 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
                                 _push(s)    # the older entry finds nothing pending)
             if admitting:
                 pump()
+            if view is not None:
+                if announcer is None and now >= announce_at:
+                    announcer = Announcer(session, fleet_key, cid, opts.standby)
+                    print(f"fleet: member {cid or '-'} announced"
+                          f"{' (standby)' if opts.standby else ''}", file=sys.stderr,
+                          flush=True)
+                    live = frozenset()  # (re-read now)
+                now_live = view.live(now) if announcer is not None else frozenset()
+                if now_live != live:
+                    live = now_live
+                    held_cache.clear()
+                    report.members.append([round(now - t_start, 3), sorted(live)])
+                    print(f"fleet: members {sorted(live)}", file=sys.stderr, flush=True)
             while retry_heap and retry_heap[0][0] <= now:
                 _, rvid = heapq.heappop(retry_heap)
                 entry = unverified.get(rvid)
@@ -804,6 +896,11 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
             cv.notify_all()
         for t in threads:
             t.join(timeout=10.0)
+        if announcer is not None:
+            announcer.close()
+        report.held_at_end = sum(1 for v in served if holds(v))
+        if view is not None:
+            report.membership = dict(view.counts)
         report.unverified_waiting = len(unverified)
         report.admission_waits = len(waits)
         report.admission_wait_max_s = round(max(waits, default=0.0), 3)
@@ -854,7 +951,9 @@ def fleet_main(a: Any) -> int:
                         workers=a.workers or 0, runs=a.runs or 0, until_idle_s=a.until_idle,
                         forget_after_s=a.forget_after, time_scale=a.time_scale,
                         prebuild=a.prebuild or 0, processes=not a.threads,
-                        admit_rate=a.admit_rate or 0.0)
+                        admit_rate=a.admit_rate or 0.0, controller_id=a.controller_id,
+                        standby=a.standby, link_rtt_s=a.link_rtt_ms / 1000,
+                        lease_s=a.lease_timeout)
     report = run_fleet_controller(scenario, options_from_args(a), opts, stop)
     sys.stdout.write(report.to_json() + "\n")
     return 0

@@ -88,6 +88,9 @@ def add_fleet_sim_parser(sub: Any) -> None:
                    help="real time: the fraction F of the fleet (evenly spread) stops and "
                         "leaves S simulated seconds after the first start (e.g. 0.5@15)")
     p.add_argument("--full", action="store_true", help="states and inputs per vehicle")
+    p.add_argument("--lease-timeout", type=positive_float, default=None, metavar="S",
+                   help="a controller is dead S s after its last announcement (default: "
+                        "1 s + half --link-rtt-ms)")
     add_transport_flags(p, listens=True)
     p.set_defaults(func=fleet_sim_main)
 
@@ -119,7 +122,8 @@ def fleet_sim_main(a: Any) -> int:
                            lead_ms=DEFAULT_LEAD_MS if a.lead_ms is None else a.lead_ms,
                            key_path=a.key, unsigned=a.unsigned, stagger=not a.no_stagger,
                            launch_window_s=a.launch_window, depart=a.depart,
-                           full=a.full)
+                           full=a.full, link_rtt_s=a.link_rtt_ms / 1000,
+                           lease_s=a.lease_timeout)
     try:
         out = run_fleet_sim(scenario, options_from_args(a), opts, stop)
     except IdentityError as exc:

@@ -36,6 +36,7 @@ from __future__ import annotations
 import heapq
 import queue
 import resource
+import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -48,10 +49,13 @@ from stmpc.bus.identity import (
     check_duplicates,
     validate_vehicle_id,
 )
+from stmpc.bus.membership import Membership, subscribe_members
+from stmpc.bus.timeouts import LinkTimeouts
 from stmpc.bus.transport import TransportOptions, zenoh_config
 from stmpc.model.scenario import Scenario
 from stmpc.protocol import Message, Reason, VehicleState, VehicleStatus, derive_key, load_key
 from stmpc.protocol.keys import DOWNLINK, UPLINK
+from stmpc.protocol.member import assign
 from stmpc.vehicle_sim.runner import VehicleOptions, VehicleRunner
 
 __all__ = ["DEFAULT_LAUNCH_WINDOW_S", "FleetSimOptions", "fleet_ids", "fleet_sysid",
@@ -76,6 +80,9 @@ class FleetSimOptions:
     wait_controller_s: float = 30.0
     retries: int = 3
     full: bool = False  # per-vehicle states and inputs in the report
+    link_rtt_s: float = 0.0  # the link's round trip: the lease timeout (bus.timeouts)
+    lease_s: float | None = None  # the lease timeout, configured (None: derived)
+    hello_s: float = 2.0  # a vehicle not started offers its proof (whois answer) this often
 
 
 def fleet_ids(prefix: str, n: int) -> list[str]:
@@ -142,6 +149,16 @@ def run_fleet_sim(scenario: Scenario, transport: TransportOptions, opts: FleetSi
             h.scheduled = d
             heapq.heappush(heap, (d, i))
 
+    timeouts = LinkTimeouts(opts.link_rtt_s, opts.lease_s)
+    view = None if fleet_key is None else Membership(fleet_key, timeouts)
+    if view is not None:
+        print(timeouts.describe("fleet-sim"), file=sys.stderr, flush=True)
+    live: frozenset[str] = frozenset()
+    member_log: list[list[Any]] = []  # [unix s, live members] at each change
+
+    def members_changed() -> None:
+        inbox.put(("members", "", None))
+
     with zenoh.open(zenoh_config(transport)) as session:
         keys = None if fleet_key is None else {vid: derive_key(fleet_key, vid, UPLINK)
                                                for vid in ids}
@@ -180,9 +197,14 @@ def run_fleet_sim(scenario: Scenario, transport: TransportOptions, opts: FleetSi
             runner = VehicleRunner(scenario, vopts, send, key=key, verify_key=None if key is None
                                    else derive_key(fleet_key, vid, DOWNLINK),
                                    system_id=fleet_sysid(i))
+            if fleet_key is not None:
+                runner.use_lease(lambda cid, vid=vid: derive_key(fleet_key, vid, DOWNLINK, cid))
             token = session.liveliness().declare_token(f"stmpc/{vid}/alive/vehicle")
             box.append(_Hosted(vid, runner, state_pub, status_pub, token))
             hosted.append(box[0])
+        if view is not None:
+            subscribe_members(session, view, members_changed)
+        hello_at = time.monotonic()
         # after our tokens: a controller that sees them can be heard
         session.liveliness().declare_subscriber("stmpc/*/alive/controller", on_alive,
                                                 history=True)
@@ -221,6 +243,13 @@ def run_fleet_sim(scenario: Scenario, transport: TransportOptions, opts: FleetSi
                 item = None
             while item is not None:
                 kind, vid, value = item
+                if kind == "members":
+                    item = None  # (re-read below, once per batch)
+                    try:
+                        item = inbox.get_nowait()
+                    except queue.Empty:
+                        pass
+                    continue
                 i = index.get(vid)
                 if i is not None:
                     h = hosted[i]
@@ -246,6 +275,24 @@ def run_fleet_sim(scenario: Scenario, transport: TransportOptions, opts: FleetSi
                 except queue.Empty:
                     item = None
             now = time.monotonic()
+            if view is not None:
+                now_live = view.live(now)
+                if now_live != live:
+                    live = now_live
+                    member_log.append([round(time.time(), 3), sorted(live)])
+                    for h in hosted:
+                        if not h.runner.done:
+                            h.runner.set_holder(assign(h.id, live) or "", live)
+                if now >= hello_at and opts.hello_s > 0:
+                    # Rule: a vehicle offers its proof (a fresh whois answer, signed with its
+                    # key) while it waits for its controller, so no number of keyless tokens
+                    # ahead of it in a controller's queue of ids to ask delays its admission
+                    hello_at = now + opts.hello_s
+                    for h in hosted:
+                        if not h.controller_up and not h.departed:
+                            frame = whois.answer(h.id)
+                            if frame is not None:
+                                h.pubs[VehicleStatus].put(frame)
             while start_heap and start_heap[0][0] <= now:
                 _, i = heapq.heappop(start_heap)
                 h = hosted[i]
@@ -304,6 +351,7 @@ def run_fleet_sim(scenario: Scenario, transport: TransportOptions, opts: FleetSi
             "solves_requested": r.solves_requested, "refused": r.refused,
             "ended_in_failsafe": bool(r.modes) and r.modes[-1] == 3,
             "recovered": sum(1 for t in r.transitions if t[1] == "FAILSAFE" and t[2] == "MPC"),
+            "lease": r.lease,
         }
         if opts.full:
             entry["states"] = r.states
@@ -334,7 +382,14 @@ def run_fleet_sim(scenario: Scenario, transport: TransportOptions, opts: FleetSi
             "start_delayed": sum(1 for v in ran if v["start_delay_s"] > 0.05),
             "start_delay_max_s": max((v["start_delay_s"] for v in ran), default=0.0),
             "dry_samples": sum(v["dry_samples"] for v in stayed),
+            "double_control": sum(v["lease"]["double_control"] for v in ran if v["lease"]),
+            "lease_changes": sum(v["lease"]["changes"] for v in ran if v["lease"]),
+            "not_holder": sum(v["refused"].get("not_holder", 0) for v in ran),
+            "old_epoch": sum(v["refused"].get("old_epoch", 0) for v in ran),
+            "handover": sum(v["refused"].get("handover", 0) for v in ran),
         },
+        "members": member_log,
+        "membership": None if view is None else dict(view.counts),
         "wall_s": wall_s,
         "cpu_s": time.process_time() - cpu0,
         "rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,

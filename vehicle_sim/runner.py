@@ -77,6 +77,7 @@ from stmpc.protocol import (
     saturate,
 )
 from stmpc.protocol.audit import PlanAudit
+from stmpc.vehicle_sim.lease import Lease
 from stmpc.vehicle_sim.vehicle import Vehicle
 
 __all__ = ["MAX_BACKOFF_PERIODS", "VehicleOptions", "VehicleReport", "VehicleRunner"]
@@ -145,6 +146,8 @@ class VehicleReport:
     plans_digest: str = ""  # its digest, hex, as in the END status
     plan_ids: list[str] = field(default_factory=list)  # each plan's id, hex, sorted
     autopilot: dict[str, Any] | None = None  # --autopilot: what the companion sent and saw
+    lease: dict[str, Any] | None = None  # under a lease (vehicle_sim.lease): holder, epoch,
+    # changes, plans accepted per controller, double_control
 
     def to_json(self) -> str:
         return json.dumps(asdict(self))
@@ -189,8 +192,11 @@ class VehicleRunner:
         self.system_id = system_id
         self.vehicle = Vehicle(scenario, opts.seed, lead_ms=opts.lead_ms, plant=plant)
         self.report = VehicleReport()
+        self.lease: Lease | None = None  # use_lease(): plans from the lease holder only
+        self._limits = limits
         self.stopped = False
         self._lost = False
+        self._wanting_since: float | None = None  # unix s of the first request not answered
         self._rng = random.Random(opts.seed * 7919 + 13)  # retry jitter, seeded
         self._attempt = 0  # retries since the last fresh request
         self._retry_at_ms: int | None = None  # vehicle time of the next retry
@@ -215,6 +221,31 @@ class VehicleRunner:
                                if opts.pause_after_s is None else
                                opts.pause_after_s or float("inf"))
 
+    # -- the lease -------------------------------------------------------------------------
+    def use_lease(self, downlink: Callable[[str], bytes]) -> None:
+        """Accept plans from the lease holder only (vehicle_sim.lease); ``downlink(cid)`` is
+        this vehicle's downlink key for controller ``cid``."""
+        codec = self.codec
+
+        def make(verify_key: bytes) -> Codec:  # decodes only: signs nothing it sends
+            return Codec(system_id=self.system_id, key=verify_key, verify_key=verify_key,
+                         clock=time.time, require_signed=True, limits=self._limits,
+                         new_stream_max_age_s=codec.new_stream_max_age_s)
+
+        self.lease = Lease(downlink, make, codec)
+
+    def set_holder(self, holder: str, members: frozenset[str]) -> None:
+        """The host's view of the members changed: ``holder`` now holds this vehicle's lease.
+        A new holder is asked at once when a plan is wanted (vehicle_sim.lease rules)."""
+        assert self.lease is not None
+        if not self.lease.set(holder, members):
+            return
+        self.pinned = None  # the new holder signs on its own stream
+        v = self.vehicle
+        if self._started_at is not None and not self.done and (
+                v.awaiting_ms is not None or v.mode.name == "FAILSAFE"):
+            self.publish(v.retry())
+
     # -- state -----------------------------------------------------------------------------
     @property
     def done(self) -> bool:
@@ -232,10 +263,14 @@ class VehicleRunner:
             report.frames_sent += 1
             report.bytes_sent += len(frame)
             if isinstance(msg, VehicleState):
+                if self.lease is not None:
+                    self.lease.sent(msg.request_id)
                 if msg.reason.name in _REQUESTS:
                     report.solves_requested += 1
                 if msg.reason.name in _ASKS:
                     self._asked(msg)
+                    if self._wanting_since is None:
+                        self._wanting_since = time.time()  # asking for a plan since then
             self._send(msg, frame)
             if isinstance(msg, VehicleState) and msg.reason.name in _REPEATED:
                 # A request that follows a lost one goes out more than once (each copy signed
@@ -308,22 +343,37 @@ class VehicleRunner:
         report = self.report
         report.frames_received += 1
         report.bytes_received += len(data)
+        lease, codec, signer = self.lease, self.codec, ""
+        if lease is not None:
+            found = lease.signer(data)
+            signer = lease.holder if found is None else found
+            codec = lease.codec(signer)  # (none verifies: the holder's counts it)
+
+        def context(msg: Message, stream: tuple[int, int, int]) -> str | None:
+            why = self._context_error(msg, stream)
+            if why is None and lease is not None:
+                why = lease.refusal(msg.request_id, self.vehicle.k, signer)  # type: ignore[attr-defined]
+            return why
+
         try:
-            msg = self.codec.decode(data, context=self._context_error)
+            msg = codec.decode(data, context=context)
         except ProtocolError:
             return  # counted by the codec; the plan in the buffer stays in force
         assert isinstance(msg, InputTrajectory)  # (the context check refuses anything else)
         v = self.vehicle
         if self.pinned is None:
-            self.pinned = self.codec.last_stream
+            self.pinned = codec.last_stream
         self.audit.accepted(data)
         if v.receive(msg):
+            if lease is not None:
+                lease.accepted(v.k, signer, self._wanting_since)
             sent = self._sent_wall.pop(msg.request_id, None)
             lead_s = self._sent_lead.pop(msg.request_id, None)
             if sent is not None:
                 self._measured(self._clock() - sent, lead_s)
             if v.awaiting_ms is None:
                 self._retry_at_ms, self._attempt = None, 0
+                self._wanting_since = None
 
     def _context_error(self, msg: Message, stream: tuple[int, int, int]) -> str | None:
         """Why a verified frame is not for this vehicle now (None: it is). Refused frames
@@ -460,6 +510,10 @@ class VehicleRunner:
         h = vehicle.history
         report.samples = vehicle.k
         report.refused = dict(self.codec.refused)
+        if self.lease is not None:
+            for k, n in self.lease.refused().items():
+                report.refused[k] = report.refused.get(k, 0) + n
+            report.lease = self.lease.figures()
         report.accepted = vehicle.accepted
         report.ignored = vehicle.ignored
         report.dry_samples = vehicle.dry_samples

@@ -7,7 +7,14 @@ import json
 import sys
 from typing import Any
 
-from stmpc.bus.args import CliError, output_dir, positive_float, positive_int, probability
+from stmpc.bus.args import (
+    CliError,
+    nonneg_int,
+    output_dir,
+    positive_float,
+    positive_int,
+    probability,
+)
 from stmpc.bus.cli import link_preset, scenario_arg, scenario_name
 from stmpc.controller.cli import policy_list, policy_name
 from stmpc.model.tdma import PRESETS as TDMA_PRESETS
@@ -100,9 +107,22 @@ def _fleet(a: argparse.Namespace) -> int:
                                policy=a.policy, depart_s=None if a.no_departure else a.depart_s,
                                progress=say)
         else:
+            try:
+                ctrls = [int(v) for v in a.controllers.split(",") if v.strip()]
+            except ValueError:
+                ctrls = []
+            if not ctrls or min(ctrls) < 1 or max(ctrls) > 16:
+                raise CliError(f"--controllers {a.controllers!r}: a comma list of 1..16")
+            if (a.kill_controller_at is not None or a.partition) and min(ctrls) < 2 \
+                    and not a.standby:
+                raise CliError("--kill-controller-at/--partition: a second controller "
+                               "(--controllers 2, or --standby) must be there to take over")
             out = run_fleet_bench(sizes, a.time_scale, a.lead_ms, progress=say,
                                   launch_window_s=a.launch_window, processes=not a.threads,
-                                  policy=a.policy)
+                                  policy=a.policy, controllers=ctrls, standby=a.standby,
+                                  start_together=a.start_together,
+                                  kill_at_s=a.kill_controller_at, partition=a.partition,
+                                  fake_tokens=a.fake_tokens)
     return _emit(out, a.json)
 
 
@@ -113,6 +133,18 @@ def _channel(a: argparse.Namespace) -> int:
         out = run_channel_bench(scenario_arg(a.scenario), preset=a.preset, seeds=a.seeds,
                                 max_vehicles=a.max_vehicles, progress=stepper(b))
     return _emit(out, a.json)
+
+
+def span(text: str) -> tuple[float, float]:
+    """A:B, simulated seconds, 0 <= A < B."""
+    a, sep, b = text.partition(":")
+    try:
+        lo, hi = float(a), float(b)
+    except ValueError:
+        lo, hi = -1.0, -1.0
+    if not sep or not 0 <= lo < hi:
+        raise argparse.ArgumentTypeError(f"want A:B with 0 <= A < B (seconds), got {text!r}")
+    return lo, hi
 
 
 def add_bench_parser(sub: Any) -> None:
@@ -195,6 +227,23 @@ def add_bench_parser(sub: Any) -> None:
                         "first start (the load falls; default 10)")
     p.add_argument("--no-departure", action="store_true",
                    help="--overload: nobody leaves")
+    p.add_argument("--controllers", default="1", metavar="K,...",
+                   help="comma list of numbers of fleet controllers (members c1..cK; one "
+                        "alone has the default id); every size runs with each")
+    p.add_argument("--standby", action="store_true",
+                   help="one more controller, a standby: it serves only when no other is live")
+    p.add_argument("--start-together", action="store_true",
+                   help="start the controllers and the vehicles at the same instant (default: "
+                        "the vehicles once every controller has announced itself)")
+    p.add_argument("--kill-controller-at", type=positive_float, default=None, metavar="T",
+                   help="SIGKILL the first controller T simulated seconds after the vehicles "
+                        "start; adds a failover object")
+    p.add_argument("--partition", type=span, default=None, metavar="A:B",
+                   help="cut the first controller off its router from A to B simulated "
+                        "seconds (a TCP relay that drops its connections)")
+    p.add_argument("--fake-tokens", type=nonneg_int, default=0, metavar="N",
+                   help="a keyless session declares N liveliness tokens before the fleet "
+                        "(fake vehicles, the real ids' own keys, controller and member tokens)")
 
     p = bench("channel", "vehicles one TDMA acoustic channel carries to xi_f", _channel)
     # a fleet on one acoustic channel is at sea: a steady current each vehicle estimates

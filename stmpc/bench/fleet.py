@@ -70,38 +70,112 @@ def describe(vehicles: list[int] | int, time_scale: float, policy: str,
             f"{'processes' if processes else 'threads'}")
 
 
+def _cpu_s(pid: int) -> float:
+    """CPU (user + system) of a live process and its children (its solver processes)."""
+    tick = os.sysconf("SC_CLK_TCK")
+    total = 0.0
+    pids = [pid]
+    try:
+        for t in Path(f"/proc/{pid}/task").iterdir():
+            pids += [int(c) for c in (t / "children").read_text().split()]
+    except OSError:
+        pass
+    for p in pids:
+        try:
+            f = Path(f"/proc/{p}/stat").read_text().rsplit(")", 1)[1].split()
+            total += (int(f[11]) + int(f[12])) / tick
+        except (OSError, IndexError, ValueError):
+            pass
+    return total
+
+
+def controller_ids(controllers: int, standby: bool) -> list[str]:
+    """Member ids: "" for one lone controller (the default id), c1..cK otherwise; the
+    standby (``--standby``: one more, serving only when no other is live) is last."""
+    if controllers == 1 and not standby:
+        return [""]
+    return [f"c{i}" for i in range(1, controllers + 1 + (1 if standby else 0))]
+
+
+def _declare_fakes(endpoint: str, n: int, real_ids: list[str]) -> tuple[Any, list[Any]]:
+    """A keyless session declaring ``n`` liveliness tokens: stmpc/fake<i>/alive/vehicle and,
+    among them, one on each real vehicle's own key (its id claimed first), a controller token
+    for each real vehicle and a member token for every controller id c1..c8."""
+    import zenoh
+
+    from stmpc.bus.transport import TransportOptions, zenoh_config
+
+    session = zenoh.open(zenoh_config(TransportOptions(mode="client", connect=(endpoint,))))
+    keys = [f"stmpc/{v}/alive/vehicle" for v in real_ids[: n // 4]]
+    keys += [f"stmpc/{v}/alive/controller" for v in real_ids[: n // 4]]
+    keys += [f"stmpc-fleet/alive/c{i}" for i in range(1, 9)]
+    keys += [f"stmpc/fake{i}/alive/vehicle" for i in range(max(0, n - len(keys)))]
+    tokens = [session.liveliness().declare_token(k) for k in keys[:n]]
+    return session, tokens
+
+
 @in_private_work_dir("stmpc-fleet-")  # the key, the children's stderr: removed at exit
 def run_fleet_once(work: Path, vehicles: int, time_scale: float = 1.0, lead_ms: int = 200,
                    scenario: str = "seed", policy: str = DEFAULT_FLEET_POLICY,
                    stagger: bool = True, launch_window_s: float | None = None,
                    processes: bool = True,
-                   depart: tuple[float, float] | None = None) -> dict[str, Any]:
-    """One run; returns the processes' reports (``sim``, ``controller``) and the figures."""
+                   depart: tuple[float, float] | None = None, controllers: int = 1,
+                   standby: bool = False, start_together: bool = False,
+                   kill_at_s: float | None = None,
+                   partition: tuple[float, float] | None = None,
+                   fake_tokens: int = 0) -> dict[str, Any]:
+    """One run; returns the processes' reports (``sim``, ``controllers``) and the figures.
+    Times (``kill_at_s``, ``partition``) are simulated seconds after fleet-sim started."""
+    from stmpc.bench.cut import CutRelay
+
     key = work / "fleet.key"
     generate_key(str(key))
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    client = ["--mode", "client", "--connect", endpoint]
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
     children: list[Child] = []
+    relay: CutRelay | None = None
+    fakes: Any = None
+    ids = controller_ids(controllers, standby)
+    killed: str | None = None
+    kill_unix: float | None = None
+    cut_unix: tuple[float, float] | None = None
+    killed_cpu = killed_rss = 0.0
     try:
         router = spawn_node("router", ["router", "--listen", endpoint], work, children)
         assert router.proc.stdout is not None
         if not json.loads(router.proc.stdout.readline() or "{}").get("ready"):
             raise RuntimeError(f"router did not start:\n{router.stderr()}")
+        if fake_tokens:
+            fakes = _declare_fakes(endpoint, fake_tokens, [f"auv{i}" for i in
+                                                           range(1, vehicles + 1)])
         window = DEFAULT_LAUNCH_WINDOW_S if launch_window_s is None else launch_window_s
         run_s = (45 + window) * time_scale  # seed: 45 samples of 1 s
-        # --runs: the END statuses of the vehicles that stay; those that depart withdraw
-        # their tokens, and --until-idle ends the controller once every vehicle has gone
         stay = vehicles - (0 if depart is None else
                            sum(1 for i in range(vehicles)
                                if int((i + 1) * depart[0]) > int(i * depart[0])))
-        ctrl = spawn_node("controller", [
-            "controller", "--fleet", "--scenario", scenario, "--policy", policy, "--key",
-            str(key), *client, "--runs", str(max(1, stay)), "--time-scale", str(time_scale),
-            "--until-idle", "5", "--prebuild", str(vehicles),
-            *([] if not os.environ.get("STMPC_ADMIT_RATE") else
-              ["--admit-rate", os.environ["STMPC_ADMIT_RATE"]]),
-            *([] if processes else ["--threads"])], work, children)  # lead: each state's own
-        sim_args = ["fleet-sim", "--scenario", scenario, "--key", str(key), *client,
+        if partition is not None:
+            relay = CutRelay(port)  # the first controller reaches the router through it
+        ctrls: dict[str, Child] = {}
+        for n, cid in enumerate(ids):
+            ep = relay.endpoint if relay is not None and n == 0 else endpoint
+            ctrls[cid] = spawn_node(f"controller{n + 1}", [
+                "controller", "--fleet", "--scenario", scenario, "--policy", policy, "--key",
+                str(key), "--mode", "client", "--connect", ep,
+                "--runs", str(max(1, stay)), "--time-scale", str(time_scale),
+                "--until-idle", "5", "--prebuild", str(vehicles), "--controller-id", cid,
+                *(["--standby"] if standby and n == len(ids) - 1 else []),
+                *([] if not os.environ.get("STMPC_ADMIT_RATE") else
+                  ["--admit-rate", os.environ["STMPC_ADMIT_RATE"]]),
+                *([] if processes else ["--threads"])], work, children)
+        if not start_together:  # every member announced before the vehicles come
+            deadline = time.monotonic() + 60
+            for c in ctrls.values():
+                while "announced" not in c.stderr():
+                    if time.monotonic() > deadline or c.proc.poll() is not None:
+                        raise RuntimeError(f"{c.name} did not announce:\n{c.stderr()}")
+                    time.sleep(0.05)
+        sim_args = ["fleet-sim", "--scenario", scenario, "--key", str(key), "--mode",
+                    "client", "--connect", endpoint,
                     "--vehicles", str(vehicles), "--realtime", "--time-scale", str(time_scale),
                     "--lead-ms", str(lead_ms)]
         if not stagger:
@@ -110,31 +184,108 @@ def run_fleet_once(work: Path, vehicles: int, time_scale: float = 1.0, lead_ms: 
         if depart is not None:
             sim_args += ["--depart", f"{depart[0]}@{depart[1]}"]
         sim = spawn_node("fleet-sim", sim_args, work, children)
+        t_sim = time.monotonic()
+        events = []
+        if kill_at_s is not None:
+            events.append((kill_at_s * time_scale, "kill"))
+        if partition is not None:
+            events += [(partition[0] * time_scale, "cut"), (partition[1] * time_scale, "heal")]
+        for at, what in sorted(events):
+            while time.monotonic() - t_sim < at and sim.proc.poll() is None:
+                time.sleep(0.02)
+            if what == "kill":
+                killed = ids[0]
+                killed_cpu = _cpu_s(ctrls[killed].proc.pid)
+                killed_rss = _vmhwm_mb(ctrls[killed].proc.pid)
+                ctrls[killed].proc.kill()  # SIGKILL: no goodbye, no undeclared token
+                kill_unix = time.time()
+            elif what == "cut" and relay is not None:
+                relay.cut()
+                cut_unix = (time.time(), 0.0)
+            elif relay is not None and cut_unix is not None:
+                relay.heal()
+                cut_unix = (cut_unix[0], time.time())
         s = _result(sim, run_s * 3 + 120)
-        c = _result(ctrl, 60)
+        reports = {cid: _result(c, 60) for cid, c in ctrls.items() if cid != killed}
         router_rss = _vmhwm_mb(router.proc.pid)
         router.proc.send_signal(signal.SIGINT)
         router.proc.wait(timeout=20)
     finally:
+        if fakes is not None:
+            fakes[0].close()
+        if relay is not None:
+            relay.close()
         for ch in children:
             if ch.proc.poll() is None:
                 ch.proc.kill()
                 ch.proc.wait()
     t = s["totals"]
+    cpu = sum(c["cpu_s"] for c in reports.values()) + killed_cpu
     row = {
         "vehicles": vehicles,
+        "controllers": len(ids),
         "time_scale": time_scale,
         "in_terminal_set": t["in_terminal_set"],
         "late_plans": t["late_plans"],
         "retries": t["retries"],
         "failsafe_entries": t["failsafe_entries"],
-        "controller_cpu_s": round(c["cpu_s"] / vehicles, 4),
-        "rss_mb_total": round(c["rss_mb"] + s["rss_mb"] + router_rss, 1),
+        "double_control": t["double_control"],
+        "controller_cpu_s_per_vehicle_run": round(cpu / vehicles, 4),
+        "controller_cpu_s": round(cpu / vehicles, 4),  # (the same; the older name)
+        "rss_mb_total": round(sum(c["rss_mb"] for c in reports.values()) + s["rss_mb"]
+                              + router_rss + killed_rss, 1),  # (the killed one's main process)
         "wall_s": round(s["wall_s"], 2),
+        "lease_changes": t["lease_changes"],
+        "refused_not_holder": t["not_holder"], "refused_old_epoch": t["old_epoch"],
+        "refused_handover": t["handover"], "dry_samples": t["dry_samples"],
+        "served_by": {cid or "-": sum(1 for v in s["vehicles"].values() if v.get("lease")
+                                      and v["lease"]["holder"] == cid) for cid in ids},
     }
-    return {"row": row, "sim": s, "controller": c,
-            "rss_mb": {"controller": c["rss_mb"], "fleet_sim": s["rss_mb"],
-                       "router": router_rss}}
+    if standby:
+        row["standby"] = ids[-1]
+    if fake_tokens:
+        row["fake_tokens"] = fake_tokens
+        row["proved_by_hello"] = sum(c["proved_by_hello"] for c in reports.values())
+    if kill_unix is not None and killed is not None:
+        row["failover"] = failover_figures(s, killed, kill_unix)
+        row["failover"]["killed"] = killed
+        if killed_cpu:
+            row["failover"]["killed_cpu_s_read_before_kill"] = round(killed_cpu, 2)
+    if cut_unix is not None and partition is not None:
+        row["partition"] = {**failover_figures(s, ids[0], cut_unix[0]),
+                            "cut": ids[0], "from_s": partition[0], "to_s": partition[1]}
+    c0 = next(iter(reports.values()))
+    return {"row": row, "sim": s, "controller": c0, "controllers": reports,
+            "rss_mb": {"controllers": {k or "-": v["rss_mb"] for k, v in reports.items()},
+                       "fleet_sim": s["rss_mb"], "router": router_rss}}
+
+
+def failover_figures(sim: dict[str, Any], lost: str, at_unix: float) -> dict[str, Any]:
+    """From the vehicles' lease histories: the vehicles that ``lost`` held at ``at_unix``
+    and that went to another member after it (``reassigned``); per vehicle the gap, from
+    ``at_unix`` or from when it began asking for a plan (if later) to the first plan of its
+    new holder, for the vehicles that asked before that plan came; their dry samples; the
+    double control of the whole fleet."""
+    reassigned, gaps, dry = 0, [], 0
+    for v in sim["vehicles"].values():
+        lease = v.get("lease")
+        if not lease:
+            continue
+        hist = lease["history"]
+        before = [h for h in hist if h[0] <= at_unix]
+        if not before or before[-1][1] != lost:
+            continue
+        after = [h for h in hist if h[0] > at_unix and h[1] != lost]
+        if not after:
+            continue
+        reassigned += 1
+        dry += v.get("dry_samples", 0)
+        first = after[0]
+        if first[2] is not None and first[3] is not None:
+            gaps.append(first[2] - max(at_unix, first[3]))
+    return {"reassigned": reassigned, "max_gap_s": round(max(gaps), 3) if gaps else None,
+            "gaps_measured": len(gaps), "dry_samples": dry,
+            "double_control": sim["totals"]["double_control"]}
 
 
 def check_bench_lead(lead_ms: int, scenario: str) -> None:
@@ -148,20 +299,24 @@ def run_fleet_bench(vehicles: list[int], time_scale: float = 1.0, lead_ms: int =
                     scenario: str = "seed", progress: Any = None,
                     launch_window_s: float | None = None,
                     processes: bool = True, policy: str = DEFAULT_FLEET_POLICY,
-                    stagger: bool = True) -> dict[str, Any]:
+                    stagger: bool = True, controllers: list[int] | None = None,
+                    **lease: Any) -> dict[str, Any]:
+    """Per fleet size and per number of controllers (``lease``: run_fleet_once's
+    standby, start_together, kill_at_s, partition, fake_tokens)."""
     check_bench_lead(lead_ms, scenario)
     if progress is not None:
         progress(describe(vehicles, time_scale, policy,
                           launch_window_s if stagger else 0.0, processes, lead_ms))
     runs = []
-    for n in vehicles:
+    for n, k in [(n, k) for k in (controllers or [1]) for n in vehicles]:
         t0 = time.monotonic()
         r = run_fleet_once(n, time_scale, lead_ms, scenario, policy, stagger=stagger,
-                           launch_window_s=launch_window_s, processes=processes)
+                           launch_window_s=launch_window_s, processes=processes,
+                           controllers=k, **lease)
         runs.append(r["row"])
         if progress is not None:
             t = r["sim"]["totals"]
-            progress(f"fleet: {n} vehicles x{time_scale}: {r['row']} "
+            progress(f"fleet: {n} vehicles, {k} controllers x{time_scale}: {r['row']} "
                      f"(start retries {t['start_retries']}, retries after the first plan "
                      f"{t['retries_after_start']}, first-plan timeouts "
                      f"{t['first_plan_timeouts']}, lyapunov violations "

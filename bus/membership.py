@@ -1,0 +1,222 @@
+"""Fleet membership over Zenoh: who the live, proven controllers are.
+
+Keys: a member announces itself on ``stmpc-fleet/member/<id>`` every ``HEARTBEAT_S``
+(``protocol.member``: signed with its Ed25519 key) and holds a liveliness token
+``stmpc-fleet/alive/<id>`` (``-`` for the default id ""). Both live outside ``stmpc/**``: no
+vehicle key (``stmpc/<vehicle>/...``) can match them.
+
+Rules (every view, at a vehicle or at a controller, applies the same):
+- A member is live while announcements that verify keep arriving: dead ``lease_timeout_s``
+  after the last one arrived (bus.timeouts). Its token only speeds the news of its death: when
+  the token goes (its session closed, was killed, or was cut off from the router) the member
+  is dead at once, and only a token seen again and a new announcement make it live again. A
+  token never makes a member (anyone declares one, with no key).
+- An announcement is fresh (its wall clock within ``announce_age_s`` behind this clock, at
+  most 1 s ahead) and new (a sequence number above the last of its incarnation); anything else
+  is refused and counted. A recorded announcement replayed is old within seconds.
+- Checking costs an Ed25519 verification (~0.1 ms): at most ``VERIFY_PER_ID_S`` a second per
+  id, and ``VERIFY_UNKNOWN_S`` a second for ids not live, are checked; the rest are counted
+  (``skipped``) and dropped. A flood of forged announcements on a live member's key can
+  therefore make it look dead: its vehicles then go to the next member (never to two).
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+from stmpc.bus.timeouts import HEARTBEAT_S, LinkTimeouts
+from stmpc.protocol.member import (
+    Announcement,
+    BadAnnouncement,
+    MemberKeys,
+    encode_announcement,
+    parse_announcement,
+)
+
+__all__ = ["ANNOUNCE_KEYS", "ALIVE_KEYS", "Announcer", "Membership", "member_chunk",
+           "subscribe_members"]
+
+ANNOUNCE_KEYS = "stmpc-fleet/member/*"
+ALIVE_KEYS = "stmpc-fleet/alive/*"
+VERIFY_PER_ID_S = 20  # announcements checked a second per id (4 a second are genuine)
+VERIFY_UNKNOWN_S = 100  # ... and for ids not live, all together
+
+
+def member_chunk(cid: str) -> str:
+    return cid or "-"
+
+
+def _cid_of(key: Any) -> str:
+    chunk = str(key).rsplit("/", 1)[-1]
+    return "" if chunk == "-" else chunk
+
+
+class _Member:
+    __slots__ = ("arrived", "incarnation", "seq", "standby", "token_gone")
+
+    def __init__(self) -> None:
+        self.standby = False
+        self.arrived = -1e18
+        self.incarnation = -1
+        self.seq = -1
+        self.token_gone = False
+
+
+class Membership:
+    """A view of the live, proven members (thread-safe: Zenoh callbacks feed it, the host's
+    loop reads :meth:`live`). ``self_id``: this process is a member itself (always live)."""
+
+    def __init__(self, fleet_key: bytes, timeouts: LinkTimeouts, self_id: str | None = None,
+                 self_standby: bool = False, clock: Callable[[], float] = time.monotonic,
+                 wall: Callable[[], float] = time.time) -> None:
+        self.keys = MemberKeys(fleet_key)
+        self.timeouts = timeouts
+        self.self_id = self_id
+        self.self_standby = self_standby
+        self._clock, self._wall = clock, wall
+        self._members: dict[str, _Member] = {}
+        self._lock = threading.Lock()
+        self._budget: dict[str, list[float]] = {}  # id -> [second, checks in it]
+        self.counts = {"accepted": 0, "bad": 0, "stale": 0, "replayed": 0, "skipped": 0}
+
+    def _spend(self, cid: str, live: bool, now: float) -> bool:
+        key = cid if live else "\x00unknown"
+        b = self._budget.setdefault(key, [0.0, 0])
+        if now - b[0] >= 1.0:
+            b[0], b[1] = now, 0
+        b[1] += 1
+        return b[1] <= (VERIFY_PER_ID_S if live else VERIFY_UNKNOWN_S)
+
+    def on_announcement(self, data: bytes) -> Announcement | None:
+        now = self._clock()
+        try:
+            a, body, sig = parse_announcement(data)
+        except BadAnnouncement:
+            self.counts["bad"] += 1
+            return None
+        if a.controller_id == self.self_id:
+            return None  # our own
+        with self._lock:
+            m = self._members.get(a.controller_id)
+            live = m is not None and self._is_live(m, now)
+            if not self._spend(a.controller_id, live, now):
+                self.counts["skipped"] += 1
+                return None
+        if not self.keys.verify(body, sig, a.controller_id):
+            self.counts["bad"] += 1
+            return None
+        wall_ms = self._wall() * 1000
+        if not (wall_ms - self.timeouts.announce_age_s * 1000 <= a.wall_ms <= wall_ms + 1000):
+            self.counts["stale"] += 1
+            return None
+        with self._lock:
+            m = self._members.setdefault(a.controller_id, _Member())
+            if a.incarnation == m.incarnation and a.seq <= m.seq:
+                self.counts["replayed"] += 1
+                return None
+            if m.token_gone:
+                return None  # its token went: a token seen again comes first
+            m.incarnation, m.seq, m.arrived = a.incarnation, a.seq, now
+            m.standby = a.standby
+            self.counts["accepted"] += 1
+        return a
+
+    def on_token(self, cid: str, alive: bool) -> None:
+        with self._lock:
+            m = self._members.get(cid)
+            if m is None:
+                if alive:
+                    return  # a token alone: nothing
+                m = self._members.setdefault(cid, _Member())
+            m.token_gone = not alive
+            if not alive:
+                m.arrived = -1e18  # dead at once
+
+    def _is_live(self, m: _Member, now: float) -> bool:
+        return not m.token_gone and now - m.arrived <= self.timeouts.lease_timeout_s
+
+    def live(self, now: float | None = None) -> frozenset[str]:
+        """The members vehicles are assigned over: the live ones that are not standbys, or,
+        when none is, the live standbys."""
+        now = self._clock() if now is None else now
+        with self._lock:
+            ids = {cid: m.standby for cid, m in self._members.items() if self._is_live(m, now)}
+        if self.self_id is not None:
+            ids[self.self_id] = self.self_standby
+        active = frozenset(cid for cid, standby in ids.items() if not standby)
+        return active or frozenset(ids)
+
+
+class Announcer:
+    """Announces this controller (its token, and an announcement every HEARTBEAT_S) from a
+    thread of its own until :meth:`close`."""
+
+    def __init__(self, session: Any, fleet_key: bytes, cid: str, standby: bool = False) -> None:
+        self._session = session
+        self._standby = standby
+        self._keys = MemberKeys(fleet_key)
+        self._cid = cid
+        self._inc = int.from_bytes(os.urandom(8), "big")
+        self._seq = 0
+        self._stop = threading.Event()
+        self._pub = session.declare_publisher(f"stmpc-fleet/member/{member_chunk(cid)}",
+                                              express=True)
+        self.announce()  # before the token: a view that sees the token may see us too
+        self._token = session.liveliness().declare_token(
+            f"stmpc-fleet/alive/{member_chunk(cid)}")
+        self._thread = threading.Thread(target=self._run, name="announce", daemon=True)
+        self._thread.start()
+
+    def announce(self) -> None:
+        self._seq += 1
+        self._pub.put(encode_announcement(Announcement(self._cid, self._inc, self._seq,
+                                                       int(time.time() * 1000), self._standby),
+                                         self._keys))
+
+    def _run(self) -> None:
+        while not self._stop.wait(HEARTBEAT_S):
+            try:
+                self.announce()
+            except Exception:  # noqa: BLE001 - the session closing under us
+                return
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2)
+        try:
+            self._token.undeclare()
+            self._pub.undeclare()
+        except Exception:  # noqa: BLE001
+            pass
+
+
+def subscribe_members(session: Any, view: Membership,
+                      changed: Callable[[], None] | None = None) -> list[Any]:
+    """Feed ``view`` from the bus; ``changed()`` after a token came or went or a member's
+    first announcement was accepted (the host re-reads ``view.live()``)."""
+    import zenoh
+
+    known: set[str] = set()
+
+    def on_announce(sample: Any) -> None:
+        a = view.on_announcement(sample.payload.to_bytes())
+        if a is not None and a.controller_id not in known:
+            known.add(a.controller_id)
+            if changed is not None:
+                changed()
+
+    def on_alive(sample: Any) -> None:
+        cid = _cid_of(sample.key_expr)
+        alive = sample.kind == zenoh.SampleKind.PUT
+        view.on_token(cid, alive)
+        if not alive:
+            known.discard(cid)
+        if changed is not None:
+            changed()
+
+    return [session.declare_subscriber(ANNOUNCE_KEYS, on_announce),
+            session.liveliness().declare_subscriber(ALIVE_KEYS, on_alive, history=True)]

@@ -1,0 +1,56 @@
+"""Timeouts from the link: the session open, the whois (admission) query and the lease.
+
+One rule for every node: each timeout is a floor for loopback plus a multiple of the link's
+round trip (``--link-rtt-ms``, default 0: loopback; a node that emulates a link passes its
+profile's round trip). Each node says the values it uses in one line on stderr.
+
+- session open (Zenoh ``transport/unicast/open_timeout``): the open handshake is two round
+  trips (InitSyn/InitAck, OpenSyn/OpenAck); 2 s + 3 round trips. At 2 s each way (4 s round
+  trip) that is 14 s; the fixed 2 s it replaces could not open a session past ~500 ms each way.
+- whois (admission): one query and its answer, one round trip; 1.5 s + 2 round trips.
+- lease (fleet membership, bus.membership): a member is live while its signed announcements
+  keep arriving; it is dead ``LEASE_BASE_S`` (1 s: four announcements missed, they go every
+  ``HEARTBEAT_S``) after the last one arrived, plus half a round trip (the announcement's
+  one-way trip; a delay that varies within it is jitter, not death).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+__all__ = ["HEARTBEAT_S", "LEASE_BASE_S", "LinkTimeouts"]
+
+HEARTBEAT_S = 0.25  # a member announces itself this often
+LEASE_BASE_S = 1.0  # ... and is dead this long after its last announcement (plus rtt / 2)
+OPEN_BASE_MS = 2000
+WHOIS_BASE_S = 1.5
+
+
+@dataclass(frozen=True)
+class LinkTimeouts:
+    rtt_s: float = 0.0
+    lease_s: float | None = None  # configured (else derived)
+
+    @property
+    def open_timeout_ms(self) -> int:
+        return int(OPEN_BASE_MS + 3 * self.rtt_s * 1000)
+
+    @property
+    def whois_s(self) -> float:
+        return WHOIS_BASE_S + 2 * self.rtt_s
+
+    @property
+    def lease_timeout_s(self) -> float:
+        return self.lease_s if self.lease_s else LEASE_BASE_S + self.rtt_s / 2
+
+    @property
+    def announce_age_s(self) -> float:
+        """How old (wall s) an announcement may be when it arrives: 1 s of clock skew plus
+        the round trip (a recorded older one is refused)."""
+        return 1.0 + self.rtt_s
+
+    def describe(self, who: str) -> str:
+        src = "configured" if self.lease_s else "derived"
+        return (f"{who}: timeouts from a link round trip of {self.rtt_s * 1000:.0f} ms: session "
+                f"open {self.open_timeout_ms} ms, whois {self.whois_s:.2f} s, lease "
+                f"{self.lease_timeout_s:.2f} s ({src}), announcements every {HEARTBEAT_S} s")
