@@ -47,11 +47,13 @@ __all__ = [
     "IdentityError",
     "WhoisAnswerer",
     "alive_elsewhere",
+    "alive_keys",
     "ask_whois",
     "check_duplicates",
     "refuse_duplicate",
     "validate_vehicle_id",
     "vehicle_sysid",
+    "verify_signed",
     "verify_whois",
     "whois_key",
 ]
@@ -89,6 +91,39 @@ def alive_elsewhere(session: Any, key: str, timeout_s: float = 1.0) -> list[str]
             if r.ok is not None]
 
 
+def alive_keys(session: Any, keys: list[str], timeout_s: float = 1.0) -> list[str]:
+    """The keys of ``keys`` with a live liveliness token: one exact query each, all at once.
+    Rule: never one wildcard query (``stmpc/*/alive/vehicle``): with 10 000 keyless tokens on
+    the bus it matches them all, and its 10 000 replies held the router for tens of seconds
+    (measured: a session's liveliness queries and subscriptions got nothing for 20 s)."""
+    import zenoh
+
+    found: list[str] = []
+    pending = [len(keys)]
+    done = threading.Event()
+    lock = threading.Lock()
+
+    def on_reply(r: Any) -> None:
+        if r.ok is not None:
+            with lock:
+                found.append(str(r.ok.key_expr))
+
+    def on_done() -> None:
+        with lock:
+            pending[0] -= 1
+            if pending[0] <= 0:
+                done.set()
+
+    if not keys:
+        return []
+    for k in keys:
+        session.liveliness().get(k, zenoh.handlers.Callback(on_reply, on_done),
+                                 timeout=timeout_s)
+    done.wait(timeout_s + 1.0)
+    with lock:
+        return list(found)
+
+
 def whois_key(vehicle_id: str) -> str:
     """The key of the queryable a running vehicle answers ``who holds this id`` on."""
     return f"stmpc/{vehicle_id}/whois"
@@ -112,6 +147,25 @@ def verify_whois(frame: bytes, key: bytes, clock: Callable[[], float] = time.tim
         codec = Codec(system_id=254, key=key, clock=clock, require_signed=True,
                       new_stream_max_age_s=WHOIS_MAX_AGE_S)
         return isinstance(codec.decode(frame), VehicleStatus)
+    except (ProtocolError, LocalProtocolError):
+        return False
+
+
+def verify_signed(frame: bytes, key: bytes, clock: Callable[[], float] = time.time) -> bool:
+    """True if ``frame`` is a VehicleStatus or a VehicleState signed with ``key``, no more than
+    WHOIS_MAX_AGE_S behind ``clock`` (as :func:`verify_whois`)."""
+    from stmpc.protocol import (
+        Codec,
+        LocalProtocolError,
+        ProtocolError,
+        VehicleState,
+        VehicleStatus,
+    )
+
+    try:
+        codec = Codec(system_id=254, key=key, clock=clock, require_signed=True,
+                      new_stream_max_age_s=WHOIS_MAX_AGE_S)
+        return isinstance(codec.decode(frame), (VehicleStatus, VehicleState))
     except (ProtocolError, LocalProtocolError):
         return False
 
@@ -217,8 +271,7 @@ def check_duplicates(session: Any, ids: Iterable[str], keys: dict[str, bytes] | 
     the live token keys, if already asked."""
     ids = list(ids)
     if tokens is None:
-        key = f"stmpc/{ids[0]}/alive/vehicle" if len(ids) == 1 else "stmpc/*/alive/vehicle"
-        tokens = alive_elsewhere(session, key)
+        tokens = alive_keys(session, [f"stmpc/{i}/alive/vehicle" for i in ids])
     held = {str(k).split("/")[1] for k in tokens}
     taken = [i for i in ids if i in held]
     if not taken:

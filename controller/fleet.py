@@ -64,10 +64,10 @@ import time
 from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
-from stmpc.bus.identity import ask_whois, validate_vehicle_id, verify_whois
+from stmpc.bus.identity import ask_whois, validate_vehicle_id, verify_signed, verify_whois
 from stmpc.bus.membership import Announcer, Membership, subscribe_members
 from stmpc.bus.timeouts import LinkTimeouts
-from stmpc.bus.transport import CONTROLLER_SYSID, TransportOptions, zenoh_config
+from stmpc.bus.transport import CONTROLLER_SYSID, TransportOptions, quiet_session, zenoh_config
 from stmpc.controller.controller import Controller
 from stmpc.controller.ocp import Ocp
 from stmpc.controller.policies import make_policy
@@ -98,6 +98,8 @@ SERVICE_PRIOR_S = 0.015  # the wall time of an answer before any was measured
 MAX_UNVERIFIED = 4096  # ids announced by a token and not (yet) proved, kept at once
 WHOIS_RETRY_S = (0.5, 4.0)  # an unproved id is asked again after 0.5 s, doubling to 4 s
 WHOIS_RETRY_RATE = 100.0  # ... and at most this many of them a second, all ids together
+WHOIS_RATE = 200.0  # whois queries a second at most, first ones and again alike
+WHOIS_BURST = 50.0
 HELLO_RATE = 500.0  # offered proofs (statuses of vehicles not served) checked a second
 MAX_BAD_IDS = 20  # malformed ids listed in the report and said on stderr (all are counted)
 
@@ -406,7 +408,21 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
     unverified: collections.OrderedDict[str, list[Any]] = collections.OrderedDict()
     retry_heap: list[tuple[float, str]] = []  # (when, id): ask an unproved id again
 
+    whois_bucket = {"tokens": WHOIS_BURST, "at": time.monotonic()}
+
     def ask_who(vid: str) -> None:
+        # Rule: every whois query (the first too) through one bucket of WHOIS_RATE a second:
+        # 10 000 tokens at once are 10 000 queries, which starved the router of its time
+        # (measured: the controller lost it). A real vehicle offers its proof meanwhile.
+        now = time.monotonic()
+        b = whois_bucket
+        b["tokens"] = min(WHOIS_BURST, b["tokens"] + (now - b["at"]) * WHOIS_RATE)
+        b["at"] = now
+        if b["tokens"] < 1.0:
+            b["tokens"] -= 1.0  # booked: its turn comes when the bucket has refilled
+            heapq.heappush(retry_heap, (now + (1.0 - b["tokens"]) / WHOIS_RATE, vid))
+            return
+        b["tokens"] -= 1.0
         entry = unverified[vid]
         entry[0] += 1
         entry[1] = True
@@ -538,10 +554,13 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
                           ocp=copy.copy(protos[0]))
 
     ended_runs = 0
-    with zenoh.open(zenoh_config(transport)) as session:
+    with quiet_session(zenoh_config(transport)) as session:
         session.declare_subscriber("stmpc/*/state", on_state)
         session.declare_subscriber("stmpc/*/status", on_status)
-        session.liveliness().declare_subscriber("stmpc/*/alive/vehicle", on_alive, history=True)
+        # Rule: no history on the wildcard (it is a query matching every token: with 10 000
+        # keyless tokens its replies held the router for tens of seconds, measured); a
+        # vehicle already on the bus is learnt from its signed frames (prove_by_frame)
+        session.liveliness().declare_subscriber("stmpc/*/alive/vehicle", on_alive)
         if view is not None:
             subscribe_members(session, view, lambda: events.put(("members", "", None, 0.0)))
         threads = [threading.Thread(target=worker, args=(i,), name=f"solve{i}", daemon=True)
@@ -721,8 +740,10 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
 
         hello = {"tokens": HELLO_RATE, "at": time.monotonic()}
 
-        def prove_by_hello(vid: str, frame: bytes) -> None:
-            """A status from a vehicle not served: its offered proof (a whois answer)."""
+        def prove_by_frame(vid: str, frame: bytes) -> None:
+            """A status or a state from a vehicle not served: a proof if it verifies with
+            the vehicle's uplink key, fresh (a new stream's age window): a vehicle offers its
+            whois answer as a status until its first plan; one under way sends states."""
             if fleet_key is None or vid in building or vid in served:
                 return
             try:
@@ -735,7 +756,7 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
             if hello["tokens"] < 1.0:
                 return
             hello["tokens"] -= 1.0
-            if verify_whois(frame, derive_key(fleet_key, vid, UPLINK)):
+            if verify_signed(frame, derive_key(fleet_key, vid, UPLINK)):
                 unverified.pop(vid, None)
                 report.proved_by_hello += 1
                 admit(vid)
@@ -775,8 +796,7 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
             elif kind in ("state", "status"):
                 s = served.get(vid)
                 if s is None:
-                    if kind == "status":
-                        prove_by_hello(vid, value)
+                    prove_by_frame(vid, value)
                     continue  # not (yet) admitted: its token comes first
                 mine = holds(vid)
                 if kind == "state" and not mine:

@@ -51,7 +51,7 @@ from stmpc.bus.identity import (
 )
 from stmpc.bus.membership import Membership, subscribe_members
 from stmpc.bus.timeouts import LinkTimeouts
-from stmpc.bus.transport import TransportOptions, zenoh_config
+from stmpc.bus.transport import TransportOptions, quiet_session, zenoh_config
 from stmpc.model.scenario import Scenario
 from stmpc.protocol import Message, Reason, VehicleState, VehicleStatus, derive_key, load_key
 from stmpc.protocol.keys import DOWNLINK, UPLINK
@@ -82,7 +82,7 @@ class FleetSimOptions:
     full: bool = False  # per-vehicle states and inputs in the report
     link_rtt_s: float = 0.0  # the link's round trip: the lease timeout (bus.timeouts)
     lease_s: float | None = None  # the lease timeout, configured (None: derived)
-    hello_s: float = 2.0  # a vehicle not started offers its proof (whois answer) this often
+    hello_s: float = 1.0  # a vehicle with no plan yet offers its proof (whois answer) this often
 
 
 def fleet_ids(prefix: str, n: int) -> list[str]:
@@ -159,7 +159,7 @@ def run_fleet_sim(scenario: Scenario, transport: TransportOptions, opts: FleetSi
     def members_changed() -> None:
         inbox.put(("members", "", None))
 
-    with zenoh.open(zenoh_config(transport)) as session:
+    with quiet_session(zenoh_config(transport)) as session:
         keys = None if fleet_key is None else {vid: derive_key(fleet_key, vid, UPLINK)
                                                for vid in ids}
         check_duplicates(session, sorted(ids), keys, "fleet-sim")
@@ -206,8 +206,11 @@ def run_fleet_sim(scenario: Scenario, transport: TransportOptions, opts: FleetSi
             subscribe_members(session, view, members_changed)
         hello_at = time.monotonic()
         # after our tokens: a controller that sees them can be heard
-        session.liveliness().declare_subscriber("stmpc/*/alive/controller", on_alive,
-                                                history=True)
+        # one exact subscription per vehicle, not a wildcard: its history is a query, and a
+        # wildcard's would match every keyless token on the bus (bus.identity.alive_keys)
+        for vid in ids:
+            session.liveliness().declare_subscriber(f"stmpc/{vid}/alive/controller", on_alive,
+                                                    history=True)
         window = DEFAULT_LAUNCH_WINDOW_S if opts.launch_window_s is None else \
             opts.launch_window_s
         period_s = window * (opts.time_scale if opts.realtime else 0.0)
@@ -285,11 +288,12 @@ def run_fleet_sim(scenario: Scenario, transport: TransportOptions, opts: FleetSi
                             h.runner.set_holder(assign(h.id, live) or "", live)
                 if now >= hello_at and opts.hello_s > 0:
                     # Rule: a vehicle offers its proof (a fresh whois answer, signed with its
-                    # key) while it waits for its controller, so no number of keyless tokens
-                    # ahead of it in a controller's queue of ids to ask delays its admission
+                    # key) until its first plan came, so no number of keyless tokens (ahead
+                    # of it in a controller's queue of ids to ask, on its own key, or a
+                    # controller token that starts it early) delays its admission
                     hello_at = now + opts.hello_s
                     for h in hosted:
-                        if not h.controller_up and not h.departed:
+                        if h.runner.vehicle.accepted == 0 and not h.departed:
                             frame = whois.answer(h.id)
                             if frame is not None:
                                 h.pubs[VehicleStatus].put(frame)
