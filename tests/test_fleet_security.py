@@ -37,6 +37,14 @@ def fleet(tmp_path: Path):
     f.close()
 
 
+def _wait_announced(child: Any, timeout_s: float = 60.0) -> None:
+    """Until the fleet controller says it announced itself (its stderr file)."""
+    deadline = time.monotonic() + timeout_s
+    while "announced" not in child.stderr():
+        assert child.proc.poll() is None and time.monotonic() < deadline, child.stderr()
+        time.sleep(0.02)  # polling the file the child writes
+
+
 class Stranger:
     """A keyless peer on the router: liveliness tokens and whois queryables of its own."""
 
@@ -94,10 +102,14 @@ FAKES = 200
 
 def test_fake_tokens_are_never_served_and_a_real_vehicle_is(fleet) -> None:
     """200 keyless tokens (one of them with a queryable answering a frame signed with the
-    wrong key, one with an answer replayed from long ago) before the controller starts: it
+    wrong key, one with an answer replayed from long ago) while the controller runs: it
     serves the one real vehicle only, and counts the fakes. The old controller built a
-    Controller, codec and publisher for every token and admitted them in FIFO order."""
+    Controller, codec and publisher for every token and admitted them in FIFO order. (Tokens
+    declared before the controller started are not read at all: it takes no wildcard
+    history, tests/test_fleet_lease.py.)"""
     fleet.start_router()
+    ctrl = fleet.controller("--runs", "1")
+    _wait_announced(ctrl)
     stranger = Stranger(fleet.endpoint)
     try:
         for i in range(FAKES):
@@ -109,7 +121,6 @@ def test_fake_tokens_are_never_served_and_a_real_vehicle_is(fleet) -> None:
         right = derive_key(load_key(str(fleet.key)), "fake1", UPLINK)
         stranger.answer("fake1", _signed_long_ago(right, 1, WHOIS_MAX_AGE_S + 30))
         assert _wait_token(fleet.endpoint, f"stmpc/fake{FAKES - 1}/alive/vehicle")
-        ctrl = fleet.controller("--runs", "1")
         sim = fleet.sim("--vehicles", "1", "--prefix", "real")
         s = fleet.result(sim)
         c = fleet.result(ctrl)

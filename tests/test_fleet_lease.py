@@ -1,0 +1,287 @@
+"""Many controllers, one fleet: signed member announcements, rendezvous assignment, the
+vehicle's lease and its fence, failover after SIGKILL, controllers started together, and
+keyless tokens that neither delay nor deny a real vehicle.
+
+Unit tests drive the sans-IO parts (protocol.member, bus.membership with a clock of the
+test's own, a real VehicleRunner under a lease); the fleet tests are real processes (router,
+fleet controllers, fleet-sim) on loopback, waiting on the processes' own output."""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from stmpc.bus.membership import Membership
+from stmpc.bus.timeouts import LinkTimeouts
+from stmpc.controller.controller import Controller
+from stmpc.controller.policies import make_policy
+from stmpc.protocol import Codec, VehicleState, derive_key
+from stmpc.protocol.keys import DOWNLINK, UPLINK
+from stmpc.protocol.member import (
+    Announcement,
+    BadAnnouncement,
+    MemberKeys,
+    assign,
+    controller_link_id,
+    decode_announcement,
+    encode_announcement,
+)
+from stmpc.vehicle_sim.runner import VehicleOptions, VehicleRunner
+from tests.test_fleet import Fleet
+
+FLEET_KEY = bytes(range(32))
+
+
+# -- protocol.member -------------------------------------------------------------------------
+
+def test_an_announcement_verifies_and_nothing_without_the_key_makes_one() -> None:
+    keys = MemberKeys(FLEET_KEY)
+    a = Announcement("c1", 7, 3, 1_700_000_000_000, standby=True)
+    frame = encode_announcement(a, keys)
+    assert decode_announcement(frame, MemberKeys(FLEET_KEY)) == a
+    # another fleet's key, a flipped bit, another id in the same bytes: all refused
+    with pytest.raises(BadAnnouncement):
+        decode_announcement(encode_announcement(a, MemberKeys(bytes(32))), keys)
+    for i in (3, len(frame) - 70, len(frame) - 1):
+        bad = bytearray(frame)
+        bad[i] ^= 1
+        with pytest.raises(BadAnnouncement):
+            decode_announcement(bytes(bad), keys)
+    with pytest.raises(BadAnnouncement):
+        decode_announcement(frame[:-1], keys)
+
+
+def test_rendezvous_is_the_same_everywhere_and_moves_only_the_leavers_vehicles() -> None:
+    ids = [f"auv{i}" for i in range(1, 201)]
+    members = ["c1", "c2", "c3", "c4"]
+    before = {v: assign(v, members) for v in ids}
+    assert before == {v: assign(v, list(reversed(members))) for v in ids}  # order-free
+    assert len(set(before.values())) == 4  # every member has a share
+    after = {v: assign(v, ["c1", "c2", "c4"]) for v in ids}
+    moved = [v for v in ids if before[v] != after[v]]
+    assert moved and all(before[v] == "c3" for v in moved)
+    assert assign("auv1", []) is None
+    assert controller_link_id("") == 0 and 1 <= controller_link_id("c1") <= 254
+
+
+# -- bus.membership --------------------------------------------------------------------------
+
+class Clock:
+    def __init__(self) -> None:
+        self.t = 100.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def _announce(cid: str, seq: int, wall_s: float, inc: int = 1, standby: bool = False) -> bytes:
+    return encode_announcement(Announcement(cid, inc, seq, int(wall_s * 1000), standby),
+                               MemberKeys(FLEET_KEY))
+
+
+def test_membership_lives_on_proof_dies_on_silence_or_its_token() -> None:
+    clock, wall = Clock(), Clock()
+    wall.t = 1_800_000_000.0
+    view = Membership(FLEET_KEY, LinkTimeouts(0.0), clock=clock, wall=wall)
+    view.on_token("c1", True)  # a token alone makes no member
+    assert view.live() == frozenset()
+    assert view.on_announcement(_announce("c1", 1, wall.t)) is not None
+    assert view.live() == {"c1"}
+    assert view.on_announcement(_announce("c1", 1, wall.t)) is None  # the same one again
+    assert view.counts["replayed"] == 1
+    assert view.on_announcement(_announce("c2", 1, wall.t - 5)) is None  # recorded, old
+    assert view.counts["stale"] == 1
+    forged = bytearray(_announce("c2", 2, wall.t))
+    forged[-1] ^= 1
+    assert view.on_announcement(bytes(forged)) is None and view.counts["bad"] == 1
+    assert view.live() == {"c1"}
+    clock.t += LinkTimeouts(0.0).lease_timeout_s + 0.01  # silence: dead after the lease
+    assert view.live() == frozenset()
+    view.on_announcement(_announce("c1", 2, wall.t))
+    assert view.live() == {"c1"}
+    view.on_token("c1", False)  # its token went (killed, cut off): dead at once
+    assert view.live() == frozenset()
+    assert view.on_announcement(_announce("c1", 3, wall.t)) is None  # ... until it is back
+    view.on_token("c1", True)
+    view.on_announcement(_announce("c1", 4, wall.t))
+    assert view.live() == {"c1"}
+    # a standby counts only while no other member is live
+    view.on_announcement(_announce("s1", 1, wall.t, standby=True))
+    assert view.live() == {"c1"}
+    view.on_token("c1", False)
+    assert view.live() == {"s1"}
+
+
+def test_the_lease_timeout_grows_with_the_link() -> None:
+    slow = LinkTimeouts(4.0)  # 2 s each way
+    assert slow.open_timeout_ms >= 2 * 4000 + 2000  # two round trips to open, with room
+    assert slow.whois_s > 4.0 and slow.lease_timeout_s >= 2.0 + 1.0
+    assert LinkTimeouts(4.0, lease_s=9.0).lease_timeout_s == 9.0
+    assert "lease 3.00 s (derived)" in slow.describe("x")
+
+
+# -- the vehicle's fence (a real VehicleRunner, lockstep, signed) -----------------------------
+
+def _leased_runner(scenario: Any) -> tuple[VehicleRunner, list[Any]]:
+    sent: list[Any] = []
+    vid = "auv1"
+    r = VehicleRunner(scenario, VehicleOptions(seed=0), lambda m, f: sent.append(m),
+                      key=derive_key(FLEET_KEY, vid, UPLINK),
+                      verify_key=derive_key(FLEET_KEY, vid, DOWNLINK), system_id=1)
+    r.use_lease(lambda cid: derive_key(FLEET_KEY, vid, DOWNLINK, cid))
+    return r, sent
+
+
+def _plan(r: VehicleRunner, scenario: Any, state: VehicleState, cid: str) -> bytes:
+    c = Controller(scenario, make_policy("tube", scenario), lead_ms=state.lead_ms)
+    reply = c.on_state(state)
+    assert reply is not None
+    reply = replace(reply, target_system=r.system_id, run_id=state.run_id,
+                    request_id=state.request_id)
+    codec = Codec(system_id=255, key=derive_key(FLEET_KEY, "auv1", DOWNLINK, cid),
+                  link_id=controller_link_id(cid), clock=time.time)
+    return codec.encode(reply)
+
+
+def test_the_vehicle_takes_plans_from_its_holder_only_and_of_this_epoch(seed_scenario) -> None:
+    r, sent = _leased_runner(seed_scenario)
+    members = frozenset({"c1", "c2"})
+    r.set_holder("c1", members)
+    r.start(0.0)
+    start = sent[-1]
+    assert isinstance(start, VehicleState)
+    r.frame(_plan(r, seed_scenario, start, "c2"))  # not the holder: refused
+    assert r.codec.refused == {} and r.lease is not None
+    assert r.lease.refused() == {"not_holder": 1} and r.vehicle.accepted == 0
+    r.frame(_plan(r, seed_scenario, start, "c1"))
+    assert r.vehicle.accepted == 1
+    r.publish(r.vehicle.retry())  # it asks again (a request of epoch 1), still in sample 0
+    asked = sent[-1]
+    assert isinstance(asked, VehicleState) and r.vehicle.awaiting_ms is not None
+    n = len(sent)
+    r.set_holder("c2", members)  # the holder changes while it waits for an answer
+    assert len(sent) == n + 2  # it asked the new holder at once (a retry goes out twice)
+    retry = sent[-1]
+    assert retry.request_id != asked.request_id
+    r.frame(_plan(r, seed_scenario, asked, "c1"))  # the old holder: refused
+    r.frame(_plan(r, seed_scenario, asked, "c2"))  # the new one, for a request of epoch 1
+    assert r.lease.refused() == {"not_holder": 2, "old_epoch": 1} and r.codec.refused == {}
+    assert r.vehicle.accepted == 1
+    # the new holder's plan for this epoch's request, in the sample whose plan came from c1
+    assert r.vehicle.k == 0
+    r.frame(_plan(r, seed_scenario, retry, "c2"))
+    assert r.lease.refused()["handover"] == 1 and r.vehicle.accepted == 1
+    fig = r.finish().lease
+    assert fig is not None and fig["double_control"] == 0 and fig["epoch"] == 2
+    assert fig["accepted_by"] == {"c1": 1}
+
+
+# -- real processes: failover, start together, keyless tokens --------------------------------
+
+def _wait_in(child: Any, text: str, timeout_s: float) -> None:
+    """Wait until ``text`` is in the child's stderr file (a child that exits fails it)."""
+    import select  # noqa: F401 - (the file is polled: a regular file is always ready)
+
+    deadline = time.monotonic() + timeout_s
+    while text not in child.stderr():
+        assert child.proc.poll() is None, child.stderr()
+        assert time.monotonic() < deadline, f"{text!r} not seen:\n{child.stderr()}"
+        os.sched_yield()
+        time.sleep(0.02)  # polling a file the child writes (no event to wait on)
+
+
+@pytest.fixture
+def fleet(tmp_path: Path):
+    f = Fleet(tmp_path)
+    yield f
+    f.close()
+
+
+def _controller(fleet: Fleet, cid: str, runs: int, *extra: str) -> Any:
+    return fleet._spawn(f"controller-{cid}", [
+        "controller", "--fleet", "--key", str(fleet.key), *fleet.client(), "--controller-id",
+        cid, "--runs", str(runs), "--time-scale", "0.2", "--until-idle", "5", *extra])
+
+
+def _sim(fleet: Fleet, n: int) -> Any:
+    return fleet.sim("--vehicles", str(n), "--realtime", "--time-scale", "0.2",
+                     "--launch-window", "1")
+
+
+def test_sigkill_one_controller_the_other_takes_its_vehicles_no_double_control(fleet) -> None:
+    n = 4
+    ids = [f"auv{i}" for i in range(1, n + 1)]
+    share = [v for v in ids if assign(v, ["c1", "c2"]) == "c1"]
+    assert share and len(share) < n  # (the hash gives each a share of these four)
+    fleet.start_router()
+    c1 = _controller(fleet, "c1", n)
+    c2 = _controller(fleet, "c2", n)
+    for c in (c1, c2):
+        _wait_in(c, "announced", 60)
+    sim = _sim(fleet, n)
+    _wait_in(c1, "under way", 90)  # c1 has sent a vehicle its second plan
+    c1.proc.kill()  # SIGKILL
+    killed_at = time.time()
+    out = fleet.result(sim, 180)
+    fleet.result(c2, 60)
+    assert out["totals"]["in_terminal_set"] == n
+    assert out["totals"]["double_control"] == 0
+    for v in share:  # every vehicle of c1's went to c2 after the kill, and c2 drove it
+        lease = out["vehicles"][v]["lease"]
+        assert lease["holder"] == "c2"
+        assert any(h[0] >= killed_at - 0.5 and h[1] == "c2" for h in lease["history"])
+        assert lease["accepted_by"].get("c2", 0) >= 1
+    for v in set(ids) - set(share):
+        assert out["vehicles"][v]["lease"]["accepted_by"].get("c1", 0) == 0
+
+
+def test_two_controllers_started_together_never_both_drive_a_vehicle(fleet) -> None:
+    n = 4
+    fleet.start_router()
+    sim = _sim(fleet, n)  # the vehicles first, then both controllers at the same instant
+    c1 = _controller(fleet, "c1", n)
+    c2 = _controller(fleet, "c2", n)
+    out = fleet.result(sim, 180)
+    r1, r2 = fleet.result(c1, 60), fleet.result(c2, 60)
+    assert out["totals"]["in_terminal_set"] == n
+    assert out["totals"]["double_control"] == 0
+    for vid, v in out["vehicles"].items():
+        drove = [cid for cid, k in v["lease"]["accepted_by"].items() if k]
+        assert drove == [assign(vid, ["c1", "c2"])], (vid, v["lease"])
+    # both served: each answered only its own share
+    assert r1["totals"]["trajectories_sent"] > 0 and r2["totals"]["trajectories_sent"] > 0
+
+
+def test_keyless_tokens_neither_delay_nor_deny_a_real_vehicle(fleet) -> None:
+    """Before anything runs, a keyless session declares a controller token for each real
+    vehicle (it used to make the fleet controller refuse them), tokens on the real vehicles'
+    own keys (their ids claimed first), member tokens, and 1 000 fake vehicles."""
+    import zenoh
+
+    from stmpc.bus.transport import TransportOptions, zenoh_config
+
+    n = 2
+    fleet.start_router()
+    conf = zenoh_config(TransportOptions(mode="client", connect=(fleet.endpoint,)))
+    with zenoh.open(conf) as stranger:
+        keys = [f"stmpc/auv{i}/alive/{k}" for i in range(1, n + 1)
+                for k in ("controller", "vehicle")]
+        keys += ["stmpc-fleet/alive/-", "stmpc-fleet/alive/c1"]
+        keys += [f"stmpc/fake{i}/alive/vehicle" for i in range(1000)]
+        tokens = [stranger.liveliness().declare_token(k) for k in keys]
+        ctrl = fleet.controller("--runs", str(n), "--time-scale", "0.2", "--until-idle", "5")
+        _wait_in(ctrl, "announced", 60)
+        sim = _sim(fleet, n)
+        out = fleet.result(sim, 180)
+        c = fleet.result(ctrl, 60)
+        for t in tokens:
+            t.undeclare()
+    assert out["totals"]["in_terminal_set"] == n
+    assert out["totals"]["first_plan_timeouts"] == 0
+    assert c["duplicates_refused"] == []
+    assert c["totals"]["vehicles"] == n  # the fakes were never served
