@@ -30,14 +30,18 @@ def _ip(*args: str) -> subprocess.CompletedProcess[str]:
 
 
 class Hosts:
-    """Namespaces r (router), v (vehicle), c (controller); veth v<->r and c<->r."""
+    """Namespaces r (router) and one per leaf role (default v, the vehicle, and c, the
+    controller); a veth pair between each leaf and r, a subnet each."""
 
-    def __init__(self) -> None:
+    def __init__(self, leaves: tuple[str, ...] = ("v", "c")) -> None:
         tag = f"{os.getpid() % 100000}"
-        self.ns = {role: f"stmpc-{role}{tag}" for role in ("r", "v", "c")}
-        net = 100 + os.getpid() % 100  # 10.231.<net>.0/24 and 10.232.<net>.0/24
-        self.addr = {"rv": f"10.231.{net}.1", "v": f"10.231.{net}.2",
-                     "rc": f"10.232.{net}.1", "c": f"10.232.{net}.2"}
+        self.leaves = leaves
+        self.ns = {role: f"stmpc-{role}{tag}" for role in ("r", *leaves)}
+        net = 100 + os.getpid() % 100  # 10.231.<net>.0/24, 10.232.<net>.0/24, ...
+        self.addr: dict[str, str] = {}
+        for i, role in enumerate(leaves):
+            self.addr["r" + role] = f"10.{231 + i}.{net}.1"
+            self.addr[role] = f"10.{231 + i}.{net}.2"
         self.procs: list[subprocess.Popen[str]] = []
 
     def up(self) -> str | None:
@@ -52,7 +56,7 @@ class Hosts:
                 return f"ip netns add failed: {out.stderr.strip()}"
             _ip("-n", name, "link", "set", "lo", "up")
         r = self.ns["r"]
-        for role, peer in (("v", "rv"), ("c", "rc")):
+        for role, peer in ((leaf, "r" + leaf) for leaf in self.leaves):
             ns = self.ns[role]
             a, b = f"{role}0", f"r{role}0"
             steps = [
@@ -77,9 +81,9 @@ class Hosts:
         return p
 
     def router(self, tmp: Path, name: str = "router") -> subprocess.Popen[str]:
-        p = self.spawn("r", ["router", "--allow-remote",
-                             "--listen", f"tcp/{self.addr['rv']}:{PORT}",
-                             "--listen", f"tcp/{self.addr['rc']}:{PORT}"], tmp, name)
+        listen = [a for leaf in self.leaves for a in ("--listen",
+                                                      f"tcp/{self.addr['r' + leaf]}:{PORT}")]
+        p = self.spawn("r", ["router", "--allow-remote", *listen], tmp, name)
         assert p.stdout is not None
         line = p.stdout.readline()
         assert line and json.loads(line)["ready"], (tmp / f"{name}.stderr").read_text()
