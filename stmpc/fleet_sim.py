@@ -52,6 +52,7 @@ from stmpc.bus.identity import (
 from stmpc.bus.membership import Membership, subscribe_members
 from stmpc.bus.timeouts import LinkTimeouts
 from stmpc.bus.transport import TransportOptions, quiet_session, zenoh_config
+from stmpc.model.link import LinkProfile
 from stmpc.model.scenario import Scenario
 from stmpc.protocol import Message, Reason, VehicleState, VehicleStatus, derive_key, load_key
 from stmpc.protocol.keys import DOWNLINK, UPLINK
@@ -150,9 +151,10 @@ def run_fleet_sim(scenario: Scenario, transport: TransportOptions, opts: FleetSi
             heapq.heappush(heap, (d, i))
 
     timeouts = LinkTimeouts(opts.link_rtt_s, opts.lease_s)
+    # the link's delay, as configured (not emulated here): how old a new stream's first
+    # frame may be, and the lockstep answer timeout, grow with it (vehicle_sim.runner)
+    link = LinkProfile(delay_s=opts.link_rtt_s / 2)
     view = None if fleet_key is None else Membership(fleet_key, timeouts)
-    if view is not None:
-        print(timeouts.describe("fleet-sim"), file=sys.stderr, flush=True)
     live: frozenset[str] = frozenset()
     member_log: list[list[Any]] = []  # [unix s, live members] at each change
 
@@ -163,6 +165,8 @@ def run_fleet_sim(scenario: Scenario, transport: TransportOptions, opts: FleetSi
         keys = None if fleet_key is None else {vid: derive_key(fleet_key, vid, UPLINK)
                                                for vid in ids}
         check_duplicates(session, sorted(ids), keys, "fleet-sim")
+        if view is not None:  # (after the one-line refusal a duplicate gets)
+            print(timeouts.describe("fleet-sim"), file=sys.stderr, flush=True)
         whois = WhoisAnswerer()  # every vehicle answers who holds its id (before its token)
         for i, vid in enumerate(ids):
             whois.add(vid, None if keys is None else keys[vid], fleet_sysid(i))
@@ -172,7 +176,8 @@ def run_fleet_sim(scenario: Scenario, transport: TransportOptions, opts: FleetSi
             lead = opts.lead_ms if opts.realtime else 0
             vopts = VehicleOptions(seed=opts.first_seed + i, realtime=opts.realtime,
                                    lead_ms=lead, unsigned=opts.unsigned,
-                                   retries=opts.retries, time_scale=opts.time_scale)
+                                   retries=opts.retries, time_scale=opts.time_scale,
+                                   link=link)
             state_pub = session.declare_publisher(
                 f"stmpc/{vid}/state", express=True,
                 congestion_control=zenoh.CongestionControl.BLOCK)

@@ -285,3 +285,28 @@ def test_keyless_tokens_neither_delay_nor_deny_a_real_vehicle(fleet) -> None:
     assert out["totals"]["first_plan_timeouts"] == 0
     assert c["duplicates_refused"] == []
     assert c["totals"]["vehicles"] == n  # the fakes were never served
+
+
+@pytest.mark.slow
+def test_two_seconds_each_way_the_fleet_converges(fleet) -> None:
+    """The controller reaches the router through a relay that delays every byte 2 s each way
+    (a 4 s round trip); every timeout derives from --link-rtt-ms 4000 (a 2 s session open
+    could not even open). Real time x1: a 4 s round trip is 4 samples of lead."""
+    from stmpc.bench.cut import CutRelay
+
+    n = 2
+    fleet.start_router()
+    relay = CutRelay(fleet.port, delay_s=2.0)
+    try:
+        ctrl = fleet._spawn("controller", [
+            "controller", "--fleet", "--key", str(fleet.key), "--mode", "client", "--connect",
+            relay.endpoint, "--runs", str(n), "--until-idle", "10", "--link-rtt-ms", "4000"])
+        sim = fleet.sim("--vehicles", str(n), "--realtime", "--link-rtt-ms", "4000")
+        out = fleet.result(sim, 240)
+        c = fleet.result(ctrl, 90)
+    finally:
+        relay.close()
+    assert out["totals"]["in_terminal_set"] == n
+    assert out["totals"]["ended_in_failsafe"] == 0
+    assert c["totals"]["ended"] == n
+    assert "session open 14000 ms" in ctrl.stderr() and "lease 3.00 s" in ctrl.stderr()
