@@ -22,6 +22,8 @@ __all__ = ["HEARTBEAT_S", "LEASE_BASE_S", "LinkTimeouts"]
 
 HEARTBEAT_S = 0.25  # a member announces itself this often
 LEASE_BASE_S = 1.0  # ... and is dead this long after its last announcement (plus rtt / 2)
+SERVE_S = 0.3  # a new holder's first answer: its Controller built and a cold solve (measured
+# 0.03-0.1 s on these cores), with room
 OPEN_BASE_MS = 2000
 WHOIS_BASE_S = 1.5
 
@@ -44,6 +46,13 @@ class LinkTimeouts:
         return self.lease_s if self.lease_s else LEASE_BASE_S + self.rtt_s / 2
 
     @property
+    def failover_bound_s(self) -> float:
+        """The longest a vehicle that asks goes unanswered when its holder dies (docs/fleet.md,
+        "Failover"): the lease runs out (after the last announcement's one-way trip), then the
+        vehicle's request and its answer cross the link, then the new holder serves it."""
+        return self.lease_timeout_s + self.rtt_s / 2 + self.rtt_s + SERVE_S
+
+    @property
     def announce_age_s(self) -> float:
         """How old (wall s) an announcement may be when it arrives: 1 s of clock skew plus
         the round trip (a recorded older one is refused)."""
@@ -53,4 +62,5 @@ class LinkTimeouts:
         src = "configured" if self.lease_s else "derived"
         return (f"{who}: timeouts from a link round trip of {self.rtt_s * 1000:.0f} ms: session "
                 f"open {self.open_timeout_ms} ms, whois {self.whois_s:.2f} s, lease "
-                f"{self.lease_timeout_s:.2f} s ({src}), announcements every {HEARTBEAT_S} s")
+                f"{self.lease_timeout_s:.2f} s ({src}), announcements every {HEARTBEAT_S} s, "
+                f"failover within {self.failover_bound_s:.2f} s")

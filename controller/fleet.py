@@ -55,6 +55,7 @@ import collections
 import copy
 import heapq
 import json
+import math
 import os
 import queue
 import resource
@@ -365,6 +366,18 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
     view = None if fleet_key is None else Membership(fleet_key, timeouts, self_id=cid,
                                                       self_standby=opts.standby)
     print(timeouts.describe(f"controller --fleet {cid or '-'}"), file=sys.stderr, flush=True)
+    if view is not None and cid:
+        # Rule: a member's plans carry a reserve past the next trigger that covers a
+        # failover (bus.timeouts.failover_bound_s): a vehicle whose holder dies while it
+        # waits runs on it, not dry. The lone default controller ("") keeps the scenario's.
+        period_wall_s = scenario.run.period_ms / 1000 * opts.time_scale
+        need = math.ceil(timeouts.failover_bound_s / period_wall_s - 1e-9)
+        if need > scenario.trigger.reserve_samples:
+            scenario = replace(scenario, trigger=replace(scenario.trigger,
+                                                         reserve_samples=need))
+        print(f"fleet: plans carry {scenario.trigger.reserve_samples} samples past the next "
+              f"trigger (a failover takes up to {timeouts.failover_bound_s:.2f} s)",
+              file=sys.stderr, flush=True)
     BLOCK = zenoh.CongestionControl.BLOCK  # attestations are reliable, as the node's are
     period = scenario.run.period_ms
     workers = opts.workers or os.cpu_count() or 1
