@@ -10,6 +10,7 @@ from typing import Any
 
 from stmpc.bus.args import (
     CliError,
+    controller_id,
     Parser,
     output_dir,
     positive_int,
@@ -115,7 +116,7 @@ def cmd_keygen(a: argparse.Namespace) -> int:
         if a.path is None:
             raise CliError("PATH: missing; name the file to write the verify key in")
         try:
-            write_verify_key(a.path, load_key(a.verify_key))
+            write_verify_key(a.path, load_key(a.verify_key), a.controller_id or ("",))
         except LocalProtocolError as exc:
             raise CliError(str(exc)) from None
         print(a.path)
@@ -130,7 +131,10 @@ def cmd_keygen(a: argparse.Namespace) -> int:
             raise CliError(f"--derive: {path}: is KEYFILE itself; the fleet key stays as it is")
         try:
             vehicle = validate_vehicle_id(vehicle)
-            derived = derive_key(load_key(fleet_key), vehicle, a.direction)
+            cids = a.controller_id or [""]
+            if len(cids) > 1 or (cids[0] and a.direction != "downlink"):
+                raise CliError("--derive: one --controller-id, with --direction downlink")
+            derived = derive_key(load_key(fleet_key), vehicle, a.direction, cids[0])
         except (ValueError, LocalProtocolError) as exc:
             raise CliError(f"--derive: {exc}") from None
     elif a.path is None:
@@ -216,6 +220,10 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("--verify-key", default=None, metavar="FLEET_KEY",
                    help="instead, write to PATH the controllers' public verify key derived from "
                         "FLEET_KEY (for record --key; it signs nothing, so it is no secret)")
+    k.add_argument("--controller-id", action="append", default=None, type=controller_id,
+                   metavar="ID", help="with --verify-key: a fleet member's id (repeatable; "
+                   "default the lone controller's, ''); with --derive --direction downlink: "
+                   "the member whose downlink key to write")
     k.set_defaults(func=cmd_keygen)
 
     add_vehicle_parser(sub)

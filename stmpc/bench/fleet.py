@@ -236,6 +236,7 @@ def run_fleet_once(work: Path, vehicles: int, time_scale: float = 1.0, lead_ms: 
                               + router_rss + killed_rss, 1),  # (the killed one's main process)
         "wall_s": round(s["wall_s"], 2),
         "lease_changes": t["lease_changes"],
+        "member_changes": len(s.get("members") or []),  # the vehicles' view of the members
         "refused_not_holder": t["not_holder"], "refused_old_epoch": t["old_epoch"],
         "refused_handover": t["handover"], "dry_samples": t["dry_samples"],
         "served_by": {cid or "-": sum(1 for v in s["vehicles"].values() if v.get("lease")
