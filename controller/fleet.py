@@ -812,14 +812,17 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
                     prove_by_frame(vid, value)
                     continue  # not (yet) admitted: its token comes first
                 mine = holds(vid)
-                if kind == "state" and not mine:
-                    report.not_held_states += 1
-                    continue  # another member's to answer
                 try:
                     with s.lock:
                         msg = s.codec.decode(value)
                 except ProtocolError:
                     continue
+                if kind == "state" and not mine:
+                    # a verified state says it is there better than a token (a session back
+                    # from an outage gets no history of the tokens it lost)
+                    s.present = True
+                    report.not_held_states += 1
+                    continue  # another member's to answer
                 if attester is not None and mine:  # (a status goes with it: protocol.attest)
                     session.put(f"stmpc/{vid}/attest", attester.attest(
                         f"stmpc/{vid}/{kind}", value, carry=kind == "status"),
@@ -830,6 +833,9 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
                         ended_runs += 1
                 elif isinstance(msg, VehicleState):
                     s.figures.states += 1
+                    # a verified state says it is there better than a token (a session back
+                    # from an outage gets no history of the tokens it lost)
+                    s.present = True
                     if now - s.last_state_at > timeouts.lease_timeout_s:
                         s.reset = True  # (re)gained: what its Controller held is another's
                     s.last_state_at = now

@@ -255,7 +255,8 @@ class VehicleRunner:
     def publish(self, messages: list[Any]) -> None:
         vehicle, report = self.vehicle, self.report
         for msg in messages:
-            vehicle.refused_frames = sum(self.codec.refused.values())  # context ones too
+            vehicle.refused_frames = sum(self.codec.refused.values()) + (  # context ones too
+                0 if self.lease is None else sum(self.lease.refused().values()))
             if isinstance(msg, VehicleStatus) and msg.reason == Reason.END:
                 msg = replace(msg, plans_accepted=saturate(self.audit.count),
                               plans_digest=self.audit.digest())  # the audit (protocol.audit)
