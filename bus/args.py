@@ -228,11 +228,12 @@ def nonneg_float(text: str) -> float:
 
 def controller_id(text: str) -> str:
     """A fleet controller's id (protocol.member): 0..32 of [A-Za-z0-9_-]."""
+    from stmpc.protocol.errors import LocalProtocolError
     from stmpc.protocol.member import validate_controller_id
 
     try:
         return validate_controller_id(text)
-    except ValueError as exc:
+    except LocalProtocolError as exc:
         raise Type(str(exc)) from None
 
 

@@ -310,3 +310,16 @@ def test_two_seconds_each_way_the_fleet_converges(fleet) -> None:
     assert out["totals"]["ended_in_failsafe"] == 0
     assert c["totals"]["ended"] == n
     assert "session open 14000 ms" in ctrl.stderr() and "lease 3.00 s" in ctrl.stderr()
+
+
+@pytest.mark.parametrize("args", [["controller", "--fleet", "--controller-id", "a:b"],
+                                  ["bench", "fleet", "--vehicles", "4", "--partition", "5:3"],
+                                  ["bench", "fleet", "--vehicles", "4",
+                                   "--kill-controller-at", "15"]])
+def test_bad_fleet_flags_are_one_line_and_exit_2(args: list[str]) -> None:
+    from tests.test_fleet import _stmpc
+
+    out = _stmpc(*args)
+    assert out.returncode == 2, out.stderr
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("stmpc: "), lines
