@@ -693,6 +693,9 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
                 served[vid] = s
             report.vehicles[vid] = s.figures
             pump()
+            if vid in early:
+                frame, arrival = early.pop(vid)
+                events.put(("state", vid, frame, arrival))
 
         def pump() -> None:
             """Declare the tokens of waiting vehicles as fast as the bucket allows."""
@@ -753,7 +756,9 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
 
         hello = {"tokens": HELLO_RATE, "at": time.monotonic()}
 
-        def prove_by_frame(vid: str, frame: bytes) -> None:
+        early: dict[str, tuple[bytes, float]] = {}  # a state that proved its vehicle
+
+        def prove_by_frame(vid: str, frame: bytes, arrival: float = 0.0) -> None:
             """A status or a state from a vehicle not served: a proof if it verifies with
             the vehicle's uplink key, fresh (a new stream's age window): a vehicle offers its
             whois answer as a status until its first plan; one under way sends states."""
@@ -772,6 +777,8 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
             if verify_signed(frame, derive_key(fleet_key, vid, UPLINK)):
                 unverified.pop(vid, None)
                 report.proved_by_hello += 1
+                if arrival:  # a state (a vehicle under way): answered once it is served,
+                    early[vid] = (frame, arrival)  # so a member that joins leaves no gap
                 admit(vid)
 
         last_log = last_check = time.monotonic()
@@ -809,7 +816,7 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
             elif kind in ("state", "status"):
                 s = served.get(vid)
                 if s is None:
-                    prove_by_frame(vid, value)
+                    prove_by_frame(vid, value, arrival if kind == "state" else 0.0)
                     continue  # not (yet) admitted: its token comes first
                 mine = holds(vid)
                 try:

@@ -240,6 +240,30 @@ def test_sigkill_one_controller_the_other_takes_its_vehicles_no_double_control(f
         assert out["vehicles"][v]["lease"]["accepted_by"].get("c1", 0) == 0
 
 
+def test_a_member_joining_mid_run_takes_its_share_without_a_dry_sample(fleet) -> None:
+    n = 4
+    share = [f"auv{i}" for i in range(1, n + 1) if assign(f"auv{i}", ["c1", "c2"]) == "c2"]
+    assert share
+    fleet.start_router()
+    c1 = _controller(fleet, "c1", n)
+    _wait_in(c1, "announced", 60)
+    sim = _sim(fleet, n)
+    _wait_in(c1, "under way", 90)
+    c2 = fleet._spawn("controller-c2", [  # it serves only what it learns: no --runs
+        "controller", "--fleet", "--key", str(fleet.key), *fleet.client(), "--controller-id",
+        "c2", "--time-scale", "0.2", "--until-idle", "3"])
+    out = fleet.result(sim, 180)
+    fleet.result(c1, 60)
+    fleet.result(c2, 60)
+    t = out["totals"]
+    assert t["in_terminal_set"] == n and t["double_control"] == 0
+    assert t["dry_samples"] == 0 and t["failsafe_entries"] == 0
+    moved = [v for v in share if out["vehicles"][v]["lease"]["holder"] == "c2"]
+    assert moved == share  # every vehicle of its share went to it
+    # and it drove those that asked after the join (one in xi_f asks nothing more)
+    assert any(out["vehicles"][v]["lease"]["accepted_by"].get("c2", 0) for v in share)
+
+
 def test_two_controllers_started_together_never_both_drive_a_vehicle(fleet) -> None:
     n = 4
     fleet.start_router()
@@ -251,8 +275,11 @@ def test_two_controllers_started_together_never_both_drive_a_vehicle(fleet) -> N
     assert out["totals"]["in_terminal_set"] == n
     assert out["totals"]["double_control"] == 0
     for vid, v in out["vehicles"].items():
-        drove = [cid for cid, k in v["lease"]["accepted_by"].items() if k]
-        assert drove == [assign(vid, ["c1", "c2"])], (vid, v["lease"])
+        # its holder at the end is its member; a vehicle that started before it saw both
+        # members may have taken its first plans from the other (a hand-over, not double
+        # control: double_control counts samples with plans from two)
+        assert v["lease"]["holder"] == assign(vid, ["c1", "c2"]), (vid, v["lease"])
+        assert sum(v["lease"]["accepted_by"].values()) == v["accepted"], (vid, v["lease"])
     # both served: each answered only its own share
     assert r1["totals"]["trajectories_sent"] > 0 and r2["totals"]["trajectories_sent"] > 0
 
