@@ -10,6 +10,7 @@ from typing import Any
 
 from stmpc.bus.args import (
     CliError,
+    controller_id,
     Parser,
     output_dir,
     positive_int,
@@ -116,7 +117,7 @@ def cmd_keygen(a: argparse.Namespace) -> int:
         if a.path is None:
             raise CliError("PATH: missing; name the file to write the verify key in")
         try:
-            write_verify_key(a.path, load_key(a.verify_key))
+            write_verify_key(a.path, load_key(a.verify_key), a.controller_id or ("",))
         except LocalProtocolError as exc:
             raise CliError(str(exc)) from None
         print(a.path)
@@ -132,8 +133,11 @@ def cmd_keygen(a: argparse.Namespace) -> int:
         try:
             vehicle = validate_vehicle_id(vehicle)
             fleet = load_key(fleet_key)
+            cids = a.controller_id or [""]
+            if len(cids) > 1 or (cids[0] and a.direction != "downlink"):
+                raise CliError("--derive: one --controller-id, with --direction downlink")
             if a.direction is not None:  # one raw key, for a stock MAVLink tool
-                derived = derive_key(fleet, vehicle, a.direction)
+                derived = derive_key(fleet, vehicle, a.direction, cids[0])
         except (ValueError, LocalProtocolError) as exc:
             raise CliError(f"--derive: {exc}") from None
     elif a.path is None:
@@ -227,6 +231,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="instead, write to PATH the controllers' public verify key derived from "
                         "FLEET_KEY (for record, gcs and foxglove --key; it signs nothing, so it is "
                         "no secret)")
+    k.add_argument("--controller-id", action="append", default=None, type=controller_id,
+                   metavar="ID", help="with --verify-key: a fleet member's id (repeatable; "
+                   "default the lone controller's, ''); with --derive --direction downlink: "
+                   "the member whose downlink key to write")
     k.set_defaults(func=cmd_keygen)
 
     add_vehicle_parser(sub)
