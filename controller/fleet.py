@@ -102,6 +102,7 @@ WHOIS_RETRY_RATE = 100.0  # ... and at most this many of them a second, all ids 
 WHOIS_RATE = 200.0  # whois queries a second at most, first ones and again alike
 WHOIS_BURST = 50.0
 HELLO_RATE = 500.0  # offered proofs (statuses of vehicles not served) checked a second
+MAX_PROOFS_KEPT = 8  # statuses of one vehicle kept while its Controller is built
 MAX_BAD_IDS = 20  # malformed ids listed in the report and said on stderr (all are counted)
 
 
@@ -693,6 +694,8 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
                 served[vid] = s
             report.vehicles[vid] = s.figures
             pump()
+            for frame in proofs.pop(vid, []):  # checked and attested as a served one's now
+                events.put(("status", vid, frame, 0.0))
             if vid in early:
                 frame, arrival = early.pop(vid)
                 events.put(("state", vid, frame, arrival))
@@ -757,12 +760,17 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
         hello = {"tokens": HELLO_RATE, "at": time.monotonic()}
 
         early: dict[str, tuple[bytes, float]] = {}  # a state that proved its vehicle
+        proofs: dict[str, list[bytes]] = {}  # the statuses that proved it, and came since
 
         def prove_by_frame(vid: str, frame: bytes, arrival: float = 0.0) -> None:
             """A status or a state from a vehicle not served: a proof if it verifies with
             the vehicle's uplink key, fresh (a new stream's age window): a vehicle offers its
             whois answer as a status until its first plan; one under way sends states."""
-            if fleet_key is None or vid in building or vid in served:
+            if fleet_key is None or vid in served:
+                return
+            if vid in building:  # a status while its Controller is built: kept for serve
+                if not arrival and len(proofs.get(vid, ())) < MAX_PROOFS_KEPT:
+                    proofs.setdefault(vid, []).append(frame)
                 return
             try:
                 validate_vehicle_id(vid)
@@ -779,6 +787,8 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
                 report.proved_by_hello += 1
                 if arrival:  # a state (a vehicle under way): answered once it is served,
                     early[vid] = (frame, arrival)  # so a member that joins leaves no gap
+                else:  # a status: decoded and attested once served, like every later one
+                    proofs[vid] = [frame]
                 admit(vid)
 
         last_log = last_check = time.monotonic()
@@ -830,7 +840,9 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
                     s.present = True
                     report.not_held_states += 1
                     continue  # another member's to answer
-                if attester is not None and mine:  # (a status goes with it: protocol.attest)
+                # a state by its holder only; a status by every member that verified it (before
+                # the first view of the members none holds it, and a verifier wants each)
+                if attester is not None and (mine or kind == "status"):  # (carried: attest)
                     session.put(f"stmpc/{vid}/attest", attester.attest(
                         f"stmpc/{vid}/{kind}", value, carry=kind == "status"),
                         congestion_control=BLOCK)  # never dropped: the recorder needs each

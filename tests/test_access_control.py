@@ -253,12 +253,15 @@ def test_lockstep_run_with_access_control_completes_despite_an_intruder(seed_sce
 @pytest.mark.parametrize("acl", [True, False], ids=["acl", "auth-only"])
 def test_spoofed_controller_liveliness_never_reaches_the_vehicle(nodes, acl) -> None:
     paths = write_access_configs(nodes.tmp / "zenoh", nodes.endpoint, access_control=acl)
-    v = nodes.vehicle("--zenoh-config", str(paths["vehicle"]), "--wait-controller-s", "1.5")
+    # the intruder is on the bus first: the vehicle's wait (4 s) starts with the vehicle, so a
+    # slow session open on a loaded host cannot outlast it
     intruder = zopen(paths["intruder"])
     states: queue.Queue[bytes] = queue.Queue()
     sub = intruder.declare_subscriber(KEYS.state, lambda s: states.put(s.payload.to_bytes()))
-    wait_matched(intruder.declare_publisher(
-        KEYS.trajectory, congestion_control=zenoh.CongestionControl.BLOCK))
+    pub = intruder.declare_publisher(KEYS.trajectory,
+                                     congestion_control=zenoh.CongestionControl.BLOCK)
+    v = nodes.vehicle("--zenoh-config", str(paths["vehicle"]), "--wait-controller-s", "4")
+    wait_matched(pub, timeout_s=60.0)
     token = intruder.liveliness().declare_token(KEYS.controller_alive)
     try:
         if acl:
