@@ -93,6 +93,14 @@ class Controller:
         # with one request in flight, the next cannot leave before this plan has started
         self.min_interval = max(1, -(-lead_ms // period))
         self.policy = policy
+        # a rule may ask its plans to leave a norm margin (the tube rule on a world-frame
+        # velocity loop, theory 4.9): the NLP is posed with it and the plans are quantized
+        # inside it, so every plan sent (and every candidate) is feasible for that NLP
+        m = float(getattr(policy, "norm_margin", 0.0))
+        n = scenario.ocp.horizon_samples
+        self._input_margin = (None if m == 0 else
+                              np.column_stack([np.zeros((n, 3)), np.full(n, m)]))
+        self._norm_max = scenario.limits.input_norm_max - m
         # one built Ocp per thread and problem, copied (its CasADi functions shared, its
         # warm-start state its own): a fleet's vehicles do not each build one
         self.ocp = shared_ocp(scenario, solver) if ocp is None else ocp
@@ -228,7 +236,8 @@ class Controller:
             elif 0 < shift < s.ocp.horizon_samples:
                 warm = self.ocp.warm_start(self._warm, shift, current=c_p)
         t0 = time.perf_counter()
-        sol = self.ocp.solve(x, warm, self._margin, current=c_p)
+        sol = self.ocp.solve(x, warm, self._margin, current=c_p,
+                             input_margin=self._input_margin)
         solve_ms = (time.perf_counter() - t0) * 1e3
         fallback = not sol.success
         if not fallback:  # warm-start from the solver's own solution (primal and dual)
@@ -237,7 +246,7 @@ class Controller:
             inputs = self._fallback_inputs(start_ms)
         else:
             inputs = sol.inputs
-        codes, applied = quantize_values(inputs, s.limits.box, s.limits.input_norm_max)
+        codes, applied = quantize_values(inputs, s.limits.box, self._norm_max)
         states = rollout_current(x, applied, s.dt, c_p)
         cost = self.ocp.cost_of(states, applied)
         soft = bool(getattr(sol, "soft_terminal", False)) or not s.in_terminal_set(states[-1])
@@ -355,7 +364,7 @@ class Controller:
             u = local_law(xk, gain, target, c_p)
             inputs[k] = u
             xk = np.array(step_current(xk, u, s.dt, c_p))  # rollout_current's one sample
-        codes, applied = quantize_values(inputs, s.limits.box, s.limits.input_norm_max)
+        codes, applied = quantize_values(inputs, s.limits.box, self._norm_max)
         states = rollout_current(x, applied, s.dt, c_p)
         return codes, applied, states, self.ocp.cost_of(states, applied)
 

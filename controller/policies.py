@@ -335,6 +335,8 @@ class StructuredRule:
         self.world = s.vehicle.world
         self.last_lag_end = (0.0, 0.0)
         self.last_lag: LagState | None = None
+        # the local law's region (Assumption 1), shrunk where the plans leave a norm margin
+        self.local_radius = s.ocp.local_set_radius
 
     def deviation_bounds(self, inputs: np.ndarray, m: int, h_s: float | None = None,
                          a: float | None = None, lag_e0: tuple[float, float] | None = None,
@@ -512,7 +514,7 @@ class StructuredRule:
         e_xy = np.linalg.norm(e_hat[:, :2], axis=1)
         e_h = np.abs(e_hat[:, 2])
         worst = np.hypot(e_xy + bpc, e_h + bhc)
-        inside = (worst <= s.ocp.local_set_radius) & (
+        inside = (worst <= self.local_radius) & (
             s.ocp.local_gain[2] * (e_h + bhc) <= s.limits.yaw_rate_max_radps)
         worst = np.where(inside, worst, np.nan)
         worst = np.minimum(worst, np.linalg.norm(e_hat, axis=1) + bjc)  # NaN stays
@@ -607,6 +609,7 @@ class TubeRule(StructuredRule):
         self.last_bound_sub: np.ndarray = np.zeros(0)
         self.last_lead_sub: np.ndarray = np.zeros(0)
         self.current_heading_radps = 0.0  # c_p's heading rate, the plan's (set by decide)
+        self.norm_margin, self.local_radius = world_norm_margin(s)
 
     def closed_loop_bounds(self, ctx: TriggerContext, b0: tuple[float, float, float],
                            lag0: LagState | None = None) -> np.ndarray:
@@ -826,6 +829,23 @@ class TubeRule(StructuredRule):
                    + 1)
         return replace(d, bound_sub=tuple(self.last_bound_sub[:last].tolist()),
                        lead_bound_sub=tuple(self.last_lead_sub.tolist()))
+
+
+def world_norm_margin(s: Scenario) -> tuple[float, float]:
+    """(margin, local radius): the norm margin the tube rule's plans leave on a world-frame
+    velocity loop (``trigger.world_norm_margin``; 0 on any other vehicle) and the local law's
+    region that goes with it (theory 4.9).
+
+    The NLP is posed with ||u|| <= u_bar - margin, so at full planned speed the vehicle
+    still has sqrt(u_bar^2 - (u_bar - margin)^2) of yaw feedback (0.35 rad/s for 0.03 of 2
+    m/s), and the heading bound, the only bound the heading enters on this loop, grows by
+    the residual minus that instead of by the whole residual. Every plan and candidate must
+    be feasible for that NLP, so the local law, whose input is at most ||K e||, may take
+    over only where ||K e|| <= u_bar - margin: the region ||e|| <= delta_0 shrinks by
+    (u_bar - margin) / u_bar."""
+    m = s.trigger.world_norm_margin if s.vehicle.world else 0.0
+    ub = s.limits.input_norm_max
+    return m, s.ocp.local_set_radius * ((ub - m) / ub if m else 1.0)
 
 
 def world_tube(rule: TubeRule, inputs: np.ndarray, residuals: list[float],

@@ -174,6 +174,9 @@ class TriggerConfig:
     reserve_samples: int = 0
     # K_t of the vehicle's tracking feedback (1/s; k1 = k2), the `tube` rule's gain
     track_gain: tuple[float, float, float] = (0.5, 0.5, 0.5)
+    # the norm margin (u_bar - ||u||) the `tube` rule's plans leave on a world-frame velocity
+    # loop, so the yaw feedback has room at full speed (docs/theory.md 4.9); 0: none
+    world_norm_margin: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -566,6 +569,13 @@ def _check(s: Scenario) -> None:
     if kt[0] != kt[1] or not all(0 <= k * s.run.sample_period_s <= 1 for k in kt):
         raise ScenarioError("trigger.track_gain",
                             "k1 must equal k2 and each 0 <= k * dt <= 1")
+    # the margin shrinks the local law's region by (u_bar - margin) / u_bar; xi_f must stay
+    # inside it (Assumption 3)
+    wm = s.trigger.world_norm_margin
+    top = s.limits.input_norm_max * (1 - s.ocp.terminal_set_radius / s.ocp.local_set_radius)
+    if not 0 <= wm < top:
+        raise ScenarioError("trigger.world_norm_margin",
+                            f"must lie in [0, {top:.6g}) (xi_f inside the shrunk local region)")
     from stmpc.model.link import PRESETS
 
     if s.link.preset not in PRESETS:
