@@ -222,3 +222,81 @@ def test_tube_holds_against_the_adaptive_adversary_on_a_world_frame_loop(
     assert r.bound_exceedances == 0
     assert r.lyapunov_violations == 0
     assert _worst_ratio(r) > 0.3
+
+
+def _with_margin(s, margin: float):
+    from dataclasses import replace
+
+    return replace(s, trigger=replace(s.trigger, world_norm_margin=margin))
+
+
+def test_the_tube_plans_keep_the_norm_margin_on_a_world_frame_loop(monkeypatch) -> None:
+    """Every plan tube sends on a world-frame loop (and every candidate) is quantized inside
+    ||u|| <= u_bar - trigger.world_norm_margin, the NLP it is posed in; the rule's local
+    region shrinks to match. Any other rule, and tube on any other loop, gets the limits."""
+    import stmpc.controller.controller as cc
+    from stmpc.controller.policies import TubeRule, make_policy
+
+    seen: list[tuple[float, float]] = []
+    real = cc.quantize_values
+
+    def recording(inputs, box, norm_max):
+        codes, values = real(inputs, box, norm_max)
+        seen.append((norm_max, float(np.max(np.linalg.norm(values, axis=1)))))
+        return codes, values
+
+    monkeypatch.setattr(cc, "quantize_values", recording)
+    s = plant_override(load_scenario("seed"), "lag:1.0:world")
+    m = s.trigger.world_norm_margin
+    assert m > 0
+    rule = TubeRule(s)
+    assert rule.norm_margin == m
+    assert rule.local_radius == pytest.approx(s.ocp.local_set_radius * (2.0 - m) / 2.0)
+    r = run_inprocess(s, "tube", 3)
+    assert r.in_terminal_set and r.bound_exceedances == 0 and r.lyapunov_violations == 0
+    assert seen and all(n == s.limits.input_norm_max - m for n, _ in seen)
+    assert max(v for _, v in seen) <= s.limits.input_norm_max - m + 1e-12
+    # the plans use the room they have: the margin is what binds on the approach
+    assert max(v for _, v in seen) > s.limits.input_norm_max - m - 0.02
+    seen.clear()
+    run_inprocess(s, "periodic", 3)
+    assert seen and all(n == s.limits.input_norm_max for n, _ in seen)
+    for other in ("lag:1.0", "kinematic"):
+        t = plant_override(load_scenario("seed"), other)
+        assert TubeRule(t).norm_margin == 0.0
+        assert TubeRule(t).local_radius == t.ocp.local_set_radius
+        assert make_policy("structured", t).local_radius == t.ocp.local_set_radius
+
+
+def test_the_margin_changes_nothing_off_a_world_frame_loop() -> None:
+    """The kinematic seed and the body-frame loop run the same with or without the key."""
+    for plant in ("kinematic", "lag:0.5"):
+        s = plant_override(load_scenario("seed"), plant)
+        a = run_inprocess(s, "tube", 0)
+        b = run_inprocess(_with_margin(s, 0.0), "tube", 0)
+        assert a.trigger_times_s == b.trigger_times_s and a.cost == b.cost
+
+
+def test_the_margin_lengthens_the_intervals_and_its_bounds_hold() -> None:
+    """The heading re-wrap test ended every interval but the first on this loop; with the
+    yaw feedback's room the intervals are longer, and every bound and promise still holds."""
+    s = plant_override(load_scenario("seed"), "lag:0.5:world")
+    with_m = run_inprocess(s, "tube", 1)
+    without = run_inprocess(_with_margin(s, 0.0), "tube", 1)
+    assert with_m.solves < without.solves
+    for r in (with_m, without):
+        assert r.in_terminal_set and r.bound_checks > 100 and r.lyapunov_checks > 0
+        assert r.bound_exceedances == 0 and r.lyapunov_violations == 0
+
+
+@pytest.mark.parametrize("margin", [-0.01, 0.75, 1.0])
+def test_the_norm_margin_is_checked(margin: float) -> None:
+    import tomllib
+    from importlib import resources
+
+    raw = tomllib.loads(resources.files("stmpc.model.scenarios").joinpath(
+        "seed.toml").read_text())
+    raw["trigger"] = {**raw["trigger"], "world_norm_margin": margin}
+    with pytest.raises(ScenarioError) as err:
+        parse_scenario(raw)
+    assert "trigger.world_norm_margin" in str(err.value)
