@@ -188,13 +188,14 @@ def test_a_lead_on_a_world_frame_loop(lead_ms: int) -> None:
         assert r.bound_checks == 0 and r.lyapunov_checks == 0
 
 
-@pytest.mark.parametrize("heading_share", [0.7, 0.0])
+@pytest.mark.parametrize("heading_share,tau", [(0.7, 0.5), (0.0, 0.5), (0.7, 1.0)])
 def test_tube_holds_against_the_adaptive_adversary_on_a_world_frame_loop(
-        heading_share: float) -> None:
+        heading_share: float, tau: float) -> None:
     """PlanAdversary pushes the whole residual budget against the plan (perpendicular to its
-    velocity, with the error, and into the heading) on a world-frame loop with tau = 0.5 s:
-    the bound holds, and is not vacuous (the deviation reaches a good part of it)."""
-    s = plant_override(load_scenario("seed"), "lag:0.5:world")
+    velocity, with the error, and into the heading) on a world-frame loop with tau = 0.5 s
+    and 1 s (plans with the seed's norm margin): the bound holds, and is not vacuous (the
+    deviation reaches a good part of it)."""
+    s = plant_override(load_scenario("seed"), f"lag:{tau}:world")
 
     def adversary(vehicle):
         def plan_velocity():
