@@ -139,3 +139,18 @@ def await_key_and_child(proc: Any, root: Path, pattern: str, timeout_s: float) -
         except subprocess.TimeoutExpired:
             continue
     return []
+
+
+def wait_in_stderr(child: Any, text: str, timeout_s: float) -> None:
+    """Until ``text`` is in the child's stderr file; its exit, or the timeout, fails it. Each
+    check waits on the child's exit (20 ms at most), not a bare sleep."""
+    import subprocess
+
+    deadline = time.monotonic() + timeout_s
+    while text not in child.stderr():
+        assert time.monotonic() < deadline, f"{text!r} not seen:\n{child.stderr()}"
+        try:
+            child.proc.wait(timeout=0.02)
+        except subprocess.TimeoutExpired:
+            continue
+        assert text in child.stderr(), f"exited before {text!r}:\n{child.stderr()}"

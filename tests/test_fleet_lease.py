@@ -8,7 +8,6 @@ fleet controllers, fleet-sim) on loopback, waiting on the processes' own output.
 
 from __future__ import annotations
 
-import os
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -33,6 +32,7 @@ from stmpc.protocol.member import (
 )
 from stmpc.vehicle_sim.runner import VehicleOptions, VehicleRunner
 from tests.test_fleet import Fleet
+from tests.procs import wait_in_stderr
 
 FLEET_KEY = bytes(range(32))
 
@@ -183,18 +183,6 @@ def test_the_vehicle_takes_plans_from_its_holder_only_and_of_this_epoch(seed_sce
 
 # -- real processes: failover, start together, keyless tokens --------------------------------
 
-def _wait_in(child: Any, text: str, timeout_s: float) -> None:
-    """Wait until ``text`` is in the child's stderr file (a child that exits fails it)."""
-    import select  # noqa: F401 - (the file is polled: a regular file is always ready)
-
-    deadline = time.monotonic() + timeout_s
-    while text not in child.stderr():
-        assert child.proc.poll() is None, child.stderr()
-        assert time.monotonic() < deadline, f"{text!r} not seen:\n{child.stderr()}"
-        os.sched_yield()
-        time.sleep(0.02)  # polling a file the child writes (no event to wait on)
-
-
 @pytest.fixture
 def fleet(tmp_path: Path):
     f = Fleet(tmp_path)
@@ -222,9 +210,9 @@ def test_sigkill_one_controller_the_other_takes_its_vehicles_no_double_control(f
     c1 = _controller(fleet, "c1", n)
     c2 = _controller(fleet, "c2", n)
     for c in (c1, c2):
-        _wait_in(c, "announced", 60)
+        wait_in_stderr(c, "announced", 60)
     sim = _sim(fleet, n)
-    _wait_in(c1, "under way", 90)  # c1 has sent a vehicle its second plan
+    wait_in_stderr(c1, "under way", 90)  # c1 has sent a vehicle its second plan
     c1.proc.kill()  # SIGKILL
     killed_at = time.time()
     out = fleet.result(sim, 180)
@@ -246,9 +234,9 @@ def test_a_member_joining_mid_run_takes_its_share_without_a_dry_sample(fleet) ->
     assert share
     fleet.start_router()
     c1 = _controller(fleet, "c1", n)
-    _wait_in(c1, "announced", 60)
+    wait_in_stderr(c1, "announced", 60)
     sim = _sim(fleet, n)
-    _wait_in(c1, "under way", 90)
+    wait_in_stderr(c1, "under way", 90)
     c2 = fleet._spawn("controller-c2", [  # it serves only what it learns: no --runs
         "controller", "--fleet", "--key", str(fleet.key), *fleet.client(), "--controller-id",
         "c2", "--time-scale", "0.2", "--until-idle", "3"])
@@ -302,7 +290,7 @@ def test_keyless_tokens_neither_delay_nor_deny_a_real_vehicle(fleet) -> None:
         keys += [f"stmpc/fake{i}/alive/vehicle" for i in range(1000)]
         tokens = [stranger.liveliness().declare_token(k) for k in keys]
         ctrl = fleet.controller("--runs", str(n), "--time-scale", "0.2", "--until-idle", "5")
-        _wait_in(ctrl, "announced", 60)
+        wait_in_stderr(ctrl, "announced", 60)
         sim = _sim(fleet, n)
         out = fleet.result(sim, 180)
         c = fleet.result(ctrl, 60)

@@ -28,6 +28,7 @@ from stmpc.bus.identity import WHOIS_MAX_AGE_S, WhoisAnswerer, verify_whois, who
 from stmpc.protocol import Codec, derive_key, generate_key, load_key
 from stmpc.protocol.keys import UPLINK
 from tests.test_fleet import Fleet, _stmpc, _wait_token
+from tests.procs import wait_in_stderr
 
 
 @pytest.fixture
@@ -35,14 +36,6 @@ def fleet(tmp_path: Path):
     f = Fleet(tmp_path)
     yield f
     f.close()
-
-
-def _wait_announced(child: Any, timeout_s: float = 60.0) -> None:
-    """Until the fleet controller says it announced itself (its stderr file)."""
-    deadline = time.monotonic() + timeout_s
-    while "announced" not in child.stderr():
-        assert child.proc.poll() is None and time.monotonic() < deadline, child.stderr()
-        time.sleep(0.02)  # polling the file the child writes
 
 
 class Stranger:
@@ -109,7 +102,7 @@ def test_fake_tokens_are_never_served_and_a_real_vehicle_is(fleet) -> None:
     history, tests/test_fleet_lease.py.)"""
     fleet.start_router()
     ctrl = fleet.controller("--runs", "1")
-    _wait_announced(ctrl)
+    wait_in_stderr(ctrl, "announced", 60.0)
     stranger = Stranger(fleet.endpoint)
     try:
         for i in range(FAKES):
