@@ -68,6 +68,8 @@ def add_controller_parser(sub: Any) -> argparse.ArgumentParser:
     f.add_argument("--lease-timeout", type=positive_float, default=None, metavar="S",
                    help="a member is dead S s after its last announcement (default: 1 s + "
                         "half --link-rtt-ms)")
+    f.add_argument("--print-ready", action="store_true",
+                   help='print {"ready": true} on stdout once it listens (before its report)')
     f.add_argument("--threads", action="store_true",
                    help="solve in threads of this process instead of worker processes")
     c.set_defaults(func=controller_main)

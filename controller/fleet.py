@@ -1012,6 +1012,10 @@ def fleet_main(a: Any) -> int:
                         admit_rate=a.admit_rate or 0.0, controller_id=a.controller_id,
                         standby=a.standby, link_rtt_s=a.link_rtt_ms / 1000,
                         lease_s=a.lease_timeout)
-    report = run_fleet_controller(scenario, options_from_args(a), opts, stop)
+    ready = threading.Event()
+    if a.print_ready:  # a starter waits for this line before any vehicle publishes
+        threading.Thread(target=lambda: ready.wait() and print(
+            json.dumps({"ready": True}), flush=True), daemon=True).start()
+    report = run_fleet_controller(scenario, options_from_args(a), opts, stop, ready)
     sys.stdout.write(report.to_json() + "\n")
     return 0

@@ -123,7 +123,7 @@ class ControllerOptions:
 @dataclass
 class ControllerReport:
     policy: str = ""
-    wakeups: int = 0
+    wakeups: int = 0  # batches that held a new request (a state to decide on)
     solves: int = 0
     trajectories_sent: int = 0
     bytes_sent: int = 0
@@ -381,10 +381,6 @@ def run_controller(scenario: Scenario, transport: TransportOptions, keys: Keys,
         items = [item for item in items if item[0] != "rearm"]
         if not items:
             return False  # only the main thread's re-arm after an answer in the callback
-        if all(kind in ("status", "ended") for kind, _ in items):
-            report.status_wakeups += 1
-        else:
-            report.wakeups += 1
         states: list[VehicleState] = []
         stop_now = False
         for kind, value in items:
@@ -402,8 +398,6 @@ def run_controller(scenario: Scenario, transport: TransportOptions, keys: Keys,
                     gone_since = time.monotonic()
                     if ended:
                         report.ended = stop_now = True
-                if value and len(items) == 1:
-                    report.wakeups -= 1  # the vehicle's arrival is not a wake-up
             else:
                 report.bytes_received += len(value)
                 try:
@@ -430,6 +424,13 @@ def run_controller(scenario: Scenario, transport: TransportOptions, keys: Keys,
                         report.repeats += 1  # a copy of a request: answered already
                     else:
                         states.append(msg)
+        # a wake-up is a batch holding a new request; a batch of statuses only is counted
+        # apart, and a token, an END or a stop wakes nothing: counts that do not depend on
+        # how the inbox happened to batch its items
+        if states:
+            report.wakeups += 1
+        elif any(kind == "status" for kind, _ in items):
+            report.status_wakeups += 1
         try:
             if stop_now:
                 return True

@@ -109,8 +109,9 @@ def run_fleet_demo(work: Path, a: argparse.Namespace) -> dict[str, Any]:
         ctrl = spawn_node("controller", [
             "controller", "--fleet", "--scenario", a.scenario, "--policy", a.policy,
             "--key", str(key), *client, "--runs", str(a.vehicles), "--prebuild",
-            str(a.vehicles), *(["--time-scale", str(a.time_scale)] if a.realtime else [])],
-            work, children)
+            str(a.vehicles), "--print-ready",
+            *(["--time-scale", str(a.time_scale)] if a.realtime else [])], work, children)
+        _await_ready(ctrl, 60.0)  # listening: no vehicle's first status goes unseen
         sim = spawn_node("fleet-sim", [
             "fleet-sim", "--scenario", a.scenario, "--key", str(key), *client, "--vehicles",
             str(a.vehicles), "--first-seed", str(a.seed), *rt], work, children)

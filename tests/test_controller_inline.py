@@ -158,7 +158,7 @@ def test_controller_node_answers_the_same_inline_or_not(seed_scenario, tmp_path:
     assert all(isinstance(g, InputTrajectory) for g in got)
     assert got == expected  # the same plans, ids, times and flags, bit for bit
     assert report.trajectories_sent == len(states) and report.coalesced == 0
-    assert report.wakeups == len(states) + 1  # one per state, one for the stop
+    assert report.wakeups == len(states)  # one per state: the stop wakes nothing
     if inline:
         assert 1 <= report.inline_answers <= len(states)
     else:
