@@ -11,6 +11,7 @@ import random
 
 import numpy as np
 
+from .audit import plans_digest
 from .messages import (
     MAX_SAMPLES_PER_FRAME,
     InputTrajectory,
@@ -95,12 +96,20 @@ def typical_state() -> VehicleState:
     )
 
 
-def typical_status() -> VehicleStatus:
-    """An end-of-run status of a seed run."""
+def typical_status(audit: bool = True) -> VehicleStatus:
+    """An end-of-run status of a seed run, with the vehicle's audit (its plans' digest) as an
+    END status carries it; ``audit=False``: a status for another reason (LOCAL_ENTERED), whose
+    audit fields are zero and cut."""
+    if not audit:
+        return VehicleStatus(
+            time_ms=30_000, mode=Mode.LOCAL, reason=Reason.LOCAL_ENTERED, samples=30,
+            dry_samples=0, refused_frames=0, trajectories_accepted=9, trajectories_ignored=0,
+            run_id=0x5EED_0001)
     return VehicleStatus(
         time_ms=45_000, mode=Mode.LOCAL, reason=Reason.END, samples=45, dry_samples=0,
         refused_frames=0, trajectories_accepted=9, trajectories_ignored=0,
-        run_id=0x5EED_0001,
+        run_id=0x5EED_0001, plans_accepted=9,
+        plans_digest=plans_digest(bytes([i]) * 16 for i in range(1, 10)),
     )
 
 

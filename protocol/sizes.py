@@ -58,7 +58,8 @@ def _rows() -> list[tuple[str, Message]]:
     rows: list[tuple[str, Message]] = [
         ("STMPC_VEHICLE_STATE", typical_state()),  # with a current estimate: every byte used
         ("STMPC_VEHICLE_STATE, still water (no current estimate)", _still_water_state()),
-        ("STMPC_VEHICLE_STATUS", typical_status()),
+        ("STMPC_VEHICLE_STATUS, END (with the vehicle's audit)", typical_status()),
+        ("STMPC_VEHICLE_STATUS, other reasons", typical_status(audit=False)),
     ]
     for n in TRAJECTORY_COUNTS:
         rows.append((f"STMPC_INPUT_TRAJECTORY, {n} sample{'s' if n > 1 else ''}",
@@ -152,7 +153,9 @@ def _readme_section() -> str:
         ("state, still water / with a current estimate",
          f"{both(_still_water_state())[0]} / {both(typical_state())[0]}",
          f"{both(_still_water_state())[1]} / {both(typical_state())[1]}"),
-        ("status", *map(str, both(typical_status()))),
+        ("status: END (with the audit) / others",
+         f"{both(typical_status())[0]} / {both(typical_status(audit=False))[0]}",
+         f"{both(typical_status())[1]} / {both(typical_status(audit=False))[1]}"),
         (f"trajectory, {' / '.join(map(str, counts))} samples",
          " / ".join(str(u) for u, _ in traj), " / ".join(str(g) for _, g in traj)),
     ]

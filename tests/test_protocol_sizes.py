@@ -42,7 +42,8 @@ def test_a_typed_size_is_caught() -> None:
 def test_the_generated_figures_are_the_encoded_frames() -> None:
     tx = Codec(system_id=1, key=bytes(32), clock=lambda: 1.7e9)
     sizes = doc_sections()["sizes"]
-    assert f"| STMPC_VEHICLE_STATUS | 40 | {len(tx.encode(typical_status()))} |" in sizes
+    assert (f"| STMPC_VEHICLE_STATUS, END (with the vehicle's audit) | 58 | "
+            f"{len(tx.encode(typical_status()))} |") in sizes
     n = MAX_SAMPLES_PER_FRAME
     assert f"longest ({n} samples) is {len(tx.encode(typical_trajectory(n))) - 13} / " \
            f"{len(tx.encode(typical_trajectory(n)))}" in sizes

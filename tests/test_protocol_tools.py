@@ -21,7 +21,12 @@ def test_size_table_matches_encoded_frames_and_the_formula() -> None:
     plain = Codec(system_id=1, key=None, clock=lambda: 1.7e9, require_signed=False)
     # a state with a current estimate uses every byte; in still water its last 4 are cut
     assert table["STMPC_VEHICLE_STATE"]["signed"] == len(tx.encode(typical_state())) == 57
-    assert table["STMPC_VEHICLE_STATUS"]["unsigned"] == len(plain.encode(typical_status())) == 40
+    # an END status carries the vehicle's audit (18 B); a status for another reason does not
+    end, other = (table[f"STMPC_VEHICLE_STATUS, {k}"] for k in (
+        "END (with the vehicle's audit)", "other reasons"))
+    assert end["unsigned"] == len(plain.encode(typical_status())) == 58
+    assert end["signed"] == len(tx.encode(typical_status())) == 71
+    assert other["unsigned"] == len(plain.encode(typical_status(audit=False))) == 40
     for n in TRAJECTORY_COUNTS:
         row = table[f"STMPC_INPUT_TRAJECTORY, {n} sample{'s' if n > 1 else ''}"]
         assert row["unsigned"] == 35 + 3 * n == wire_size(typical_trajectory(n), signed=False)
