@@ -51,6 +51,7 @@ __all__ = [
     "ask_whois",
     "check_duplicates",
     "refuse_duplicate",
+    "sweep_whois",
     "validate_vehicle_id",
     "vehicle_sysid",
     "verify_signed",
@@ -208,12 +209,14 @@ class WhoisAnswerer:
 
         def on_query(query: Any) -> None:
             vid = str(query.key_expr).split("/")[1]
-            frame = self.answer(vid)
-            if frame is not None:
-                try:
-                    query.reply(whois_key(vid), frame)
-                except Exception:  # noqa: BLE001 - the asker went away
-                    pass
+            # a sweep (stmpc/*/whois): every vehicle hosted here answers, each on its own key
+            for one in (list(self._codecs) if vid == "*" else [vid]):
+                frame = self.answer(one)
+                if frame is not None:
+                    try:
+                        query.reply(whois_key(one), frame)
+                    except Exception:  # noqa: BLE001 - the asker went away
+                        return
 
         self.queryable = session.declare_queryable(key_expr, on_query)
 
@@ -230,6 +233,26 @@ def ask_whois(session: Any, vehicle_id: str, on_reply: Callable[[bytes], None],
             on_reply(r.ok.payload.to_bytes())
 
     session.get(whois_key(vehicle_id), zenoh.handlers.Callback(reply, on_done),
+                target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE,
+                timeout=timeout_s)
+
+
+def sweep_whois(session: Any, on_reply: Callable[[str, bytes], None],
+                on_done: Callable[[], None], timeout_s: float = WHOIS_TIMEOUT_S) -> None:
+    """Ask every vehicle at once (``stmpc/*/whois``): ``on_reply(vehicle_id, frame)`` per
+    answer (the id from the reply's key), in a Zenoh thread, then ``on_done``. One query
+    however many ids are unproved: a query keyed on an id a stranger chose costs the router
+    work that grows with the tokens it holds (measured: 200 such queries a second beside
+    10 000 keyless tokens delayed every frame through it by seconds)."""
+    import zenoh
+
+    def reply(r: Any) -> None:
+        if r.ok is not None:
+            parts = str(r.ok.key_expr).split("/")
+            if len(parts) == 3 and parts[0] == "stmpc" and parts[2] == "whois":
+                on_reply(parts[1], r.ok.payload.to_bytes())
+
+    session.get("stmpc/*/whois", zenoh.handlers.Callback(reply, on_done),
                 target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE,
                 timeout=timeout_s)
 

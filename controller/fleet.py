@@ -14,17 +14,20 @@ Scheduling (rules, stated once):
   published after its deadline is counted as ``late``; both are reported per vehicle, in the
   totals, and on stderr once a second while they grow (``fleet: overload ...``).
 - Proof before anything: a token is no proof (any peer on the bus declares one, with no
-  key). On a vehicle's token the controller keeps a cheap record (its id) and asks
-  ``stmpc/<id>/whois`` (bus.identity); only an answer that verifies with the key derived for
-  the id (a freshly signed VehicleStatus, within the new-stream age window) admits the
-  vehicle: Controller, codec, publisher, a place in the admission queue. Unproved ids cost
-  a record and a query: at most ``MAX_UNVERIFIED`` of them (the oldest dropped beyond it),
-  asked again while their token stays (0.5 s doubling to 4 s, and no more than
-  ``WHOIS_RETRY_RATE`` queries a second for all of them together: 3000 ids are each asked
-  every 30 s), forgotten when it goes. Asked again because liveliness aggregates tokens by
-  key: a vehicle whose id a stranger's token claimed first brings no new token event, only
-  answers. Counted in the report (``unverified_ids``, ``unverified_dropped``,
-  ``unverified_waiting``). Unsigned (``--unsigned``): nothing can be proved; the token admits.
+  key). On a vehicle's token the controller keeps a cheap record (its id) and sweeps: one
+  query on ``stmpc/*/whois`` (bus.identity.sweep_whois) that every vehicle answers on its
+  own key; only an answer that verifies with the key derived for the id (a freshly signed
+  VehicleStatus, within the new-stream age window) admits the vehicle: Controller, codec,
+  publisher, a place in the admission queue. Never one query per id: a query keyed on an
+  id a stranger chose costs the router work that grows with the tokens it holds (measured:
+  200 a second beside 10 000 keyless tokens delayed every frame through the router by 2-15 s,
+  and no vehicle got a plan). A sweep goes out at once on a new id (at most every
+  ``SWEEP_MIN_S``) and again every ``SWEEP_EVERY_S`` while an id stays unproved, because
+  liveliness aggregates tokens by key: a vehicle whose id a stranger's token claimed first
+  brings no new token event, only answers. Unproved ids cost a record: at most
+  ``MAX_UNVERIFIED`` of them (the oldest dropped beyond it), forgotten when their token goes.
+  Counted in the report (``unverified_ids``, ``unverified_dropped``, ``unverified_waiting``).
+  Unsigned (``--unsigned``): nothing can be proved; the token admits.
 - Admission: a vehicle is told a controller is there (its controller token, which it waits
   for before it begins its run) at a bounded rate: a token bucket of ``admit_rate`` vehicles
   per second, bursts of an eighth of a second's worth; the others wait in the order they
@@ -65,7 +68,7 @@ import time
 from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
-from stmpc.bus.identity import ask_whois, validate_vehicle_id, verify_signed, verify_whois
+from stmpc.bus.identity import sweep_whois, validate_vehicle_id, verify_signed, verify_whois
 from stmpc.bus.membership import Announcer, Membership, subscribe_members
 from stmpc.bus.timeouts import LinkTimeouts
 from stmpc.bus.transport import CONTROLLER_SYSID, TransportOptions, quiet_session, zenoh_config
@@ -97,10 +100,8 @@ DEFAULT_FLEET_POLICY = "tube"  # the project's best sound rule (docs/theory.md)
 ADMIT_SHARE = 0.5
 SERVICE_PRIOR_S = 0.015  # the wall time of an answer before any was measured
 MAX_UNVERIFIED = 4096  # ids announced by a token and not (yet) proved, kept at once
-WHOIS_RETRY_S = (0.5, 4.0)  # an unproved id is asked again after 0.5 s, doubling to 4 s
-WHOIS_RETRY_RATE = 100.0  # ... and at most this many of them a second, all ids together
-WHOIS_RATE = 200.0  # whois queries a second at most, first ones and again alike
-WHOIS_BURST = 50.0
+SWEEP_MIN_S = 0.2  # a whois sweep goes out on a new unproved id at most this often
+SWEEP_EVERY_S = 1.0  # ... and this often while any id stays unproved
 HELLO_RATE = 500.0  # offered proofs (statuses of vehicles not served) checked a second
 MAX_PROOFS_KEPT = 8  # statuses of one vehicle kept while its Controller is built
 MAX_BAD_IDS = 20  # malformed ids listed in the report and said on stderr (all are counted)
@@ -159,7 +160,7 @@ class FleetReport:
     duplicates_refused: list[str] = field(default_factory=list)
     bad_ids: list[str] = field(default_factory=list)  # the first MAX_BAD_IDS
     bad_id_count: int = 0
-    unverified_ids: int = 0  # tokens whose first whois query got no verified answer
+    unverified_ids: int = 0  # tokens whose id the first sweep after them did not prove
     unverified_dropped: int = 0  # unproved ids dropped past MAX_UNVERIFIED
     unverified_waiting: int = 0  # unproved ids with a token at the end
     cpu_s: float = 0.0
@@ -418,31 +419,23 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
     def on_alive(sample: Any) -> None:
         events.put(("alive", vid_of(sample.key_expr), sample.kind == zenoh.SampleKind.PUT, 0.0))
 
-    # ids announced by a token, not proved yet: id -> [queries asked, query open]
-    unverified: collections.OrderedDict[str, list[Any]] = collections.OrderedDict()
-    retry_heap: list[tuple[float, str]] = []  # (when, id): ask an unproved id again
+    # ids announced by a token, not proved yet: id -> [sweeps that missed it]
+    unverified: collections.OrderedDict[str, list[int]] = collections.OrderedDict()
+    # the one whois sweep; the first goes out at start, for the vehicles already waiting
+    sweep: dict[str, Any] = {"open": False, "at": -math.inf, "due": time.monotonic(),
+                             "first": True, "budget": 0}
 
-    whois_bucket = {"tokens": WHOIS_BURST, "at": time.monotonic()}
+    def sweep_now(now: float) -> None:
+        """One whois query for every unproved id at once (module rules)."""
+        sweep.update(open=True, at=now, due=math.inf, budget=2 * len(unverified) + 1024)
+        sweep_whois(session, lambda vid, frame: events.put(("whois", vid, frame, 0.0)),
+                    lambda: events.put(("whois_done", "", None, 0.0)),
+                    timeout_s=timeouts.whois_s)
 
-    def ask_who(vid: str) -> None:
-        # Rule: every whois query (the first too) through one bucket of WHOIS_RATE a second:
-        # 10 000 tokens at once are 10 000 queries, which starved the router of its time
-        # (measured: the controller lost it). A real vehicle offers its proof meanwhile.
-        now = time.monotonic()
-        b = whois_bucket
-        b["tokens"] = min(WHOIS_BURST, b["tokens"] + (now - b["at"]) * WHOIS_RATE)
-        b["at"] = now
-        if b["tokens"] < 1.0:
-            b["tokens"] -= 1.0  # booked: its turn comes when the bucket has refilled
-            heapq.heappush(retry_heap, (now + (1.0 - b["tokens"]) / WHOIS_RATE, vid))
-            return
-        b["tokens"] -= 1.0
-        entry = unverified[vid]
-        entry[0] += 1
-        entry[1] = True
-        ask_whois(session, vid,
-                  lambda frame: events.put(("whois", vid, frame, 0.0)),
-                  lambda: events.put(("whois_done", vid, entry, 0.0)), timeout_s=timeouts.whois_s)
+    def want_sweep(now: float, soon: bool) -> None:
+        """A sweep is wanted: at once on a new id (SWEEP_MIN_S apart), else SWEEP_EVERY_S."""
+        gap = SWEEP_MIN_S if soon else SWEEP_EVERY_S
+        sweep["due"] = min(sweep["due"], max(now, sweep["at"] + gap))
 
     def deadline(state: VehicleState, arrival: float, lead_ms: int) -> float:
         start_ms = -(-(state.time_ms + lead_ms) // period) * period
@@ -648,28 +641,38 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
             if len(unverified) >= MAX_UNVERIFIED:
                 unverified.popitem(last=False)  # the oldest: it had the longest to answer
                 report.unverified_dropped += 1
-            unverified[vid] = [0, False]
-            ask_who(vid)
+            unverified[vid] = [0]
+            want_sweep(time.monotonic(), soon=True)
 
         def whois(vid: str, frame: bytes) -> None:
-            """An answer to a whois query: the vehicle is admitted if it verifies."""
-            if vid not in unverified or vid in served:
+            """An answer to a sweep: the vehicle is admitted if it verifies. Ids no token
+            named are taken from the first sweep only (the vehicles already waiting when
+            this member started: no token history is read); every sweep verifies a bounded
+            number of answers (a stranger's queryable may answer a sweep without end)."""
+            if fleet_key is None or vid in served or vid in building:
                 return
-            assert fleet_key is not None
+            if vid not in unverified and not sweep["first"]:
+                return
+            if sweep["budget"] <= 0:
+                return
+            sweep["budget"] -= 1
+            try:
+                validate_vehicle_id(vid)
+            except ValueError:
+                return
             if verify_whois(frame, derive_key(fleet_key, vid, UPLINK)):
-                del unverified[vid]
+                unverified.pop(vid, None)
                 admit(vid)
 
-        def whois_done(vid: str, entry: list[Any], now: float) -> None:
-            """A whois query is over; an id still unproved is asked again later."""
-            if unverified.get(vid) is not entry:
-                return  # proved, or gone, meanwhile
-            entry[1] = False
-            if entry[0] == 1:
-                report.unverified_ids += 1
-            wait = max(min(WHOIS_RETRY_S[1], WHOIS_RETRY_S[0] * 2 ** (entry[0] - 1)),
-                       len(unverified) / WHOIS_RETRY_RATE)
-            heapq.heappush(retry_heap, (now + wait, vid))
+        def whois_done(now: float) -> None:
+            """The sweep is over: the ids it did not prove are swept again later."""
+            sweep["open"] = sweep["first"] = False
+            for entry in unverified.values():
+                entry[0] += 1
+                if entry[0] == 1:
+                    report.unverified_ids += 1
+            if unverified:
+                want_sweep(now, soon=False)
 
         def serve(vid: str, controller: Controller) -> None:
             """Its Controller is built: publisher, codec, and the token the vehicle waits for."""
@@ -819,7 +822,7 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
             elif kind == "whois":
                 whois(vid, value)
             elif kind == "whois_done":
-                whois_done(vid, value, now)
+                whois_done(now)
             elif kind == "members":
                 pass  # re-read below
 
@@ -903,11 +906,9 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
                     held_cache.clear()
                     report.members.append([round(now - t_start, 3), sorted(live)])
                     print(f"fleet: members {sorted(live)}", file=sys.stderr, flush=True)
-            while retry_heap and retry_heap[0][0] <= now:
-                _, rvid = heapq.heappop(retry_heap)
-                entry = unverified.get(rvid)
-                if entry is not None and not entry[1]:
-                    ask_who(rvid)
+            if (unverified or sweep["first"]) and not sweep["open"] and now >= sweep["due"] \
+                    and fleet_key is not None:
+                sweep_now(now)
             if kind in ("state", "status") and now - last_check < 0.2:
                 continue  # the checks below every 0.2 s, not per frame (O(N) each)
             last_check = now
