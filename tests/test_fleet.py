@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import select
 import signal
 import subprocess
 import sys
@@ -52,9 +53,19 @@ class Fleet:
     def client(self) -> list[str]:
         return ["--mode", "client", "--connect", self.endpoint]
 
-    def controller(self, *extra: str) -> Child:
-        return self._spawn("controller", ["controller", "--fleet", "--key", str(self.key),
-                                          *self.client(), *extra])
+    def controller(self, *extra: str, listening: bool = True) -> Child:
+        """A fleet controller; with ``listening`` (the default), returned once it listens (its
+        {"ready": true} line), so no vehicle started after it publishes unheard: a first
+        offered proof that no controller heard is never attested, and a verifier refuses it."""
+        c = self._spawn("controller", ["controller", "--fleet", "--key", str(self.key),
+                                       *self.client(), *(["--print-ready"] if listening else []),
+                                       *extra])
+        if listening:
+            assert c.proc.stdout is not None
+            ready, _, _ = select.select([c.proc.stdout], [], [], 120)
+            line = c.proc.stdout.readline() if ready else ""
+            assert line and json.loads(line).get("ready"), c.stderr()
+        return c
 
     def sim(self, *extra: str, name: str = "fleet-sim") -> Child:
         return self._spawn(name, ["fleet-sim", "--key", str(self.key), *self.client(), *extra])
