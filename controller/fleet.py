@@ -419,8 +419,8 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
     def on_alive(sample: Any) -> None:
         events.put(("alive", vid_of(sample.key_expr), sample.kind == zenoh.SampleKind.PUT, 0.0))
 
-    # ids announced by a token, not proved yet: id -> [sweeps that missed it]
-    unverified: collections.OrderedDict[str, list[int]] = collections.OrderedDict()
+    # ids announced by a token, not proved yet: id -> [sweeps that missed it, when it came]
+    unverified: collections.OrderedDict[str, list[float]] = collections.OrderedDict()
     # the one whois sweep; the first goes out at start, for the vehicles already waiting
     sweep: dict[str, Any] = {"open": False, "at": -math.inf, "due": time.monotonic(),
                              "first": True, "budget": 0}
@@ -641,8 +641,9 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
             if len(unverified) >= MAX_UNVERIFIED:
                 unverified.popitem(last=False)  # the oldest: it had the longest to answer
                 report.unverified_dropped += 1
-            unverified[vid] = [0]
-            want_sweep(time.monotonic(), soon=True)
+            now = time.monotonic()
+            unverified[vid] = [0, now]
+            want_sweep(now, soon=True)
 
         def whois(vid: str, frame: bytes) -> None:
             """An answer to a sweep: the vehicle is admitted if it verifies. Ids no token
@@ -668,6 +669,8 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
             """The sweep is over: the ids it did not prove are swept again later."""
             sweep["open"] = sweep["first"] = False
             for entry in unverified.values():
+                if entry[1] > sweep["at"]:
+                    continue  # it came after this sweep went out: the next one asks it
                 entry[0] += 1
                 if entry[0] == 1:
                     report.unverified_ids += 1

@@ -294,6 +294,21 @@ def test_a_vehicle_leaving_ends_its_state_not_the_process(fleet, seed_scenario) 
     assert v["trigger_times_s"] == refs[0].trigger_times_s + refs[1].trigger_times_s
 
 
+def test_a_vehicle_waiting_before_the_fleet_controller_is_found_by_its_first_sweep(
+        fleet) -> None:
+    """A one-vehicle node on the bus first (its token up, waiting for a controller): the fleet
+    controller, started after it, reads no token history, and finds it by the whois sweep it
+    sends at start; the run ends in xi_f."""
+    fleet.start_router()
+    v = fleet._spawn("vehicle", ["vehicle", "--key", str(fleet.key), *fleet.client(),
+                                 "--vehicle-id", "auv1"])
+    assert _wait_token(fleet.endpoint, "stmpc/auv1/alive/vehicle"), v.stderr()
+    ctrl = fleet.controller("--runs", "1")
+    vr, cr = fleet.result(v, 120), fleet.result(ctrl, 60)
+    assert vr["in_terminal_set"] and vr["samples"] == 45, v.stderr()
+    assert list(cr["vehicles"]) == ["auv1"] and cr["totals"]["ended"] == 1, cr
+
+
 def test_one_vehicle_and_its_controller_wait_out_a_router_outage(fleet) -> None:
     """The one-vehicle processes in client mode (real time x0.2): the router dies mid-run and
     a new one comes up on the same port; the vehicle goes to failsafe, both wait, the run
