@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from stmpc.demo import DemoConfig, DemoFailed, run_demo, spawn_node
-from tests.procs import Nodes
+from tests.procs import Nodes, wait_in_stderr
 from tests.test_bridges import Receiver, _lines, _udp_port, _wait_line
 from tests.thirdparty import mavproxy, mavproxy_env
 
@@ -122,12 +122,6 @@ def test_without_the_keepalive_the_stand_in_disarms_and_the_vehicle_says_so(
         rx.close()
 
 
-def _frozen(ms: list[Any]) -> bool:
-    """The stand-in's last two targets carry one time: its clock stands still."""
-    t = [m.time_boot_ms for m in ms if m.get_type() == "POSITION_TARGET_LOCAL_NED"][-2:]
-    return len(t) == 2 and t[0] == t[1]
-
-
 def _targets(rx: Receiver, since_ms: int) -> list[tuple[int, float, float, float]]:
     return [(m.time_boot_ms, m.vx, m.vy, m.yaw_rate) for m in rx.of("POSITION_TARGET_LOCAL_NED")
             if m.time_boot_ms >= since_ms]
@@ -160,14 +154,15 @@ def test_a_stopped_controller_leaves_the_autopilot_holding_then_a_dead_companion
         assert seen(6000), vehicle.stderr()
         moving = _targets(rx, 0)
         assert any(vx or vy for _, vx, vy, _ in moving)  # it was flying the plan
-        # lockstep runs far faster than real time: the vehicle is held (SIGSTOP) while the
-        # controller dies, as in real time its token's loss arrives within a sample
-        vehicle.proc.send_signal(signal.SIGSTOP)
-        assert rx.wait(lambda ms: _frozen(ms), 30)  # the stand-in waits for its companion
+        # lockstep runs far faster than real time: the stand-in is held (SIGSTOP), so the
+        # vehicle waits on its navigation (10 s at most), while the controller dies and the
+        # vehicle hears its token go, as in real time the loss arrives within a sample
+        sim.proc.send_signal(signal.SIGSTOP)
         ctrl.proc.send_signal(signal.SIGKILL)
         ctrl.proc.wait(10)
+        wait_in_stderr(vehicle, "a controller token went away", 8)
         t_kill = max(t for t, *_ in _targets(rx, 0))
-        vehicle.proc.send_signal(signal.SIGCONT)
+        sim.proc.send_signal(signal.SIGCONT)
         assert seen(t_kill + 3000), vehicle.stderr()
         zero = next(t for t, vx, vy, rate in _targets(rx, t_kill) if vx == vy == rate == 0.0)
         assert zero - t_kill <= 3000  # within ArduSub's velocity-setpoint timeout

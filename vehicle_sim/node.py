@@ -6,6 +6,7 @@ its publishers and subscribers, the link emulator, and the wait for the controll
 
 from __future__ import annotations
 
+import math
 import queue
 import sys
 import threading
@@ -54,10 +55,16 @@ def run_vehicle(scenario: Scenario, transport: TransportOptions, keys: Keys,
     def on_frame(sample: Any) -> None:
         inbox.put(("frame", sample.payload.to_bytes()))
 
+    gone_logged = [-math.inf]  # when a token's loss was last logged (at most 1 line/s)
+
     def on_liveliness(sample: Any) -> None:
         alive = sample.kind == zenoh.SampleKind.PUT
         if alive:
             controller_up.set()
+        elif time.monotonic() - gone_logged[0] >= 1.0:  # anyone may declare and drop one
+            gone_logged[0] = time.monotonic()
+            print(f"vehicle: a controller token went away ({sample.key_expr})",
+                  file=sys.stderr, flush=True)
         inbox.put(("alive", alive))
 
     plant: AutopilotPlant | None = None  # --autopilot: the autopilot, once armed in GUIDED
