@@ -504,7 +504,15 @@ def verify_recording(rec: Recording, vehicle: str | None = None) -> VerifyResult
                             f"+{(got[0][0].log_time_ns - due_ns) / 1e6:.0f} ms)")
     if result.difference is None and paired:
         heard = {(st.run_id, st.request_id) for _, st in states}
-        extra = next((t for t in recorded if (t.run_id, t.request_id) not in heard), None)
+        unasked = [(f, t) for f, t in answers if (t.run_id, t.request_id) not in heard]
+        end_ns = max((f.log_time_ns for f, _ in states), default=0)
+        if not rec.complete and unasked and all(f.log_time_ns >= end_ns for f, _ in unasked):
+            # the recorder heard these answers before their states, and was killed between
+            notes.append(f"note: the recording ends before the state{'s'[:len(unasked) - 1]} "
+                         "that asked for trajectory id "
+                         f"{', '.join(str(t.trajectory_id) for _, t in unasked)}; not verified")
+            unasked = []
+        extra = unasked[0][1] if unasked else None
         if extra is not None:
             result.difference = Difference(extra.start_ms, result.trajectories_recomputed,
                                            "trajectory", _summary(extra), None)

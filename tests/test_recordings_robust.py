@@ -183,7 +183,18 @@ def test_a_killed_recorder_is_not_a_difference(demo: Path, tmp_path: Path) -> No
     from stmpc.logs.writer import McapLog
 
     rec = read_recording(demo)
-    last = max(i for i, f in enumerate(rec.frames) if f.key.endswith("/trajectory"))
+    ask = lambda m: (m.run_id, m.request_id)  # noqa: E731
+    answers = [(i, ask(f.decode())) for i, f in enumerate(rec.frames)
+               if f.key.endswith("/trajectory")]
+    asked = {}  # request -> where its state was first recorded
+    for i, f in enumerate(rec.frames):
+        if f.key.endswith("/state"):
+            asked.setdefault(ask(f.decode()), i)
+    # The cut falls before the first copy of the last answer whose state was recorded before
+    # it: the recorder hears the state and the answer on two paths, and under load it can log
+    # an answer before the state that asked for it (a kill between them leaves neither).
+    first = {a: i for i, a in reversed(answers)}
+    last = max(i for a, i in first.items() if asked.get(a, i) < i)
     killed = tmp_path / "killed.mcap"
     with McapLog(tmp_path / "writing.mcap", metadata=rec.metadata) as log:
         for f in rec.frames[:last]:  # everything recorded before the last trajectory
@@ -196,7 +207,37 @@ def test_a_killed_recorder_is_not_a_difference(demo: Path, tmp_path: Path) -> No
     got = json.loads(out)
     n = sum(1 for f in cut.frames if f.key.endswith("/trajectory"))
     assert rc == 0 and got["ok"] is True and got["compared"] == n, (out, err)
-    assert any(f"the recording ends before trajectory #{n}" in note for note in got["notes"])
+    distinct = len({a for i, a in answers if i < last})  # (a retry's copies: one answer)
+    assert any(f"the recording ends before trajectory #{distinct}" in note
+               for note in got["notes"]), got["notes"]
+
+
+def test_a_recorder_killed_between_an_answer_and_its_state_is_not_a_difference(
+        demo: Path, tmp_path: Path) -> None:
+    """The recorder hears a state and its answer on two paths; under load it can log the
+    answer first and be killed before the state lands. Verify called that answer an extra
+    trajectory (a difference); now it names it and verifies the rest."""
+    from stmpc.logs.writer import McapLog
+
+    rec = read_recording(demo)
+    ask = lambda m: (m.run_id, m.request_id)  # noqa: E731
+    last = max(i for i, f in enumerate(rec.frames) if f.key.endswith("/trajectory"))
+    lost = ask(rec.frames[last].decode())
+    keep = [f for f in rec.frames[:last + 1]  # the last answer, but not the state it answers
+            if not (f.key.endswith("/state") and ask(f.decode()) == lost)]
+    assert len(keep) < last + 1
+    with McapLog(tmp_path / "writing.mcap", metadata=rec.metadata) as log:
+        for f in keep:
+            log.write(f.key, f.data, f.log_time_ns, f.publish_time_ns)
+        log.flush()
+        (tmp_path / "killed.mcap").write_bytes((tmp_path / "writing.mcap").read_bytes())
+    rc, out, err = _run("replay", str(tmp_path / "killed.mcap"), "--verify", "--json")
+    got = json.loads(out)
+    tid = rec.frames[last].decode().trajectory_id
+    assert rc == 0 and got["ok"] is True and got["difference"] is None, (out, err)
+    assert any(f"the recording ends before the state that asked for trajectory id {tid};"
+               in note for note in got["notes"]), got["notes"]
+    assert got["compared"] == sum(1 for f in keep if f.key.endswith("/trajectory")) - 1
 
 
 # -- fleet recordings ---------------------------------------------------------------------
