@@ -835,6 +835,11 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
                     prove_by_frame(vid, value, arrival if kind == "state" else 0.0)
                     continue  # not (yet) admitted: its token comes first
                 mine = holds(vid)
+                if kind == "state" and not mine and s.present:
+                    # another member's to answer, and it is known to be there: not verified
+                    # (K members would each spend a verify on every state of the fleet)
+                    report.not_held_states += 1
+                    continue
                 try:
                     with s.lock:
                         msg = s.codec.decode(value)

@@ -163,6 +163,8 @@ def run_fleet_once(work: Path, vehicles: int, time_scale: float = 1.0, lead_ms: 
                 str(key), "--mode", "client", "--connect", ep,
                 "--runs", str(max(1, stay)), "--time-scale", str(time_scale),
                 "--until-idle", "5", "--prebuild", str(vehicles), "--controller-id", cid,
+                # the members share this machine's cores: solver workers split them
+                "--workers", str(max(1, (os.cpu_count() or 1) // len(ids))),
                 *(["--standby"] if standby and n == len(ids) - 1 else []),
                 *([] if not os.environ.get("STMPC_ADMIT_RATE") else
                   ["--admit-rate", os.environ["STMPC_ADMIT_RATE"]]),
