@@ -18,6 +18,12 @@ Rules (every view, at a vehicle or at a controller, applies the same):
   id, and ``VERIFY_UNKNOWN_S`` a second for ids not live, are checked; the rest are counted
   (``skipped``) and dropped. A flood of forged announcements on a live member's key can
   therefore make it look dead: its vehicles then go to the next member (never to two).
+- A controller announces itself *joining* from its start, and as a member only once it can
+  serve: a joining announcement makes no member. Two processes under one id would serve the
+  same vehicles with the same keys, which no vehicle can tell apart, so one steps aside: a
+  view with ``self_id`` notes an announcement of its own id from another incarnation
+  (``duplicate``), and the host stops (controller.fleet) when it is joining itself, or when
+  both serve and its incarnation is the higher. Both joining: the higher incarnation stops.
 """
 
 from __future__ import annotations
@@ -38,12 +44,17 @@ from stmpc.protocol.member import (
 )
 
 __all__ = ["ANNOUNCE_KEYS", "ALIVE_KEYS", "Announcer", "Membership", "member_chunk",
-           "subscribe_members"]
+           "new_incarnation", "subscribe_members"]
 
 ANNOUNCE_KEYS = "stmpc-fleet/member/*"
 ALIVE_KEYS = "stmpc-fleet/alive/*"
 VERIFY_PER_ID_S = 20  # announcements checked a second per id (4 a second are genuine)
 VERIFY_UNKNOWN_S = 100  # ... and for ids not live, all together
+
+
+def new_incarnation() -> int:
+    """A process's incarnation: random, 64 bits (two processes under one id differ)."""
+    return int.from_bytes(os.urandom(8), "big")
 
 
 def member_chunk(cid: str) -> str:
@@ -72,16 +83,20 @@ class Membership:
 
     def __init__(self, fleet_key: bytes, timeouts: LinkTimeouts, self_id: str | None = None,
                  self_standby: bool = False, clock: Callable[[], float] = time.monotonic,
-                 wall: Callable[[], float] = time.time) -> None:
+                 wall: Callable[[], float] = time.time, self_incarnation: int = -1) -> None:
         self.keys = MemberKeys(fleet_key)
         self.timeouts = timeouts
         self.self_id = self_id
+        self.self_incarnation = self_incarnation
+        # another process's announcement under self_id: (its incarnation, it is joining)
+        self.duplicate: tuple[int, bool] | None = None
         self.self_standby = self_standby
         self._clock, self._wall = clock, wall
         self._members: dict[str, _Member] = {}
         self._lock = threading.Lock()
         self._budget: dict[str, list[float]] = {}  # id -> [second, checks in it]
-        self.counts = {"accepted": 0, "bad": 0, "stale": 0, "replayed": 0, "skipped": 0}
+        self.counts = {"accepted": 0, "bad": 0, "stale": 0, "replayed": 0, "skipped": 0,
+                       "joining": 0, "duplicate": 0}
 
     def _spend(self, cid: str, live: bool, now: float) -> bool:
         key = cid if live else "\x00unknown"
@@ -98,7 +113,7 @@ class Membership:
         except BadAnnouncement:
             self.counts["bad"] += 1
             return None
-        if a.controller_id == self.self_id:
+        if a.controller_id == self.self_id and a.incarnation == self.self_incarnation:
             return None  # our own
         with self._lock:
             m = self._members.get(a.controller_id)
@@ -113,6 +128,13 @@ class Membership:
         if not (wall_ms - self.timeouts.announce_age_s * 1000 <= a.wall_ms <= wall_ms + 1000):
             self.counts["stale"] += 1
             return None
+        if a.controller_id == self.self_id:  # (verified, fresh) another process, our id
+            self.counts["duplicate"] += 1
+            self.duplicate = (a.incarnation, a.joining)
+            return None
+        if a.joining:
+            self.counts["joining"] += 1
+            return None  # not a member yet
         with self._lock:
             m = self._members.setdefault(a.controller_id, _Member())
             if a.incarnation == m.incarnation and a.seq <= m.seq:
@@ -155,27 +177,44 @@ class Announcer:
     """Announces this controller (its token, and an announcement every HEARTBEAT_S) from a
     thread of its own until :meth:`close`."""
 
-    def __init__(self, session: Any, fleet_key: bytes, cid: str, standby: bool = False) -> None:
+    def __init__(self, session: Any, fleet_key: bytes, cid: str, standby: bool = False,
+                 incarnation: int | None = None, joining: bool = False) -> None:
         self._session = session
         self._standby = standby
+        self._joining = joining
         self._keys = MemberKeys(fleet_key)
         self._cid = cid
-        self._inc = int.from_bytes(os.urandom(8), "big")
+        self._inc = new_incarnation() if incarnation is None else incarnation
         self._seq = 0
+        self._lock = threading.Lock()
         self._stop = threading.Event()
         self._pub = session.declare_publisher(f"stmpc-fleet/member/{member_chunk(cid)}",
                                               express=True)
+        self._token: Any = None
         self.announce()  # before the token: a view that sees the token may see us too
-        self._token = session.liveliness().declare_token(
-            f"stmpc-fleet/alive/{member_chunk(cid)}")
+        if not joining:
+            self._declare_token()
         self._thread = threading.Thread(target=self._run, name="announce", daemon=True)
         self._thread.start()
 
     def announce(self) -> None:
-        self._seq += 1
-        self._pub.put(encode_announcement(Announcement(self._cid, self._inc, self._seq,
-                                                       int(time.time() * 1000), self._standby),
-                                         self._keys))
+        with self._lock:  # (its thread, and join)
+            self._seq += 1
+            self._pub.put(encode_announcement(Announcement(
+                self._cid, self._inc, self._seq, int(time.time() * 1000), self._standby,
+                self._joining), self._keys))
+
+    def _declare_token(self) -> None:
+        self._token = self._session.liveliness().declare_token(
+            f"stmpc-fleet/alive/{member_chunk(self._cid)}")
+
+    def join(self) -> None:
+        """From now on a member (it was announced joining): at once, then every heartbeat.
+        Its token comes now too: a joining process that stops (a duplicate id) leaves no
+        token's end behind, which every view would take for the death of the other."""
+        self._joining = False
+        self.announce()
+        self._declare_token()
 
     def _run(self) -> None:
         while not self._stop.wait(HEARTBEAT_S):
@@ -188,7 +227,8 @@ class Announcer:
         self._stop.set()
         self._thread.join(timeout=2)
         try:
-            self._token.undeclare()
+            if self._token is not None:
+                self._token.undeclare()
             self._pub.undeclare()
         except Exception:  # noqa: BLE001
             pass

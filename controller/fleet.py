@@ -69,7 +69,7 @@ from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 from stmpc.bus.identity import sweep_whois, validate_vehicle_id, verify_signed, verify_whois
-from stmpc.bus.membership import Announcer, Membership, subscribe_members
+from stmpc.bus.membership import Announcer, Membership, new_incarnation, subscribe_members
 from stmpc.bus.timeouts import LinkTimeouts
 from stmpc.bus.transport import CONTROLLER_SYSID, TransportOptions, quiet_session, zenoh_config
 from stmpc.controller.controller import Controller
@@ -172,6 +172,7 @@ class FleetReport:
     admission_wait_mean_s: float = 0.0
     admit_rate_min: float = 0.0  # the lowest admission rate used (vehicles/s)
     controller_id: str = ""
+    stopped_duplicate: str = ""  # why this member stepped aside (its id in use), or ""
     not_held_states: int = 0  # states of vehicles another member holds (not answered)
     held_at_end: int = 0  # vehicles this member held at the end
     members: list[list[Any]] = field(default_factory=list)  # [s, live members] per change
@@ -365,8 +366,10 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
     cid = validate_controller_id(opts.controller_id)
     attester = None if fleet_key is None else Attester(fleet_key, cid)  # shore-side (node.py)
     timeouts = LinkTimeouts(opts.link_rtt_s, opts.lease_s)
+    incarnation = new_incarnation()
     view = None if fleet_key is None else Membership(fleet_key, timeouts, self_id=cid,
-                                                      self_standby=opts.standby)
+                                                      self_standby=opts.standby,
+                                                      self_incarnation=incarnation)
     print(timeouts.describe(f"controller --fleet {cid or '-'}"), file=sys.stderr, flush=True)
     if view is not None and cid:
         # Rule: a member's plans carry a reserve past the next trigger that covers a
@@ -568,8 +571,11 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
         # keyless tokens its replies held the router for tens of seconds, measured); a
         # vehicle already on the bus is learnt from its signed frames (prove_by_frame)
         session.liveliness().declare_subscriber("stmpc/*/alive/vehicle", on_alive)
+        herald: Announcer | None = None  # announced joining until it serves (bus.membership)
         if view is not None:
             subscribe_members(session, view, lambda: events.put(("members", "", None, 0.0)))
+            herald = Announcer(session, fleet_key, cid, opts.standby, incarnation=incarnation,
+                               joining=True)
         threads = [threading.Thread(target=worker, args=(i,), name=f"solve{i}", daemon=True)
                    for i in range(workers)]
         for t in threads:
@@ -902,8 +908,22 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
             if admitting:
                 pump()
             if view is not None:
+                if view.duplicate is not None:
+                    other, other_joining = view.duplicate
+                    view.duplicate = None
+                    # Rule (bus.membership): a joining process gives way to a member; of two
+                    # alike, the higher incarnation does
+                    if not (other_joining and announcer is not None) and (
+                            incarnation > other or not other_joining and announcer is None):
+                        report.stopped_duplicate = (
+                            f"member id {cid or '-'} is in use by another controller process "
+                            f"(incarnation {other:016x}, this one {incarnation:016x}); this "
+                            "one stops")
+                        break
                 if announcer is None and now >= announce_at:
-                    announcer = Announcer(session, fleet_key, cid, opts.standby)
+                    assert herald is not None
+                    herald.join()
+                    announcer = herald
                     print(f"fleet: member {cid or '-'} announced"
                           f"{' (standby)' if opts.standby else ''}", file=sys.stderr,
                           flush=True)
@@ -963,8 +983,8 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
             cv.notify_all()
         for t in threads:
             t.join(timeout=10.0)
-        if announcer is not None:
-            announcer.close()
+        if herald is not None:
+            herald.close()
         report.held_at_end = sum(1 for v in served if holds(v))
         if view is not None:
             report.membership = dict(view.counts)
@@ -1027,4 +1047,7 @@ def fleet_main(a: Any) -> int:
             json.dumps({"ready": True}), flush=True), daemon=True).start()
     report = run_fleet_controller(scenario, options_from_args(a), opts, stop, ready)
     sys.stdout.write(report.to_json() + "\n")
+    if report.stopped_duplicate:
+        print(f"stmpc: controller --fleet: {report.stopped_duplicate}", file=sys.stderr)
+        return 2
     return 0

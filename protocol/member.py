@@ -10,8 +10,12 @@ one that verifies.
 Announcement, 1 + 1 + n + 8 + 8 + 8 + 1 + 64 bytes::
 
     version (1) | id length n (1) | controller id (n, ASCII) | incarnation (8) | seq (8)
-    | wall_ms (8) | flags (1: bit 0 standby) | Ed25519 signature over "stmpc-member-v1\\0"
-    | everything before it
+    | wall_ms (8) | flags (1: bit 0 standby, bit 1 joining) | Ed25519 signature over
+    "stmpc-member-v1\\0" | everything before it
+
+A *joining* announcement (bit 1) says the controller is there but serves nobody yet: no view
+counts it a member. It lets a controller that starts under an id already in use hear the
+other, and the other hear it, before either serves (bus.membership: duplicate ids).
 
 Rules (every member computes the same): a vehicle is assigned to the live, proven member of
 highest rendezvous score ``SHA-256("stmpc-hrw\\0" | controller id | "\\0" | vehicle id)``
@@ -40,6 +44,7 @@ _ID = re.compile(r"^[A-Za-z0-9_-]{0,32}$")
 SIG_LEN = 64
 MIN_LEN = 2 + 25 + SIG_LEN
 STANDBY = 0x01
+JOINING = 0x02
 MAX_LEN = MIN_LEN + 32
 
 
@@ -69,6 +74,7 @@ class Announcement:
     seq: int
     wall_ms: int
     standby: bool = False
+    joining: bool = False
 
 
 class MemberKeys:
@@ -116,7 +122,8 @@ def encode_announcement(a: Announcement, keys: MemberKeys) -> bytes:
     cid = validate_controller_id(a.controller_id).encode()
     body = bytes((VERSION, len(cid))) + cid + struct.pack(">QQQB", a.incarnation, a.seq,
                                                             a.wall_ms,
-                                                            STANDBY if a.standby else 0)
+                                                            (STANDBY if a.standby else 0)
+                                                            | (JOINING if a.joining else 0))
     return body + keys.sign(body, a.controller_id)
 
 
@@ -135,7 +142,8 @@ def parse_announcement(data: bytes) -> tuple[Announcement, bytes, bytes]:
     except (UnicodeDecodeError, LocalProtocolError):
         raise BadAnnouncement("not a controller id") from None
     inc, seq, wall_ms, flags = struct.unpack(">QQQB", data[2 + n:27 + n])
-    return (Announcement(cid, inc, seq, wall_ms, bool(flags & STANDBY)), data[:27 + n],
+    return (Announcement(cid, inc, seq, wall_ms, bool(flags & STANDBY), bool(flags & JOINING)),
+            data[:27 + n],
             data[27 + n:])
 
 

@@ -8,6 +8,7 @@ fleet controllers, fleet-sim) on loopback, waiting on the processes' own output.
 
 from __future__ import annotations
 
+import subprocess
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -115,6 +116,40 @@ def test_membership_lives_on_proof_dies_on_silence_or_its_token() -> None:
     assert view.live() == {"c1"}
     view.on_token("c1", False)
     assert view.live() == {"s1"}
+
+
+def test_a_joining_announcement_makes_no_member_and_a_second_process_under_one_id_is_noted(
+        ) -> None:
+    clock, wall = Clock(), Clock()
+    wall.t = 1_800_000_000.0
+    keys = MemberKeys(FLEET_KEY)
+
+    def joining(cid: str, seq: int, inc: int) -> bytes:
+        return encode_announcement(Announcement(cid, inc, seq, int(wall.t * 1000),
+                                                joining=True), keys)
+
+    frame = joining("c2", 1, 9)
+    assert decode_announcement(frame, keys).joining is True
+    view = Membership(FLEET_KEY, LinkTimeouts(0.0), self_id="c1", self_incarnation=5,
+                      clock=clock, wall=wall)
+    assert view.on_announcement(frame) is None and view.live() == {"c1"}
+    assert view.counts["joining"] == 1
+    assert view.on_announcement(_announce("c2", 2, wall.t, inc=9)) is not None  # joined
+    assert view.live() == {"c1", "c2"}
+    assert view.on_announcement(_announce("c1", 1, wall.t, inc=5)) is None  # our own
+    assert view.duplicate is None
+    assert view.on_announcement(joining("c1", 1, 6)) is None  # another process, our id
+    assert view.duplicate == (6, True) and view.counts["duplicate"] == 1
+    view.duplicate = None
+    assert view.on_announcement(_announce("c1", 2, wall.t, inc=6)) is None
+    assert view.duplicate == (6, False) and view.live() == {"c1", "c2"}
+    view.duplicate = None
+    old = encode_announcement(Announcement("c1", 7, 1, int((wall.t - 5) * 1000)), keys)
+    forged = bytearray(joining("c1", 1, 8))
+    forged[-1] ^= 1
+    for bad in (old, bytes(forged)):  # a recorded one, a forged one: no duplicate
+        assert view.on_announcement(bad) is None
+    assert view.duplicate is None
 
 
 def test_the_lease_timeout_grows_with_the_link() -> None:
@@ -270,6 +305,59 @@ def test_two_controllers_started_together_never_both_drive_a_vehicle(fleet) -> N
         assert sum(v["lease"]["accepted_by"].values()) == v["accepted"], (vid, v["lease"])
     # both served: each answered only its own share
     assert r1["totals"]["trajectories_sent"] > 0 and r2["totals"]["trajectories_sent"] > 0
+
+
+_IN_USE = "stmpc: controller --fleet: member id c1 is in use by another controller process"
+
+
+def _stops_as_duplicate(c: Any, timeout_s: float = 60.0) -> None:
+    c.proc.communicate(timeout=timeout_s)
+    assert c.proc.returncode == 2, c.stderr()
+    assert [ln for ln in c.stderr().splitlines() if ln.startswith("stmpc:")] == [
+        next(ln for ln in c.stderr().splitlines() if ln.startswith(_IN_USE))], c.stderr()
+
+
+def test_a_second_process_under_a_members_id_stops_and_never_drives_a_vehicle(fleet) -> None:
+    """Two processes under one id would serve the same vehicles with the same keys: no
+    vehicle could tell their plans apart. The one that comes second hears the member while it
+    is joining, says so in one line and exits 2; the member goes on."""
+    n = 2
+    fleet.start_router()
+    c1 = _controller(fleet, "c1", n)
+    wait_in_stderr(c1, "announced", 60)
+    sim = _sim(fleet, n)
+    wait_in_stderr(c1, "under way", 90)
+    dup = _controller(fleet, "c1", n)
+    _stops_as_duplicate(dup)
+    assert "announced" not in dup.stderr()  # it never served
+    out = fleet.result(sim, 180)
+    r1 = fleet.result(c1, 60)
+    assert out["totals"]["in_terminal_set"] == n and out["totals"]["double_control"] == 0
+    assert out["totals"]["failsafe_entries"] == 0
+    assert r1["stopped_duplicate"] == "" and r1["membership"]["duplicate"] >= 1
+
+
+def test_two_processes_started_together_under_one_id_leave_one(fleet) -> None:
+    """Both announce themselves joining; the one of the higher incarnation stops before
+    either serves, and the other serves the fleet alone."""
+    n = 2
+    fleet.start_router()
+    a, b = _controller(fleet, "c1", n), _controller(fleet, "c1", n)
+    deadline = time.monotonic() + 60
+    while a.proc.poll() is None and b.proc.poll() is None:
+        assert time.monotonic() < deadline, (a.stderr(), b.stderr())
+        try:
+            a.proc.wait(timeout=0.05)  # (an exit wakes it; then b is polled)
+        except subprocess.TimeoutExpired:
+            pass
+    stopped, kept = (a, b) if a.proc.poll() is not None else (b, a)
+    _stops_as_duplicate(stopped, 10)
+    assert "announced" not in stopped.stderr()
+    sim = _sim(fleet, n)
+    out = fleet.result(sim, 180)
+    r = fleet.result(kept, 60)
+    assert out["totals"]["in_terminal_set"] == n and out["totals"]["double_control"] == 0
+    assert r["stopped_duplicate"] == "" and r["totals"]["trajectories_sent"] > 0
 
 
 def test_keyless_tokens_neither_delay_nor_deny_a_real_vehicle(fleet) -> None:
