@@ -406,6 +406,11 @@ def verify_recording(rec: Recording, vehicle: str | None = None) -> VerifyResult
     # answers; a recording without them is paired by rank
     paired = bool(states) and all(s.request_id for _, s in states) and all(
         t.request_id for t in recorded)
+    asked_at: dict[tuple[int, int], int] | None = None
+    if paired:
+        asked_at = {}
+        for f, st in states:
+            asked_at.setdefault((st.run_id, st.request_id), f.log_time_ns)
     by_request: dict[tuple[int, int], list[tuple[Frame, InputTrajectory]]] = {}
     for f, t in answers:
         by_request.setdefault((t.run_id, t.request_id), []).append((f, t))
@@ -471,14 +476,14 @@ def verify_recording(rec: Recording, vehicle: str | None = None) -> VerifyResult
             got = [(answers[rank][0], got[0])] if got else []
             rank += 1
         if not got:
-            if not rec.complete and not _answered_after(answers, frame):
+            if not rec.complete and not _answered_after(answers, frame, asked_at):
                 result.trajectories_recomputed -= 1
                 notes.append(f"note: the recording ends before trajectory #{index} "
                              f"(t = {state.time_ms / 1000:g} s); the states after it are not "
                              "verified")
                 break
             if paired and fresh_answer and (run_id, new.trajectory_id) not in ran and (
-                    _answered_after(answers, frame)):
+                    _answered_after(answers, frame, asked_at)):
                 # its id is spent and no state says the vehicle ran it: lost on the link
                 result.timing.append(Timing(
                     state.time_ms, state.request_id, "answer",
@@ -535,9 +540,15 @@ def verify_recording(rec: Recording, vehicle: str | None = None) -> VerifyResult
     return result
 
 
-def _answered_after(answers: list[tuple[Frame, InputTrajectory]], frame: Frame) -> bool:
-    """Whether an answer was recorded after ``frame`` (a state) was."""
-    return any(f.log_time_ns > frame.log_time_ns for f, _ in answers)
+def _answered_after(answers: list[tuple[Frame, InputTrajectory]], frame: Frame,
+                    asked_at: dict[tuple[int, int], int] | None = None) -> bool:
+    """Whether the recording went on past the answer to the state in ``frame``: an answer was
+    recorded after it, to a request whose state was recorded after it too (``asked_at``:
+    request -> when its state was first recorded; None: any answer). An answer to an earlier
+    request can be logged after a later state: the recorder hears the two on two paths."""
+    t0 = frame.log_time_ns
+    return any(f.log_time_ns > t0 and (asked_at is None or asked_at.get(
+        (t.run_id, t.request_id), t0) > t0) for f, t in answers)
 
 
 def _coalesced(states: list[tuple[Frame, VehicleState]], i: int,

@@ -212,6 +212,41 @@ def test_a_killed_recorder_is_not_a_difference(demo: Path, tmp_path: Path) -> No
                for note in got["notes"]), got["notes"]
 
 
+def test_a_kill_after_a_state_logged_before_the_previous_answer_is_the_end_not_a_loss(
+        demo: Path, tmp_path: Path) -> None:
+    """Under load the recorder logged the last state before the answer to the one before it,
+    and was killed before the last answer: verify took that earlier answer, logged after the
+    state, for proof that the recording went on, and called the last answer lost on the link
+    (a loaded CI run). An answer proves the recording went on only if its request came after."""
+    from dataclasses import replace as with_
+
+    from stmpc.logs.writer import McapLog
+
+    rec = read_recording(demo)
+    ask = lambda m: (m.run_id, m.request_id)  # noqa: E731
+    traj = [i for i, f in enumerate(rec.frames) if f.key.endswith("/trajectory")]
+    last, prev = traj[-1], traj[-2]
+    lost = ask(rec.frames[last].decode())
+    (state_at,) = [i for i, f in enumerate(rec.frames[:last])
+                   if f.key.endswith("/state") and ask(f.decode()) == lost][:1]
+    frames = list(rec.frames[:last])
+    if state_at > prev:  # log the last state just before the previous answer
+        moved = frames.pop(state_at)
+        frames.insert(prev, with_(moved, log_time_ns=frames[prev].log_time_ns - 1))
+    with McapLog(tmp_path / "writing.mcap", metadata=rec.metadata) as log:
+        for f in frames:
+            log.write(f.key, f.data, f.log_time_ns, f.publish_time_ns)
+        log.flush()
+        (tmp_path / "killed.mcap").write_bytes((tmp_path / "writing.mcap").read_bytes())
+    rc, out, err = _run("replay", str(tmp_path / "killed.mcap"), "--verify", "--json")
+    got = json.loads(out)
+    assert rc == 0 and got["ok"] is True and got["difference"] is None, (out, err)
+    distinct = len({ask(rec.frames[i].decode()) for i in traj[:-1]})
+    assert any(f"the recording ends before trajectory #{distinct}" in note
+               for note in got["notes"]), (got["notes"], got.get("timing"))
+    assert "lost on the link" not in out
+
+
 def test_a_recorder_killed_between_an_answer_and_its_state_is_not_a_difference(
         demo: Path, tmp_path: Path) -> None:
     """The recorder hears a state and its answer on two paths; under load it can log the
