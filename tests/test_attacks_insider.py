@@ -52,8 +52,14 @@ def test_an_insider_behind_the_recorders_back_is_refused_and_flagged(tmp_path) -
     audit = report["audit"]["vehicles"]["auv1"]
     assert r["divergence_flagged"] and report["audit"]["divergent"]
     # what the vehicle applied: one plan more than the recording holds (the insider's, on the
-    # controller's own stream), and frames it received that the recorder never saw
-    assert audit["vehicle_plans"] == audit["recorded_plans"] + 1 and not audit["plans_match"]
+    # controller's own stream), and frames it received that the recorder never saw. The
+    # insider's plan and the genuine answer to the same state race on one stream: the one
+    # signed first and heard second is refused as a replay (beside four busy loops the
+    # genuine answer was, once; or the insider's can be, and then the plans match)
+    replays = v["refused"].get("replay", 0)
+    assert audit["vehicle_plans"] + replays == audit["recorded_plans"] + 1, (audit, v["refused"])
+    assert not audit["plans_match"] or (replays and
+                                        audit["vehicle_plans"] == audit["recorded_plans"])
     assert audit["vehicle_received_frames"] > audit["recorded_frames"]
     assert v["plans_accepted"] == audit["vehicle_plans"]
 
