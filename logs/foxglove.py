@@ -152,6 +152,7 @@ class _Vehicle:
     plan: tuple[int, int, np.ndarray] | None = None  # (start_ms, period_ms, inputs) in force
     rollouts: list[np.ndarray] = field(default_factory=list)  # each plan drawn, as states
     seen: set[tuple[int, int, int]] = field(default_factory=set)
+    held: list[InputTrajectory] = field(default_factory=list)  # answers heard before their state
     mode: Mode | None = None
     triggers: int = 0
     scene_sent: bool = False
@@ -279,7 +280,16 @@ class FoxgloveView:
                 translation=Vector3(x=float(m.x_m), y=float(m.y_m), z=0.0),
                 rotation=heading_quaternion(float(m.heading_rad))), t),
         ]
-        return out + self._mode(vid, v, m.mode, m.reason.name, m.time_ms)
+        out += self._mode(vid, v, m.mode, m.reason.name, m.time_ms)
+        # answers heard before this state (the recorder and a bridge hear the two on two
+        # paths): drawn now, from the state each answers; one whose state comes no more (an
+        # older request of this run) from the state before its start
+        ready = [h for h in v.held if h.run_id == m.run_id and h.request_id <= m.request_id]
+        if ready:
+            v.held = [h for h in v.held if h not in ready]
+            for h in ready:
+                out += self._trajectory(vid, v, h, wait=False)
+        return out
 
     def _mode(self, vid: str, v: _Vehicle, mode: Mode, reason: str, t_ms: int
               ) -> list[ViewMessage]:
@@ -294,10 +304,16 @@ class FoxgloveView:
             message=f"{vid}: mode {before} -> {mode.name} (reported at t = {t_ms / 1000:g} s, "
                     f"reason {reason})"), t)]
 
-    def _trajectory(self, vid: str, v: _Vehicle, m: InputTrajectory) -> list[ViewMessage]:
+    def _trajectory(self, vid: str, v: _Vehicle, m: InputTrajectory, wait: bool = True
+                    ) -> list[ViewMessage]:
         ident = (m.trajectory_id, m.start_ms, m.run_id)
         if not m.count or ident in v.seen:
             return []  # an empty "enter local" answer, or a retried state answered again
+        if wait and m.request_id and not any(
+                s.request_id == m.request_id and s.run_id == m.run_id for s in v.states):
+            if all((h.trajectory_id, h.start_ms, h.run_id) != ident for h in v.held):
+                v.held.append(m)  # its state is not here yet: drawn when it comes
+            return []
         v.seen.add(ident)
         t = self._t(v, m.start_ms)
         answered = self._answered(v, m)

@@ -283,3 +283,37 @@ def test_a_plan_with_a_lead_starts_from_the_state_advanced_by_the_plan_in_force(
     first = view.rollouts("auv1")[1][0]
     np.testing.assert_allclose(first, x2, atol=1e-12)
     assert not np.allclose(first[:2], [-37.5, 10.5])  # it did move over the lead
+
+
+def test_a_plan_heard_before_its_state_is_drawn_from_that_state(demo: tuple[dict, Path]) -> None:
+    """The recorder hears a state and its answer on two paths; under load it logged an answer
+    first (a loaded CI run), and the plan was drawn from the state before: 0.15 m off."""
+    from stmpc.logs.foxglove import FoxgloveView
+    from stmpc.model.scenario import load_scenario
+
+    _, path = demo
+    rec = read_recording(path)
+    frames = [f for f in rec.frames if f.key.endswith(("/state", "/trajectory"))]
+    ask = lambda m: (m.run_id, m.request_id)  # noqa: E731
+    swapped = list(frames)
+    moved = 0
+    for i in range(len(swapped) - 1, 0, -1):  # every answer just before its own state
+        a, b = swapped[i - 1], swapped[i]
+        if a.key.endswith("/state") and b.key.endswith("/trajectory") and \
+                ask(a.decode()) == ask(b.decode()):
+            swapped[i - 1], swapped[i] = b, a
+            moved += 1
+    assert moved >= 3
+    by_request = {ask(m): m for m in (f.decode() for f in frames) if isinstance(m, VehicleState)}
+    drawn = {}
+    for order in ("recorded", "swapped"):
+        view = FoxgloveView(load_scenario("seed"))
+        for f in frames if order == "recorded" else swapped:
+            view.feed(f.key, f.data, f.log_time_ns)
+        drawn[order] = [r.tolist() for r in view.rollouts("auv1")]
+    assert drawn["swapped"] == drawn["recorded"] and len(drawn["recorded"]) >= 3
+    plans = [m for m in (f.decode() for f in frames)
+             if isinstance(m, InputTrajectory) and m.count]
+    for xs, t in zip(drawn["swapped"], plans, strict=True):
+        s = by_request[ask(t)]
+        assert (xs[0][0], xs[0][1]) == (s.x_m, s.y_m)
