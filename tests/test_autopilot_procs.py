@@ -52,6 +52,11 @@ def mission(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]
         detected = _wait_line(mp_lines, "Detected vehicle", 10)
         n = summary["autopilot"]["stand_in"]["counts"]["setpoints_flown"]
         via.wait(lambda ms: sum(m.get_type() == "POSITION_TARGET_LOCAL_NED" for m in ms) > n, 10)
+        # and the stand-in's last position, relayed (beside four busy loops the test once read
+        # the GCS's messages before it had come)
+        end = summary["final_state"][:2]
+        via.wait(lambda ms: any(m.get_type() == "LOCAL_POSITION_NED" and m.get_srcSystem() == 1
+                                and np.allclose([m.x, m.y], end, atol=1e-6) for m in ms), 10)
         plain = run_demo(DemoConfig(out_dir=str(tmp / "plain")))
         yield {"summary": summary, "plain": plain, "via": via, "detected": detected}
     finally:
