@@ -176,11 +176,23 @@ def test_seeded_corruptions_never_end_in_an_internal_error(demo: Path, tmp_path:
             assert kind == "trunc" and json.loads(out)["ok"] is True, what
 
 
+def _killed_copy(rec: Any, frames: list[Any], tmp_path: Path) -> Path:
+    """``frames`` of ``rec`` written and flushed, copied as a SIGKILL leaves the file."""
+    from stmpc.logs.writer import McapLog
+
+    with McapLog(tmp_path / "writing.mcap", metadata=rec.metadata) as log:
+        for f in frames:
+            log.write(f.key, f.data, f.log_time_ns, f.publish_time_ns)
+        log.flush()
+        killed = tmp_path / "killed.mcap"
+        killed.write_bytes((tmp_path / "writing.mcap").read_bytes())
+    return killed
+
+
 def test_a_killed_recorder_is_not_a_difference(demo: Path, tmp_path: Path) -> None:
     """A file whose recorder died before the last answer was recorded (found by the sweep
     on a fleet file cut short): verify said "difference: trajectory recorded None" and blamed
     the controller. Now: the states before the end are verified, the rest is named."""
-    from stmpc.logs.writer import McapLog
 
     rec = read_recording(demo)
     ask = lambda m: (m.run_id, m.request_id)  # noqa: E731
@@ -195,12 +207,7 @@ def test_a_killed_recorder_is_not_a_difference(demo: Path, tmp_path: Path) -> No
     # an answer before the state that asked for it (a kill between them leaves neither).
     first = {a: i for i, a in reversed(answers)}
     last = max(i for a, i in first.items() if asked.get(a, i) < i)
-    killed = tmp_path / "killed.mcap"
-    with McapLog(tmp_path / "writing.mcap", metadata=rec.metadata) as log:
-        for f in rec.frames[:last]:  # everything recorded before the last trajectory
-            log.write(f.key, f.data, f.log_time_ns, f.publish_time_ns)
-        log.flush()
-        killed.write_bytes((tmp_path / "writing.mcap").read_bytes())  # as SIGKILL leaves it
+    killed = _killed_copy(rec, rec.frames[:last], tmp_path)  # all before the last trajectory
     cut = read_recording(killed)
     assert not cut.complete and not getattr(cut, "damage", []) and len(cut.frames) == last
     rc, out, err = _run("replay", str(killed), "--verify", "--json")
@@ -220,7 +227,6 @@ def test_a_kill_after_a_state_logged_before_the_previous_answer_is_the_end_not_a
     (a loaded CI run). An answer proves the recording went on only if its request came after."""
     from dataclasses import replace as with_
 
-    from stmpc.logs.writer import McapLog
 
     rec = read_recording(demo)
     ask = lambda m: (m.run_id, m.request_id)  # noqa: E731
@@ -233,12 +239,7 @@ def test_a_kill_after_a_state_logged_before_the_previous_answer_is_the_end_not_a
     if state_at > prev:  # log the last state just before the previous answer
         moved = frames.pop(state_at)
         frames.insert(prev, with_(moved, log_time_ns=frames[prev].log_time_ns - 1))
-    with McapLog(tmp_path / "writing.mcap", metadata=rec.metadata) as log:
-        for f in frames:
-            log.write(f.key, f.data, f.log_time_ns, f.publish_time_ns)
-        log.flush()
-        (tmp_path / "killed.mcap").write_bytes((tmp_path / "writing.mcap").read_bytes())
-    rc, out, err = _run("replay", str(tmp_path / "killed.mcap"), "--verify", "--json")
+    rc, out, err = _run("replay", str(_killed_copy(rec, frames, tmp_path)), "--verify", "--json")
     got = json.loads(out)
     assert rc == 0 and got["ok"] is True and got["difference"] is None, (out, err)
     distinct = len({ask(rec.frames[i].decode()) for i in traj[:-1]})
@@ -252,7 +253,6 @@ def test_a_recorder_killed_between_an_answer_and_its_state_is_not_a_difference(
     """The recorder hears a state and its answer on two paths; under load it can log the
     answer first and be killed before the state lands. Verify called that answer an extra
     trajectory (a difference); now it names it and verifies the rest."""
-    from stmpc.logs.writer import McapLog
 
     rec = read_recording(demo)
     ask = lambda m: (m.run_id, m.request_id)  # noqa: E731
@@ -261,12 +261,7 @@ def test_a_recorder_killed_between_an_answer_and_its_state_is_not_a_difference(
     keep = [f for f in rec.frames[:last + 1]  # the last answer, but not the state it answers
             if not (f.key.endswith("/state") and ask(f.decode()) == lost)]
     assert len(keep) < last + 1
-    with McapLog(tmp_path / "writing.mcap", metadata=rec.metadata) as log:
-        for f in keep:
-            log.write(f.key, f.data, f.log_time_ns, f.publish_time_ns)
-        log.flush()
-        (tmp_path / "killed.mcap").write_bytes((tmp_path / "writing.mcap").read_bytes())
-    rc, out, err = _run("replay", str(tmp_path / "killed.mcap"), "--verify", "--json")
+    rc, out, err = _run("replay", str(_killed_copy(rec, keep, tmp_path)), "--verify", "--json")
     got = json.loads(out)
     tid = rec.frames[last].decode().trajectory_id
     assert rc == 0 and got["ok"] is True and got["difference"] is None, (out, err)
