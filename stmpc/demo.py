@@ -348,10 +348,12 @@ def _run_demo(cfg: DemoConfig, out_dir: Path, work: Path, lead: int) -> dict[str
         ctrl_args += zconf.get("controller", [])
         spawn_node("controller", ctrl_args + cfg.extra_controller, work, registry=children)
         v = _finish(children[0], cfg.timeout_s, watch=tuple(children[1:]))
+        # the companion is gone: stop the stand-in now, before it free-runs (its plant
+        # drifting in the disturbance) while the controller and the recorder finish
+        autopilot = stand_in.finish(v) if stand_in else None
         c = _finish(children[-1], 30.0)
         rec = _finish(children[1], 30.0) if mcap_path is not None else {}
         bridged = {name: _bridge_summary(name, lines) for name, lines in bridges}
-        autopilot = stand_in.finish(v) if stand_in else None
     except BaseException:  # Ctrl-C included: stop every child, with signals held meanwhile
         held = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
         try:

@@ -101,7 +101,17 @@ def test_mavproxy_sees_the_vehicle_throughout(mission: dict[str, Any]) -> None:
     # relayed over UDP through MAVProxy: at least one position per sample reaches the GCS
     # (the stand-in streams one per substep; a loaded machine may drop some datagrams)
     assert len(lp) > s["samples"]
-    assert np.allclose([lp[-1].x, lp[-1].y], s["final_state"][:2], atol=1e-6)
+    # the navigation reaches where the vehicle reported its final state; what the GCS hears
+    # after that is the stand-in's free run once the companion went quiet (its plant drifts
+    # in the scenario's disturbance until the demo stops it: beside four busy loops the stop
+    # came a few steps late, and the last relayed position was 0.13 m on), never more positions
+    # than it stepped
+    end = [i for i, m in enumerate(lp) if np.allclose([m.x, m.y], s["final_state"][:2], atol=1e-6)]
+    assert end
+    moved = [m for m in lp[end[-1] + 1:]
+             if not np.allclose([m.x, m.y], [lp[end[-1]].x, lp[end[-1]].y], atol=1e-6)]
+    assert len(moved) <= s["autopilot"]["stand_in"]["free_run_steps"]
+    assert all(m.time_boot_ms > lp[end[-1]].time_boot_ms for m in moved)
     companion = [m for m in via.of("HEARTBEAT", 191) if m.get_srcSystem() == 255]
     assert companion and companion[0].type == mavutil.mavlink.MAV_TYPE_ONBOARD_CONTROLLER
 
