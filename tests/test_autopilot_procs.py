@@ -103,9 +103,9 @@ def test_mavproxy_sees_the_vehicle_throughout(mission: dict[str, Any]) -> None:
     assert len(lp) > s["samples"]
     # the navigation reaches where the vehicle reported its final state; what the GCS hears
     # after that is the stand-in's free run once the companion went quiet (its plant drifts
-    # in the scenario's disturbance until the demo stops it: beside four busy loops the stop
-    # came a few steps late, and the last relayed position was 0.13 m on), never more positions
-    # than it stepped
+    # in the scenario's disturbance until the demo stops it; the likely cause, not reproduced,
+    # of a loaded run whose last relayed position was 0.13 m on), never more positions than it
+    # stepped
     end = [i for i, m in enumerate(lp) if np.allclose([m.x, m.y], s["final_state"][:2], atol=1e-6)]
     assert end
     moved = [m for m in lp[end[-1] + 1:]
