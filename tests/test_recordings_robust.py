@@ -193,7 +193,6 @@ def test_a_killed_recorder_is_not_a_difference(demo: Path, tmp_path: Path) -> No
     """A file whose recorder died before the last answer was recorded (found by the sweep
     on a fleet file cut short): verify said "difference: trajectory recorded None" and blamed
     the controller. Now: the states before the end are verified, the rest is named."""
-
     rec = read_recording(demo)
     ask = lambda m: (m.run_id, m.request_id)  # noqa: E731
     answers = [(i, ask(f.decode())) for i, f in enumerate(rec.frames)
@@ -227,7 +226,6 @@ def test_a_kill_after_a_state_logged_before_the_previous_answer_is_the_end_not_a
     (a loaded CI run). An answer proves the recording went on only if its request came after."""
     from dataclasses import replace as with_
 
-
     rec = read_recording(demo)
     ask = lambda m: (m.run_id, m.request_id)  # noqa: E731
     traj = [i for i, f in enumerate(rec.frames) if f.key.endswith("/trajectory")]
@@ -253,7 +251,6 @@ def test_a_recorder_killed_between_an_answer_and_its_state_is_not_a_difference(
     """The recorder hears a state and its answer on two paths; under load it can log the
     answer first and be killed before the state lands. Verify called that answer an extra
     trajectory (a difference); now it names it and verifies the rest."""
-
     rec = read_recording(demo)
     ask = lambda m: (m.run_id, m.request_id)  # noqa: E731
     last = max(i for i, f in enumerate(rec.frames) if f.key.endswith("/trajectory"))
