@@ -91,7 +91,9 @@ def add_node_flags(p: argparse.ArgumentParser, *, vehicle: bool = False) -> None
                             "file (mode 0600)")
     else:
         p.add_argument("--key", default=None, metavar="FILE", type=key_file,
-                       help="32-byte fleet key file (mode 0600)")
+                       help="this member's own key file (stmpc keygen --member ID FLEET_KEY "
+                            "OUT; no fleet key needed), or the 32-byte fleet key file (mode "
+                            "0600)")
     p.add_argument("--unsigned", action="store_true", help="no signing (tests of refusal only)")
     p.add_argument("--link", default=None, type=link_preset,
                    help="link preset for frames this node sends")
@@ -148,17 +150,18 @@ def link_preset(text: str) -> str:
 
 
 def key_file(text: str) -> str:
-    """``type=`` for --key: the path, once it has loaded as a key (a regular file of 32 bytes
-    that only its owner can read). A FIFO or a device is refused, never waited on."""
-    from stmpc.protocol import load_key
+    """``type=`` for a controller's --key: the path, once it has loaded as the fleet key (a
+    regular file of 32 bytes that only its owner can read) or as a member's key file
+    (protocol.keyring). A FIFO or a device is refused, never waited on."""
     from stmpc.protocol.errors import LocalProtocolError
+    from stmpc.protocol.keyring import load_controller_keyring
 
     if os.path.islink(text):  # a link can be re-pointed under us, and hides where it goes
         raise argparse.ArgumentTypeError(
             f"{text}: is a symbolic link (to {os.path.realpath(text)}); give the key file "
             "itself")
     try:
-        load_key(text)
+        load_controller_keyring(text, None)
     except LocalProtocolError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
     return text

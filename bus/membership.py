@@ -81,10 +81,12 @@ class Membership:
     """A view of the live, proven members (thread-safe: Zenoh callbacks feed it, the host's
     loop reads :meth:`live`). ``self_id``: this process is a member itself (always live)."""
 
-    def __init__(self, fleet_key: bytes, timeouts: LinkTimeouts, self_id: str | None = None,
+    def __init__(self, fleet_key: bytes | MemberKeys, timeouts: LinkTimeouts,
+                 self_id: str | None = None,
                  self_standby: bool = False, clock: Callable[[], float] = time.monotonic,
                  wall: Callable[[], float] = time.time, self_incarnation: int = -1) -> None:
-        self.keys = MemberKeys(fleet_key)
+        # the members' keys: from the fleet key (every id), or a key file's (its group only)
+        self.keys = fleet_key if isinstance(fleet_key, MemberKeys) else MemberKeys(fleet_key)
         self.timeouts = timeouts
         self.self_id = self_id
         self.self_incarnation = self_incarnation
@@ -177,12 +179,13 @@ class Announcer:
     """Announces this controller (its token, and an announcement every HEARTBEAT_S) from a
     thread of its own until :meth:`close`."""
 
-    def __init__(self, session: Any, fleet_key: bytes, cid: str, standby: bool = False,
+    def __init__(self, session: Any, fleet_key: bytes | MemberKeys, cid: str,
+                 standby: bool = False,
                  incarnation: int | None = None, joining: bool = False) -> None:
         self._session = session
         self._standby = standby
         self._joining = joining
-        self._keys = MemberKeys(fleet_key)
+        self._keys = fleet_key if isinstance(fleet_key, MemberKeys) else MemberKeys(fleet_key)
         self._cid = cid
         self._inc = new_incarnation() if incarnation is None else incarnation
         self._seq = 0

@@ -83,11 +83,10 @@ from stmpc.protocol import (
     Reason,
     VehicleState,
     VehicleStatus,
-    derive_key,
-    load_key,
 )
 from stmpc.protocol.attest import Attester
-from stmpc.protocol.keys import DOWNLINK, UPLINK
+from stmpc.protocol.errors import LocalProtocolError
+from stmpc.protocol.keyring import load_controller_keyring
 from stmpc.protocol.member import assign, controller_link_id, validate_controller_id
 
 __all__ = ["DEFAULT_FLEET_POLICY", "FleetOptions", "FleetReport", "bind_ocp", "pop_feasible_first", "run_fleet_controller",
@@ -163,6 +162,7 @@ class FleetReport:
     unverified_ids: int = 0  # tokens whose id the first sweep after them did not prove
     unverified_dropped: int = 0  # unproved ids dropped past MAX_UNVERIFIED
     unverified_waiting: int = 0  # unproved ids with a token at the end
+    not_in_key_file: int = 0  # ids this member's key file does not name: never served here
     cpu_s: float = 0.0
     rss_mb: float = 0.0
     wall_s: float = 0.0
@@ -359,15 +359,19 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
     import zenoh
 
     stop = stop or threading.Event()
-    fleet_key = None if opts.unsigned else load_key(opts.key_path) if opts.key_path else None
-    if fleet_key is None and not opts.unsigned:
-        raise SystemExit("stmpc: controller --fleet: a fleet key is required (--key FILE)")
-    limits = ContentLimits.from_limits(scenario.limits, scenario.ocp.horizon_samples)
     cid = validate_controller_id(opts.controller_id)
-    attester = None if fleet_key is None else Attester(fleet_key, cid)  # shore-side (node.py)
+    try:  # the fleet key, or this member's own key file (protocol.keyring)
+        ring = (None if opts.unsigned or not opts.key_path
+                else load_controller_keyring(opts.key_path, cid))
+    except LocalProtocolError as exc:
+        raise SystemExit(f"stmpc: controller --fleet: {exc}") from None
+    if ring is None and not opts.unsigned:
+        raise SystemExit("stmpc: controller --fleet: a key is required (--key FILE)")
+    limits = ContentLimits.from_limits(scenario.limits, scenario.ocp.horizon_samples)
+    attester = None if ring is None else Attester(None, cid, seed=ring.attest_seed(cid))
     timeouts = LinkTimeouts(opts.link_rtt_s, opts.lease_s)
     incarnation = new_incarnation()
-    view = None if fleet_key is None else Membership(fleet_key, timeouts, self_id=cid,
+    view = None if ring is None else Membership(ring.member_keys, timeouts, self_id=cid,
                                                       self_standby=opts.standby,
                                                       self_incarnation=incarnation)
     print(timeouts.describe(f"controller --fleet {cid or '-'}"), file=sys.stderr, flush=True)
@@ -574,7 +578,8 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
         herald: Announcer | None = None  # announced joining until it serves (bus.membership)
         if view is not None:
             subscribe_members(session, view, lambda: events.put(("members", "", None, 0.0)))
-            herald = Announcer(session, fleet_key, cid, opts.standby, incarnation=incarnation,
+            herald = Announcer(session, ring.member_keys, cid, opts.standby,
+                               incarnation=incarnation,
                                joining=True)
         threads = [threading.Thread(target=worker, args=(i,), name=f"solve{i}", daemon=True)
                    for i in range(workers)]
@@ -641,7 +646,7 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
                     report.bad_ids.append(vid)
                     print(f"stmpc: controller --fleet: {exc}; not served", file=sys.stderr)
                 return
-            if fleet_key is None:
+            if ring is None:
                 admit(vid)
                 return
             if len(unverified) >= MAX_UNVERIFIED:
@@ -656,7 +661,7 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
             named are taken from the first sweep only (the vehicles already waiting when
             this member started: no token history is read); every sweep verifies a bounded
             number of answers (a stranger's queryable may answer a sweep without end)."""
-            if fleet_key is None or vid in served or vid in building:
+            if ring is None or vid in served or vid in building:
                 return
             if vid not in unverified and not sweep["first"]:
                 return
@@ -667,7 +672,15 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
                 validate_vehicle_id(vid)
             except ValueError:
                 return
-            if verify_whois(frame, derive_key(fleet_key, vid, UPLINK)):
+            uplink = ring.uplink(vid)
+            if uplink is None:  # not a vehicle this member may serve: asked no more
+                if unverified.pop(vid, None) is not None or sweep["first"]:
+                    report.not_in_key_file += 1
+                    if report.not_in_key_file <= MAX_BAD_IDS:
+                        print(f"controller --fleet: vehicle {vid}: not in this member's key "
+                              "file; not served here", file=sys.stderr, flush=True)
+                return
+            if verify_whois(frame, uplink):
                 unverified.pop(vid, None)
                 admit(vid)
 
@@ -686,12 +699,11 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
         def serve(vid: str, controller: Controller) -> None:
             """Its Controller is built: publisher, codec, and the token the vehicle waits for."""
             building.discard(vid)
-            key = None if fleet_key is None else derive_key(fleet_key, vid, DOWNLINK, cid)
+            key = None if ring is None else ring.downlink(vid, cid)
             codec = Codec(system_id=CONTROLLER_SYSID, key=key, clock=time.time,
                           link_id=controller_link_id(cid),
-                          require_signed=key is not None, limits=limits,
-                          verify_key=None if fleet_key is None else derive_key(
-                              fleet_key, vid, UPLINK))
+                          require_signed=ring is not None, limits=limits,
+                          verify_key=None if ring is None else ring.uplink(vid))
             pub = session.declare_publisher(f"stmpc/{vid}/trajectory", express=True,
                                             congestion_control=zenoh.CongestionControl.BLOCK)
             s = _Served(vid, controller, codec, pub, None)
@@ -778,7 +790,7 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
             """A status or a state from a vehicle not served: a proof if it verifies with
             the vehicle's uplink key, fresh (a new stream's age window): a vehicle offers its
             whois answer as a status until its first plan; one under way sends states."""
-            if fleet_key is None or vid in served:
+            if ring is None or vid in served:
                 return
             if vid in building:  # a status while its Controller is built: kept for serve
                 if not arrival and len(proofs.get(vid, ())) < MAX_PROOFS_KEPT:
@@ -794,7 +806,8 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
             if hello["tokens"] < 1.0:
                 return
             hello["tokens"] -= 1.0
-            if verify_signed(frame, derive_key(fleet_key, vid, UPLINK)):
+            uplink = ring.uplink(vid)
+            if uplink is not None and verify_signed(frame, uplink):
                 unverified.pop(vid, None)
                 report.proved_by_hello += 1
                 if arrival:  # a state (a vehicle under way): answered once it is served,
@@ -935,7 +948,7 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
                     report.members.append([round(now - t_start, 3), sorted(live)])
                     print(f"fleet: members {sorted(live)}", file=sys.stderr, flush=True)
             if (unverified or sweep["first"]) and not sweep["open"] and now >= sweep["due"] \
-                    and fleet_key is not None:
+                    and ring is not None:
                 sweep_now(now)
             if kind in ("state", "status") and now - last_check < 0.2:
                 continue  # the checks below every 0.2 s, not per frame (O(N) each)

@@ -63,11 +63,10 @@ from stmpc.protocol import (
     Reason,
     VehicleState,
     VehicleStatus,
-    derive_key,
-    load_key,
 )
 from stmpc.protocol.attest import Attester
-from stmpc.protocol.keys import DOWNLINK, UPLINK
+from stmpc.protocol.errors import LocalProtocolError
+from stmpc.protocol.keyring import load_controller_keyring
 
 __all__ = ["ControllerOptions", "ControllerReport", "InlineGate", "plausible", "run_controller"]
 
@@ -252,14 +251,21 @@ def run_controller(scenario: Scenario, transport: TransportOptions, keys: Keys,
     import zenoh
 
     stop = stop or threading.Event()
-    fleet_key = None if opts.unsigned else load_key(opts.key_path) if opts.key_path else None
-    if fleet_key is None and not opts.unsigned:
+    try:  # the fleet key, or the key file of member "" (protocol.keyring)
+        ring = (None if opts.unsigned or not opts.key_path
+                else load_controller_keyring(opts.key_path, ""))
+    except LocalProtocolError as exc:
+        raise SystemExit(f"controller: {exc}") from None
+    if ring is None and not opts.unsigned:
         raise SystemExit("controller: a signing key is required (--key FILE, or --unsigned)")
     # it signs trajectories with the downlink key and verifies states with the uplink key
-    key = None if fleet_key is None else derive_key(fleet_key, keys.vehicle_id, DOWNLINK)
-    uplink = None if fleet_key is None else derive_key(fleet_key, keys.vehicle_id, UPLINK)
+    key = None if ring is None else ring.downlink(keys.vehicle_id, "")
+    uplink = None if ring is None else ring.uplink(keys.vehicle_id)
+    if ring is not None and (key is None or uplink is None):
+        raise SystemExit(f"controller: {opts.key_path}: holds no keys for vehicle "
+                         f"{keys.vehicle_id}")
     # and vouches, shore-side, for what it signed and verified (protocol.attest)
-    attester = None if fleet_key is None else Attester(fleet_key)
+    attester = None if ring is None else Attester(None, seed=ring.attest_seed(""))
     limits = ContentLimits.from_limits(scenario.limits, scenario.ocp.horizon_samples)
     codec = Codec(system_id=CONTROLLER_SYSID, key=key, verify_key=uplink, clock=time.time,
                   require_signed=key is not None, limits=limits,

@@ -91,8 +91,14 @@ def _public_bytes(seed: bytes) -> bytes:
 class Attester:
     """Signs attestations with a controller's Ed25519 key (about 50 us each)."""
 
-    def __init__(self, fleet_key: bytes, controller_id: str = "") -> None:
-        seed = attest_seed(fleet_key, controller_id)
+    def __init__(self, fleet_key: bytes | None, controller_id: str = "", *,
+                 seed: bytes | None = None) -> None:
+        """From the fleet key, or (``fleet_key`` None) from the controller's own ``seed``
+        (its member key file, protocol.keyring)."""
+        if seed is None:
+            if fleet_key is None:
+                raise LocalProtocolError("an attester needs the fleet key or its seed")
+            seed = attest_seed(fleet_key, controller_id)
         self._key = _private(seed)
         self.public_key = _public_bytes(seed)
         self.controller_id = controller_id

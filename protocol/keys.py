@@ -19,6 +19,7 @@ from __future__ import annotations
 import hashlib
 import hmac
 import os
+import re
 import stat
 from pathlib import Path
 
@@ -30,6 +31,8 @@ __all__ = ["DIRECTIONS", "DOWNLINK", "UPLINK", "VEHICLE_KEY_TAG", "derive_key", 
            "write_vehicle_key"]
 
 VEHICLE_KEY_TAG = "stmpc-vehicle-key v1"
+_MEMBER_ID = re.compile(r"[A-Za-z0-9_-]{0,32}")  # protocol.member.validate_controller_id
+MEMBER_KEY_TAG = "stmpc-member-key v1"  # protocol.keyring
 
 
 def _kind(mode: int) -> str:
@@ -133,6 +136,10 @@ def load_key(path: str | os.PathLike[str]) -> bytes:
         raise LocalProtocolError(
             f"{source}: one vehicle's key file (stmpc keygen --derive), not the fleet key: "
             "only `stmpc vehicle` takes it")
+    if data.startswith(MEMBER_KEY_TAG.encode()):
+        raise LocalProtocolError(
+            f"{source}: one fleet member's key file (stmpc keygen --member), not the fleet "
+            "key: only `stmpc controller` takes it")
     if len(data) != KEY_LEN:
         raise LocalProtocolError(
             f"{source}: holds {len(data)}{'+' if len(data) > KEY_LEN else ''} bytes, "
@@ -194,41 +201,57 @@ def derive_key(fleet_key: bytes, vehicle_id: str, direction: str,
 
 
 def write_vehicle_key(path: str | os.PathLike[str], fleet_key: bytes, vehicle_id: str, *,
-                      overwrite: bool = False) -> Path:
+                      overwrite: bool = False, more: str = "") -> Path:
     """One vehicle's key file: everything ``stmpc vehicle --vehicle-id VEHICLE`` needs, and
-    nothing another vehicle or a controller could sign with. One line, mode 0600::
+    nothing another vehicle or a controller could sign with. Mode 0600; its first line::
 
         stmpc-vehicle-key v1 <vehicle id> <uplink key, 64 hex> <downlink key, 64 hex>
 
     The uplink key signs its states and statuses, the downlink key verifies its trajectories
-    (:func:`derive_key`). With it, the vehicle holds no fleet key: it can sign no other
-    vehicle's frames, and no trajectory that passes a controller's or another vehicle's check.
+    from the lone default controller (:func:`derive_key`, controller id ""). With it, the
+    vehicle holds no fleet key: it can sign no other vehicle's frames, and no trajectory that
+    passes a controller's or another vehicle's check. ``more``: the lines after it, ``member
+    <id or -> <its downlink key for this vehicle, 64 hex> <its announcement public key, 64
+    hex>``, one per fleet member that may serve it (protocol.keyring.write_group_vehicle_key).
     """
     if not vehicle_id or any(c.isspace() for c in vehicle_id):
         raise LocalProtocolError(f"vehicle id {vehicle_id!r}: empty or with whitespace")
     up = derive_key(fleet_key, vehicle_id, UPLINK)
     down = derive_key(fleet_key, vehicle_id, DOWNLINK)
     line = f"{VEHICLE_KEY_TAG} {vehicle_id} {up.hex()} {down.hex()}\n"
-    return _write_secret(path, line.encode(), overwrite)
+    return _write_secret(path, (line + more).encode(), overwrite)
 
 
-def read_key_file(path: str | os.PathLike[str]) -> tuple[str, bytes, bytes] | bytes:
+VehicleKeyFile = tuple[str, bytes, bytes, dict[str, tuple[bytes, bytes]]]
+
+
+def read_key_file(path: str | os.PathLike[str]) -> VehicleKeyFile | bytes:
     """What a key file holds: the fleet key (32 bytes), or one vehicle's key file as
-    ``(vehicle id, uplink key, downlink key)`` (:func:`write_vehicle_key`); LocalProtocolError
-    naming the path for anything else."""
+    ``(vehicle id, uplink key, downlink key, {member id: (downlink key, public key)})``
+    (:func:`write_vehicle_key`); LocalProtocolError naming the path for anything else."""
     source = Path(path)
-    data = _read_secret(source, 1024)
+    data = _read_secret(source, 1 << 20)
     if not data.startswith(VEHICLE_KEY_TAG.encode()):
         return load_key(source)
-    bad = LocalProtocolError(f"{source}: not a line `{VEHICLE_KEY_TAG} VEHICLE HEX64 HEX64`")
+    bad = LocalProtocolError(f"{source}: not a line `{VEHICLE_KEY_TAG} VEHICLE HEX64 HEX64`"
+                             " and lines `member ID HEX64 HEX64`")
+    members: dict[str, tuple[bytes, bytes]] = {}
     try:
-        tag_v, tag_n, vid, up, down = data.decode("ascii").split()
+        first, *rest = data.decode("ascii").splitlines()
+        tag_v, tag_n, vid, up, down = first.split()
         keys = bytes.fromhex(up), bytes.fromhex(down)
+        for line in rest:
+            word, chunk, dk, pk = line.split()
+            cid = "" if chunk == "-" else chunk
+            if word != "member" or cid in members or not _MEMBER_ID.fullmatch(cid):
+                raise ValueError(line)
+            members[cid] = bytes.fromhex(dk), bytes.fromhex(pk)
     except ValueError:
         raise bad from None
-    if f"{tag_v} {tag_n}" != VEHICLE_KEY_TAG or any(len(k) != KEY_LEN for k in keys):
+    if f"{tag_v} {tag_n}" != VEHICLE_KEY_TAG or any(
+            len(k) != KEY_LEN for k in (*keys, *(x for m in members.values() for x in m))):
         raise bad
-    return vid, keys[0], keys[1]
+    return vid, keys[0], keys[1], members
 
 
 def load_vehicle_keys(path: str | os.PathLike[str], vehicle_id: str) -> tuple[bytes, bytes]:
@@ -238,7 +261,7 @@ def load_vehicle_keys(path: str | os.PathLike[str], vehicle_id: str) -> tuple[by
     held = read_key_file(path)
     if isinstance(held, bytes):
         return derive_key(held, vehicle_id, UPLINK), derive_key(held, vehicle_id, DOWNLINK)
-    vid, up, down = held
+    vid, up, down, _ = held
     if vid != vehicle_id:
         raise LocalProtocolError(
             f"{path}: the key file of vehicle {vid}, not of {vehicle_id} (--vehicle-id)")

@@ -78,17 +78,41 @@ class Announcement:
 
 
 class MemberKeys:
-    """Signs (with one controller's seed) and checks (public keys, derived per id on first
-    use from the fleet key and cached) announcements."""
+    """Signs (with one controller's seed) and checks (public keys) announcements.
 
-    def __init__(self, fleet_key: bytes) -> None:
+    From the fleet key (``MemberKeys(fleet_key)``: every member's key, derived per id on first
+    use and cached), or from what a member's or a vehicle's key file holds
+    (:meth:`from_parts`: the public keys of the members it names, and at most one seed, its
+    own): then an announcement of a member not named fails :meth:`verify`, and :meth:`sign`
+    signs for the own id only."""
+
+    def __init__(self, fleet_key: bytes | None) -> None:
         self._fleet_key = fleet_key
         self._public: dict[str, object] = {}
         self._private: dict[str, object] = {}
+        self.named: frozenset[str] | None = None  # the members it knows (None: every id)
+
+    @classmethod
+    def from_parts(cls, publics: dict[str, bytes], own: tuple[str, bytes] | None = None
+                   ) -> MemberKeys:
+        from cryptography.hazmat.primitives.asymmetric.ed25519 import (
+            Ed25519PrivateKey,
+            Ed25519PublicKey,
+        )
+
+        keys = cls(None)
+        keys._public = {cid: Ed25519PublicKey.from_public_bytes(pk)
+                        for cid, pk in publics.items()}
+        if own is not None:
+            keys._private[own[0]] = Ed25519PrivateKey.from_private_bytes(own[1])
+        keys.named = frozenset(publics)
+        return keys
 
     def _priv(self, cid: str):  # type: ignore[no-untyped-def]
         key = self._private.get(cid)
         if key is None:
+            if self._fleet_key is None:
+                raise LocalProtocolError(f"no announcement key for member {cid!r} here")
             from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
             from .attest import attest_seed
@@ -100,6 +124,8 @@ class MemberKeys:
     def public(self, cid: str):  # type: ignore[no-untyped-def]
         key = self._public.get(cid)
         if key is None:
+            if self._fleet_key is None:
+                return None  # a member its file does not name
             key = self._priv(cid).public_key()  # type: ignore[attr-defined]
             self._public[cid] = key
             self._private.pop(cid, None)  # a verifier keeps the public half only
@@ -111,8 +137,11 @@ class MemberKeys:
     def verify(self, body: bytes, sig: bytes, cid: str) -> bool:
         from cryptography.exceptions import InvalidSignature
 
+        key = self.public(cid)
+        if key is None:
+            return False
         try:
-            self.public(cid).verify(sig, _CONTEXT + body)  # type: ignore[attr-defined]
+            key.verify(sig, _CONTEXT + body)  # type: ignore[attr-defined]
         except InvalidSignature:
             return False
         return True

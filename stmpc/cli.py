@@ -11,11 +11,13 @@ from typing import Any
 from stmpc.bus.args import (
     CliError,
     controller_id,
+    nonneg_int,
     Parser,
     output_dir,
     positive_int,
     run_main,
     validate_vehicle_id,
+    vehicle_id as vehicle_id_arg,
 )
 from stmpc.bus.cli import node_seed, scenario_arg, scenario_name
 from stmpc.controller.cli import add_controller_parser, policies_arg, policy_list, policy_name
@@ -122,6 +124,8 @@ def cmd_keygen(a: argparse.Namespace) -> int:
             raise CliError(str(exc)) from None
         print(a.path)
         return 0
+    if a.member is not None:  # one fleet member's own key file (protocol.keyring)
+        return _keygen_member(a)
     derived: bytes | None = None
     if a.derive is not None:
         if a.path is not None:
@@ -134,8 +138,10 @@ def cmd_keygen(a: argparse.Namespace) -> int:
             vehicle = validate_vehicle_id(vehicle)
             fleet = load_key(fleet_key)
             cids = a.controller_id or [""]
-            if len(cids) > 1 or (cids[0] and a.direction != "downlink"):
-                raise CliError("--derive: one --controller-id, with --direction downlink")
+            if a.direction is not None and (len(cids) > 1 or (cids[0] and
+                                                              a.direction != "downlink")):
+                raise CliError("--derive --direction: one --controller-id, with --direction "
+                               "downlink")
             if a.direction is not None:  # one raw key, for a stock MAVLink tool
                 derived = derive_key(fleet, vehicle, a.direction, cids[0])
         except (ValueError, LocalProtocolError) as exc:
@@ -154,13 +160,46 @@ def cmd_keygen(a: argparse.Namespace) -> int:
                        "a regular file)")
     try:
         if a.derive is not None and a.direction is None:  # the vehicle's own key file
-            from stmpc.protocol.keys import write_vehicle_key
+            from stmpc.protocol.keyring import write_group_vehicle_key
 
-            write_vehicle_key(path, fleet, vehicle, overwrite=a.force)
+            write_group_vehicle_key(path, fleet, vehicle, a.controller_id or (),
+                                    overwrite=a.force)
         else:
             generate_key(path, overwrite=a.force, key=derived)
     except LocalProtocolError as exc:
         raise CliError(str(exc)) from None
+    print(path)
+    return 0
+
+
+def _keygen_member(a: argparse.Namespace) -> int:
+    """``keygen --member ID FLEET_KEY OUT --controller-id ... --vehicle ...``."""
+    from stmpc.fleet_sim import fleet_ids
+    from stmpc.protocol import load_key
+    from stmpc.protocol.errors import LocalProtocolError
+    from stmpc.protocol.keyring import write_member_key
+
+    member, fleet_path, path = a.member
+    if a.path is not None or a.derive is not None or a.verify_key is not None:
+        raise CliError("--member ID FLEET_KEY OUT names its output file; give no PATH, "
+                       "--derive or --verify-key beside it")
+    if os.path.realpath(fleet_path) == os.path.realpath(path):
+        raise CliError(f"--member: {path}: is FLEET_KEY itself; the fleet key stays as it is")
+    vehicles = list(a.vehicle or ())
+    if a.fleet_sim_vehicles:
+        try:
+            vehicles += fleet_ids(a.fleet_sim_prefix, a.fleet_sim_vehicles)
+        except ValueError as exc:
+            raise CliError(f"--fleet-sim-prefix: {exc}") from None
+    if not vehicles:
+        raise CliError("--member: no vehicle to serve; name them (--vehicle V, repeatable, or "
+                       "--fleet-sim-vehicles N)")
+    try:
+        member = controller_id(member)
+        write_member_key(path, load_key(fleet_path), member, a.controller_id or (),
+                         vehicles, overwrite=a.force)
+    except (argparse.ArgumentTypeError, LocalProtocolError) as exc:
+        raise CliError(f"--member: {exc}") from None
     print(path)
     return 0
 
@@ -234,7 +273,21 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("--controller-id", action="append", default=None, type=controller_id,
                    metavar="ID", help="with --verify-key: a fleet member's id (repeatable; "
                    "default the lone controller's, ''); with --derive --direction downlink: "
-                   "the member whose downlink key to write")
+                   "the member whose downlink key to write; with --derive alone or --member: "
+                   "a member of the group that may serve the vehicle (repeatable)")
+    k.add_argument("--member", nargs=3, default=None, metavar=("ID", "FLEET_KEY", "OUT"),
+                   help="write to OUT fleet member ID's own key file (docs/access_control.md): "
+                        "its announcement and attestation seed, the public keys of its group "
+                        "(--controller-id, repeatable), and the uplink key and its own "
+                        "downlink key of each vehicle it may serve (--vehicle, "
+                        "--fleet-sim-vehicles); `controller --fleet --controller-id ID --key "
+                        "OUT` then holds no fleet key")
+    k.add_argument("--vehicle", action="append", default=None, type=vehicle_id_arg,
+                   metavar="V", help="with --member: a vehicle it may serve (repeatable)")
+    k.add_argument("--fleet-sim-vehicles", type=nonneg_int, default=0, metavar="N",
+                   help="with --member: the N vehicles `stmpc fleet-sim --vehicles N` hosts")
+    k.add_argument("--fleet-sim-prefix", default="auv", metavar="P",
+                   help="with --fleet-sim-vehicles: fleet-sim's --prefix (default auv)")
     k.set_defaults(func=cmd_keygen)
 
     add_vehicle_parser(sub)

@@ -110,5 +110,6 @@ def vehicle_main(a: argparse.Namespace) -> int:
                           unsigned=a.unsigned, wait_controller_s=a.wait_controller_s,
                           answer_timeout_s=a.answer_timeout_s,
                           link=link, time_scale=a.time_scale,
-                          adapt_lead=a.lead_ms is None, autopilot=autopilot)
+                          adapt_lead=a.lead_ms is None, autopilot=autopilot,
+                          link_rtt_s=(a.link_rtt_ms or 0.0) / 1000)
     return main_vehicle(scenario, options_from_args(a), Keys(a.vehicle_id), opts, stop)

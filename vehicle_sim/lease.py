@@ -34,12 +34,12 @@ __all__ = ["Lease"]
 
 
 class Lease:
-    def __init__(self, downlink: Callable[[str], bytes], make_codec: Callable[[bytes], Codec],
+    def __init__(self, downlink: Callable[[str], bytes | None], make_codec: Callable[[bytes], Codec],
                  default_codec: Codec) -> None:
         self._downlink = downlink
         self._make_codec = make_codec
         self._codecs: dict[str, Codec] = {"": default_codec}
-        self._keys: dict[str, bytes] = {}
+        self._keys: dict[str, bytes | None] = {}
         self.holder = ""
         self.epoch = 0
         self.members: frozenset[str] = frozenset()
@@ -55,14 +55,16 @@ class Lease:
     def codec(self, cid: str) -> Codec:
         c = self._codecs.get(cid)
         if c is None:
-            c = self._codecs[cid] = self._make_codec(self._key(cid))
+            key = self._key(cid)
+            assert key is not None  # (a signer: its key verified the frame)
+            c = self._codecs[cid] = self._make_codec(key)
         return c
 
-    def _key(self, cid: str) -> bytes:
-        k = self._keys.get(cid)
-        if k is None:
-            k = self._keys[cid] = self._downlink(cid)
-        return k
+    def _key(self, cid: str) -> bytes | None:
+        """``cid``'s downlink key for this vehicle (None: its key file names no such member)."""
+        if cid not in self._keys:
+            self._keys[cid] = self._downlink(cid)
+        return self._keys[cid]
 
     def set(self, holder: str, members: frozenset[str]) -> bool:
         """The host's view changed; True if the holder did (a new epoch)."""
@@ -87,10 +89,9 @@ class Lease:
         if len(frame) < 13 or not frame[2] & IFLAG_SIGNED:
             return None
         tag, part = frame[-6:], frame[:-6]
-        if signature(self._key(self.holder), part) == tag:
-            return self.holder
-        for cid in sorted(self.members | {""}):
-            if cid != self.holder and signature(self._key(cid), part) == tag:
+        for cid in [self.holder, *sorted((self.members | {""}) - {self.holder})]:
+            key = self._key(cid)
+            if key is not None and signature(key, part) == tag:
                 return cid
         return None
 

@@ -19,7 +19,9 @@ from stmpc.bus.transport import Keys, TransportOptions, close_quietly, controlle
 from stmpc.model.link import EmulatedSender
 from stmpc.model.scenario import Scenario
 from stmpc.protocol import Message, Mode, VehicleState, VehicleStatus
+from stmpc.protocol.keyring import load_vehicle_lease
 from stmpc.protocol.keys import load_vehicle_keys
+from stmpc.protocol.member import assign
 from stmpc.vehicle_sim.runner import VehicleOptions, VehicleReport, VehicleRunner
 
 if TYPE_CHECKING:
@@ -109,12 +111,29 @@ def run_vehicle(scenario: Scenario, transport: TransportOptions, keys: Keys,
             from stmpc.vehicle_sim.autopilot import AutopilotError as lost_error
         runner = VehicleRunner(scenario, opts, send, key=key, verify_key=downlink,
                                system_id=sysid, plant=plant)
+        view = _lease(session, runner, opts, keys, inbox)  # None: the lone controller only
+        live: list[frozenset[str]] = [frozenset()]
+
+        def members() -> None:
+            """The members' view may have changed (an announcement, a token, or a lease run
+            out, which no event tells): the holder the rendezvous rule names now."""
+            if view is None:
+                return
+            now_live = view.live()
+            if now_live != live[0]:
+                live[0] = now_live
+                holder = assign(keys.vehicle_id, now_live) or ""
+                print(f"vehicle: members {sorted(now_live)}; lease holder {holder or '-'}",
+                      file=sys.stderr, flush=True)
+                runner.set_holder(holder, now_live)
         if plant is not None:  # the velocity through the water: over ground less the current
             plant.current = runner.vehicle.current_now
 
         def handle(item: tuple[str, Any]) -> None:
             kind, value = item
-            if kind == "alive":
+            if kind == "members":
+                members()
+            elif kind == "alive":
                 # Rule: the controller is gone only when no controller token is left (a
                 # stranger's token going away proves nothing, and one staying proves nothing
                 # either: the plan in the buffer runs on until it is dry).
@@ -151,6 +170,7 @@ def run_vehicle(scenario: Scenario, transport: TransportOptions, keys: Keys,
                     handle(inbox.get_nowait())
                 except queue.Empty:
                     break
+            members()
             if plant is None:
                 runner.poll()
                 continue
@@ -185,6 +205,28 @@ def run_vehicle(scenario: Scenario, transport: TransportOptions, keys: Keys,
         print(f"vehicle: {runner.vehicle.unmatched} trajectories answered no request of ours; "
               f"is --lead-ms ({opts.lead_ms}) the same on the controller?", file=sys.stderr)
     return report
+
+
+def _lease(session: Any, runner: VehicleRunner, opts: VehicleOptions, keys: Keys,
+           inbox: queue.Queue[tuple[str, Any]]) -> Any:
+    """Under the fleet's leases (vehicle_sim.lease) when its key file says who the members are
+    (the fleet key: any; its own key file's ``member`` lines: those): the membership view,
+    fed from the bus. None: plans from the lone default controller only."""
+    if opts.unsigned or opts.key_path is None:
+        return None
+    held = load_vehicle_lease(opts.key_path, keys.vehicle_id)
+    if held is None:
+        return None
+    from stmpc.bus.membership import Membership, subscribe_members
+    from stmpc.bus.timeouts import LinkTimeouts
+
+    downlink, member_keys = held
+    runner.use_lease(downlink)
+    timeouts = LinkTimeouts(opts.link_rtt_s)
+    view = Membership(member_keys, timeouts)
+    print(timeouts.describe(f"vehicle {keys.vehicle_id}"), file=sys.stderr, flush=True)
+    subscribe_members(session, view, lambda: inbox.put(("members", None)))
+    return view
 
 
 def _autopilot_plant(scenario: Scenario, opts: VehicleOptions) -> AutopilotPlant | None:

@@ -110,6 +110,7 @@ class VehicleOptions:
     first_plan_periods: int = 3  # no first plan this many periods past its start: failsafe
     # (0: never; see the module docstring)
     autopilot: Any = None  # vehicle_sim.autopilot.AutopilotOptions: command one over MAVLink
+    link_rtt_s: float = 0.0  # the link's round trip: the fleet members' lease timeout
 
 
 @dataclass
@@ -222,7 +223,7 @@ class VehicleRunner:
                                opts.pause_after_s or float("inf"))
 
     # -- the lease -------------------------------------------------------------------------
-    def use_lease(self, downlink: Callable[[str], bytes]) -> None:
+    def use_lease(self, downlink: Callable[[str], bytes | None]) -> None:
         """Accept plans from the lease holder only (vehicle_sim.lease); ``downlink(cid)`` is
         this vehicle's downlink key for controller ``cid``."""
         codec = self.codec

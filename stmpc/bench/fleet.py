@@ -32,7 +32,8 @@ from pathlib import Path
 from typing import Any
 
 from stmpc.controller.fleet import DEFAULT_FLEET_POLICY
-from stmpc.protocol import generate_key
+from stmpc.protocol import generate_key, load_key
+from stmpc.protocol.keyring import write_member_key
 from stmpc.demo import Child, free_port, in_private_work_dir, spawn_node
 from stmpc.fleet_sim import DEFAULT_LAUNCH_WINDOW_S
 
@@ -156,11 +157,17 @@ def run_fleet_once(work: Path, vehicles: int, time_scale: float = 1.0, lead_ms: 
         if partition is not None:
             relay = CutRelay(port)  # the first controller reaches the router through it
         ctrls: dict[str, Child] = {}
+        # Rule: each member holds its own key file, not the fleet key (protocol.keyring):
+        # the fleet-sim, which plays every vehicle, and this issuer hold the fleet key
+        fleet = load_key(key)
+        member_keys = {cid: write_member_key(
+            work / f"member-{cid or '-'}.key", fleet, cid, ids,
+            [f"auv{i}" for i in range(1, vehicles + 1)]) for cid in ids}
         for n, cid in enumerate(ids):
             ep = relay.endpoint if relay is not None and n == 0 else endpoint
             ctrls[cid] = spawn_node(f"controller{n + 1}", [
                 "controller", "--fleet", "--scenario", scenario, "--policy", policy, "--key",
-                str(key), "--mode", "client", "--connect", ep,
+                str(member_keys[cid]), "--mode", "client", "--connect", ep,
                 "--runs", str(max(1, stay)), "--time-scale", str(time_scale),
                 "--until-idle", "5", "--prebuild", str(vehicles), "--controller-id", cid,
                 # the members share this machine's cores: solver workers split them
