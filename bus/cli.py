@@ -36,6 +36,7 @@ __all__ = [
     "add_node_flags",
     "check_lead",
     "check_zenoh_config",
+    "fleet_key_file",
     "key_file",
     "vehicle_key_file",
     "link_from_args",
@@ -78,9 +79,11 @@ def stop_on_signals() -> threading.Event:
     return stop
 
 
-def add_node_flags(p: argparse.ArgumentParser, *, vehicle: bool = False) -> None:
-    """Scenario, signing and link flags of the vehicle and the controller. ``vehicle``: its
-    ``--key`` also takes the vehicle's own key file (``stmpc keygen --derive``)."""
+def add_node_flags(p: argparse.ArgumentParser, *, vehicle: bool = False,
+                   member: bool = False) -> None:
+    """Scenario, signing and link flags of the vehicle, the controller and fleet-sim.
+    ``vehicle``: its ``--key`` also takes the vehicle's own key file (``stmpc keygen
+    --derive``); ``member``: a fleet member's own key file (``stmpc keygen --member``)."""
     p.add_argument("--scenario", default="seed", type=scenario_name,
                    help="scenario: a preset name (seed, current, ...) or a TOML file "
                         "(model/scenarios)")
@@ -89,11 +92,14 @@ def add_node_flags(p: argparse.ArgumentParser, *, vehicle: bool = False) -> None
                        help="this vehicle's own key file (stmpc keygen --derive VEHICLE "
                             "FLEET_KEY OUT; no fleet key needed), or the 32-byte fleet key "
                             "file (mode 0600)")
-    else:
+    elif member:
         p.add_argument("--key", default=None, metavar="FILE", type=key_file,
                        help="this member's own key file (stmpc keygen --member ID FLEET_KEY "
                             "OUT; no fleet key needed), or the 32-byte fleet key file (mode "
                             "0600)")
+    else:
+        p.add_argument("--key", default=None, metavar="FILE", type=fleet_key_file,
+                       help="32-byte fleet key file (mode 0600)")
     p.add_argument("--unsigned", action="store_true", help="no signing (tests of refusal only)")
     p.add_argument("--link", default=None, type=link_preset,
                    help="link preset for frames this node sends")
@@ -146,6 +152,23 @@ def link_preset(text: str) -> str:
     if text not in PRESETS:
         raise argparse.ArgumentTypeError(
             f"unknown link preset {text!r} (known: {', '.join(PRESETS)})")
+    return text
+
+
+def fleet_key_file(text: str) -> str:
+    """``type=`` for a --key that must be the fleet key (a regular file of 32 bytes that only
+    its owner can read). A FIFO or a device is refused, never waited on."""
+    from stmpc.protocol import load_key
+    from stmpc.protocol.errors import LocalProtocolError
+
+    if os.path.islink(text):  # a link can be re-pointed under us, and hides where it goes
+        raise argparse.ArgumentTypeError(
+            f"{text}: is a symbolic link (to {os.path.realpath(text)}); give the key file "
+            "itself")
+    try:
+        load_key(text)
+    except LocalProtocolError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
     return text
 
 

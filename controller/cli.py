@@ -24,7 +24,7 @@ __all__ = ["add_controller_parser", "controller_main", "policies_arg", "policy_l
 
 def add_controller_parser(sub: Any) -> argparse.ArgumentParser:
     c = sub.add_parser("controller", help="the remote controller process")
-    add_node_flags(c)
+    add_node_flags(c, member=True)
     c.add_argument("--policy", default=None, type=policy_name,
                    help="the trigger rule (default: structured; with --fleet: tube)")
     c.add_argument("--solver", choices=["fast", "ipopt"], default=None,

@@ -68,6 +68,7 @@ import time
 from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
+from stmpc.bus.args import CliError
 from stmpc.bus.identity import sweep_whois, validate_vehicle_id, verify_signed, verify_whois
 from stmpc.bus.membership import Announcer, Membership, new_incarnation, subscribe_members
 from stmpc.bus.timeouts import LinkTimeouts
@@ -364,7 +365,7 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
         ring = (None if opts.unsigned or not opts.key_path
                 else load_controller_keyring(opts.key_path, cid))
     except LocalProtocolError as exc:
-        raise SystemExit(f"stmpc: controller --fleet: {exc}") from None
+        raise CliError(str(exc)) from None
     if ring is None and not opts.unsigned:
         raise SystemExit("stmpc: controller --fleet: a key is required (--key FILE)")
     limits = ContentLimits.from_limits(scenario.limits, scenario.ocp.horizon_samples)

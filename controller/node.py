@@ -42,6 +42,7 @@ from collections import Counter
 from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
+from stmpc.bus.args import CliError
 from stmpc.bus.identity import vehicle_sysid
 from stmpc.bus.transport import (
     CONTROLLER_SYSID,
@@ -253,17 +254,20 @@ def run_controller(scenario: Scenario, transport: TransportOptions, keys: Keys,
     stop = stop or threading.Event()
     try:  # the fleet key, or the key file of member "" (protocol.keyring)
         ring = (None if opts.unsigned or not opts.key_path
-                else load_controller_keyring(opts.key_path, ""))
+                else load_controller_keyring(opts.key_path, None))
+        if ring is not None and ring.member_id:
+            raise CliError(f"{opts.key_path}: the key file of member {ring.member_id}; the "
+                           "lone controller is member '-' (serve it with controller --fleet "
+                           f"--controller-id {ring.member_id})")
     except LocalProtocolError as exc:
-        raise SystemExit(f"controller: {exc}") from None
+        raise CliError(str(exc)) from None
     if ring is None and not opts.unsigned:
         raise SystemExit("controller: a signing key is required (--key FILE, or --unsigned)")
     # it signs trajectories with the downlink key and verifies states with the uplink key
     key = None if ring is None else ring.downlink(keys.vehicle_id, "")
     uplink = None if ring is None else ring.uplink(keys.vehicle_id)
     if ring is not None and (key is None or uplink is None):
-        raise SystemExit(f"controller: {opts.key_path}: holds no keys for vehicle "
-                         f"{keys.vehicle_id}")
+        raise CliError(f"{opts.key_path}: holds no keys for vehicle {keys.vehicle_id}")
     # and vouches, shore-side, for what it signed and verified (protocol.attest)
     attester = None if ring is None else Attester(None, seed=ring.attest_seed(""))
     limits = ContentLimits.from_limits(scenario.limits, scenario.ocp.horizon_samples)

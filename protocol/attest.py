@@ -168,19 +168,22 @@ def load_verify_keys(path: str | os.PathLike[str]) -> list[bytes]:
 
     A 32-byte binary file (a fleet key, or one derived key) or a vehicle's key file can sign:
     refused, with the command that makes the verify key."""
-    from .keys import VEHICLE_KEY_TAG, open_regular
+    from .keys import MEMBER_KEY_TAG, VEHICLE_KEY_TAG, open_regular
 
     fd = open_regular(path, "verify key")
     try:
         data = os.read(fd, 64 * 1024)
     finally:
         os.close(fd)
-    vehicle = data.startswith(VEHICLE_KEY_TAG.encode())
-    if vehicle or len(data) == KEY_LEN and not data.startswith(_FILE_TAG.encode()):
+    kind = ("a vehicle" if data.startswith(VEHICLE_KEY_TAG.encode()) else
+            "a fleet member's" if data.startswith(MEMBER_KEY_TAG.encode()) else
+            "a 32-byte" if len(data) == KEY_LEN and not data.startswith(_FILE_TAG.encode())
+            else None)
+    if kind is not None:
         raise LocalProtocolError(
-            f"{path}: {'a vehicle' if vehicle else 'a 32-byte'} signing key, not a verify key; "
+            f"{path}: {kind} signing key, not a verify key; "
             f"a verifier holds no key that signs: run `stmpc keygen --verify-key "
-            f"{'FLEET_KEY' if vehicle else path} OUT` and pass OUT")
+            f"{path if kind == 'a 32-byte' else 'FLEET_KEY'} OUT` and pass OUT")
     try:
         text = data.decode("ascii")
     except UnicodeDecodeError:

@@ -69,6 +69,8 @@ class Keyring:
     """The keys one member holds (from its own key file): its id, its seed, the group's
     public keys, and per vehicle it may serve the uplink key and its own downlink key."""
 
+    member_id: str | None
+
     def __init__(self, member_id: str, seed: bytes, publics: dict[str, bytes],
                  vehicles: dict[str, tuple[bytes, bytes]]) -> None:
         self.member_id = member_id
@@ -98,6 +100,8 @@ class Keyring:
 
 class FleetKeyring(Keyring):
     """Every key of every id, derived from the fleet key."""
+
+    member_id = None  # (no one member's)
 
     def __init__(self, fleet_key: bytes) -> None:  # noqa: D107 - no super(): derives on use
         self._fleet = fleet_key

@@ -39,7 +39,7 @@ from stmpc.bus.args import (
     positive_float,
     probability,
 )
-from stmpc.bus.cli import key_file, link_preset, node_seed, scenario_name
+from stmpc.bus.cli import fleet_key_file, link_preset, node_seed, scenario_name
 from stmpc.controller.cli import policy_name
 from stmpc.bridges.cli import mavlink_endpoint, server_port
 
@@ -532,7 +532,7 @@ def demo_key(text: str) -> str:
     """``type=`` for demo --key: a path that does not exist yet (the demo writes a key there,
     and leaves it: the user named it) in an existing directory, or an existing valid key file."""
     if os.path.lexists(text):
-        return key_file(text)
+        return fleet_key_file(text)
     parent = Path(text).parent
     if not parent.is_dir():
         raise argparse.ArgumentTypeError(f"{text}: no directory {parent} to write the key in")

@@ -142,6 +142,25 @@ def test_keygen_member_writes_the_group(tmp_path: Path, fleet_key: bytes) -> Non
         assert out.stderr.startswith("stmpc: keygen: ") and fragment in out.stderr, out.stderr
 
 
+@pytest.mark.parametrize(("argv", "fragment"), [
+    (["controller", "--fleet", "--key", "c1.key", "--controller-id", "c2"],
+     "the key file of member c1, not of c2 (--controller-id)"),
+    (["controller", "--key", "c1.key"], "the key file of member c1; the lone controller"),
+    (["fleet-sim", "--key", "c1.key"], "one fleet member's key file (stmpc keygen --member)"),
+    (["demo", "--key", "c1.key"], "one fleet member's key file"),
+    (["vehicle", "--key", "c1.key"], "one fleet member's key file"),
+    (["record", "--key", "c1.key"], "a fleet member's signing key, not a verify key"),
+    (["gcs", "--key", "c1.key"], "a fleet member's signing key, not a verify key"),
+    (["keygen", "--derive", "auv1", "c1.key", "x.key"], "one fleet member's key file"),
+])
+def test_a_member_file_goes_to_its_member_only(tmp_path: Path, fleet_key: bytes,
+                                               argv: list[str], fragment: str) -> None:
+    write_member_key(tmp_path / "c1.key", fleet_key, "c1", ["c2"], ["auv1"])
+    out = _stmpc(*argv, cwd=tmp_path)
+    assert out.returncode == 2 and out.stderr.count("\n") == 1, out.stderr
+    assert out.stderr.startswith(f"stmpc: {argv[0]}: ") and fragment in out.stderr, out.stderr
+
+
 # -- real processes: two members and one vehicle, none holding the fleet key -----------------
 
 def test_members_and_a_vehicle_on_their_own_files_fail_over_without_double_control(
