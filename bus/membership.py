@@ -6,23 +6,20 @@ Keys: a member announces itself on ``stmpc-fleet/member/<id>`` every ``HEARTBEAT
 vehicle key (``stmpc/<vehicle>/...``) can match them.
 
 Rules (every view, at a vehicle or at a controller, applies the same):
-- A member is live while announcements that verify keep arriving: dead once the view has
-  heard others' verified announcements (or, at a member, its own back from the bus) for
-  ``lease_timeout_s`` (bus.timeouts) since its last one arrived, or, when the view hears no
-  one at all, ``STALL_S`` later. Silence all round is the view's own stall (a process starved
-  of CPU handles every announcement late, all together), not every member's death: counted
-  against the members, it moved leases on a loaded machine (docs/fleet.md). A member alone
-  in a view (no one else announcing, no own echo) therefore dies ``STALL_S`` later than the
-  lease; with another member live, or at a member, a silent death takes the lease, as
-  before. Its token only speeds the news of its death: when
+- A member is live while announcements that verify keep arriving: dead ``lease_timeout_s``
+  after the last one arrived (bus.timeouts). Its token only speeds the news of its death: when
   the token goes (its session closed, was killed, or was cut off from the router) the member
   is dead at once, and only a token seen again and a new announcement make it live again. A
   token never makes a member (anyone declares one, with no key).
 - An announcement is fresh (its wall clock within ``announce_age_s`` behind this clock, at
-  most 1 s ahead; ``STALL_S`` more for the next one of an incarnation the view already
-  follows, which a stall delays) and new (a sequence number above the last of its
-  incarnation); anything else is refused and counted. A recorded announcement replayed is old
-  within seconds, and a view never takes one it has taken.
+  most 1 s ahead) and new (a sequence number above the last of its incarnation); anything else
+  is refused and counted. A recorded announcement replayed is old within seconds. A member
+  that is live in this view may be ``LATE_S`` later still: a view whose process is starved
+  handles its announcements late, and refusing them as stale killed live members (docs/fleet.md).
+  So an announcement this view never received can keep a live member live up to ``LATE_S``
+  after it was made; a dead member comes back only on a fresh one.
+- Announcements go at Zenoh's ``REAL_TIME`` priority: each hop sends them before the
+  vehicles' frames it has queued.
 - Checking costs an Ed25519 verification (~0.1 ms): at most ``VERIFY_PER_ID_S`` a second per
   id, and ``VERIFY_UNKNOWN_S`` a second for ids not live, are checked; the rest are counted
   (``skipped``) and dropped. A flood of forged announcements on a live member's key can
@@ -59,7 +56,7 @@ ANNOUNCE_KEYS = "stmpc-fleet/member/*"
 ALIVE_KEYS = "stmpc-fleet/alive/*"
 VERIFY_PER_ID_S = 20  # announcements checked a second per id (4 a second are genuine)
 VERIFY_UNKNOWN_S = 100  # ... and for ids not live, all together
-STALL_S = 4.0  # silence all round (this view hears no one) is a stall, not a death, this long
+LATE_S = 4.0  # a live member's announcements may be this much older than a first one
 
 
 def new_incarnation() -> int:
@@ -107,7 +104,6 @@ class Membership:
         self._members: dict[str, _Member] = {}
         self._lock = threading.Lock()
         self._budget: dict[str, list[float]] = {}  # id -> [second, checks in it]
-        self._heard = -1e18  # when this view last heard a verified announcement (or its own)
         self.counts = {"accepted": 0, "bad": 0, "stale": 0, "replayed": 0, "skipped": 0,
                        "joining": 0, "duplicate": 0}
 
@@ -127,9 +123,7 @@ class Membership:
             self.counts["bad"] += 1
             return None
         if a.controller_id == self.self_id and a.incarnation == self.self_incarnation:
-            with self._lock:  # our own, back from the bus: this view still hears
-                self._heard = max(self._heard, now)
-            return None
+            return None  # our own
         with self._lock:
             m = self._members.get(a.controller_id)
             live = m is not None and self._is_live(m, now)
@@ -141,10 +135,11 @@ class Membership:
             return None
         wall_ms = self._wall() * 1000
         age_s = self.timeouts.announce_age_s
-        with self._lock:  # the next of an incarnation this view follows may be a stall late
+        with self._lock:  # a live member's next announcements may come a backlog late
             m = self._members.get(a.controller_id)
-            if m is not None and a.incarnation == m.incarnation and a.seq > m.seq:
-                age_s += STALL_S
+            if (m is not None and self._is_live(m, now) and a.incarnation == m.incarnation
+                    and a.seq > m.seq):
+                age_s += LATE_S
         if not (wall_ms - age_s * 1000 <= a.wall_ms <= wall_ms + 1000):
             self.counts["stale"] += 1
             return None
@@ -164,7 +159,6 @@ class Membership:
                 return None  # its token went: a token seen again comes first
             m.incarnation, m.seq, m.arrived = a.incarnation, a.seq, now
             m.standby = a.standby
-            self._heard = max(self._heard, now)
             self.counts["accepted"] += 1
         return a
 
@@ -180,13 +174,7 @@ class Membership:
                 m.arrived = -1e18  # dead at once
 
     def _is_live(self, m: _Member, now: float) -> bool:
-        """Dead once its token went, or once this view has heard other announcements for a
-        lease since its last one, or after ``STALL_S`` more of silence all round."""
-        if m.token_gone:
-            return False
-        lease = self.timeouts.lease_timeout_s
-        silent = now - m.arrived
-        return silent <= lease or (self._heard - m.arrived <= lease and silent <= lease + STALL_S)
+        return not m.token_gone and now - m.arrived <= self.timeouts.lease_timeout_s
 
     def live(self, now: float | None = None) -> frozenset[str]:
         """The members vehicles are assigned over: the live ones that are not standbys, or,

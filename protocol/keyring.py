@@ -55,6 +55,7 @@ __all__ = ["MEMBER_KEY_TAG", "FleetKeyring", "Keyring", "load_controller_keyring
 
 MAX_FILE = 8 << 20  # a member of 50 000 vehicles: ~7 MB
 _HEX = re.compile(r"^[0-9a-f]{64}$")
+_VEHICLE_ID = re.compile(r"[A-Za-z0-9_-]{1,64}")  # bus.args.validate_vehicle_id
 
 
 def _chunk(cid: str) -> str:
@@ -94,7 +95,8 @@ class Keyring:
         return self._seed
 
     @property
-    def vehicles(self) -> frozenset[str]:
+    def vehicles(self) -> frozenset[str] | None:  # type: ignore[override]
+        """The ids it may serve (None: a fleet keyring, every id)."""
         return frozenset(self._vehicles)
 
 
@@ -102,6 +104,7 @@ class FleetKeyring(Keyring):
     """Every key of every id, derived from the fleet key."""
 
     member_id = None  # (no one member's)
+    vehicles = None  # (every id's)
 
     def __init__(self, fleet_key: bytes) -> None:  # noqa: D107 - no super(): derives on use
         self._fleet = fleet_key
@@ -125,8 +128,8 @@ def write_member_key(path: str | os.PathLike[str], fleet_key: bytes, member_id: 
     member_id = validate_controller_id(member_id)
     group = list(dict.fromkeys([*(validate_controller_id(c) for c in members), member_id]))
     ids = list(dict.fromkeys(vehicles))
-    if any(not v or any(c.isspace() for c in v) for v in ids):
-        raise LocalProtocolError("a vehicle id is not empty and has no whitespace")
+    if not all(_VEHICLE_ID.fullmatch(v) for v in ids):
+        raise LocalProtocolError("a vehicle id is 1 to 64 characters of A-Z a-z 0-9 _ -")
     seed = attest_seed(fleet_key, member_id)
     lines = [f"{MEMBER_KEY_TAG} {_chunk(member_id)}", f"seed {seed.hex()}"]
     lines += [f"member {_chunk(c)} {_public_bytes(attest_seed(fleet_key, c)).hex()}"
@@ -169,14 +172,16 @@ def _parse_member(source: Path, data: bytes) -> Keyring:
             ok = bool(f) and all(_HEX.match(x) for x in f[2 if f[0] != "seed" else 1:])
             if ok and f[0] == "seed" and len(f) == 2 and seed is None:
                 seed = bytes.fromhex(f[1])
-            elif ok and f[0] == "member" and len(f) == 3:
+            elif ok and f[0] == "member" and len(f) == 3 and _cid(f[1]) not in publics:
                 publics[_cid(f[1])] = bytes.fromhex(f[2])
-            elif ok and f[0] == "vehicle" and len(f) == 4 and f[1] not in vehicles:
+            elif (ok and f[0] == "vehicle" and len(f) == 4 and f[1] not in vehicles
+                  and _VEHICLE_ID.fullmatch(f[1])):
                 vehicles[f[1]] = bytes.fromhex(f[2]), bytes.fromhex(f[3])
             else:
                 raise LocalProtocolError(
                     f"{source}:{n}: not `seed HEX64`, `member ID HEX64` or "
-                    "`vehicle ID HEX64 HEX64` (or a second seed, or a vehicle twice)")
+                    "`vehicle ID HEX64 HEX64` (or a second seed, a member or a vehicle twice, "
+                    "a vehicle id outside [A-Za-z0-9_-]{1,64})")
     except LocalProtocolError as exc:
         if str(exc).startswith(str(source)):
             raise

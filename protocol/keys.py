@@ -31,7 +31,7 @@ __all__ = ["DIRECTIONS", "DOWNLINK", "UPLINK", "VEHICLE_KEY_TAG", "derive_key", 
            "write_vehicle_key"]
 
 VEHICLE_KEY_TAG = "stmpc-vehicle-key v1"
-_MEMBER_ID = re.compile(r"[A-Za-z0-9_-]{0,32}")  # protocol.member.validate_controller_id
+_MEMBER_ID = re.compile(r"(?!-$)[A-Za-z0-9_-]{0,32}")  # protocol.member.validate_controller_id
 MEMBER_KEY_TAG = "stmpc-member-key v1"  # protocol.keyring
 
 
@@ -246,6 +246,8 @@ def read_key_file(path: str | os.PathLike[str]) -> VehicleKeyFile | bytes:
             if word != "member" or cid in members or not _MEMBER_ID.fullmatch(cid):
                 raise ValueError(line)
             members[cid] = bytes.fromhex(dk), bytes.fromhex(pk)
+            if not cid and members[cid][0] != bytes.fromhex(down):
+                raise ValueError(line)  # "-" is the first line's own key, or nothing
     except ValueError:
         raise bad from None
     if f"{tag_v} {tag_n}" != VEHICLE_KEY_TAG or any(

@@ -55,9 +55,11 @@ class BadAnnouncement(RemoteProtocolError):
 
 
 def validate_controller_id(cid: str) -> str:
-    """0..32 characters of ``[A-Za-z0-9_-]`` ("" is the default id of a lone controller)."""
-    if not _ID.match(cid):
-        raise LocalProtocolError(f"controller id {cid!r}: 0..32 characters of [A-Za-z0-9_-]")
+    """0..32 characters of ``[A-Za-z0-9_-]`` ("" is the default id of a lone controller), and
+    not ``-`` alone: keys and key files write "" as ``-``."""
+    if not _ID.match(cid) or cid == "-":
+        raise LocalProtocolError(f"controller id {cid!r}: 0..32 characters of [A-Za-z0-9_-], "
+                                 "and not '-' alone (it stands for the default id '')")
     return cid
 
 

@@ -125,7 +125,15 @@ def cmd_keygen(a: argparse.Namespace) -> int:
         print(a.path)
         return 0
     if a.member is not None:  # one fleet member's own key file (protocol.keyring)
+        if a.direction is not None:
+            raise CliError("--direction goes with --derive, not with --member")
         return _keygen_member(a)
+    if a.vehicle or a.fleet_sim_vehicles:
+        raise CliError("--vehicle and --fleet-sim-vehicles go with --member ID FLEET_KEY OUT")
+    if a.controller_id and a.derive is None and a.verify_key is None:
+        raise CliError("--controller-id goes with --verify-key, --derive or --member")
+    if a.direction is not None and a.derive is None:
+        raise CliError("--direction goes with --derive VEHICLE KEYFILE OUT")
     derived: bytes | None = None
     if a.derive is not None:
         if a.path is not None:

@@ -16,7 +16,7 @@ from typing import Any
 
 import pytest
 
-from stmpc.bus.membership import STALL_S, Membership
+from stmpc.bus.membership import LATE_S, Membership
 from stmpc.bus.timeouts import LinkTimeouts
 from stmpc.controller.controller import Controller
 from stmpc.controller.policies import make_policy
@@ -101,10 +101,7 @@ def test_membership_lives_on_proof_dies_on_silence_or_its_token() -> None:
     forged[-1] ^= 1
     assert view.on_announcement(bytes(forged)) is None and view.counts["bad"] == 1
     assert view.live() == {"c1"}
-    lease = LinkTimeouts(0.0).lease_timeout_s
-    clock.t += lease + 0.01  # silence all round: the view's stall, not c1's death, ...
-    assert view.live() == {"c1"}
-    clock.t += STALL_S  # ... until it has lasted STALL_S more
+    clock.t += LinkTimeouts(0.0).lease_timeout_s + 0.01  # silence: dead after the lease
     assert view.live() == frozenset()
     view.on_announcement(_announce("c1", 2, wall.t))
     assert view.live() == {"c1"}
@@ -121,47 +118,29 @@ def test_membership_lives_on_proof_dies_on_silence_or_its_token() -> None:
     assert view.live() == {"s1"}
 
 
-def test_a_silent_member_dies_while_others_are_heard_and_a_stall_kills_no_one() -> None:
-    """The lease counts a member's silence against what the view hears: another member's
-    announcements, or a member's own back from the bus. A stall of the view's process (every
-    announcement late, all together) moves no lease; a silent death still takes the lease."""
+def test_a_live_members_late_announcements_keep_it_live_and_nothing_else_is_late() -> None:
+    """A view handles a live member's announcements up to LATE_S late (its process starved:
+    a backlog) and keeps it live; a first announcement, or one of a member already dead in
+    this view, must be fresh."""
     clock, wall = Clock(), Clock()
     wall.t = 1_800_000_000.0
     lease = LinkTimeouts(0.0).lease_timeout_s
     view = Membership(FLEET_KEY, LinkTimeouts(0.0), clock=clock, wall=wall)
-    seq = {"c1": 0, "c2": 0}
-
-    def beat(*cids: str, late_s: float = 0.0) -> None:
-        for cid in cids:
-            seq[cid] += 1
-            assert view.on_announcement(_announce(cid, seq[cid], wall.t - late_s)) is not None
-
-    beat("c1", "c2")
-    for _ in range(int(lease / 0.25) + 1):  # c1 silent, c2 heard every heartbeat
+    assert view.on_announcement(_announce("c1", 1, wall.t)) is not None
+    for n in range(2, 12):  # a backlog: each handled 3 s after it was made
         clock.t += 0.25
         wall.t += 0.25
-        beat("c2")
-    assert view.live() == {"c2"}  # c1 dead after a lease of hearing c2
-    beat("c1")
-    assert view.live() == {"c1", "c2"}
-    clock.t += 3.0  # the view's process stalls 3 s: nothing handled ...
-    wall.t += 3.0
-    assert view.live() == {"c1", "c2"}
-    for late in (2.75, 2.5, 2.25, 2.0, 1.0, 0.0):  # ... then the backlog, 3 s late at most
-        beat("c1", "c2", late_s=late)
-    assert view.live() == {"c1", "c2"} and view.counts["stale"] == 0
-    # the first of an incarnation must be fresh (a recorded one is refused as ever)
-    assert view.on_announcement(_announce("c3", 1, wall.t - 2.0)) is None
-    assert view.counts["stale"] == 1
-    # a member counts its own announcements, back from the bus, as hearing
-    member = Membership(FLEET_KEY, LinkTimeouts(0.0), self_id="c2", self_incarnation=1,
-                        clock=clock, wall=wall)
-    assert member.on_announcement(_announce("c1", 1, wall.t)) is not None
-    for n in range(2, int(lease / 0.25) + 3):
-        clock.t += 0.25
-        wall.t += 0.25
-        assert member.on_announcement(_announce("c2", n, wall.t)) is None  # its own
-    assert member.live() == {"c2"}  # c1 dead after a lease, as before
+        assert view.on_announcement(_announce("c1", n, wall.t - 3.0)) is not None
+    assert view.live() == {"c1"} and view.counts["stale"] == 0
+    assert view.on_announcement(_announce("c1", 12, wall.t - LATE_S - 1.5)) is None  # too late
+    assert view.on_announcement(_announce("c2", 1, wall.t - 2.0)) is None  # a first one
+    assert view.counts["stale"] == 2
+    clock.t += lease + 0.01  # c1 silent: dead after the lease, as before ...
+    wall.t += lease + 0.01
+    assert view.live() == frozenset()
+    assert view.on_announcement(_announce("c1", 13, wall.t - 2.0)) is None  # ... back on a
+    assert view.on_announcement(_announce("c1", 14, wall.t)) is not None  # fresh one only
+    assert view.live() == {"c1"}
 
 
 def test_a_joining_announcement_makes_no_member_and_a_second_process_under_one_id_is_noted(

@@ -3,6 +3,7 @@ the files, their refusals, and real members and a real vehicle that run on them 
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 import time
@@ -86,7 +87,10 @@ def test_a_member_file_verifies_its_group_and_signs_for_itself_only(
      "no `seed` line"),
     (lambda t: t.replace("stmpc-member-key v1 c1", "stmpc-member-key v1 c*"), "controller id"),
     (lambda t: t.replace("member c2 ", "member c2 " + "ab" * 32 + " #"), ":3: not"),
-    (lambda t: t + "member c1 " + "ab" * 32 + "\n", "not its seed's public key"),
+    (lambda t: re.sub(r"member c1 [0-9a-f]{64}", "member c1 " + "ab" * 32, t),
+     "not its seed's public key"),
+    (lambda t: t + "member c2 " + "ab" * 32 + "\n", "a member or a vehicle twice"),
+    (lambda t: t + "vehicle a/b " + "0" * 64 + " " + "0" * 64 + "\n", "a vehicle id outside"),
 ])
 def test_a_damaged_member_file_is_refused_in_one_line(tmp_path: Path, fleet_key: bytes,
                                                       edit: Any, fragment: str) -> None:
@@ -121,6 +125,13 @@ def test_a_vehicle_file_names_its_members_and_keeps_its_first_line(
         assert downlink(cid) == derive_key(fleet_key, "auv1", "downlink", cid)
     assert downlink("c3") is None
     assert keys.named == {"c1", "c2"}
+    # a `member -` line is the first line's own key, or the file is refused
+    lines = grouped.read_text().splitlines()
+    bad = tmp_path / "bad.key"
+    generate_key(bad, key=bytes(32))
+    bad.write_text("\n".join([*lines, "member - " + "ab" * 32 + " " + "cd" * 32]) + "\n")
+    with pytest.raises(LocalProtocolError, match="not a line"):
+        load_vehicle_lease(bad, "auv1")
     assert fleet_key.hex() not in grouped.read_text()
 
 

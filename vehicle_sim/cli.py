@@ -35,6 +35,10 @@ def add_vehicle_parser(sub: Any) -> argparse.ArgumentParser:
     v.add_argument("--answer-timeout-s", type=positive_float, default=2.0,
                    help="wall seconds to wait for an asked-for trajectory before asking again "
                         "(at least 1.5 round trips of the link)")
+    v.add_argument("--lease-timeout", type=positive_float, default=None, metavar="S",
+                   help="under fleet leases (its key file names members, or the fleet key): a "
+                        "member is dead S s after its last announcement (default: 1 s + half "
+                        "--link-rtt-ms); give every node of the fleet the same")
     from stmpc.vehicle_sim.autopilot_link import DEFAULT_URL, autopilot_url
 
     ap = v.add_argument_group("autopilot (the vehicle as a companion computer: docs/autopilot.md)")
@@ -111,5 +115,6 @@ def vehicle_main(a: argparse.Namespace) -> int:
                           answer_timeout_s=a.answer_timeout_s,
                           link=link, time_scale=a.time_scale,
                           adapt_lead=a.lead_ms is None, autopilot=autopilot,
-                          link_rtt_s=(a.link_rtt_ms or 0.0) / 1000)
+                          link_rtt_s=(a.link_rtt_ms or 0.0) / 1000,
+                          lease_s=a.lease_timeout)
     return main_vehicle(scenario, options_from_args(a), Keys(a.vehicle_id), opts, stop)

@@ -222,7 +222,7 @@ def _lease(session: Any, runner: VehicleRunner, opts: VehicleOptions, keys: Keys
 
     downlink, member_keys = held
     runner.use_lease(downlink)
-    timeouts = LinkTimeouts(opts.link_rtt_s)
+    timeouts = LinkTimeouts(opts.link_rtt_s, opts.lease_s)
     view = Membership(member_keys, timeouts)
     print(timeouts.describe(f"vehicle {keys.vehicle_id}"), file=sys.stderr, flush=True)
     subscribe_members(session, view, lambda: inbox.put(("members", None)))

@@ -111,6 +111,7 @@ class VehicleOptions:
     # (0: never; see the module docstring)
     autopilot: Any = None  # vehicle_sim.autopilot.AutopilotOptions: command one over MAVLink
     link_rtt_s: float = 0.0  # the link's round trip: the fleet members' lease timeout
+    lease_s: float | None = None  # ... or that timeout, configured
 
 
 @dataclass
