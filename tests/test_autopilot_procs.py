@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from stmpc.demo import DemoConfig, DemoFailed, run_demo, spawn_node
+from stmpc.model.scenario import load_scenario
 from tests.procs import Nodes, wait_in_stderr
 from tests.test_bridges import Receiver, _lines, _udp_port, _wait_line
 from tests.thirdparty import mavproxy, mavproxy_env
@@ -101,13 +102,18 @@ def test_mavproxy_sees_the_vehicle_throughout(mission: dict[str, Any]) -> None:
     # relayed over UDP through MAVProxy: at least one position per sample reaches the GCS
     # (the stand-in streams one per substep; a loaded machine may drop some datagrams)
     assert len(lp) > s["samples"]
-    # the navigation reaches where the vehicle reported its final state; what the GCS hears
-    # after that is the stand-in's free run once the companion went quiet (its plant drifts
-    # in the scenario's disturbance until the demo stops it; the likely cause, not reproduced,
-    # of a loaded run whose last relayed position was 0.13 m on), never more positions than it
-    # stepped
-    end = [i for i, m in enumerate(lp) if np.allclose([m.x, m.y], s["final_state"][:2], atol=1e-6)]
-    assert end
+    # the navigation reaches where the vehicle reported its final state: to within one
+    # substep's travel at the speed limit, since the datagram of the final position itself may
+    # be one a loaded machine drops (a loaded run relayed none within 1e-6 m); what the GCS
+    # hears after that is the stand-in's free run once the companion went quiet (its plant
+    # drifts in the scenario's disturbance until the demo stops it; the likely cause, not
+    # reproduced, of a loaded run whose last relayed position was 0.13 m on), never more
+    # positions than it stepped
+    seed = load_scenario("seed")
+    step_m = seed.limits.input_norm_max * seed.dt / seed.disturbance.substeps
+    final = np.asarray(s["final_state"][:2])
+    end = [i for i, m in enumerate(lp) if np.hypot(m.x - final[0], m.y - final[1]) <= step_m]
+    assert end, min(np.hypot(m.x - final[0], m.y - final[1]) for m in lp)
     moved = [m for m in lp[end[-1] + 1:]
              if not np.allclose([m.x, m.y], [lp[end[-1]].x, lp[end[-1]].y], atol=1e-6)]
     assert len(moved) <= s["autopilot"]["stand_in"]["free_run_steps"]
