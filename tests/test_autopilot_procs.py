@@ -98,7 +98,10 @@ def test_mavproxy_sees_the_vehicle_throughout(mission: dict[str, Any]) -> None:
                       and m.autopilot == mavutil.mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA for m in hb)
     first = next(i for i, m in enumerate(hb) if m.base_mode & ARMED)
     assert all(m.base_mode & ARMED and m.custom_mode == GUIDED for m in hb[first:])
-    lp = [m for m in via.of("LOCAL_POSITION_NED") if m.get_srcSystem() == 1]
+    # in the stand-in's time order (time_boot_ms): a datagram that comes late is where it
+    # was sent, not where it arrived
+    lp = sorted((m for m in via.of("LOCAL_POSITION_NED") if m.get_srcSystem() == 1),
+                key=lambda m: m.time_boot_ms)
     # relayed over UDP through MAVProxy: at least one position per sample reaches the GCS
     # (the stand-in streams one per substep; a loaded machine may drop some datagrams)
     assert len(lp) > s["samples"]
@@ -116,7 +119,10 @@ def test_mavproxy_sees_the_vehicle_throughout(mission: dict[str, Any]) -> None:
     assert end, min(np.hypot(m.x - final[0], m.y - final[1]) for m in lp)
     moved = [m for m in lp[end[-1] + 1:]
              if not np.allclose([m.x, m.y], [lp[end[-1]].x, lp[end[-1]].y], atol=1e-6)]
-    assert len(moved) <= s["autopilot"]["stand_in"]["free_run_steps"]
+    assert len(moved) <= s["autopilot"]["stand_in"]["free_run_steps"], (
+        lp[end[-1]].time_boot_ms, [(m.time_boot_ms, float(np.hypot(m.x - final[0],
+                                                                   m.y - final[1])))
+                                   for m in moved])
     assert all(m.time_boot_ms > lp[end[-1]].time_boot_ms for m in moved)
     companion = [m for m in via.of("HEARTBEAT", 191) if m.get_srcSystem() == 255]
     assert companion and companion[0].type == mavutil.mavlink.MAV_TYPE_ONBOARD_CONTROLLER
