@@ -155,56 +155,44 @@ def link_preset(text: str) -> str:
     return text
 
 
-def fleet_key_file(text: str) -> str:
-    """``type=`` for a --key that must be the fleet key (a regular file of 32 bytes that only
-    its owner can read). A FIFO or a device is refused, never waited on."""
-    from stmpc.protocol import load_key
+def _key_path(text: str, load: Any) -> str:
+    """``text`` once ``load(text)`` has read it as a key file; a symbolic link (it can be
+    re-pointed under us, and hides where it goes) or what ``load`` refuses is a usage error."""
     from stmpc.protocol.errors import LocalProtocolError
-
-    if os.path.islink(text):  # a link can be re-pointed under us, and hides where it goes
-        raise argparse.ArgumentTypeError(
-            f"{text}: is a symbolic link (to {os.path.realpath(text)}); give the key file "
-            "itself")
-    try:
-        load_key(text)
-    except LocalProtocolError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
-    return text
-
-
-def key_file(text: str) -> str:
-    """``type=`` for a controller's --key: the path, once it has loaded as the fleet key (a
-    regular file of 32 bytes that only its owner can read) or as a member's key file
-    (protocol.keyring). A FIFO or a device is refused, never waited on."""
-    from stmpc.protocol.errors import LocalProtocolError
-    from stmpc.protocol.keyring import load_controller_keyring
-
-    if os.path.islink(text):  # a link can be re-pointed under us, and hides where it goes
-        raise argparse.ArgumentTypeError(
-            f"{text}: is a symbolic link (to {os.path.realpath(text)}); give the key file "
-            "itself")
-    try:
-        load_controller_keyring(text, None)
-    except LocalProtocolError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
-    return text
-
-
-def vehicle_key_file(text: str) -> str:
-    """``type=`` for the vehicle's --key: a vehicle's own key file or a fleet key file
-    (protocol.keys.read_key_file); a symbolic link is refused as for --key."""
-    from stmpc.protocol.errors import LocalProtocolError
-    from stmpc.protocol.keys import read_key_file
 
     if os.path.islink(text):
         raise argparse.ArgumentTypeError(
             f"{text}: is a symbolic link (to {os.path.realpath(text)}); give the key file "
             "itself")
     try:
-        read_key_file(text)
+        load(text)
     except LocalProtocolError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
     return text
+
+
+def fleet_key_file(text: str) -> str:
+    """``type=`` for a --key that must be the fleet key (a regular file of 32 bytes that only
+    its owner can read). A FIFO or a device is refused, never waited on."""
+    from stmpc.protocol import load_key
+
+    return _key_path(text, load_key)
+
+
+def key_file(text: str) -> str:
+    """``type=`` for a controller's --key: the fleet key or a member's key file
+    (protocol.keyring)."""
+    from stmpc.protocol.keyring import load_controller_keyring
+
+    return _key_path(text, lambda t: load_controller_keyring(t, None))
+
+
+def vehicle_key_file(text: str) -> str:
+    """``type=`` for the vehicle's --key: a vehicle's own key file or a fleet key file
+    (protocol.keys.read_key_file)."""
+    from stmpc.protocol.keys import read_key_file
+
+    return _key_path(text, read_key_file)
 
 
 def verify_key_file(text: str) -> str:
