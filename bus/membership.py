@@ -74,11 +74,12 @@ def _cid_of(key: Any) -> str:
 
 
 class _Member:
-    __slots__ = ("arrived", "incarnation", "seq", "standby", "token_gone")
+    __slots__ = ("arrived", "heard", "incarnation", "seq", "standby", "token_gone")
 
     def __init__(self) -> None:
         self.standby = False
         self.arrived = -1e18
+        self.heard: float | None = None  # its last announcement's arrival (a token's end kept)
         self.incarnation = -1
         self.seq = -1
         self.token_gone = False
@@ -157,7 +158,7 @@ class Membership:
                 return None
             if m.token_gone:
                 return None  # its token went: a token seen again comes first
-            m.incarnation, m.seq, m.arrived = a.incarnation, a.seq, now
+            m.incarnation, m.seq, m.arrived, m.heard = a.incarnation, a.seq, now, now
             m.standby = a.standby
             self.counts["accepted"] += 1
         return a
@@ -172,6 +173,13 @@ class Membership:
             m.token_gone = not alive
             if not alive:
                 m.arrived = -1e18  # dead at once
+
+    def last_heard(self, cid: str) -> float | None:
+        """When (this view's clock) the last announcement of ``cid`` that it accepted
+        arrived, live or dead now; None: never."""
+        with self._lock:
+            m = self._members.get(cid)
+            return None if m is None else m.heard
 
     def _is_live(self, m: _Member, now: float) -> bool:
         return not m.token_gone and now - m.arrived <= self.timeouts.lease_timeout_s

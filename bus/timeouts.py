@@ -10,20 +10,28 @@ profile's round trip). Each node says the values it uses in one line on stderr.
 - whois (admission): one query and its answer, one round trip; 1.5 s + 2 round trips.
 - lease (fleet membership, bus.membership): a member is live while its signed announcements
   keep arriving; it is dead ``LEASE_BASE_S`` (1 s: four announcements missed, they go every
-  ``HEARTBEAT_S``) after the last one arrived, plus half a round trip (the announcement's
-  one-way trip; a delay that varies within it is jitter, not death).
+  ``HEARTBEAT_S``) after the last one ARRIVED. Timed from arrival, a link's delay does not
+  enter it, only the delay's variation: up to 0.75 s (the lease less one heartbeat) is
+  jitter, not death; a link whose delay varies more sets ``--lease-timeout``. (It was
+  1 s + rtt / 2, which allowed for a variation as large as the whole one-way delay and
+  lengthened every silent failover by it.)
+- failover (docs/fleet.md, "Failover, the bound"): the new holder answers the request it
+  heard last from the vehicle as soon as its own view moves the lease, and the vehicle takes
+  the holder's answer to a request of an earlier epoch when no plan has come since
+  (vehicle_sim.lease); so the vehicle's own ask on the change is not on the path.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-__all__ = ["HEARTBEAT_S", "LEASE_BASE_S", "LinkTimeouts"]
+__all__ = ["CHECK_S", "HEARTBEAT_S", "LEASE_BASE_S", "SERVE_S", "LinkTimeouts"]
 
 HEARTBEAT_S = 0.25  # a member announces itself this often
-LEASE_BASE_S = 1.0  # ... and is dead this long after its last announcement (plus rtt / 2)
+LEASE_BASE_S = 1.0  # ... and is dead this long after its last announcement arrived
 SERVE_S = 0.3  # a new holder's first answer: its Controller built and a cold solve (measured
 # 0.03-0.1 s on these cores), with room
+CHECK_S = 0.2  # a fleet controller re-reads its view of the members at least this often
 OPEN_BASE_MS = 2000
 WHOIS_BASE_S = 1.5
 
@@ -43,14 +51,23 @@ class LinkTimeouts:
 
     @property
     def lease_timeout_s(self) -> float:
-        return self.lease_s if self.lease_s else LEASE_BASE_S + self.rtt_s / 2
+        return self.lease_s if self.lease_s else LEASE_BASE_S
 
     @property
     def failover_bound_s(self) -> float:
-        """The longest a vehicle that asks goes unanswered when its holder dies (docs/fleet.md,
-        "Failover"): the lease runs out (after the last announcement's one-way trip), then the
-        vehicle's request and its answer cross the link, then the new holder serves it."""
-        return self.lease_timeout_s + self.rtt_s / 2 + self.rtt_s + SERVE_S
+        """The longest a vehicle that asks goes unanswered when its holder dies silently (a
+        frozen host, a cut with no reset; docs/fleet.md, "Failover"): the new holder's view
+        runs the lease out after the dead member's last announcement reached it (one way
+        between members), re-reads its view, serves the request it heard last, and the answer
+        crosses to the vehicle (one way): lease + check + serve + d_members + d_vehicle, with
+        the two one-way delays together at most a round trip of the link. A killed member
+        (its token dropped by the router) skips the lease: :attr:`failover_killed_s`."""
+        return self.lease_timeout_s + self.failover_killed_s
+
+    @property
+    def failover_killed_s(self) -> float:
+        """... when the router drops the dead member's token: check + serve + one rtt."""
+        return CHECK_S + SERVE_S + self.rtt_s
 
     @property
     def announce_age_s(self) -> float:

@@ -71,7 +71,7 @@ from typing import Any
 from stmpc.bus.args import CliError
 from stmpc.bus.identity import sweep_whois, validate_vehicle_id, verify_signed, verify_whois
 from stmpc.bus.membership import Announcer, Membership, new_incarnation, subscribe_members
-from stmpc.bus.timeouts import LinkTimeouts
+from stmpc.bus.timeouts import CHECK_S, SERVE_S, LinkTimeouts
 from stmpc.bus.transport import CONTROLLER_SYSID, TransportOptions, quiet_session, zenoh_config
 from stmpc.controller.controller import Controller
 from stmpc.controller.ocp import Ocp
@@ -175,6 +175,7 @@ class FleetReport:
     controller_id: str = ""
     stopped_duplicate: str = ""  # why this member stepped aside (its id in use), or ""
     not_held_states: int = 0  # states of vehicles another member holds (not answered)
+    taken_over_requests: int = 0  # of them, the last one of a vehicle taken over, answered
     held_at_end: int = 0  # vehicles this member held at the end
     members: list[list[Any]] = field(default_factory=list)  # [s, live members] per change
     membership: dict[str, int] = field(default_factory=dict)  # announcements counted
@@ -751,6 +752,7 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
                 if s.pending is not None:
                     s.pending = None
                     npending[0] -= 1
+            heard.pop(s.id, None)
             if s.token is not None:
                 s.token.undeclare()
             s.pub.undeclare()
@@ -782,9 +784,35 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
                 h = held_cache[vid] = announcer is not None and assign(vid, live) == cid
             return h
 
+        def taken_over(before: frozenset[str], after: frozenset[str]) -> list[str]:
+            """The vehicles whose lease this member takes over because their holder left the
+            view (not a join's share), with a state heard from them while another held them:
+            the new holder answers the last request it heard at once (vehicle_sim.lease takes
+            the answer to an earlier epoch's request that nobody answered), so the failover
+            does not wait for the vehicle's own ask (bus.timeouts: failover_bound_s). Only a
+            state that may be unanswered: one that came after the old holder's last
+            announcement less SERVE_S (it answered what came before, alive), and not older
+            than a lease and a round trip."""
+            if announcer is None or view is None:
+                return []
+            oldest = time.monotonic() - timeouts.lease_timeout_s - timeouts.rtt_s - CHECK_S
+            took = []
+            for v, (_f, arrival, _m) in heard.items():
+                prev = assign(v, before)
+                if (prev is None or arrival < oldest or prev == cid or prev in after
+                        or assign(v, after) != cid):
+                    continue  # (no holder before: this member's first view, not a failover)
+                last = view.last_heard(prev)
+                if last is None or arrival >= last - SERVE_S:
+                    took.append(v)
+            return took
+
         hello = {"tokens": HELLO_RATE, "at": time.monotonic()}
 
         early: dict[str, tuple[bytes, float]] = {}  # a state that proved its vehicle
+        # per vehicle another member holds: the last state heard from it (frame, arrival,
+        # the message if it was decoded), answered if this member takes over (failover)
+        heard: dict[str, tuple[bytes, float, Any]] = {}
         proofs: dict[str, list[bytes]] = {}  # the statuses that proved it, and came since
 
         def prove_by_frame(vid: str, frame: bytes, arrival: float = 0.0) -> None:
@@ -823,7 +851,7 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
         was_connected = True
         while True:
             try:
-                kind, vid, value, arrival = events.get(timeout=0.02 if admitting else 0.2)
+                kind, vid, value, arrival = events.get(timeout=0.02 if admitting else CHECK_S)
             except queue.Empty:
                 kind = "tick"
             now = time.monotonic()
@@ -849,28 +877,40 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
             elif kind == "members":
                 pass  # re-read below
 
-            elif kind in ("state", "status"):
+            elif kind in ("state", "status", "heard"):
                 s = served.get(vid)
                 if s is None:
-                    prove_by_frame(vid, value, arrival if kind == "state" else 0.0)
+                    if kind != "heard":
+                        prove_by_frame(vid, value, arrival if kind == "state" else 0.0)
                     continue  # not (yet) admitted: its token comes first
                 mine = holds(vid)
+                msg, late_ok = None, True
+                if kind == "heard":  # a state heard while another member held it: now ours
+                    value, msg = value
+                    kind, late_ok = "state", False
+                    if not mine:
+                        continue
                 if kind == "state" and not mine and s.present:
                     # another member's to answer, and it is known to be there: not verified
                     # (K members would each spend a verify on every state of the fleet)
                     report.not_held_states += 1
+                    heard[vid] = (value, arrival, None)
                     continue
-                try:
-                    with s.lock:
-                        msg = s.codec.decode(value)
-                except ProtocolError:
-                    continue
+                if msg is None:
+                    try:
+                        with s.lock:
+                            msg = s.codec.decode(value)
+                    except ProtocolError:
+                        continue
                 if kind == "state" and not mine:
                     # a verified state says it is there better than a token (a session back
                     # from an outage gets no history of the tokens it lost)
                     s.present = True
                     report.not_held_states += 1
+                    heard[vid] = (value, arrival, msg)
                     continue  # another member's to answer
+                if kind == "state":
+                    heard.pop(vid, None)
                 # a state by its holder only; a status by every member that verified it (before
                 # the first view of the members none holds it, and a verifier wants each)
                 if attester is not None and (mine or kind == "status"):  # (carried: attest)
@@ -899,7 +939,9 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
                             s.figures.runs += 1
                         lead = opts.lead_ms if opts.lead_ms is not None else msg.lead_ms
                         ask = (msg.run_id, msg.request_id)
-                        if msg.request_id and (ask == s.serving or ask in s.answered or (
+                        if not late_ok and deadline(msg, arrival, lead) <= now:
+                            pass  # taken over too late to start its plan in time: not asked
+                        elif msg.request_id and (ask == s.serving or ask in s.answered or (
                                 s.pending is not None and ask == (s.pending[0].run_id,
                                                                   s.pending[0].request_id))):
                             s.figures.repeats += 1  # a copy (retries go out twice)
@@ -944,8 +986,13 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
                     live = frozenset()  # (re-read now)
                 now_live = view.live(now) if announcer is not None else frozenset()
                 if now_live != live:
+                    took = taken_over(live, now_live)
                     live = now_live
                     held_cache.clear()
+                    for v in took:  # answered at once, before the vehicle's own ask comes
+                        value, arrival, msg = heard.pop(v)
+                        report.taken_over_requests += 1
+                        events.put(("heard", v, (value, msg), arrival))
                     report.members.append([round(now - t_start, 3), sorted(live)])
                     print(f"fleet: members {sorted(live)}", file=sys.stderr, flush=True)
             if (unverified or sweep["first"]) and not sweep["open"] and now >= sweep["due"] \

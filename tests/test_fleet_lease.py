@@ -8,6 +8,7 @@ fleet controllers, fleet-sim) on loopback, waiting on the processes' own output.
 
 from __future__ import annotations
 
+import signal
 import subprocess
 import time
 from dataclasses import replace
@@ -180,9 +181,14 @@ def test_a_joining_announcement_makes_no_member_and_a_second_process_under_one_i
 def test_the_lease_timeout_grows_with_the_link() -> None:
     slow = LinkTimeouts(4.0)  # 2 s each way
     assert slow.open_timeout_ms >= 2 * 4000 + 2000  # two round trips to open, with room
-    assert slow.whois_s > 4.0 and slow.lease_timeout_s >= 2.0 + 1.0
+    assert slow.whois_s > 4.0
+    # timed from arrival, the lease does not grow with the delay (only its variation would)
+    assert slow.lease_timeout_s == LinkTimeouts(0.0).lease_timeout_s == 1.0
     assert LinkTimeouts(4.0, lease_s=9.0).lease_timeout_s == 9.0
-    assert "lease 3.00 s (derived)" in slow.describe("x")
+    assert "lease 1.00 s (derived)" in slow.describe("x")
+    # the target: 2 s plus one round trip, silent or killed
+    assert slow.failover_killed_s < slow.failover_bound_s <= 2.0 + 4.0
+    assert LinkTimeouts(0.0).failover_bound_s <= 2.0
 
 
 # -- the vehicle's fence (a real VehicleRunner, lockstep, signed) -----------------------------
@@ -229,16 +235,46 @@ def test_the_vehicle_takes_plans_from_its_holder_only_and_of_this_epoch(seed_sce
     retry = sent[-1]
     assert retry.request_id != asked.request_id
     r.frame(_plan(r, seed_scenario, asked, "c1"))  # the old holder: refused
-    r.frame(_plan(r, seed_scenario, asked, "c2"))  # the new one, for a request of epoch 1
+    # the new one, for the request of epoch 1 that c1 answered: refused
+    r.frame(_plan(r, seed_scenario, start, "c2"))
     assert r.lease.refused() == {"not_holder": 2, "old_epoch": 1} and r.codec.refused == {}
     assert r.vehicle.accepted == 1
-    # the new holder's plan for this epoch's request, in the sample whose plan came from c1
+    # the new holder's plans, for epoch 1's unanswered request and for this epoch's, in the
+    # sample whose plan came from c1: refused (hand-over), each
     assert r.vehicle.k == 0
+    r.frame(_plan(r, seed_scenario, asked, "c2"))
     r.frame(_plan(r, seed_scenario, retry, "c2"))
-    assert r.lease.refused()["handover"] == 1 and r.vehicle.accepted == 1
+    assert r.lease.refused()["handover"] == 2 and r.vehicle.accepted == 1
     fig = r.finish().lease
     assert fig is not None and fig["double_control"] == 0 and fig["epoch"] == 2
     assert fig["accepted_by"] == {"c1": 1}
+
+
+def test_the_new_holder_answers_a_request_nobody_answered_of_the_earlier_epoch(
+        seed_scenario) -> None:
+    """A silent failover: c1 never answers the first request; the vehicle's view moves the
+    lease to c2, whose answer to that request (heard before the change: it answers it as
+    soon as its own view moves the lease) is taken, a round trip before an answer to the
+    vehicle's own ask at the change could come. Once a plan came, that request is answered:
+    another of its epoch is refused."""
+    r, sent = _leased_runner(seed_scenario)
+    members = frozenset({"c1", "c2"})
+    r.set_holder("c1", members)
+    r.start(0.0)
+    start = sent[-1]
+    assert isinstance(start, VehicleState)
+    r.set_holder("c2", members.difference({"c1"}))  # c1 is silent: its lease ran out
+    assert r.lease is not None and r.lease.epoch == 2
+    # c1 wakes and answers: no longer a live member, its key verifies nothing here
+    r.frame(_plan(r, seed_scenario, start, "c1"))
+    assert r.lease.refused() == {"bad_signature": 1} and r.vehicle.accepted == 0
+    r.frame(_plan(r, seed_scenario, start, "c2"))  # epoch 1's request, unanswered: taken
+    assert r.vehicle.accepted == 1 and r.lease.refused() == {"bad_signature": 1}
+    r.frame(_plan(r, seed_scenario, start, "c2"))  # answered now: another answer is refused
+    assert r.lease.refused() == {"bad_signature": 1, "old_epoch": 1}
+    assert r.vehicle.accepted == 1
+    fig = r.finish().lease
+    assert fig is not None and fig["accepted_by"] == {"c2": 1} and fig["double_control"] == 0
 
 
 # -- real processes: failover, start together, keyless tokens --------------------------------
@@ -261,7 +297,12 @@ def _sim(fleet: Fleet, n: int) -> Any:
                      "--launch-window", "1")
 
 
-def test_sigkill_one_controller_the_other_takes_its_vehicles_no_double_control(fleet) -> None:
+@pytest.mark.parametrize("death", [signal.SIGKILL, signal.SIGSTOP], ids=["killed", "frozen"])
+def test_one_controller_dies_the_other_takes_its_vehicles_no_double_control(
+        fleet, death: signal.Signals) -> None:
+    """Killed: the router drops its token at once. Frozen (SIGSTOP, a silent death): its
+    session and token stay, it only stops announcing, and the other's view runs its lease
+    out; the new holder answers the last request it heard from each vehicle taken over."""
     n = 4
     ids = [f"auv{i}" for i in range(1, n + 1)]
     share = [v for v in ids if assign(v, ["c1", "c2"]) == "c1"]
@@ -273,10 +314,12 @@ def test_sigkill_one_controller_the_other_takes_its_vehicles_no_double_control(f
         wait_in_stderr(c, "announced", 60)
     sim = _sim(fleet, n)
     wait_in_stderr(c1, "under way", 90)  # c1 has sent a vehicle its second plan
-    c1.proc.kill()  # SIGKILL
+    c1.proc.send_signal(death)
     killed_at = time.time()
     out = fleet.result(sim, 180)
     fleet.result(c2, 60)
+    if death == signal.SIGSTOP:
+        c1.proc.kill()
     assert out["totals"]["in_terminal_set"] == n
     assert out["totals"]["double_control"] == 0
     for v in share:  # every vehicle of c1's went to c2 after the kill, and c2 drove it
@@ -437,13 +480,34 @@ def test_two_seconds_each_way_the_fleet_converges(fleet) -> None:
     assert out["totals"]["in_terminal_set"] == n
     assert out["totals"]["ended_in_failsafe"] == 0
     assert c["totals"]["ended"] == n
-    assert "session open 14000 ms" in ctrl.stderr() and "lease 3.00 s" in ctrl.stderr()
+    assert "session open 14000 ms" in ctrl.stderr() and "lease 1.00 s" in ctrl.stderr()
+
+
+@pytest.mark.slow
+def test_a_silent_death_at_two_seconds_each_way_fails_over_within_the_bound() -> None:
+    """The vehicles behind a relay that delays every byte 2 s each way, two members beside
+    the router; the first is frozen (SIGSTOP) mid-run. Its vehicles are served again within
+    bus.timeouts' silent bound for a 4 s round trip (5.5 s; 9.3 s before the new holder
+    answered the request it heard), on the reserve, with no dry sample."""
+    from stmpc.bench.fleet import run_fleet_once
+
+    r = run_fleet_once(4, controllers=2, freeze_at_s=20.0, link_delay_ms=2000, lead_ms=4400)
+    row = r["row"]
+    f = row["failover_silent"]
+    assert row["in_terminal_set"] == 4 and row["double_control"] == 0, row
+    assert f["reassigned"] >= 1 and f["gaps_measured"] >= 1, row
+    assert f["max_gap_s"] <= LinkTimeouts(4.0).failover_bound_s, row
+    assert f["dry_samples"] == 0, row
 
 
 @pytest.mark.parametrize("args", [["controller", "--fleet", "--controller-id", "a:b"],
                                   ["bench", "fleet", "--vehicles", "4", "--partition", "5:3"],
                                   ["bench", "fleet", "--vehicles", "4",
-                                   "--kill-controller-at", "15"]])
+                                   "--kill-controller-at", "15"],
+                                  ["bench", "fleet", "--vehicles", "4", "--controllers", "2",
+                                   "--kill-controller-at", "15", "--freeze-controller-at", "9"],
+                                  ["bench", "fleet", "--vehicles", "4", "--controllers", "2",
+                                   "--link-delay-ms", "20000"]])
 def test_bad_fleet_flags_are_one_line_and_exit_2(args: list[str]) -> None:
     from tests.test_fleet import _stmpc
 

@@ -216,6 +216,8 @@ def test_members_and_a_vehicle_on_their_own_files_fail_over_without_double_contr
     assert report["in_terminal_set"], report
     lease = report["lease"]
     assert lease["holder"] == other and lease["double_control"] == 0, lease
-    assert lease["accepted_by"].get(holder, 0) >= 2, lease
+    # (>= 1, not 2: the second plan is on its way when the holder is killed, and the vehicle
+    # may hear the router drop the holder's token before it; then that plan is refused)
+    assert lease["accepted_by"].get(holder, 0) >= 1, lease
     assert lease["accepted_by"].get(other, 0) >= 1, lease
     assert any(h[0] >= killed_at - 0.5 and h[1] == other for h in lease["history"]), lease

@@ -9,8 +9,11 @@ here. Rules:
   *epoch* (1, 2, ...).
 - A plan is accepted only if it is signed with the holder's downlink key
   (``derive_key(fleet, vehicle, "downlink", holder)``) and answers a request this vehicle sent
-  in the current epoch. A plan signed by another member is refused ``not_holder``; one that
-  answers a request of an earlier epoch ``old_epoch``. Refused frames move nothing (Codec).
+  in the current epoch, or one of an earlier epoch sent after the last plan it accepted (a
+  request nobody has answered: the new holder answers the request it heard last as soon as
+  it takes over, which saves the vehicle's own ask a round trip). A plan signed by another
+  member is refused ``not_holder``; one that answers any other request of an earlier epoch
+  ``old_epoch``. Refused frames move nothing (Codec).
 - Hand-over: no sample holds accepted plans from two controllers. A plan from the new holder
   that would be accepted in the same sample as one from the previous holder is refused
   (``handover``); the vehicle asks again in the next sample.
@@ -44,7 +47,9 @@ class Lease:
         self.epoch = 0
         self.members: frozenset[str] = frozenset()
         self.changes = 0
-        self._epoch_of: dict[int, int] = {}  # request_id -> the epoch it was sent in
+        self._epoch_of: dict[int, tuple[int, int]] = {}  # request_id -> (epoch, order) sent
+        self._order = 0  # requests sent so far
+        self._order_accepted = 0  # ... when the last plan was accepted
         self._last: tuple[int, str] | None = None  # (sample, signer) of the last accepted plan
         self.accepted_by: dict[str, int] = {}
         self.log: list[tuple[int, str]] = []  # (sample, signer) of every accepted plan
@@ -81,7 +86,8 @@ class Lease:
         if len(self._epoch_of) > 2048:
             for rid in list(self._epoch_of)[:512]:
                 del self._epoch_of[rid]
-        self._epoch_of[request_id] = self.epoch
+        self._order += 1
+        self._epoch_of[request_id] = (self.epoch, self._order)
 
     def signer(self, frame: bytes) -> str | None:
         """The controller whose downlink key signed ``frame``: the holder if it verifies with
@@ -99,8 +105,9 @@ class Lease:
         """Why a verified plan from ``signer`` is not accepted now (None: it is)."""
         if signer != self.holder:
             return "not_holder"
-        if self._epoch_of.get(request_id) != self.epoch:
-            return "old_epoch"
+        epoch, order = self._epoch_of.get(request_id, (None, 0))
+        if epoch != self.epoch and (epoch is None or order <= self._order_accepted):
+            return "old_epoch"  # (an earlier epoch's request still unanswered is taken)
         if self._last is not None and self._last[0] == sample and self._last[1] != signer:
             return "handover"
         return None
@@ -110,6 +117,7 @@ class Lease:
             self.history[-1][2] = round(time.time(), 3)
             self.history[-1][3] = None if wanted_since is None else round(wanted_since, 3)
         self._last = (sample, signer)
+        self._order_accepted = self._order
         self.log.append((sample, signer))
         self.accepted_by[signer] = self.accepted_by.get(signer, 0) + 1
 

@@ -113,16 +113,26 @@ def _fleet(a: argparse.Namespace) -> int:
                 ctrls = []
             if not ctrls or min(ctrls) < 1 or max(ctrls) > 16:
                 raise CliError(f"--controllers {a.controllers!r}: a comma list of 1..16")
-            if (a.kill_controller_at is not None or a.partition) and min(ctrls) < 2 \
+            if (a.kill_controller_at is not None or a.partition
+                    or a.freeze_controller_at is not None) and min(ctrls) < 2 \
                     and not a.standby:
-                raise CliError("--kill-controller-at/--partition: a second controller "
-                               "(--controllers 2, or --standby) must be there to take over")
+                raise CliError("--kill-controller-at/--freeze-controller-at/--partition: a "
+                               "second controller (--controllers 2, or --standby) must be "
+                               "there to take over")
+            if a.link_delay_ms > 10_000:
+                raise CliError(f"--link-delay-ms {a.link_delay_ms}: at most 10000 (10 s each "
+                               "way)")
+            if a.kill_controller_at is not None and a.freeze_controller_at is not None:
+                raise CliError("--kill-controller-at and --freeze-controller-at: one "
+                               "controller's death a run, not two")
             out = run_fleet_bench(sizes, a.time_scale, a.lead_ms, progress=say,
                                   launch_window_s=a.launch_window, processes=not a.threads,
                                   policy=a.policy, controllers=ctrls, standby=a.standby,
                                   start_together=a.start_together,
                                   kill_at_s=a.kill_controller_at, partition=a.partition,
-                                  fake_tokens=a.fake_tokens)
+                                  fake_tokens=a.fake_tokens,
+                                  freeze_at_s=a.freeze_controller_at,
+                                  link_delay_ms=a.link_delay_ms)
     return _emit(out, a.json)
 
 
@@ -269,6 +279,13 @@ def add_bench_parser(sub: Any) -> None:
     p.add_argument("--kill-controller-at", type=positive_float, default=None, metavar="T",
                    help="SIGKILL the first controller T simulated seconds after the vehicles "
                         "start; adds a failover object")
+    p.add_argument("--freeze-controller-at", type=positive_float, default=None, metavar="T",
+                   help="SIGSTOP the first controller T simulated seconds after the vehicles "
+                        "start (a silent death: its token stays); adds a failover_silent "
+                        "object")
+    p.add_argument("--link-delay-ms", type=nonneg_int, default=0, metavar="MS",
+                   help="the vehicles reach the router through a relay that delays every "
+                        "byte MS each way; every node derives its timeouts from it")
     p.add_argument("--partition", type=span, default=None, metavar="A:B",
                    help="cut the first controller off its router from A to B simulated "
                         "seconds (a TCP relay that drops its connections)")

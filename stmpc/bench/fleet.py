@@ -124,9 +124,15 @@ def run_fleet_once(work: Path, vehicles: int, time_scale: float = 1.0, lead_ms: 
                    standby: bool = False, start_together: bool = False,
                    kill_at_s: float | None = None,
                    partition: tuple[float, float] | None = None,
-                   fake_tokens: int = 0) -> dict[str, Any]:
+                   fake_tokens: int = 0, freeze_at_s: float | None = None,
+                   link_delay_ms: int = 0) -> dict[str, Any]:
     """One run; returns the processes' reports (``sim``, ``controllers``) and the figures.
-    Times (``kill_at_s``, ``partition``) are simulated seconds after fleet-sim started."""
+    Times (``kill_at_s``, ``freeze_at_s``, ``partition``) are simulated seconds after
+    fleet-sim started. ``freeze_at_s``: SIGSTOP the first controller then (a silent death:
+    its session stays open, so the router keeps its token; it announces nothing).
+    ``link_delay_ms``: fleet-sim reaches the router through a relay that delays every byte
+    that long each way (the vehicles behind a slow link, the members on shore beside the
+    router), and every node is told the round trip (``--link-rtt-ms``)."""
     from stmpc.bench.cut import CutRelay
 
     key = work / "fleet.key"
@@ -141,6 +147,9 @@ def run_fleet_once(work: Path, vehicles: int, time_scale: float = 1.0, lead_ms: 
     kill_unix: float | None = None
     cut_unix: tuple[float, float] | None = None
     killed_cpu = killed_rss = 0.0
+    frozen_unix: float | None = None
+    slow: CutRelay | None = None
+    rtt = ["--link-rtt-ms", str(2 * link_delay_ms)] if link_delay_ms else []
     try:
         router = spawn_node("router", ["router", "--listen", endpoint], work, children)
         assert router.proc.stdout is not None
@@ -156,6 +165,8 @@ def run_fleet_once(work: Path, vehicles: int, time_scale: float = 1.0, lead_ms: 
                                if int((i + 1) * depart[0]) > int(i * depart[0])))
         if partition is not None:
             relay = CutRelay(port)  # the first controller reaches the router through it
+        if link_delay_ms:
+            slow = CutRelay(port, delay_s=link_delay_ms / 1000)  # fleet-sim's way in
         ctrls: dict[str, Child] = {}
         # Rule: each member holds its own key file, not the fleet key (protocol.keyring):
         # the fleet-sim, which plays every vehicle, and this issuer hold the fleet key
@@ -175,7 +186,7 @@ def run_fleet_once(work: Path, vehicles: int, time_scale: float = 1.0, lead_ms: 
                 *(["--standby"] if standby and n == len(ids) - 1 else []),
                 *([] if not os.environ.get("STMPC_ADMIT_RATE") else
                   ["--admit-rate", os.environ["STMPC_ADMIT_RATE"]]),
-                *([] if processes else ["--threads"])], work, children)
+                *([] if processes else ["--threads"]), *rtt], work, children)
         if not start_together:  # every member announced before the vehicles come
             deadline = time.monotonic() + 60
             for c in ctrls.values():
@@ -184,9 +195,9 @@ def run_fleet_once(work: Path, vehicles: int, time_scale: float = 1.0, lead_ms: 
                         raise RuntimeError(f"{c.name} did not announce:\n{c.stderr()}")
                     time.sleep(0.05)
         sim_args = ["fleet-sim", "--scenario", scenario, "--key", str(key), "--mode",
-                    "client", "--connect", endpoint,
+                    "client", "--connect", endpoint if slow is None else slow.endpoint,
                     "--vehicles", str(vehicles), "--realtime", "--time-scale", str(time_scale),
-                    "--lead-ms", str(lead_ms)]
+                    "--lead-ms", str(lead_ms), *rtt]
         if not stagger:
             sim_args.append("--no-stagger")
         sim_args += ["--launch-window", str(window)]
@@ -197,6 +208,8 @@ def run_fleet_once(work: Path, vehicles: int, time_scale: float = 1.0, lead_ms: 
         events = []
         if kill_at_s is not None:
             events.append((kill_at_s * time_scale, "kill"))
+        if freeze_at_s is not None:
+            events.append((freeze_at_s * time_scale, "freeze"))
         if partition is not None:
             events += [(partition[0] * time_scale, "cut"), (partition[1] * time_scale, "heal")]
         for at, what in sorted(events):
@@ -208,6 +221,12 @@ def run_fleet_once(work: Path, vehicles: int, time_scale: float = 1.0, lead_ms: 
                 killed_rss = _vmhwm_mb(ctrls[killed].proc.pid)
                 ctrls[killed].proc.kill()  # SIGKILL: no goodbye, no undeclared token
                 kill_unix = time.time()
+            elif what == "freeze":
+                killed = ids[0]  # (its report never comes: killed at the end)
+                killed_cpu = _cpu_s(ctrls[killed].proc.pid)
+                killed_rss = _vmhwm_mb(ctrls[killed].proc.pid)
+                ctrls[killed].proc.send_signal(signal.SIGSTOP)
+                frozen_unix = time.time()
             elif what == "cut" and relay is not None:
                 relay.cut()
                 cut_unix = (time.time(), 0.0)
@@ -222,8 +241,9 @@ def run_fleet_once(work: Path, vehicles: int, time_scale: float = 1.0, lead_ms: 
     finally:
         if fakes is not None:
             fakes[0].close()
-        if relay is not None:
-            relay.close()
+        for r in (relay, slow):
+            if r is not None:
+                r.close()
         for ch in children:
             if ch.proc.poll() is None:
                 ch.proc.kill()
@@ -261,6 +281,16 @@ def run_fleet_once(work: Path, vehicles: int, time_scale: float = 1.0, lead_ms: 
         row["failover"]["killed"] = killed
         if killed_cpu:
             row["failover"]["killed_cpu_s_read_before_kill"] = round(killed_cpu, 2)
+    if frozen_unix is not None and killed is not None:
+        row["failover_silent"] = {**failover_figures(s, killed, frozen_unix), "frozen": killed}
+    for k in ("failover", "failover_silent"):
+        if k in row:  # the new holders' answers to the last request heard, at take-over
+            row[k]["taken_over_requests"] = sum(c.get("taken_over_requests", 0)
+                                                for c in reports.values())
+        if killed_cpu:
+            row["failover_silent"]["frozen_cpu_s_read_before"] = round(killed_cpu, 2)
+    if link_delay_ms:
+        row["link_delay_ms_each_way"] = link_delay_ms
     if cut_unix is not None and partition is not None:
         row["partition"] = {**failover_figures(s, ids[0], cut_unix[0]),
                             "cut": ids[0], "from_s": partition[0], "to_s": partition[1]}
