@@ -14,7 +14,13 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from stmpc.controller.ocp import Ocp, OcpSolution, shared_ocp
-from stmpc.controller.policies import TriggerContext, TriggerDecision, TriggerPolicy, lq
+from stmpc.controller.policies import (
+    TriggerContext,
+    TriggerDecision,
+    TriggerPolicy,
+    lq,
+    unclaimed_decision,
+)
 from stmpc.model.buffer import TrajectoryBuffer
 from stmpc.model.current import (
     prediction_current,
@@ -108,6 +114,7 @@ class Controller:
         self.lyapunov_violations = 0
         self.lyapunov_checks = 0
         self.promises_voided = 0  # the prediction's current changed: another J, no check
+        self.unknown_leads = 0  # answers over a lead on a plan not ours: nothing claimed
         self._prev_current = np.zeros(3)
         self.wakeups = 0
         self._prev: OcpSolution | None = None  # the committed (quantized) plan
@@ -268,6 +275,14 @@ class Controller:
         if tracked is not None:  # r(lead) bounds ||alpha - c_p|| over the whole lead
             ctx = replace(ctx, lead_tracked=True, lead_residual=float(residual[0]))
         decision = self.policy.decide(ctx)
+        if lead[0].size and state.mode == Mode.MPC and state.trajectory_id not in self._committed:
+            # The vehicle runs a plan this Controller did not send (another member's, before
+            # a failover; or one older than the last 8 sent): what it applies over the lead
+            # is not known here (the lead was predicted with zero input), so the plan's start
+            # is not bounded and nothing is claimed; the next plan, from a state under this
+            # one, is certified as usual.
+            decision = unclaimed_decision(ctx, decision.flags)
+            self.unknown_leads += 1
         if decision.interval_samples < self.min_interval:
             # The next measurement cannot come before this plan starts: with one request in
             # flight, the link's round trip bounds the trigger rate. Say so, do not pretend.

@@ -32,6 +32,7 @@ __all__ = [
     "TriggerPolicy",
     "TubeRule",
     "make_policy",
+    "unclaimed_decision",
     "seed_constants",
     "stage_costs",
 ]
@@ -427,7 +428,7 @@ class StructuredRule:
         if ctx.soft_terminal:  # no decrease can be claimed from a plan outside xi_f
             return _soft_decision(ctx)
         if self.world:  # open loop on a world-frame velocity loop: no bound (theory 4.9)
-            return _unclaimed_decision(ctx, _flags(True))
+            return unclaimed_decision(ctx, _flags(True))
         # Open loop since the measurement: the lead's inputs, then the plan's.
         b_pos, b_head = self._bounds_since_measurement(ctx)
         d = self._choose(ctx, b_pos, b_head, None, _flags(True))
@@ -773,7 +774,7 @@ class TubeRule(StructuredRule):
         self.last_lead_sub = np.zeros(0)
         self.current_heading_radps = float(ctx.current[2])
         if self.world and lead_sub and not ctx.lead_tracked:
-            return _unclaimed_decision(ctx, flags)  # open loop on a world-frame loop
+            return unclaimed_decision(ctx, flags)  # open loop on a world-frame loop
         # at the measurement: the state's own error (wire rounding, navigation) and, for a
         # lagged vehicle, its velocity as sent (theory 4.7)
         mp, mh = ctx.measurement_error
@@ -988,10 +989,10 @@ def _world_end(u: np.ndarray, current_heading_radps: float, h: float) -> np.ndar
     return float(np.sinc(z / math.pi)) * _rot2(-z) @ np.asarray(u[:2], dtype=float)
 
 
-def _unclaimed_decision(ctx: TriggerContext, flags: TrajectoryFlags) -> TriggerDecision:
+def unclaimed_decision(ctx: TriggerContext, flags: TrajectoryFlags) -> TriggerDecision:
     """A plan the rule has no deviation bound for (open loop on a world-frame velocity loop,
-    theory 4.9): it claims nothing, no bound and no decrease, and re-plans every
-    fixed_interval_samples."""
+    theory 4.9; a lead over a plan this controller did not send, controller.Controller): it
+    claims nothing, no bound and no decrease, and re-plans every fixed_interval_samples."""
     s = ctx.scenario
     n = len(ctx.inputs)
     m = min(s.trigger.fixed_interval_samples, n)

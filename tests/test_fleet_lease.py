@@ -277,6 +277,44 @@ def test_the_new_holder_answers_a_request_nobody_answered_of_the_earlier_epoch(
     assert fig is not None and fig["accepted_by"] == {"c2": 1} and fig["double_control"] == 0
 
 
+def test_a_new_holder_claims_nothing_over_a_lead_on_the_plan_it_did_not_send(
+        seed_scenario) -> None:
+    """In process: a fresh Controller takes over at the vehicle's second request (a
+    failover), 1 s lead. The vehicle runs the old holder's plan over the lead, which the new
+    one does not know (it predicts zero input there), so that answer claims no bound and no
+    decrease; its next answers, over its own plan, are certified as usual, and every bound
+    claimed holds at every sample and substep."""
+    from stmpc.simulate import CodecPair, check_bounds
+    from stmpc.vehicle_sim.vehicle import Vehicle
+
+    sc, lead = seed_scenario, 1000
+    v = Vehicle(sc, 0, lead_ms=lead)
+    old, new = (Controller(sc, make_policy("tube", sc), lead_ms=lead) for _ in range(2))
+    codecs = CodecPair(sc)
+    asks, outbox = 0, v.begin()
+    while not v.done:
+        for msg in outbox:
+            state = codecs.controller.decode(codecs.vehicle.encode(msg))
+            if not isinstance(state, VehicleState):
+                continue
+            asks += 1
+            reply = (old if asks < 2 else new).on_state(state)
+            if reply is not None:
+                v.receive(codecs.vehicle.decode(codecs.controller.encode(reply)))
+        outbox = v.substep()
+    assert old.unknown_leads == 0 and new.unknown_leads == 1
+    first = min(new.bounds)
+    assert new.bounds[first] == () and first not in new.bounds_sub  # claimed nothing
+    assert any(new.bounds[t] for t in new.bounds if t != first)  # later: certified
+    bounds = {**old.bounds, **new.bounds}
+    sub = {**old.bounds_sub, **new.bounds_sub}
+    leads = {**old.lead_bounds_sub, **new.lead_bounds_sub}
+    checks, exceeded = check_bounds(sc, v.history, bounds, sub, v.lead_ms,
+                                    lead_bounds_sub=leads, late_starts=v.late_starts)
+    assert checks > 100 and exceeded == 0
+    assert new.lyapunov_violations == 0 and sc.in_terminal_set(v.history.states[-1])
+
+
 # -- real processes: failover, start together, keyless tokens --------------------------------
 
 @pytest.fixture

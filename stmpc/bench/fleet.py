@@ -283,12 +283,12 @@ def run_fleet_once(work: Path, vehicles: int, time_scale: float = 1.0, lead_ms: 
             row["failover"]["killed_cpu_s_read_before_kill"] = round(killed_cpu, 2)
     if frozen_unix is not None and killed is not None:
         row["failover_silent"] = {**failover_figures(s, killed, frozen_unix), "frozen": killed}
+        if killed_cpu:
+            row["failover_silent"]["frozen_cpu_s_read_before"] = round(killed_cpu, 2)
     for k in ("failover", "failover_silent"):
         if k in row:  # the new holders' answers to the last request heard, at take-over
             row[k]["taken_over_requests"] = sum(c.get("taken_over_requests", 0)
                                                 for c in reports.values())
-        if killed_cpu:
-            row["failover_silent"]["frozen_cpu_s_read_before"] = round(killed_cpu, 2)
     if link_delay_ms:
         row["link_delay_ms_each_way"] = link_delay_ms
     if cut_unix is not None and partition is not None:
