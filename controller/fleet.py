@@ -175,7 +175,7 @@ class FleetReport:
     controller_id: str = ""
     stopped_duplicate: str = ""  # why this member stepped aside (its id in use), or ""
     not_held_states: int = 0  # states of vehicles another member holds (not answered)
-    taken_over_requests: int = 0  # of them, the last one of a vehicle taken over, answered
+    taken_over_requests: int = 0  # of them, the last of a vehicle taken over, taken as its own
     held_at_end: int = 0  # vehicles this member held at the end
     members: list[list[Any]] = field(default_factory=list)  # [s, live members] per change
     membership: dict[str, int] = field(default_factory=dict)  # announcements counted
