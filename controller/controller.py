@@ -89,7 +89,7 @@ class TriggerRecord:
 
 class Controller:
     def __init__(self, scenario: Scenario, policy: TriggerPolicy, solver: str | None = None,
-                 lead_ms: int = 0, ocp: Ocp | None = None):
+                 lead_ms: int = 0, ocp: Ocp | None = None, first_trajectory_id: int = 1):
         self.scenario = scenario
         # Delay compensation (real time): the vehicle measures lead_ms before t_{n+1}; plan
         # from the state predicted to t_{n+1} under the inputs the vehicle applies meanwhile.
@@ -124,7 +124,8 @@ class Controller:
         self._prev_time_ms = 0
         self._prev_decision: TriggerDecision | None = None
         self._prev_cost = 0.0
-        self._next_id = 1
+        # trajectory ids 1..65535 from here (a fleet member starts its own: controller.fleet)
+        self._next_id = (first_trajectory_id - 1) % 65535 + 1
         self.bounds: dict[int, tuple[float, ...]] = {}  # time_ms -> beta(j dt) relied on
         self.bounds_sub: dict[int, tuple[float, ...]] = {}  # time_ms -> beta per substep
         self.lead_bounds_sub: dict[int, tuple[float, ...]] = {}  # measured at -> per substep

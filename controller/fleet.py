@@ -56,6 +56,7 @@ from __future__ import annotations
 
 import collections
 import copy
+import hashlib
 import heapq
 import json
 import math
@@ -223,6 +224,17 @@ def bind_ocp(ocp: Ocp, proto: Ocp) -> None:
             setattr(ocp, name, value)
 
 
+def first_trajectory_id(cid: str) -> int:
+    """Where a member's Controllers start their trajectory ids (1..65535), from its id: the
+    members' ids for one vehicle then differ, so a plan of one (in a vehicle's state, or at
+    one start time) is not taken for another's (controller.Controller: a lead over a plan it
+    did not send claims nothing). The default id "" starts at 1, as a lone Controller."""
+    if not cid:
+        return 1
+    return int.from_bytes(hashlib.sha256(b"stmpc-tid\0" + cid.encode()).digest()[:4],
+                          "big") % 65535 + 1
+
+
 def set_lead(controller: Controller, lead_ms: int) -> None:
     """Plan from the state predicted ``lead_ms`` ahead (what Controller(lead_ms=) sets)."""
     period = controller.scenario.run.period_ms
@@ -257,7 +269,7 @@ def _die_with_parent(parent_pid: int, inherited: list[Any]) -> None:
 
 def _shard_main(conn: Any, scenario: Scenario, policy: str, solver: str | None,
                 fixed_interval: int | None, parent_pid: int = 0,
-                inherited: list[Any] | None = None) -> None:
+                inherited: list[Any] | None = None, first_id: int = 1) -> None:
     """A solver process: the Controllers of its vehicles, one state at a time."""
     if parent_pid:
         _die_with_parent(parent_pid, inherited or [])
@@ -281,7 +293,7 @@ def _shard_main(conn: Any, scenario: Scenario, policy: str, solver: str | None,
                 t[0] += c.lyapunov_violations
                 t[1] += c.lyapunov_checks
             c = Controller(scenario, make_policy(policy, scenario, fixed_interval), solver,
-                           lead_ms=lead, ocp=copy.copy(proto))
+                           lead_ms=lead, ocp=copy.copy(proto), first_trajectory_id=first_id)
             controllers[vid] = (state.run_id, c)
         if lead != c.lead_ms:
             set_lead(c, lead)
@@ -307,7 +319,9 @@ class _Shard:
         inherited = [self.conn, *(o.conn for o in others or [])]
         self.proc = ctx.Process(target=_shard_main, args=(child, scenario, opts.policy,
                                                           opts.solver, opts.fixed_interval,
-                                                          os.getpid(), inherited),
+                                                          os.getpid(), inherited,
+                                                          first_trajectory_id(
+                                                              opts.controller_id)),
                                 daemon=True, name="stmpc-solver")
         self.proc.start()
         child.close()  # the parent's copy of the child's end: EOF reaches the parent too
@@ -567,7 +581,7 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
             return None  # built in its shard, on its first state
         policy = make_policy(opts.policy, scenario, opts.fixed_interval)
         return Controller(scenario, policy, opts.solver, lead_ms=lead_ms,
-                          ocp=copy.copy(protos[0]))
+                          ocp=copy.copy(protos[0]), first_trajectory_id=first_trajectory_id(cid))
 
     ended_runs = 0
     with quiet_session(zenoh_config(transport)) as session:

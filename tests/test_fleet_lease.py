@@ -315,6 +315,28 @@ def test_a_new_holder_claims_nothing_over_a_lead_on_the_plan_it_did_not_send(
     assert new.lyapunov_violations == 0 and sc.in_terminal_set(v.history.states[-1])
 
 
+def test_members_number_their_plans_from_their_own_start(seed_scenario) -> None:
+    """A member's Controllers start their trajectory ids where its id puts them, so two
+    members' plans for one vehicle do not share ids (the lone default starts at 1)."""
+    from stmpc.controller.fleet import first_trajectory_id
+
+    starts = {cid: first_trajectory_id(cid) for cid in ("", "c1", "c2", "c3", "c4")}
+    assert starts[""] == 1 and len(set(starts.values())) == 5
+    assert all(1 <= v <= 65535 for v in starts.values())
+    from stmpc.protocol import Mode, Reason
+
+    state = VehicleState(time_ms=0, x_m=-12.0, y_m=9.0, heading_rad=0.5, mode=Mode.WAITING,
+                         reason=Reason.START, trajectory_id=0, lead_ms=200)
+    c = Controller(seed_scenario, make_policy("tube", seed_scenario), lead_ms=200,
+                   first_trajectory_id=starts["c1"])
+    reply = c.on_state(state)
+    assert reply is not None and reply.trajectory_id == starts["c1"]
+    last = Controller(seed_scenario, make_policy("tube", seed_scenario),
+                      first_trajectory_id=65535)
+    assert last._trajectory(0, (), c._prev_decision, 0, state).trajectory_id == 65535
+    assert last._trajectory(0, (), c._prev_decision, 0, state).trajectory_id == 1  # wraps
+
+
 # -- real processes: failover, start together, keyless tokens --------------------------------
 
 @pytest.fixture
