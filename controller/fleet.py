@@ -626,8 +626,9 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
             """Controllers are built here, not in the loop (~30 ms of CasADi each): a vehicle
             is told a controller is there (its token) only once its Controller exists."""
             while not closing[0]:
-                try:
-                    vid = build_q.get(timeout=0.02 if len(spares) < opts.prebuild else 0.5)
+                try:  # (polls fast only while it has spares to build: none with shards)
+                    vid = build_q.get(timeout=0.02 if len(spares) < opts.prebuild
+                                      and not shards else 0.5)
                 except queue.Empty:
                     if len(spares) < opts.prebuild and not shards:
                         c0 = new_controller(opts.lead_ms or 0)
