@@ -31,7 +31,8 @@ HEARTBEAT_S = 0.25  # a member announces itself this often
 LEASE_BASE_S = 1.0  # ... and is dead this long after its last announcement arrived
 SERVE_S = 0.3  # a new holder's first answer: its Controller built and a cold solve (measured
 # 0.03-0.1 s on these cores), with room
-CHECK_S = 0.2  # a fleet controller re-reads its view of the members at least this often
+CHECK_S = 0.2  # a fleet controller re-reads its view of the members at least this often,
+# whatever the frames it handles (controller.fleet)
 OPEN_BASE_MS = 2000
 WHOIS_BASE_S = 1.5
 
@@ -59,9 +60,11 @@ class LinkTimeouts:
         frozen host, a cut with no reset; docs/fleet.md, "Failover"): the new holder's view
         runs the lease out after the dead member's last announcement reached it (one way
         between members), re-reads its view, serves the request it heard last, and the answer
-        crosses to the vehicle (one way): lease + check + serve + d_members + d_vehicle, with
-        the two one-way delays together at most a round trip of the link. A killed member
-        (its token dropped by the router) skips the lease: :attr:`failover_killed_s`."""
+        crosses to the vehicle (one way); a request sent after that crosses both ways. From
+        the death or the request, whichever is later: serve + d_v + max(lease + check + d_m,
+        d_v), within lease + check + serve + rtt when d_m + d_v and 2 d_v are each at most a
+        round trip. A killed member (its token dropped by the router) skips the lease:
+        :attr:`failover_killed_s`."""
         return self.lease_timeout_s + self.failover_killed_s
 
     @property

@@ -7,6 +7,7 @@ t_{n+1} on that committed plan, and check the previous trigger's promise (eq. 24
 
 from __future__ import annotations
 
+import collections
 import math
 import time
 from dataclasses import dataclass, replace
@@ -132,6 +133,8 @@ class Controller:
         # the last plans sent, by trajectory id: (start_ms, states, inputs sent, flags),
         # so a tracked lead is predicted against the plan the state says the vehicle runs
         self._committed: dict[int, tuple[int, np.ndarray, np.ndarray, int]] = {}
+        # ids of the last empty ("xi_f by t_{n+1}") answers: the plan in force stays ours
+        self._kept: collections.deque[int] = collections.deque(maxlen=8)
         self._vehicle_buffer = TrajectoryBuffer(scenario.run.period_ms)  # see _buffer_input
         self.target_system = 0  # the vehicle's MAVLink system id, named in every answer
         # what the last answer left to do once it is on its way (see settle), and the warm
@@ -209,6 +212,15 @@ class Controller:
         measured = np.array([state.x_m, state.y_m, state.heading_rad], dtype=float)
         start_ms = -(-(state.time_ms + self.lead_ms) // period) * period  # onto the grid
         lead = self._lead_pieces(state, start_ms)
+        # The vehicle runs a plan this Controller did not send (another member's, before a
+        # failover; or one older than the last 8 sent): what it applies over the lead is not
+        # known here (the lead is predicted with zero input), so the plan's start is not
+        # bounded, and the promise made on our own last plan is void (theory 4.6)
+        unknown = (bool(lead[0].size) and state.mode == Mode.MPC
+                   and state.trajectory_id not in self._committed
+                   and state.trajectory_id not in self._kept)
+        if unknown:
+            self._prev_decision = None
         # the current the vehicle measured (model.current: the same c_p on both sides)
         c_hat = np.array(state.current, dtype=float)
         c_bound = state.current_error_bound
@@ -234,7 +246,10 @@ class Controller:
         if self.policy.dual_mode and s.in_terminal_set(x) and not tracks:
             self._prev_decision = None
             d = TriggerDecision(1, 0, None, TrajectoryFlags.DUAL_MODE)
-            return self._trajectory(start_ms, (), d, start_ms, state)
+            traj = self._trajectory(start_ms, (), d, start_ms, state)
+            # an empty answer keeps the plan in force: a state that names it runs that plan
+            self._kept.append(traj.trajectory_id)
+            return traj
         warm = None
         ready, self._next_warm = self._next_warm, None
         if self._warm is not None:
@@ -276,12 +291,7 @@ class Controller:
         if tracked is not None:  # r(lead) bounds ||alpha - c_p|| over the whole lead
             ctx = replace(ctx, lead_tracked=True, lead_residual=float(residual[0]))
         decision = self.policy.decide(ctx)
-        if lead[0].size and state.mode == Mode.MPC and state.trajectory_id not in self._committed:
-            # The vehicle runs a plan this Controller did not send (another member's, before
-            # a failover; or one older than the last 8 sent): what it applies over the lead
-            # is not known here (the lead was predicted with zero input), so the plan's start
-            # is not bounded and nothing is claimed; the next plan, from a state under this
-            # one, is certified as usual.
+        if unknown:  # nothing claimed; the next plan, from a state under this one, is certified
             decision = unclaimed_decision(ctx, decision.flags)
             self.unknown_leads += 1
         if decision.interval_samples < self.min_interval:

@@ -367,6 +367,7 @@ class _Served:
         self.built_at = 0.0
         self.last_state_at = -1e18  # monotonic s of its last state this member took
         self.reset = False  # its Controller starts afresh on the next solve
+        self.lost = False  # states came that another member held: it may have served them
 
 
 def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: FleetOptions,
@@ -806,21 +807,42 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
             the answer to an earlier epoch's request that nobody answered), so the failover
             does not wait for the vehicle's own ask (bus.timeouts: failover_bound_s). Only a
             state that may be unanswered: one that came after the old holder's last
-            announcement less SERVE_S (it answered what came before, alive), and not older
-            than a lease and a round trip."""
+            announcement less SERVE_S (it answered what came before, alive); one whose plan
+            can no longer start in time is dropped when it is handled."""
             if announcer is None or view is None:
                 return []
-            oldest = time.monotonic() - timeouts.lease_timeout_s - timeouts.rtt_s - CHECK_S
             took = []
             for v, (_f, arrival, _m) in heard.items():
                 prev = assign(v, before)
-                if (prev is None or arrival < oldest or prev == cid or prev in after
-                        or assign(v, after) != cid):
+                if prev is None or prev == cid or prev in after or assign(v, after) != cid:
                     continue  # (no holder before: this member's first view, not a failover)
                 last = view.last_heard(prev)
                 if last is None or arrival >= last - SERVE_S:
                     took.append(v)
             return took
+
+        viewed = [0.0]  # when the view was last re-read
+
+        def reread(now: float) -> None:
+            """Re-read the view of the members (a lease that runs out sends no event): at
+            every pass of the loop that reaches the checks, and at least every CHECK_S
+            whatever the frames (bus.timeouts: a flood of states must not delay it)."""
+            nonlocal live
+            viewed[0] = now
+            if view is None:
+                return
+            now_live = view.live(now) if announcer is not None else frozenset()
+            if now_live == live:
+                return
+            took = taken_over(live, now_live)
+            live = now_live
+            held_cache.clear()
+            for v in took:  # answered at once, before the vehicle's own ask comes
+                value, arrival, msg = heard.pop(v)
+                report.taken_over_requests += 1
+                events.put(("heard", v, (value, msg), arrival))
+            report.members.append([round(now - t_start, 3), sorted(live)])
+            print(f"fleet: members {sorted(live)}", file=sys.stderr, flush=True)
 
         hello = {"tokens": HELLO_RATE, "at": time.monotonic()}
 
@@ -872,6 +894,8 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
             now = time.monotonic()
             if kind == "stop":
                 break
+            if announcer is not None and now - viewed[0] >= CHECK_S:
+                reread(now)
             if kind == "built":
                 serve(vid, value)
             elif kind == "alive":
@@ -903,13 +927,15 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
                 if kind == "heard":  # a state heard while another member held it: now ours
                     value, msg = value
                     kind, late_ok = "state", False
-                    if not mine:
-                        continue
+                    if not mine or s.last_state_at >= arrival or (
+                            s.pending is not None and s.pending[1] >= arrival):
+                        continue  # (a newer state of it came first: that one is answered)
                 if kind == "state" and not mine and s.present:
                     # another member's to answer, and it is known to be there: not verified
                     # (K members would each spend a verify on every state of the fleet)
                     report.not_held_states += 1
                     heard[vid] = (value, arrival, None)
+                    s.lost = True
                     continue
                 if msg is None:
                     try:
@@ -923,6 +949,7 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
                     s.present = True
                     report.not_held_states += 1
                     heard[vid] = (value, arrival, msg)
+                    s.lost = True
                     continue  # another member's to answer
                 if kind == "state":
                     heard.pop(vid, None)
@@ -941,8 +968,8 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
                     # a verified state says it is there better than a token (a session back
                     # from an outage gets no history of the tokens it lost)
                     s.present = True
-                    if now - s.last_state_at > timeouts.lease_timeout_s:
-                        s.reset = True  # (re)gained: what its Controller held is another's
+                    if s.lost:  # (re)gained: what its Controller held is another's
+                        s.reset, s.lost = True, False
                     s.last_state_at = now
                     if s.figures.sysid == 0:
                         s.figures.sysid = value[5]  # MAVLink 2 header: the sender's system id
@@ -954,8 +981,9 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
                             s.figures.runs += 1
                         lead = opts.lead_ms if opts.lead_ms is not None else msg.lead_ms
                         ask = (msg.run_id, msg.request_id)
-                        if not late_ok and deadline(msg, arrival, lead) <= now:
-                            pass  # taken over too late to start its plan in time: not asked
+                        if not late_ok and deadline(msg, arrival, lead) <= (
+                                now + SERVE_S + timeouts.rtt_s / 2):
+                            pass  # taken over too late for its plan to start in time
                         elif msg.request_id and (ask == s.serving or ask in s.answered or (
                                 s.pending is not None and ask == (s.pending[0].run_id,
                                                                   s.pending[0].request_id))):
@@ -999,17 +1027,7 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
                           f"{' (standby)' if opts.standby else ''}", file=sys.stderr,
                           flush=True)
                     live = frozenset()  # (re-read now)
-                now_live = view.live(now) if announcer is not None else frozenset()
-                if now_live != live:
-                    took = taken_over(live, now_live)
-                    live = now_live
-                    held_cache.clear()
-                    for v in took:  # answered at once, before the vehicle's own ask comes
-                        value, arrival, msg = heard.pop(v)
-                        report.taken_over_requests += 1
-                        events.put(("heard", v, (value, msg), arrival))
-                    report.members.append([round(now - t_start, 3), sorted(live)])
-                    print(f"fleet: members {sorted(live)}", file=sys.stderr, flush=True)
+                reread(now)
             if (unverified or sweep["first"]) and not sweep["open"] and now >= sweep["due"] \
                     and ring is not None:
                 sweep_now(now)

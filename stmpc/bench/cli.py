@@ -102,6 +102,13 @@ def _fleet(a: argparse.Namespace) -> int:
             said.append(m)
 
         if a.overload:
+            given = [f for f, v in (("--kill-controller-at", a.kill_controller_at),
+                                    ("--freeze-controller-at", a.freeze_controller_at),
+                                    ("--partition", a.partition),
+                                    ("--link-delay-ms", a.link_delay_ms)) if v]
+            if given:
+                raise CliError(f"--overload and {given[0]}: the overload run has one "
+                               "controller on loopback")
             out = run_overload(sizes[0], a.time_scale, a.lead_ms,
                                launch_window_s=a.launch_window, processes=not a.threads,
                                policy=a.policy, depart_s=None if a.no_departure else a.depart_s,
