@@ -391,6 +391,34 @@ def test_one_controller_dies_the_other_takes_its_vehicles_no_double_control(
         assert out["vehicles"][v]["lease"]["accepted_by"].get("c1", 0) == 0
 
 
+def test_a_standby_takes_over_a_frozen_member_at_its_lease_not_at_zenohs(fleet) -> None:
+    """The standby holds nothing, so every state it hears is another's: its view must still
+    be re-read (a silent lease expiry sends no event). Frozen (SIGSTOP), the active member's
+    session and token stay for Zenoh's 10 s session lease; the standby must take every
+    vehicle long before that, at its own 1 s lease. (Four vehicles at x0.2 do not send states
+    densely enough to starve the view as 32 at x1 did, `bench fleet --controllers 1
+    --standby --vehicles 32 --freeze-controller-at 15`: the code before passes this too.)"""
+    n = 4
+    fleet.start_router()
+    c1 = _controller(fleet, "c1", n)
+    c2 = _controller(fleet, "c2", n, "--standby")
+    for c in (c1, c2):
+        wait_in_stderr(c, "announced", 60)
+    sim = _sim(fleet, n)
+    wait_in_stderr(c1, "under way", 90)
+    c1.proc.send_signal(signal.SIGSTOP)
+    frozen_at = time.time()
+    out = fleet.result(sim, 180)
+    fleet.result(c2, 60)
+    c1.proc.kill()
+    assert out["totals"]["in_terminal_set"] == n and out["totals"]["double_control"] == 0
+    for v, fig in out["vehicles"].items():
+        lease = fig["lease"]
+        assert lease["holder"] == "c2" and lease["accepted_by"].get("c2", 0) >= 1, (v, lease)
+        firsts = [h[2] for h in lease["history"] if h[1] == "c2" and h[2] is not None]
+        assert firsts and firsts[0] - frozen_at < 5.0, (v, lease, frozen_at)
+
+
 def test_a_member_joining_mid_run_takes_its_share_without_a_dry_sample(fleet) -> None:
     n = 4
     share = [f"auv{i}" for i in range(1, n + 1) if assign(f"auv{i}", ["c1", "c2"]) == "c2"]
