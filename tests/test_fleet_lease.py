@@ -203,6 +203,19 @@ def _leased_runner(scenario: Any) -> tuple[VehicleRunner, list[Any]]:
     return r, sent
 
 
+def _started_under_c1(scenario: Any) -> tuple[VehicleRunner, frozenset[str], VehicleState,
+                                               list[Any]]:
+    """A leased runner whose holder is c1 of {c1, c2}, started: (runner, members, its first
+    request, what it sent)."""
+    r, sent = _leased_runner(scenario)
+    members = frozenset({"c1", "c2"})
+    r.set_holder("c1", members)
+    r.start(0.0)
+    start = sent[-1]
+    assert isinstance(start, VehicleState)
+    return r, members, start, sent
+
+
 def _plan(r: VehicleRunner, scenario: Any, state: VehicleState, cid: str) -> bytes:
     c = Controller(scenario, make_policy("tube", scenario), lead_ms=state.lead_ms)
     reply = c.on_state(state)
@@ -215,12 +228,7 @@ def _plan(r: VehicleRunner, scenario: Any, state: VehicleState, cid: str) -> byt
 
 
 def test_the_vehicle_takes_plans_from_its_holder_only_and_of_this_epoch(seed_scenario) -> None:
-    r, sent = _leased_runner(seed_scenario)
-    members = frozenset({"c1", "c2"})
-    r.set_holder("c1", members)
-    r.start(0.0)
-    start = sent[-1]
-    assert isinstance(start, VehicleState)
+    r, members, start, sent = _started_under_c1(seed_scenario)
     r.frame(_plan(r, seed_scenario, start, "c2"))  # not the holder: refused
     assert r.codec.refused == {} and r.lease is not None
     assert r.lease.refused() == {"not_holder": 1} and r.vehicle.accepted == 0
@@ -257,12 +265,7 @@ def test_the_new_holder_answers_a_request_nobody_answered_of_the_earlier_epoch(
     soon as its own view moves the lease) is taken, a round trip before an answer to the
     vehicle's own ask at the change could come. Once a plan came, that request is answered:
     another of its epoch is refused."""
-    r, sent = _leased_runner(seed_scenario)
-    members = frozenset({"c1", "c2"})
-    r.set_holder("c1", members)
-    r.start(0.0)
-    start = sent[-1]
-    assert isinstance(start, VehicleState)
+    r, members, start, sent = _started_under_c1(seed_scenario)
     r.set_holder("c2", members.difference({"c1"}))  # c1 is silent: its lease ran out
     assert r.lease is not None and r.lease.epoch == 2
     # c1 wakes and answers: no longer a live member, its key verifies nothing here

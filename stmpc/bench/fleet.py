@@ -215,18 +215,17 @@ def run_fleet_once(work: Path, vehicles: int, time_scale: float = 1.0, lead_ms: 
         for at, what in sorted(events):
             while time.monotonic() - t_sim < at and sim.proc.poll() is None:
                 time.sleep(0.02)
-            if what == "kill":
-                killed = ids[0]
+            if what in ("kill", "freeze"):
+                killed = ids[0]  # (its report never comes; a frozen one is killed at the end)
                 killed_cpu = _cpu_s(ctrls[killed].proc.pid)
                 killed_rss = _vmhwm_mb(ctrls[killed].proc.pid)
-                ctrls[killed].proc.kill()  # SIGKILL: no goodbye, no undeclared token
-                kill_unix = time.time()
-            elif what == "freeze":
-                killed = ids[0]  # (its report never comes: killed at the end)
-                killed_cpu = _cpu_s(ctrls[killed].proc.pid)
-                killed_rss = _vmhwm_mb(ctrls[killed].proc.pid)
-                ctrls[killed].proc.send_signal(signal.SIGSTOP)
-                frozen_unix = time.time()
+                # SIGKILL: no goodbye, no undeclared token; SIGSTOP: its session stays
+                ctrls[killed].proc.send_signal(signal.SIGKILL if what == "kill"
+                                               else signal.SIGSTOP)
+                if what == "kill":
+                    kill_unix = time.time()
+                else:
+                    frozen_unix = time.time()
             elif what == "cut" and relay is not None:
                 relay.cut()
                 cut_unix = (time.time(), 0.0)
