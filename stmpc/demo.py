@@ -364,7 +364,7 @@ def _run_demo(cfg: DemoConfig, out_dir: Path, work: Path, lead: int) -> dict[str
     import numpy as np
 
     from stmpc.model.scenario import load_scenario
-    from stmpc.simulate import closed_loop_cost
+    from stmpc.simulate import check_reported, closed_loop_cost
 
     scenario = load_scenario(cfg.scenario)
     cost = closed_loop_cost(scenario, np.array(v["states"]), np.array(v["inputs"])) if (
@@ -394,6 +394,10 @@ def _run_demo(cfg: DemoConfig, out_dir: Path, work: Path, lead: int) -> dict[str
         "lead_ms": v.get("lead_ms", lead) if cfg.realtime else 0,
         "cost": cost,
         "lyapunov_violations": c["lyapunov_violations"],
+        "lyapunov_checks": c["lyapunov_checks"],
+        "lyapunov_voided": c.get("promises_voided", 0),
+        # the certificate's bound at every substep, checked here from both processes' reports
+        **check_reported(scenario, v.get("deviations"), c.get("bounds", [])),
         "published_to_vehicle": c["trajectories_sent"] - c.get("link_dropped", 0),
         "published_to_controller": v["frames_sent"] - v["link_dropped"],
         "recorded": rec,
@@ -418,6 +422,11 @@ def _print_summary(s: dict[str, Any]) -> None:
     print(f"  trigger times (s)    {s['trigger_times_s']}")
     print(f"  final state          {[round(v, 3) for v in s['final_state']]}, "
           f"in terminal set: {s['in_terminal_set']}")
+    print(f"  bound checks         {s['bound_exceedances']} exceeded of {s['bound_checks']} "
+          f"(every substep; on the truth: {s['truth_bound_exceedances']} of "
+          f"{s['truth_bound_checks']})")
+    print(f"  eq. 24 checks        {s['lyapunov_violations']} violated of "
+          f"{s['lyapunov_checks']} ({s['lyapunov_voided']} promises voided)")
     print(f"  recording            {s['mcap']}")
     if "autopilot" in s:  # --autopilot-sim
         ap = s["autopilot"]

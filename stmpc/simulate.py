@@ -21,7 +21,8 @@ from stmpc.protocol import Codec, ContentLimits, InputTrajectory, VehicleState
 from stmpc.vehicle_sim.plant import saturated_microsteps
 from stmpc.vehicle_sim.vehicle import Vehicle, VehicleHistory
 
-__all__ = ["CodecPair", "RunResult", "check_bounds", "check_sub_bounds", "closed_loop_cost", "run_inprocess"]
+__all__ = ["CodecPair", "RunResult", "check_bounds", "check_reported", "check_sub_bounds",
+           "closed_loop_cost", "run_inprocess"]
 
 
 def closed_loop_cost(scenario: Scenario, states: np.ndarray, inputs: np.ndarray) -> float:
@@ -202,6 +203,43 @@ def check_bounds(scenario: Scenario, h: VehicleHistory, bounds: dict[int, tuple[
         exceeded += int(h.deviation_m[k] > b[j + shift] + tol)
     c, e = check_sub_bounds(scenario, h, bounds_sub, lead_bounds_sub or {}, tol, late_starts)
     return checked + c, exceeded + e
+
+
+def check_reported(scenario: Scenario, deviations: dict[str, Any] | None,
+                   bounds: list[dict[str, Any]]) -> dict[str, int]:
+    """The bound checks of a run made by separate processes: the vehicle's deviations
+    (``vehicle_sim.runner.deviation_record``) against the bounds of the controller's run of
+    the same id (``controller.node.bound_record``), at every substep, as
+    :func:`check_sub_bounds` makes them in process; on the estimate and on the truth. No
+    record, or no run of that id: 0 checks."""
+    out = {"bound_checks": 0, "bound_exceedances": 0, "truth_bound_checks": 0,
+           "truth_bound_exceedances": 0}
+    run = next((b for b in bounds if deviations and b.get("run_id") == deviations["run_id"]),
+               None)
+    if not deviations or run is None:
+        return out
+
+    def arr(key: str, dtype: type) -> np.ndarray:
+        return np.array([np.nan if x is None else x for x in deviations[key]], dtype=dtype)
+
+    h = VehicleHistory.empty(0)
+    h.deviation_sub_m, h.elapsed_sub = arr("deviation_sub_m", float), arr("elapsed_sub", int)
+    h.lead_deviation_sub_m = arr("lead_deviation_sub_m", float)
+    h.lead_elapsed_sub = arr("lead_elapsed_sub", int)
+    h.truth_deviation_sub_m = arr("truth_deviation_sub_m", float)
+    h.nav_bound_sub_m = arr("nav_bound_sub_m", float)
+    plan = {int(k): tuple(v) for k, v in run["bounds_sub"].items()}
+    lead = {int(k): tuple(v) for k, v in run["lead_bounds_sub"].items()}
+    late = set(deviations["late_starts"])
+    out["bound_checks"], out["bound_exceedances"] = check_sub_bounds(
+        scenario, h, plan, lead, late_starts=late)
+    if deviations["navigated"]:
+        out["truth_bound_checks"], out["truth_bound_exceedances"] = check_sub_bounds(
+            scenario, h, plan, lead, late_starts=late, truth=True)
+    else:  # perfect navigation: the estimate is the truth
+        out["truth_bound_checks"] = out["bound_checks"]
+        out["truth_bound_exceedances"] = out["bound_exceedances"]
+    return out
 
 
 def check_sub_bounds(scenario: Scenario, h: VehicleHistory,

@@ -13,8 +13,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from stmpc.model.scenario import load_scenario
 from stmpc.protocol import Mode, Reason, VehicleState
-from stmpc.simulate import run_inprocess
+from stmpc.simulate import check_reported, check_sub_bounds, run_inprocess
 from tests.procs import Nodes, failsafe_budget_s, interrupted_report, listen_bus
 
 
@@ -25,7 +26,8 @@ def nodes(tmp_path: Path):
     n.close()
 
 
-@pytest.mark.parametrize(("policy", "seed"), [("structured", 0), ("periodic", 3), ("event", 5)])
+@pytest.mark.parametrize(("policy", "seed"), [("structured", 0), ("periodic", 3), ("event", 5),
+                                            ("tube", 2)])
 def test_lockstep_two_process_equals_in_process(seed_scenario, nodes, policy, seed) -> None:
     v = nodes.vehicle("--seed", str(seed))
     c = nodes.controller("--policy", policy)
@@ -33,6 +35,13 @@ def test_lockstep_two_process_equals_in_process(seed_scenario, nodes, policy, se
     ref = run_inprocess(seed_scenario, policy, seed)
     assert cr["trigger_times_s"] == ref.trigger_times_s
     assert cr["solves"] == ref.solves
+    # the certificate's checks, from the two processes' reports, are the in-process ones
+    checks = check_reported(seed_scenario, vr["deviations"], cr["bounds"])
+    sub = check_sub_bounds(seed_scenario, ref.history, ref.bounds_sub, {})
+    assert (checks["bound_checks"], checks["bound_exceedances"]) == sub
+    assert checks["bound_checks"] > 0 if policy in ("structured", "tube") else True
+    assert (cr["lyapunov_checks"], cr["lyapunov_violations"]) == (ref.lyapunov_checks,
+                                                                   ref.lyapunov_violations)
     np.testing.assert_allclose(np.array(vr["states"]), ref.history.states, atol=1e-6, rtol=0)
     assert vr["samples"] == seed_scenario.run.samples
     # wake-ups: one per trigger, plus one for the shut-down (the vehicle's token goes away)
@@ -59,6 +68,10 @@ def test_realtime_runs_on_the_wall_clock(nodes) -> None:
     assert vr["samples"] == 45 and vr["in_terminal_set"]
     assert vr["wall_s"] >= 45 * 0.2 * 0.95 and time.monotonic() - t0 >= 45 * 0.2
     assert cr["solves"] >= 2
+    # the bound, checked at every substep of the run as it went on the wall clock (a plan
+    # accepted after its start is not checked: its tube's premise did not hold)
+    checks = check_reported(load_scenario("seed"), vr["deviations"], cr["bounds"])
+    assert checks["bound_checks"] > 0 and checks["bound_exceedances"] == 0, checks
     # the buffer runs dry only after an answer came later than its plan's start (or was
     # asked again): on a loaded machine a round trip may outgrow the lead the vehicle sized
     assert vr["dry_samples"] == 0 or vr["late_trajectories"] + vr["retries"] > 0, vr

@@ -150,6 +150,10 @@ class VehicleReport:
     autopilot: dict[str, Any] | None = None  # --autopilot: what the companion sent and saw
     lease: dict[str, Any] | None = None  # under a lease (vehicle_sim.lease): holder, epoch,
     # changes, plans accepted per controller, double_control
+    # the deviations the certificate's bounds are checked against, at every substep
+    # (deviation_record): the controller's bounds are in its own report, and whoever holds
+    # both checks them (stmpc.simulate.check_reported)
+    deviations: dict[str, Any] | None = None
 
     def to_json(self) -> str:
         return json.dumps(asdict(self))
@@ -534,4 +538,27 @@ class VehicleRunner:
         report.plans_accepted = self.audit.count
         report.plans_digest = self.audit.digest().hex()
         report.plan_ids = sorted(i.hex() for i in self.audit.ids)
+        report.deviations = deviation_record(vehicle)
         return report
+
+
+def deviation_record(vehicle: Vehicle) -> dict[str, Any]:
+    """The vehicle's side of the bound checks, as JSON: per substep up to where the run got,
+    the deviation from the plan (or tracked lead) it ran, on its estimate and on the truth,
+    and the navigation's stated bound; None where there was none (no plan, no lead)."""
+    h = vehicle.history
+    n = vehicle.k * vehicle.plant.substeps + 1
+
+    def floats(a: np.ndarray | None) -> list[float | None]:
+        return [] if a is None else [None if x != x else float(x) for x in a[:n]]
+
+    def ints(a: np.ndarray | None) -> list[int]:
+        return [] if a is None else [int(x) for x in a[:n]]
+
+    return {"run_id": vehicle.run_id, "navigated": vehicle.navigated,
+            "late_starts": sorted(vehicle.late_starts),
+            "deviation_sub_m": floats(h.deviation_sub_m), "elapsed_sub": ints(h.elapsed_sub),
+            "lead_deviation_sub_m": floats(h.lead_deviation_sub_m),
+            "lead_elapsed_sub": ints(h.lead_elapsed_sub),
+            "truth_deviation_sub_m": floats(h.truth_deviation_sub_m),
+            "nav_bound_sub_m": floats(h.nav_bound_sub_m)}
