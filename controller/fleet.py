@@ -148,6 +148,8 @@ class VehicleFigures:
     refused: dict[str, int] = field(default_factory=dict)
     lyapunov_violations: int = 0
     lyapunov_checks: int = 0
+    promises_voided: int = 0  # eq. 24 promises not checked: the prediction's current moved
+    unknown_leads: int = 0  # answers over a lead on a plan not this member's: nothing claimed
     trigger_times_s: list[float] = field(default_factory=list)
     solve_ms: list[float] = field(default_factory=list)
 
@@ -275,7 +277,7 @@ def _shard_main(conn: Any, scenario: Scenario, policy: str, solver: str | None,
         _die_with_parent(parent_pid, inherited or [])
     proto = Ocp(scenario, solver)
     controllers: dict[str, tuple[int, Controller]] = {}
-    totals: dict[str, list[int]] = {}  # vehicle -> [violations, checks] of its past runs
+    totals: dict[str, list[int]] = {}  # vehicle -> _eq24_figures of its past runs
     while True:
         try:
             msg = conn.recv()
@@ -289,9 +291,8 @@ def _shard_main(conn: Any, scenario: Scenario, policy: str, solver: str | None,
         run, c = controllers.get(vid, (None, None))
         if c is None or (state.run_id and run != state.run_id):
             if c is not None:
-                t = totals.setdefault(vid, [0, 0])
-                t[0] += c.lyapunov_violations
-                t[1] += c.lyapunov_checks
+                totals[vid] = [a + b for a, b in zip(totals.get(vid, [0] * 4),
+                                                     _eq24_figures(c), strict=True)]
             c = Controller(scenario, make_policy(policy, scenario, fixed_interval), solver,
                            lead_ms=lead, ocp=copy.copy(proto), first_trajectory_id=first_id)
             controllers[vid] = (state.run_id, c)
@@ -301,11 +302,24 @@ def _shard_main(conn: Any, scenario: Scenario, policy: str, solver: str | None,
         try:
             reply = c.on_state(state)
         except Exception as exc:  # noqa: BLE001 - a state we cannot answer is dropped, said
-            conn.send((None, None, 0, 0, f"{type(exc).__name__}: {exc}"))
+            conn.send((None, None, None, f"{type(exc).__name__}: {exc}"))
             continue
         rec = (c.records[-1].time_ms, c.records[-1].solve_ms) if c.solves > before else None
-        t = totals.get(vid, [0, 0])
-        conn.send((reply, rec, t[0] + c.lyapunov_violations, t[1] + c.lyapunov_checks, None))
+        figs = [a + b for a, b in zip(totals.get(vid, [0] * 4), _eq24_figures(c), strict=True)]
+        conn.send((reply, rec, figs, None))
+
+
+def _eq24_figures(c: Controller) -> list[int]:
+    """[violations, checks, voided, unknown leads] of one Controller (one run)."""
+    return [c.lyapunov_violations, c.lyapunov_checks, c.promises_voided, c.unknown_leads]
+
+
+def _add_eq24(f: VehicleFigures, c: Controller) -> None:
+    viol, checks, voided, unknown = _eq24_figures(c)
+    f.lyapunov_violations += viol
+    f.lyapunov_checks += checks
+    f.promises_voided += voided
+    f.unknown_leads += unknown
 
 
 class _Shard:
@@ -518,21 +532,22 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
         """(reply or None, (time_ms, solve_ms) of a solve or None), here or in the shard."""
         reset, s.reset = s.reset, False
         if shards:
-            reply, rec, viol, checks, err = shards[s.shard].solve(s.id, state, s.lead, reset)
+            reply, rec, figs, err = shards[s.shard].solve(s.id, state, s.lead, reset)
             if err is not None:
                 n = s.figures.refused.get("solve_error", 0) + 1
                 s.figures.refused["solve_error"] = n
                 if n == 1 or n % 100 == 0:  # said, not silently dropped
                     print(f"fleet: {s.id}: no answer, the solve failed ({n} so far): {err}",
                           file=sys.stderr, flush=True)
-            s.figures.lyapunov_violations, s.figures.lyapunov_checks = viol, checks
+            if figs is not None:
+                (s.figures.lyapunov_violations, s.figures.lyapunov_checks,
+                 s.figures.promises_voided, s.figures.unknown_leads) = figs
             return reply, rec
         if reset and s.controller is not None:
             s.controller = new_controller(s.lead)
         if s.controller is None or (state.run_id and s.ctrl_run != state.run_id):
             if s.controller is not None and s.ctrl_run and not reset:  # a new run: fresh
-                s.figures.lyapunov_violations += s.controller.lyapunov_violations
-                s.figures.lyapunov_checks += s.controller.lyapunov_checks
+                _add_eq24(s.figures, s.controller)
                 s.controller = new_controller(s.lead)
             s.ctrl_run = state.run_id
         c = s.controller
@@ -774,8 +789,7 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
             s.pub.undeclare()
             s.figures.refused = {**s.figures.refused, **s.codec.refused}
             if s.controller is not None:  # (in process mode the shard's figures are kept)
-                s.figures.lyapunov_violations += s.controller.lyapunov_violations
-                s.figures.lyapunov_checks += s.controller.lyapunov_checks
+                _add_eq24(s.figures, s.controller)
 
         def connected() -> bool:
             if transport.mode != "client":
@@ -1110,6 +1124,9 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
         "covered": sum(f.covered for f in figs),
         "late": sum(f.late for f in figs),
         "lyapunov_violations": sum(f.lyapunov_violations for f in figs),
+        "lyapunov_checks": sum(f.lyapunov_checks for f in figs),
+        "promises_voided": sum(f.promises_voided for f in figs),
+        "unknown_leads": sum(f.unknown_leads for f in figs),
     }
     return report
 

@@ -267,6 +267,10 @@ def run_fleet_once(work: Path, vehicles: int, time_scale: float = 1.0, lead_ms: 
         "member_changes": len(s.get("members") or []),  # the vehicles' view of the members
         "refused_not_holder": t["not_holder"], "refused_old_epoch": t["old_epoch"],
         "refused_handover": t["handover"], "dry_samples": t["dry_samples"],
+        # eq. 24 at the members that finished (a killed or frozen member's figures are lost)
+        **{k: sum(c["totals"].get(src, 0) for c in reports.values()) for k, src in (
+            ("lyapunov_checks", "lyapunov_checks"), ("lyapunov_violations", "lyapunov_violations"),
+            ("lyapunov_voided", "promises_voided"), ("unknown_leads", "unknown_leads"))},
         "served_by": {cid or "-": sum(1 for v in s["vehicles"].values() if v.get("lease")
                                       and v["lease"]["holder"] == cid) for cid in ids},
     }
