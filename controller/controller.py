@@ -11,6 +11,7 @@ import collections
 import math
 import time
 from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 
@@ -130,6 +131,7 @@ class Controller:
         self.bounds: dict[int, tuple[float, ...]] = {}  # time_ms -> beta(j dt) relied on
         self.bounds_sub: dict[int, tuple[float, ...]] = {}  # time_ms -> beta per substep
         self.lead_bounds_sub: dict[int, tuple[float, ...]] = {}  # measured at -> per substep
+        self.plan_ids: dict[int, int] = {}  # time_ms -> id of the plan bounds_sub is about
         # the last plans sent, by trajectory id: (start_ms, states, inputs sent, flags),
         # so a tracked lead is predicted against the plan the state says the vehicle runs
         self._committed: dict[int, tuple[int, np.ndarray, np.ndarray, int]] = {}
@@ -318,6 +320,8 @@ class Controller:
         send = min(max(decision.send_samples,
                        decision.interval_samples + self.min_interval), len(applied))
         traj = self._trajectory(start_ms, codes[: 3 * send], decision, next_ms, state)
+        if decision.bound_sub:
+            self.plan_ids[start_ms] = traj.trajectory_id
         self._unsettled = (record, ctx, traj.trajectory_id, start_ms, states, applied[:send],
                            int(decision.flags), next_ms, c_p, not fallback)
         return traj
@@ -329,6 +333,17 @@ class Controller:
             return {}
         return {"velocity0": np.array(state.velocity, dtype=float),
                 "velocity0_error": VELOCITY_ERROR}
+
+    def bound_record(self, run_id: int) -> dict[str, Any]:
+        """This run's bounds as JSON: per plan (by its start, ms, with the plan's id) and per
+        tracked lead (by its measurement, ms), the bound at every substep the rule relied on,
+        for whoever holds the vehicle's deviations (stmpc.simulate.check_reported)."""
+        def table(t: dict[int, tuple[float, ...]]) -> dict[str, list[float]]:
+            return {str(k): list(v) for k, v in t.items()}
+
+        return {"run_id": run_id, "bounds_sub": table(self.bounds_sub),
+                "plan_ids": {str(k): v for k, v in self.plan_ids.items()},
+                "lead_bounds_sub": table(self.lead_bounds_sub)}
 
     def committed_states(self, trajectory_id: int) -> np.ndarray | None:
         """x_hat of a plan sent (one of the last 8), as the bounds assume it, or None."""

@@ -150,6 +150,9 @@ class VehicleFigures:
     lyapunov_checks: int = 0
     promises_voided: int = 0  # eq. 24 promises not checked: the prediction's current moved
     unknown_leads: int = 0  # answers over a lead on a plan not this member's: nothing claimed
+    # the bounds of each Controller that served it (Controller.bound_record), checked by
+    # whoever holds the vehicle's deviations (stmpc.simulate.check_reported)
+    bounds: list[dict[str, Any]] = field(default_factory=list)
     trigger_times_s: list[float] = field(default_factory=list)
     solve_ms: list[float] = field(default_factory=list)
 
@@ -278,6 +281,12 @@ def _shard_main(conn: Any, scenario: Scenario, policy: str, solver: str | None,
     proto = Ocp(scenario, solver)
     controllers: dict[str, tuple[int, Controller]] = {}
     totals: dict[str, list[int]] = {}  # vehicle -> _eq24_figures of its past runs
+    retired: dict[str, list[dict[str, Any]]] = {}  # vehicle -> bounds of its past Controllers
+
+    def retire(vid: str, run: int | None, c: Controller) -> None:
+        totals[vid] = [a + b for a, b in zip(totals.get(vid, [0] * 4), _eq24_figures(c),
+                                             strict=True)]
+        retired.setdefault(vid, []).append(c.bound_record(run or 0))
     while True:
         try:
             msg = conn.recv()
@@ -285,14 +294,18 @@ def _shard_main(conn: Any, scenario: Scenario, policy: str, solver: str | None,
             return  # the controller is gone
         if msg[0] == "stop":
             return
+        if msg[0] == "bounds":  # at the end: every Controller's bounds, by vehicle
+            conn.send({vid: [*retired.get(vid, []), c.bound_record(run or 0)]
+                       for vid, (run, c) in controllers.items()}
+                      | {vid: b for vid, b in retired.items() if vid not in controllers})
+            continue
         _, vid, state, lead, reset = msg
-        if reset:
-            controllers.pop(vid, None)  # regained after another member served it: fresh
+        if reset and vid in controllers:  # regained after another member served it: fresh
+            retire(vid, *controllers.pop(vid))
         run, c = controllers.get(vid, (None, None))
         if c is None or (state.run_id and run != state.run_id):
             if c is not None:
-                totals[vid] = [a + b for a, b in zip(totals.get(vid, [0] * 4),
-                                                     _eq24_figures(c), strict=True)]
+                retire(vid, run, c)
             c = Controller(scenario, make_policy(policy, scenario, fixed_interval), solver,
                            lead_ms=lead, ocp=copy.copy(proto), first_trajectory_id=first_id)
             controllers[vid] = (state.run_id, c)
@@ -314,12 +327,14 @@ def _eq24_figures(c: Controller) -> list[int]:
     return [c.lyapunov_violations, c.lyapunov_checks, c.promises_voided, c.unknown_leads]
 
 
-def _add_eq24(f: VehicleFigures, c: Controller) -> None:
+def _retire(f: VehicleFigures, c: Controller, run_id: int | None) -> None:
+    """A Controller of this process is done with the vehicle: keep its figures."""
     viol, checks, voided, unknown = _eq24_figures(c)
     f.lyapunov_violations += viol
     f.lyapunov_checks += checks
     f.promises_voided += voided
     f.unknown_leads += unknown
+    f.bounds.append(c.bound_record(run_id or 0))
 
 
 class _Shard:
@@ -344,6 +359,14 @@ class _Shard:
               reset: bool = False) -> tuple[Any, ...]:
         self.conn.send(("state", vid, state, lead, reset))
         return self.conn.recv()
+
+    def bounds(self) -> dict[str, list[dict[str, Any]]]:
+        """Every Controller's bounds, by vehicle (at the end; {} if the process is gone)."""
+        try:
+            self.conn.send(("bounds",))
+            return self.conn.recv()
+        except (EOFError, OSError):
+            return {}
 
     def close(self) -> None:
         try:
@@ -544,10 +567,11 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
                  s.figures.promises_voided, s.figures.unknown_leads) = figs
             return reply, rec
         if reset and s.controller is not None:
+            _retire(s.figures, s.controller, s.ctrl_run)
             s.controller = new_controller(s.lead)
         if s.controller is None or (state.run_id and s.ctrl_run != state.run_id):
             if s.controller is not None and s.ctrl_run and not reset:  # a new run: fresh
-                _add_eq24(s.figures, s.controller)
+                _retire(s.figures, s.controller, s.ctrl_run)
                 s.controller = new_controller(s.lead)
             s.ctrl_run = state.run_id
         c = s.controller
@@ -789,7 +813,7 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
             s.pub.undeclare()
             s.figures.refused = {**s.figures.refused, **s.codec.refused}
             if s.controller is not None:  # (in process mode the shard's figures are kept)
-                _add_eq24(s.figures, s.controller)
+                _retire(s.figures, s.controller, s.ctrl_run)
 
         def connected() -> bool:
             if transport.mode != "client":
@@ -1104,6 +1128,9 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
             forget(s)
     shard_rss = sum(_vmhwm_mb(sh.proc.pid) for sh in shards)
     for sh in shards:
+        for vid, records in sh.bounds().items():
+            if vid in report.vehicles:
+                report.vehicles[vid].bounds += records
         sh.close()
     report.wall_s = time.monotonic() - t_start
     # this process and its solver processes (children's CPU counts once they are joined)

@@ -142,8 +142,8 @@ class ControllerReport:
     repeats: int = 0  # copies of a request already answered (the vehicle repeats retries)
     inline_answers: int = 0  # states handled in Zenoh's callback thread (the rest: main thread)
     promises_voided: int = 0  # eq. 24 promises not checked: the prediction's current moved
-    # per run: the bounds each plan and tracked lead was certified with (bound_record), so
-    # whoever holds the vehicle's deviations checks them (stmpc.simulate.check_reported)
+    # per run: the bounds each plan and tracked lead was certified with
+    # (Controller.bound_record), for whoever holds the vehicle's deviations
     bounds: list[dict[str, Any]] = field(default_factory=list)
 
     def to_json(self) -> str:
@@ -537,16 +537,5 @@ def run_controller(scenario: Scenario, transport: TransportOptions, keys: Keys,
     report.lyapunov_violations = sum(c.lyapunov_violations for c in runs)
     report.lyapunov_checks = sum(c.lyapunov_checks for c in runs)
     report.promises_voided = sum(c.promises_voided for c in runs)
-    report.bounds = [bound_record(c, r) for c, r in zip(runs, [*run_ids, run_id], strict=True)]
+    report.bounds = [c.bound_record(r) for c, r in zip(runs, [*run_ids, run_id], strict=True)]
     return report
-
-
-def bound_record(controller: Controller, run_id: int) -> dict[str, Any]:
-    """One run's bounds as JSON: per plan (by its start, ms) and per tracked lead (by its
-    measurement, ms), the bound at every substep the rule relied on."""
-    def table(t: dict[int, tuple[float, ...]]) -> dict[str, list[float]]:
-        return {str(k): list(v) for k, v in t.items()}
-
-    return {"run_id": run_id, "bounds_sub": table(controller.bounds_sub),
-            "lead_bounds_sub": table(controller.lead_bounds_sub)}
-

@@ -361,6 +361,7 @@ def run_fleet_sim(scenario: Scenario, transport: TransportOptions, opts: FleetSi
             "ended_in_failsafe": bool(r.modes) and r.modes[-1] == 3,
             "recovered": sum(1 for t in r.transitions if t[1] == "FAILSAFE" and t[2] == "MPC"),
             "lease": r.lease,
+            "deviations": r.deviations,  # for the bound checks (stmpc.simulate.check_reported)
         }
         if opts.full:
             entry["states"] = r.states

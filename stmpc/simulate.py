@@ -208,15 +208,30 @@ def check_bounds(scenario: Scenario, h: VehicleHistory, bounds: dict[int, tuple[
 def check_reported(scenario: Scenario, deviations: dict[str, Any] | None,
                    bounds: list[dict[str, Any]]) -> dict[str, int]:
     """The bound checks of a run made by separate processes: the vehicle's deviations
-    (``vehicle_sim.runner.deviation_record``) against the bounds of the controller's run of
-    the same id (``controller.node.bound_record``), at every substep, as
-    :func:`check_sub_bounds` makes them in process; on the estimate and on the truth. No
-    record, or no run of that id: 0 checks."""
+    (``vehicle_sim.runner.deviation_record``) against the bounds of the controllers' runs of
+    the same id (``controller.node.bound_record``; several, from the members of a fleet), at
+    every substep, as :func:`check_sub_bounds` makes them in process; on the estimate and on
+    the truth. A plan's bound is the one of the plan the vehicle ran from that start (by its
+    id: two members may have sent one each); a tracked lead's, every bound claimed for it
+    (the smallest). No record, or no run of that id: 0 checks."""
     out = {"bound_checks": 0, "bound_exceedances": 0, "truth_bound_checks": 0,
            "truth_bound_exceedances": 0}
-    run = next((b for b in bounds if deviations and b.get("run_id") == deviations["run_id"]),
-               None)
-    if not deviations or run is None:
+    if not deviations:
+        return out
+    runs = [b for b in bounds if b.get("run_id") == deviations["run_id"]]
+    plan: dict[int, tuple[float, ...]] = {}
+    for start, tid in deviations["plan_ids"].items():
+        for r in runs:
+            if r["plan_ids"].get(start) == tid and start in r["bounds_sub"]:
+                plan[int(start)] = tuple(r["bounds_sub"][start])
+                break
+    lead: dict[int, tuple[float, ...]] = {}
+    for r in runs:
+        for k, v in r["lead_bounds_sub"].items():
+            have = lead.get(int(k))
+            lead[int(k)] = tuple(v) if have is None else tuple(
+                min(x, y) for x, y in zip(have, v))
+    if not plan and not lead:
         return out
 
     def arr(key: str, dtype: type) -> np.ndarray:
@@ -228,8 +243,6 @@ def check_reported(scenario: Scenario, deviations: dict[str, Any] | None,
     h.lead_elapsed_sub = arr("lead_elapsed_sub", int)
     h.truth_deviation_sub_m = arr("truth_deviation_sub_m", float)
     h.nav_bound_sub_m = arr("nav_bound_sub_m", float)
-    plan = {int(k): tuple(v) for k, v in run["bounds_sub"].items()}
-    lead = {int(k): tuple(v) for k, v in run["lead_bounds_sub"].items()}
     late = set(deviations["late_starts"])
     out["bound_checks"], out["bound_exceedances"] = check_sub_bounds(
         scenario, h, plan, lead, late_starts=late)

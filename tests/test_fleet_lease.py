@@ -21,6 +21,7 @@ from stmpc.bus.membership import LATE_S, Membership
 from stmpc.bus.timeouts import LinkTimeouts
 from stmpc.controller.controller import Controller
 from stmpc.controller.policies import make_policy
+from stmpc.model.scenario import load_scenario
 from stmpc.protocol import Codec, VehicleState, derive_key
 from stmpc.protocol.keys import DOWNLINK, UPLINK
 from stmpc.protocol.member import (
@@ -32,6 +33,7 @@ from stmpc.protocol.member import (
     decode_announcement,
     encode_announcement,
 )
+from stmpc.simulate import check_reported
 from stmpc.vehicle_sim.runner import VehicleOptions, VehicleRunner
 from tests.test_fleet import Fleet
 from tests.procs import wait_in_stderr
@@ -380,11 +382,17 @@ def test_one_controller_dies_the_other_takes_its_vehicles_no_double_control(
     c1.proc.send_signal(death)
     killed_at = time.time()
     out = fleet.result(sim, 180)
-    fleet.result(c2, 60)
+    r2 = fleet.result(c2, 60)
     if death == signal.SIGSTOP:
         c1.proc.kill()
     assert out["totals"]["in_terminal_set"] == n
     assert out["totals"]["double_control"] == 0
+    # the survivor's plans, checked at every substep against what the vehicles did (c1's
+    # report is lost with it: its plans are not checked, and not counted)
+    checks = [check_reported(load_scenario("seed"), out["vehicles"][v]["deviations"],
+                             r2["vehicles"].get(v, {}).get("bounds", [])) for v in ids]
+    assert sum(c["bound_checks"] for c in checks) > 0
+    assert sum(c["bound_exceedances"] for c in checks) == 0, checks
     for v in share:  # every vehicle of c1's went to c2 after the kill, and c2 drove it
         lease = out["vehicles"][v]["lease"]
         assert lease["holder"] == "c2"

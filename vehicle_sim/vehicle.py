@@ -195,6 +195,7 @@ class Vehicle:
         self.dry_samples = 0
         self.late = 0
         self.late_starts: set[int] = set()  # start_ms of the plans accepted late
+        self.plan_ids: dict[int, int] = {}  # start_ms -> id of the plan run from there
         self.unmatched = 0
         self.accepted = 0
         self.ignored = 0
@@ -450,6 +451,7 @@ class Vehicle:
             self.late_starts.add(traj.start_ms)  # its bound's premise did not hold
         self.accepted += 1
         self.trajectory_id = traj.trajectory_id
+        self.plan_ids[traj.start_ms] = traj.trajectory_id  # the last one accepted runs
         self.flags = TrajectoryFlags(traj.flags)
         self.event_threshold_m = traj.event_threshold_cm / 100.0
         self.next_trigger_ms = traj.next_trigger_ms
