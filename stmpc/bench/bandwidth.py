@@ -35,6 +35,8 @@ __all__ = ["DEFAULT_POLICIES", "RunFigures", "bar_chart", "run_bandwidth_bench"]
 
 DEFAULT_POLICIES = ("periodic", "periodic-dual", "seed", "structured", "tube", "fixed", "event")
 BASELINE = "periodic"
+CHECKS = ("bound_checks", "bound_exceedances", "truth_bound_checks", "truth_bound_exceedances",
+          "lyapunov_checks", "lyapunov_violations")
 
 
 @dataclass(frozen=True)
@@ -59,6 +61,13 @@ class RunFigures:
     wall_s: float
     mcap: str
     link_dropped: int = 0
+    # the certificate, checked from the two processes' reports (stmpc.simulate.check_reported)
+    bound_checks: int = 0
+    bound_exceedances: int = 0
+    truth_bound_checks: int = 0
+    truth_bound_exceedances: int = 0
+    lyapunov_checks: int = 0
+    lyapunov_violations: int = 0
 
 
 REALTIME_SCALE = 0.1  # wall seconds per simulated second for runs over a non-ideal link
@@ -94,6 +103,7 @@ def _one_run(scenario: Scenario, policy: str, seed: int, link: str | None, loss:
         recorded_equals_published=recorded == published and rec.complete,
         recorded_messages=recorded, published_messages=published,
         wall_s=time.monotonic() - t0, mcap=str(summary["mcap"]),
+        **{k: int(summary[k]) for k in CHECKS},
     )
 
 
@@ -168,6 +178,7 @@ def _summarise(scenario: str, seeds: int, runs: dict[str, list[RunFigures]], lin
             "link_dropped": _median([r.link_dropped for r in rs]),
             "dry_sample_share": _median([r.dry_samples / r.samples if r.samples else 0.0
                                          for r in rs]),
+            **{k: sum(getattr(r, k) for r in rs) for k in CHECKS},  # over every run
         }
     realtime = not parse_link(link).ideal
     return {"scenario": scenario, "seeds": seeds, "link": link, "loss": loss,
