@@ -15,7 +15,9 @@ from stmpc.figures import figures_from_simulation
 PNG = b"\x89PNG\r\n\x1a\n"
 MEDIAN_KEYS = {"solves", "messages", "bytes", "bytes_per_s", "cost"}
 POLICY_KEYS = {"median", "in_terminal_set", "ratio_to_periodic", "recorded_equals_published",
-               "dry_sample_share", "link_dropped"}
+               "dry_sample_share", "link_dropped", "bound_checks", "bound_exceedances",
+               "truth_bound_checks", "truth_bound_exceedances", "lyapunov_checks",
+               "lyapunov_violations"}
 
 
 def check_shape(out: dict[str, Any], policies: list[str], seeds: int) -> None:
@@ -54,6 +56,10 @@ def test_bench_on_one_seed_and_two_policies(tmp_path: Path) -> None:
     assert structured["median"]["bytes_per_s"] <= 50.0
     assert (tmp_path / "bandwidth.png").read_bytes()[:8] == PNG
     assert steps == ["periodic seed 0", "structured seed 0"]  # one step per run, after it
+    # structured's bound, checked at every substep of the real processes' run; periodic
+    # claims none: 0 checks, not 0 exceedances
+    assert structured["bound_checks"] > 0 and structured["bound_exceedances"] == 0
+    assert periodic["bound_checks"] == 0
 
 
 def _fake_run(bytes_by_policy: dict[str, list[int]]) -> Any:
