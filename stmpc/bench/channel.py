@@ -30,17 +30,17 @@ from stmpc.controller.controller import Controller
 from stmpc.controller.ocp import Ocp
 from stmpc.controller.fleet import set_lead
 from stmpc.controller.policies import make_policy
-from stmpc.controller.slots import GrantPolicy, SlotPolicy
+from stmpc.controller.slots import GrantPolicy
 from stmpc.model.dtdma import DemandChannel, max_part_samples, min_lead_s, occupancy_s
 from stmpc.model.scenario import Scenario
-from stmpc.model.tdma import (BYTES_PER_SAMPLE, PRESETS, TRAJECTORY_FRAME_BYTES, TdmaChannel,
-                             TdmaProfile, max_samples)
+from stmpc.model.tdma import BYTES_PER_SAMPLE, PRESETS, TRAJECTORY_FRAME_BYTES, TdmaProfile
 from stmpc.protocol import (Codec, ContentLimits, InputTrajectory, Mode, VehicleState,
                             VehicleStatus, derive_key, wire_size)
 from stmpc.protocol.broadcast import NO_GRANT, PART_BYTES, unpack_broadcast
 from stmpc.protocol.errors import RemoteProtocolError
 from stmpc.protocol.wire import CRC_LEN, HEADER_LEN, LAYOUTS, SIGNATURE_LEN
 from stmpc.simulate import check_sub_bounds, plan_desync
+from stmpc.bench.tdma_link import TdmaMaster, TdmaMedium
 from stmpc.vehicle_sim.vehicle import Vehicle
 
 __all__ = ["DEFAULT_PRESET", "MACS", "POLICIES", "brief", "run_channel_bench",
@@ -54,102 +54,20 @@ MACS = ("tdma", "dtdma")
 def run_shared_channel(scenario: Scenario, policy: str, seeds: list[int],
                        profile: TdmaProfile) -> dict[str, Any]:
     """N = len(seeds) vehicles on one channel; per vehicle: in xi_f, late plans, dry samples.
-
-    Vehicle i starts at the beginning of cycle i and sends its START in that cycle's first
-    uplink slot; every later request goes in the slot reserved when its previous
-    answer was made (the latest free one by t_{n+1}, else an earlier cycle, else a later one
-    the plan still covers; failing all three, the request waits for a free slot)."""
-    n = len(seeds)
-    period_s = scenario.dt
-    period_ms = scenario.run.period_ms
-    tick = period_s / scenario.disturbance.substeps
-    cycle = profile.cycle_s
-    cycle_ms = round(cycle * 1000)
-    if cycle_ms % period_ms:
-        raise ValueError(f"preset {profile.name}: its {cycle} s cycle is not a whole number "
-                         f"of {period_s} s samples")
-    c_samples = cycle_ms // period_ms
-    cap = min(max_samples(profile), scenario.ocp.horizon_samples)
+    The shore (:class:`TdmaMaster`) and the vehicles with the medium (:class:`TdmaMedium`) in
+    this process; ``stmpc.bench.channel_procs`` runs the same two in two processes."""
     fleet_key = os.urandom(32)
-    limits = ContentLimits.from_limits(scenario.limits, scenario.ocp.horizon_samples)
-    channel = TdmaChannel(profile, n)
-    vehicles, controllers, vcodecs, ccodecs, offsets_ms = [], [], [], [], []
-    for i, seed in enumerate(seeds):
-        vehicles.append(Vehicle(scenario, seed, lead_ms=cycle_ms,  # a START: lead C (below)
-                                slotted=True))
-        pol = SlotPolicy(make_policy(policy, scenario), period_s, cycle, c_samples, cap)
-        controllers.append(Controller(scenario, pol, lead_ms=cycle_ms))
-        up = derive_key(fleet_key, f"auv{i + 1}", "uplink")
-        down = derive_key(fleet_key, f"auv{i + 1}", "downlink")
-        vcodecs.append(Codec(system_id=i % 250 + 1, key=up, verify_key=down, clock=time.time,
-                             limits=limits))
-        ccodecs.append(Codec(system_id=255, key=down, verify_key=up, clock=time.time,
-                             limits=limits))
-        offsets_ms.append(i * cycle_ms)  # one START a cycle (a fleet launched in turn)
-        channel.reserve(i, i)
-    desyncs = [0] * n
-    next_lead: dict[tuple[int, int], int] = {}  # (vehicle, trajectory id) -> its next lead
-    unreserved = 0
-    pending: list[tuple[float, int, int, bytes]] = []
-    started = [False] * n
-    sent_bytes = [0] * n  # per vehicle, both ways: its frames and the frames to it
-    g = 0
-    while not all(v.done for v in vehicles):
-        now = g * tick
-        now_ms = round(now * 1000)
-        keep = []
-        for arrival, owner, dest, frame in pending:
-            if arrival > now + 1e-9:
-                keep.append((arrival, owner, dest, frame))
-                continue
-            sent_bytes[owner if dest < 0 else dest] += len(frame)
-            if dest < 0:  # at the controller, from vehicle `owner`
-                msg = ccodecs[owner].decode(frame)
-                if not isinstance(msg, VehicleState):
-                    continue
-                set_lead(controllers[owner], msg.lead_ms)
-                reply = controllers[owner].on_state(msg)
-                if reply is None:
-                    continue
-                reply = replace(reply, target_system=owner % 250 + 1, run_id=msg.run_id,
-                                request_id=msg.request_id)
-                if reply.count:
-                    # the next answer is booked at the size of this one, plus 2 samples
-                    need = len(ccodecs[owner].encode(reply)) + 6
-                    reply, lead = _reserve(channel, owner, reply, offsets_ms[owner],
-                                           cycle_ms, profile, need)
-                    if lead is None:
-                        unreserved += 1
-                    else:
-                        next_lead[(owner, reply.trajectory_id)] = lead
-                channel.send(n, ccodecs[owner].encode(reply), dest=owner)
-            else:
-                traj = vcodecs[dest].decode(frame)
-                if isinstance(traj, InputTrajectory) and vehicles[dest].receive(traj):
-                    desyncs[dest] += int(plan_desync(vehicles[dest], controllers[dest],
-                                                     traj) > 1e-9)
-                    lead = next_lead.pop((dest, traj.trajectory_id), None)
-                    if lead is not None:
-                        vehicles[dest].lead_ms = lead
-        pending = keep
-        for i, v in enumerate(vehicles):
-            if v.done or now_ms < offsets_ms[i]:
-                continue
-            out = [] if started[i] else v.begin()
-            started[i] = True
-            out += v.substep()
-            for msg in out:
-                # a newer state supersedes a queued older one (its answer would come too late)
-                key = "state" if isinstance(msg, VehicleState) else None
-                channel.send(i, vcodecs[i].encode(msg), key=key)
-        pending += channel.advance(now)
-        g += 1
-    runs = _runs(scenario, vehicles, controllers, desyncs)
-    return {"runs": runs, "sent_bytes": sent_bytes, "dropped": channel.dropped,
-            "superseded": channel.superseded,
-            "slots_used": channel.slots_used,
-            "carried_bytes": channel.carried_bytes, "cycle_s": cycle, "unreserved": unreserved,
-            "snapped": sum(c.policy.snapped for c in controllers)}
+    master = TdmaMaster(scenario, policy, len(seeds), profile, fleet_key)
+    medium = TdmaMedium(scenario, seeds, profile, fleet_key)
+    desyncs = [0] * len(seeds)
+
+    def accepted(i: int, traj: InputTrajectory) -> None:
+        desyncs[i] += int(plan_desync(medium.vehicles[i], master.controllers[i], traj) > 1e-9)
+
+    medium.run(master.hear, accepted)
+    runs = _runs(scenario, medium.vehicles, master.controllers, desyncs)
+    return {"runs": runs, **medium.figures(), "unreserved": master.unreserved,
+            "snapped": sum(c.policy.snapped for c in master.controllers)}
 
 
 def run_demand_channel(scenario: Scenario, policy: str, seeds: list[int],
@@ -356,30 +274,6 @@ def _runs(scenario: Scenario, vehicles: list[Vehicle], controllers: list[Control
                      "bound_checks": checked, "bound_exceedances": exceeded,
                      "eq24_checks": c.lyapunov_checks, "eq24_violations": c.lyapunov_violations})
     return runs
-
-
-def _reserve(channel: TdmaChannel, i: int, reply: InputTrajectory, offset_ms: int,
-             cycle_ms: int, profile: TdmaProfile,
-             need: int) -> tuple[InputTrajectory, int | None]:
-    """Reserve vehicle i's next uplink slot for ``reply``; move t_{n+1} to it if need be.
-    Returns the (possibly re-timed) reply and the lead the vehicle asks with, or None."""
-    slot_ms = round(profile.slot_s * 1000)
-    first = reply.start_ms // cycle_ms  # cycles (vehicle clock) ending at (k + 1) C
-    end_ms = reply.start_ms + reply.count * reply.period_ms  # the plan's inputs run out
-    wanted = reply.next_trigger_ms // cycle_ms - 1
-    latest = (end_ms - cycle_ms) // cycle_ms - 1  # still covered with a lead up to C
-    order = list(range(wanted, first - 1, -1)) + list(range(wanted + 1, latest + 1))
-    for k in order:
-        j = channel.reserve(i, k + offset_ms // cycle_ms, need)
-        if j is not None:
-            t_next = (k + 1) * cycle_ms
-            if t_next != reply.next_trigger_ms:
-                reply = replace(reply, next_trigger_ms=t_next)
-            lead = cycle_ms - j * slot_ms
-            # measured at the sample boundary at or before the slot: a lead of whole samples,
-            # which the vehicle tracks (docs/theory.md 4.6); the state waits for its slot
-            return reply, -(-lead // reply.period_ms) * reply.period_ms
-    return reply, None
 
 
 def _carried(scenario: Scenario, policy: str, profile: TdmaProfile, draws: int,
