@@ -305,6 +305,9 @@ def build_parser() -> argparse.ArgumentParser:
     add_fleet_parsers(sub)  # fleet-sim, router
     add_bridge_parsers(sub)  # foxglove, gcs
     add_autopilot_sim_parser(sub)  # the stand-in ArduSub (docs/autopilot.md)
+    from stmpc.bench.channel_procs import add_channel_parsers
+
+    add_channel_parsers(sub)  # channel-master, channel-sim (bench channel --processes)
     return p
 
 

@@ -277,17 +277,21 @@ def _runs(scenario: Scenario, vehicles: list[Vehicle], controllers: list[Control
 
 
 def _carried(scenario: Scenario, policy: str, profile: TdmaProfile, draws: int,
-             max_vehicles: int, mac: str = "tdma") -> dict[str, Any]:
+             max_vehicles: int, mac: str = "tdma", processes: bool = False) -> dict[str, Any]:
     """The largest N carried (every vehicle in xi_f and 0 dry samples in every trial at N),
     trying N = 1, 2, ... up to the first N not carried. Bits per vehicle-mission (both ways,
     every transmission) over the trials at the largest N carried (N = 1 if none); dry samples
     and vehicles in xi_f of the trial that failed (of the last trial where none failed)."""
-    run = run_shared_channel if mac == "tdma" else run_demand_channel
+    if processes:
+        from stmpc.bench.channel_procs import run_shared_channel_procs as run
+    else:
+        run = run_shared_channel if mac == "tdma" else run_demand_channel
     best = 0
     failed_at = None
     checks = {"bound_checks": 0, "bound_exceedances": 0, "eq24_checks": 0,
               "eq24_violations": 0, "late_plans": 0,
               "plan_desyncs": 0}  # over every run made for this policy
+    unchecked: set[str] = set()
     bits: list[int] = []
     last: list[dict[str, Any]] = []
     dropped = 0
@@ -299,7 +303,11 @@ def _carried(scenario: Scenario, policy: str, profile: TdmaProfile, draws: int,
             res = run(scenario, policy, list(range(r * n, (r + 1) * n)), profile)
             for one in res["runs"]:
                 for key in checks:
-                    checks[key] += one["late" if key == "late_plans" else key]
+                    got = one.get("late" if key == "late_plans" else key)
+                    if got is None:  # a check this runner does not make: not counted
+                        unchecked.add(key)
+                    else:
+                        checks[key] += got
             at_n += [8 * b for b in res["sent_bytes"]]
             last, dropped = res["runs"], res["dropped"]
             # carried: in xi_f at the end, and never out of plan on the way (a vehicle that
@@ -318,7 +326,8 @@ def _carried(scenario: Scenario, policy: str, profile: TdmaProfile, draws: int,
            "bits_per_vehicle_mission": round(sum(bits) / len(bits)) if bits else 0,
            "dry_samples": sum(one["dry_samples"] for one in last),
            "in_terminal_set": sum(one["in_terminal_set"] for one in last),
-           "first_failure_at": failed_at, **checks}
+           "first_failure_at": failed_at,
+           **{k: v for k, v in checks.items() if k not in unchecked}}
     if best == 0:
         one = last[0]
         first = one["first_plan_sample"]
@@ -354,12 +363,16 @@ JSON_KEYS = ("vehicles_carried", "bits_per_vehicle_mission", "dry_samples", "in_
 def run_channel_bench(scenario: Scenario, preset: str | None = None, seeds: int = 20,
                       max_vehicles: int = 32,
                       policies: tuple[str, ...] = POLICIES,
-                      progress: Any = None, mac: str = "tdma") -> dict[str, Any]:
+                      progress: Any = None, mac: str = "tdma",
+                      processes: bool = False) -> dict[str, Any]:
     name = preset or DEFAULT_PRESET
     if name not in PRESETS:
         raise ValueError(f"unknown TDMA preset {name!r} (known: {', '.join(PRESETS)})")
     if mac not in MACS:
         raise ValueError(f"unknown MAC {mac!r} (known: {', '.join(MACS)})")
+    if processes and mac != "tdma":
+        raise ValueError("--processes runs the fixed-cycle MAC (tdma) only: the demand-"
+                         "assigned one is not built for processes")
     profile = PRESETS[name]
     out: dict[str, Any] = {}
     why = _infeasible(profile, mac, scenario.ocp.horizon_samples, scenario.dt)
@@ -368,12 +381,13 @@ def run_channel_bench(scenario: Scenario, preset: str | None = None, seeds: int 
             r: dict[str, Any] = {"vehicles_carried": 0, "bits_per_vehicle_mission": 0,
                                  "dry_samples": 0, "in_terminal_set": 0, "reason": why}
         else:
-            r = _carried(scenario, p, profile, seeds, max_vehicles, mac)
+            r = _carried(scenario, p, profile, seeds, max_vehicles, mac, processes)
         if progress is not None:
             progress(f"channel {name} {mac} {scenario.name}: {p}: {r['vehicles_carried']} "
                      f"vehicles carried (first failure at N = {r.get('first_failure_at')})")
         out[p] = r
-    return {"preset": name, "scenario": scenario.name, "mac": mac, "policies": out}
+    return {"preset": name, "scenario": scenario.name, "mac": mac, "policies": out,
+            **({"processes": True} if processes else {})}
 
 
 def brief(result: dict[str, Any]) -> dict[str, Any]:

@@ -148,6 +148,9 @@ def _channel(a: argparse.Namespace) -> int:
 
     from stmpc.controller.cli import policies_arg
 
+    if a.processes and a.mac != "tdma":
+        raise CliError("--processes: the fixed-cycle MAC (--mac tdma) only; the demand-"
+                       "assigned one is not built for processes")
     presets = sorted(TDMA_PRESETS) if a.preset == "all" else [a.preset or DEFAULT_PRESET]
     scenarios = list(CHANNEL_SCENARIOS) if a.scenario == "all" else [a.scenario]
     policies = tuple(policies_arg(a.policy)) if a.policy else POLICIES
@@ -158,7 +161,8 @@ def _channel(a: argparse.Namespace) -> int:
             for name in scenarios:
                 out = run_channel_bench(scenario_arg(name), preset=preset, seeds=a.seeds,
                                         max_vehicles=a.max_vehicles, progress=stepper(b),
-                                        mac=a.mac, policies=policies)
+                                        mac=a.mac, policies=policies,
+                                        processes=a.processes)
                 rows.append(brief(out) if a.json else out)
     one = a.preset != "all" and a.scenario != "all"
     if a.json:
@@ -319,3 +323,6 @@ def add_bench_parser(sub: Any) -> None:
                    help="disturbance seeds per fleet size")
     p.add_argument("--max-vehicles", type=positive_int, default=32,
                    help="the largest fleet tried on the channel")
+    p.add_argument("--processes", action="store_true",
+                   help="run each trial as real processes over Zenoh (the shore, the vehicles "
+                        "with the medium, a recorder) in lockstep; --mac tdma only")

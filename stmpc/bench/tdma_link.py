@@ -87,6 +87,7 @@ class TdmaMaster:
             self.codecs.append(_codec(fleet_key, i, "controller", limits))
             self.booking.reserve(i, i)
         self.unreserved = 0
+        self.run_ids = [0] * n  # each vehicle's run, as its states name it
 
     def hear(self, owner: int, frame: bytes, next_slot: int) -> Heard:
         """Vehicle ``owner``'s frame, heard while the medium's next slot is ``next_slot``."""
@@ -95,6 +96,7 @@ class TdmaMaster:
         if not isinstance(msg, VehicleState):
             return Heard()
         c = self.controllers[owner]
+        self.run_ids[owner] = msg.run_id
         set_lead(c, msg.lead_ms)
         reply = c.on_state(msg)
         if reply is None:
@@ -157,13 +159,17 @@ class TdmaMedium:
         self.sent_bytes = [0] * n  # per vehicle, both ways: its frames and the frames to it
 
     def run(self, hear: Callable[[int, bytes, int], Heard],
-            accepted: Callable[[int, InputTrajectory], None] = lambda i, t: None) -> None:
-        """Run every vehicle to its end; ``hear(owner, frame, next_slot)`` is the shore, and
-        ``accepted(i, plan)`` is told of each plan vehicle i takes."""
+            accepted: Callable[[int, InputTrajectory], None] = lambda i, t: None,
+            carried: Callable[[int, str, bytes], None] = lambda i, k, f: None) -> None:
+        """Run every vehicle to its end; ``hear(owner, frame, next_slot)`` is the shore,
+        ``accepted(i, plan)`` is told of each plan vehicle i takes, and ``carried(i, kind,
+        frame)`` of each frame the medium delivers to or from vehicle i ("state", "status" or
+        "trajectory"), at its arrival."""
         n = len(self.vehicles)
         tick = self.scenario.dt / self.scenario.disturbance.substeps
         channel, vehicles = self.channel, self.vehicles
         next_lead: dict[tuple[int, int], int] = {}  # (vehicle, trajectory id) -> next lead
+        kinds: dict[bytes, str] = {}  # an uplink frame queued -> what it is
         pending: list[tuple[float, int, int, bytes]] = []
         started = [False] * n
         g = 0
@@ -176,6 +182,8 @@ class TdmaMedium:
                     keep.append((arrival, owner, dest, frame))
                     continue
                 self.sent_bytes[owner if dest < 0 else dest] += len(frame)
+                carried(owner if dest < 0 else dest,
+                        kinds.pop(frame, "state") if dest < 0 else "trajectory", frame)
                 if dest < 0:  # at the shore, from vehicle `owner`
                     h = hear(owner, frame, channel.next_slot)
                     if h.slot is not None:
@@ -201,7 +209,9 @@ class TdmaMedium:
                 for msg in out:
                     # a newer state supersedes a queued older one (its answer would be late)
                     key = "state" if isinstance(msg, VehicleState) else None
-                    channel.send(i, self.codecs[i].encode(msg), key=key)
+                    frame = self.codecs[i].encode(msg)
+                    kinds[frame] = key or "status"
+                    channel.send(i, frame, key=key)
             pending += channel.advance(now)
             g += 1
 
