@@ -141,7 +141,13 @@ def run_fleet_demo(work: Path, a: argparse.Namespace) -> dict[str, Any]:
                          "recorded_solves": report.get("vehicles", {}).get(vid, {})
                          .get("solves"),
                          "failsafe_entries": v.get("failsafe_entries", 0)}
+    from stmpc.bus.cli import scenario_arg
+    from stmpc.simulate import check_fleet_reports
+
+    # the certificate's bound at every substep, from fleet-sim's and the controller's reports
+    checks = check_fleet_reports(scenario_arg(a.scenario), s, [c])
     return {"vehicles": vehicles, "totals": s["totals"], "controller": c["totals"],
+            "certificate": checks,
             "recorded_solves": report.get("solves"), "recorded": recorded,
             "bridges": bridged, "mcap": str(mcap) if mcap else None,
             "wall_s": round(s["wall_s"], 3), "realtime": bool(a.realtime)}
@@ -175,6 +181,10 @@ def cmd_fleet_demo(a: argparse.Namespace) -> int:
         print(f"  in xi_f {t['in_terminal_set']}/{t['vehicles']}, late plans {t['late_plans']}, "
               f"retries {t['retries']}, failsafe entries {t['failsafe_entries']}; "
               f"recording {summary['mcap']}")
+        k, ct = summary["certificate"], summary["controller"]
+        print(f"  bound checks {k['bound_exceedances']} exceeded of {k['bound_checks']} (every "
+              f"substep); eq. 24 {ct['lyapunov_violations']} violated of "
+              f"{ct['lyapunov_checks']}")
     failures = []
     t = summary["totals"]
     if t["in_terminal_set"] < t["vehicles"]:

@@ -21,8 +21,8 @@ from stmpc.protocol import Codec, ContentLimits, InputTrajectory, VehicleState
 from stmpc.vehicle_sim.plant import saturated_microsteps
 from stmpc.vehicle_sim.vehicle import Vehicle, VehicleHistory
 
-__all__ = ["CodecPair", "RunResult", "check_bounds", "check_reported", "check_sub_bounds",
-           "closed_loop_cost", "run_inprocess"]
+__all__ = ["CodecPair", "RunResult", "check_bounds", "check_fleet_reports", "check_reported",
+           "check_sub_bounds", "closed_loop_cost", "run_inprocess"]
 
 
 def closed_loop_cost(scenario: Scenario, states: np.ndarray, inputs: np.ndarray) -> float:
@@ -252,6 +252,19 @@ def check_reported(scenario: Scenario, deviations: dict[str, Any] | None,
     else:  # perfect navigation: the estimate is the truth
         out["truth_bound_checks"] = out["bound_checks"]
         out["truth_bound_exceedances"] = out["bound_exceedances"]
+    return out
+
+
+def check_fleet_reports(scenario: Scenario, sim: dict[str, Any],
+                        members: list[dict[str, Any]]) -> dict[str, int]:
+    """:func:`check_reported` for every vehicle of a fleet-sim report, against the bounds
+    in every member's report (a fleet controller's), summed."""
+    out = {"bound_checks": 0, "bound_exceedances": 0, "truth_bound_checks": 0,
+           "truth_bound_exceedances": 0}
+    for vid, v in sim["vehicles"].items():
+        bounds = [b for r in members for b in r["vehicles"].get(vid, {}).get("bounds", [])]
+        for k, n in check_reported(scenario, v.get("deviations"), bounds).items():
+            out[k] += n
     return out
 
 

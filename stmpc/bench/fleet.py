@@ -36,6 +36,8 @@ from stmpc.protocol import generate_key, load_key
 from stmpc.protocol.keyring import write_member_key
 from stmpc.demo import Child, free_port, in_private_work_dir, spawn_node
 from stmpc.fleet_sim import DEFAULT_LAUNCH_WINDOW_S
+from stmpc.model.scenario import load_scenario
+from stmpc.simulate import check_fleet_reports
 
 __all__ = ["run_fleet_bench", "run_fleet_once"]
 
@@ -274,7 +276,7 @@ def run_fleet_once(work: Path, vehicles: int, time_scale: float = 1.0, lead_ms: 
         # the certificate's bound at every substep, each vehicle's deviations against the
         # bounds of every member's plans it ran (a killed or frozen member's are lost: its
         # plans are not checked, and not counted as checked)
-        **_bound_checks(scenario, s, reports),
+        **check_fleet_reports(load_scenario(scenario), s, list(reports.values())),
         "served_by": {cid or "-": sum(1 for v in s["vehicles"].values() if v.get("lease")
                                       and v["lease"]["holder"] == cid) for cid in ids},
     }
@@ -333,22 +335,6 @@ def failover_figures(sim: dict[str, Any], lost: str, at_unix: float) -> dict[str
     return {"reassigned": reassigned, "max_gap_s": round(max(gaps), 3) if gaps else None,
             "gaps_measured": len(gaps), "dry_samples": dry,
             "double_control": sim["totals"]["double_control"]}
-
-
-def _bound_checks(scenario: str, sim: dict[str, Any],
-                  reports: dict[str, dict[str, Any]]) -> dict[str, int]:
-    from stmpc.model.scenario import load_scenario
-    from stmpc.simulate import check_reported
-
-    sc = load_scenario(scenario)
-    out = {"bound_checks": 0, "bound_exceedances": 0, "truth_bound_checks": 0,
-           "truth_bound_exceedances": 0}
-    for vid, v in sim["vehicles"].items():
-        bounds = [b for r in reports.values() for b in r["vehicles"].get(vid, {}).get(
-            "bounds", [])]
-        for k, n in check_reported(sc, v.get("deviations"), bounds).items():
-            out[k] += n
-    return out
 
 
 def check_bench_lead(lead_ms: int, scenario: str) -> None:
