@@ -105,7 +105,11 @@ def _carried(scenario: Scenario, policy: str, profile: TdmaProfile, draws: int,
     every transmission) over the trials at the largest N carried (N = 1 if none); dry samples
     and vehicles in xi_f of the trial that failed (of the last trial where none failed)."""
     if processes:
-        from stmpc.bench.channel_procs import run_shared_channel_procs as run
+        import functools
+
+        from stmpc.bench.channel_procs import run_channel_procs
+
+        run = functools.partial(run_channel_procs, mac=mac)
     else:
         run = run_shared_channel if mac == "tdma" else run_demand_channel
     best = 0
@@ -192,9 +196,6 @@ def run_channel_bench(scenario: Scenario, preset: str | None = None, seeds: int 
         raise ValueError(f"unknown TDMA preset {name!r} (known: {', '.join(PRESETS)})")
     if mac not in MACS:
         raise ValueError(f"unknown MAC {mac!r} (known: {', '.join(MACS)})")
-    if processes and mac != "tdma":
-        raise ValueError("--processes runs the fixed-cycle MAC (tdma) only: the demand-"
-                         "assigned one is not built for processes")
     profile = PRESETS[name]
     out: dict[str, Any] = {}
     why = _infeasible(profile, mac, scenario.ocp.horizon_samples, scenario.dt)

@@ -31,38 +31,106 @@ if TYPE_CHECKING:  # (the command line registers these commands without importin
     from stmpc.model.scenario import Scenario
     from stmpc.model.tdma import TdmaProfile
 
-__all__ = ["master_main", "run_shared_channel_procs", "sim_main"]
+__all__ = ["master_main", "run_channel_procs", "sim_main"]
 
 UP, DOWN, END = "emulator/channel/up", "emulator/channel/down", "emulator/channel/end"
 MASTER_ALIVE = "emulator/channel/alive/master"
-_UP = struct.Struct("<IHi")  # seq, owner, next slot; then the frame
-_DOWN = struct.Struct("<IiHi")  # seq, reserved slot (-1: none), trajectory id, lead (-1); frame
 ANSWER_TIMEOUT_S = 60.0  # the master's answer to one frame (a solve, on a loaded machine)
+_LEN = struct.Struct("<I")
+
+
+def _block() -> Any:
+    """Zenoh's default for data is to drop a sample its queue has no room for; a loaded
+    machine then loses frames. The medium's frames and the envelopes wait instead."""
+    import zenoh
+
+    return zenoh.CongestionControl.BLOCK
+
+
+def _pack(head: dict[str, Any], data: bytes = b"") -> bytes:
+    """An envelope: its header (JSON: floats round-trip exactly) and a frame."""
+    h = json.dumps(head).encode()
+    return _LEN.pack(len(h)) + h + data
+
+
+def _unpack(env: bytes) -> tuple[dict[str, Any], bytes]:
+    (n,) = _LEN.unpack_from(env)
+    return json.loads(env[_LEN.size:_LEN.size + n]), env[_LEN.size + n:]
+
+
+class _Link:
+    """One side's end of the envelopes: put one, take the next (with a timeout)."""
+
+    def __init__(self, session: Any, send_key: str, recv_key: str) -> None:
+        self.inbox: queue.Queue[bytes | None] = queue.Queue()
+        session.declare_subscriber(recv_key, lambda s: self.inbox.put(s.payload.to_bytes()))
+        self.pub = session.declare_publisher(send_key, express=True,
+                                             congestion_control=_block())
+
+    def put(self, head: dict[str, Any], data: bytes = b"") -> None:
+        self.pub.put(_pack(head, data))
+
+    def take(self, timeout_s: float | None = None) -> tuple[dict[str, Any], bytes] | None:
+        try:
+            got = self.inbox.get(timeout=timeout_s)
+        except queue.Empty:
+            raise RuntimeError(f"no answer over the channel within {timeout_s:g} s") from None
+        return None if got is None else _unpack(got)
+
+
+class _RemoteBooking:
+    """The medium's bookings (``dtdma_link.Booking``), asked over the envelopes while the
+    medium waits for the master's answer."""
+
+    def __init__(self, link: _Link) -> None:
+        self.link = link
+
+    def _ask(self, what: str, *args: Any) -> Any:
+        self.link.put({"t": what, "args": list(args)})
+        got = self.link.take(ANSWER_TIMEOUT_S)
+        assert got is not None and got[0]["t"] == "booked", got
+        return got[0]["value"]
+
+    def grant(self, vehicle: int, due_s: float, part_bytes: int, not_before_s: float,
+              max_lead_s: float, sample_s: float) -> float | None:
+        return self._ask("grant", vehicle, due_s, part_bytes, not_before_s, max_lead_s,
+                         sample_s)
+
+    def poll(self, vehicle: int, at_s: float) -> float:
+        return self._ask("poll", vehicle, at_s)
 
 
 def master_main(scenario: Scenario, policy: str, vehicles: int, profile: TdmaProfile,
-                fleet_key: bytes, conf: Any) -> dict[str, Any]:
+                fleet_key: bytes, conf: Any, mac: str = "tdma") -> dict[str, Any]:
     """Serve one channel's shore until the medium says the run is over; its report."""
+    from stmpc.bench.dtdma_link import DemandMaster
     from stmpc.bench.tdma_link import TdmaMaster
     from stmpc.bus.transport import quiet_session
 
-    master = TdmaMaster(scenario, policy, vehicles, profile, fleet_key)
-    inbox: queue.Queue[bytes | None] = queue.Queue()
+    master: Any = (TdmaMaster(scenario, policy, vehicles, profile, fleet_key) if mac == "tdma"
+                   else DemandMaster(scenario, policy, vehicles, profile, fleet_key, 0.0))
     with quiet_session(conf) as session:
-        session.declare_subscriber(UP, lambda s: inbox.put(s.payload.to_bytes()))
-        session.declare_subscriber(END, lambda s: inbox.put(None))
-        down = session.declare_publisher(DOWN, express=True)
+        link = _Link(session, DOWN, UP)
+        session.declare_subscriber(END, lambda s: link.inbox.put(None))
         token = session.liveliness().declare_token(MASTER_ALIVE)  # after the subscribers
-        while True:
-            got = inbox.get()
-            if got is None:
-                break
-            seq, owner, next_slot = _UP.unpack_from(got)
-            h = master.hear(owner, got[_UP.size:], next_slot)
-            down.put(_DOWN.pack(seq, -1 if h.slot is None else h.slot, h.trajectory_id,
-                                -1 if h.lead_ms is None else h.lead_ms) + (h.answer or b""))
+        booking = _RemoteBooking(link)
+        while (got := link.take()) is not None:
+            head, frame = got
+            if head["t"] == "hear" and mac == "tdma":
+                h = master.hear(head["owner"], frame, head["next_slot"])
+                link.put({"t": "heard", "seq": head["seq"], "slot": h.slot,
+                          "tid": h.trajectory_id, "lead": h.lead_ms}, h.answer or b"")
+            elif head["t"] == "hear":
+                master.epoch = head["epoch"]
+                placed = master.hear(head["owner"], frame, head["arrival"], booking)
+                link.put({"t": "heard", "seq": head["seq"], "placed": placed})
+            elif head["t"] == "sign":
+                master.epoch = head["epoch"]
+                link.put({"t": "signed", "seq": head["seq"]},
+                         master.sign(head["owner"], head["ref"], head["t_s"]))
         token.undeclare()
-    return {"unreserved": master.unreserved,
+    unreserved = master.unreserved if mac == "tdma" else master.unreserved[0]
+    return {"unreserved": unreserved, "refused": getattr(master, "refused", 0),
             "snapped": sum(c.policy.snapped for c in master.controllers),
             "vehicles": [{"lyapunov_checks": c.lyapunov_checks,
                           "lyapunov_violations": c.lyapunov_violations,
@@ -71,59 +139,96 @@ def master_main(scenario: Scenario, policy: str, vehicles: int, profile: TdmaPro
 
 
 def sim_main(scenario: Scenario, seeds: list[int], profile: TdmaProfile, fleet_key: bytes,
-             conf: Any, wait_s: float = 60.0) -> dict[str, Any]:
-    """Run the vehicles over the slotted medium, the master heard over Zenoh; the report."""
+             conf: Any, mac: str = "tdma", wait_s: float = 60.0,
+             hold: Any = None) -> dict[str, Any]:
+    """Run the vehicles over the slotted medium, the master heard over Zenoh; the report.
+
+    ``hold`` (an Event): print the report, then keep the session open until it is set. Zenoh's
+    close may drop what the session has not sent yet, so whoever records the run stops this
+    process only once the recording holds every frame published (``published_bytes``)."""
+    from stmpc.bench.dtdma_link import DemandMedium
     from stmpc.bench.tdma_link import Heard, TdmaMedium
     from stmpc.bus.transport import quiet_session
+    from stmpc.protocol import Mode
     from stmpc.vehicle_sim.runner import deviation_record
 
-    medium = TdmaMedium(scenario, seeds, profile, fleet_key)
-    answers: queue.Queue[bytes] = queue.Queue()
+    epoch = time.time()  # dtdma's signing stamps: this epoch plus simulated time, both sides
+    medium: Any = (TdmaMedium(scenario, seeds, profile, fleet_key) if mac == "tdma"
+                   else DemandMedium(scenario, seeds, profile, fleet_key, epoch))
     seq = [0]
     with quiet_session(conf) as session:
-        session.declare_subscriber(DOWN, lambda s: answers.put(s.payload.to_bytes()))
-        up = session.declare_publisher(UP, express=True)
-        pubs = {(i, k): session.declare_publisher(f"stmpc/auv{i + 1}/{k}", express=True)
+        link = _Link(session, UP, DOWN)
+        pubs = {(i, k): session.declare_publisher(f"stmpc/auv{i + 1}/{k}", express=True,
+                                                  congestion_control=_block())
                 for i in range(len(seeds)) for k in ("state", "status", "trajectory")}
+        # listening now: a recorder started after this line connects at once, and so hears
+        # the first frame (one that connected before would be retrying in the background)
+        print(json.dumps({"ready": True}), flush=True)
         deadline = time.monotonic() + wait_s
         while not any(r.ok is not None for r in session.liveliness().get(MASTER_ALIVE,
                                                                          timeout=1.0)):
             if time.monotonic() > deadline:
                 raise RuntimeError(f"no channel master on the bus within {wait_s:g} s")
 
-        def hear(owner: int, frame: bytes, next_slot: int) -> Heard:
+        def ask(head: dict[str, Any], frame: bytes = b"") -> tuple[dict[str, Any], bytes]:
+            """Send one request and wait for its answer, serving the master's questions about
+            the bookings meanwhile (dtdma: the master grants through the medium's bookings)."""
             seq[0] += 1
-            up.put(_UP.pack(seq[0], owner, next_slot) + frame)
-            while True:  # (a stale answer cannot come: one frame in flight at a time)
-                try:
-                    got = answers.get(timeout=ANSWER_TIMEOUT_S)
-                except queue.Empty:
-                    raise RuntimeError(f"the channel master did not answer frame {seq[0]} "
-                                       f"within {ANSWER_TIMEOUT_S:g} s") from None
-                s, slot, tid, lead = _DOWN.unpack_from(got)
-                if s == seq[0]:
-                    break
-            return Heard(got[_DOWN.size:] or None, None if slot < 0 else slot, tid,
-                         None if lead < 0 else lead)
+            link.put({**head, "seq": seq[0]}, frame)
+            while True:  # (a stale answer cannot come: one request in flight at a time)
+                got = link.take(ANSWER_TIMEOUT_S)
+                assert got is not None
+                if got[0]["t"] in ("grant", "poll"):
+                    value = getattr(medium.channel, got[0]["t"])(*got[0]["args"])
+                    link.put({"t": "booked", "value": value})
+                elif got[0].get("seq") == seq[0]:
+                    return got
 
-        medium.run(hear, carried=lambda i, kind, frame: pubs[(i, kind)].put(frame))
-        session.put(END, b"")
-    from stmpc.protocol import Mode
+        published = [0] * len(seeds)
 
-    runs = []
-    for v in medium.vehicles:
-        first = next((t[0] for t in v.transitions if t[2] == Mode.MPC), None)
-        runs.append({"in_terminal_set": bool(scenario.in_terminal_set(v.history.states[v.k])),
-                     "late": v.late, "dry_samples": v.dry_samples, "first_plan_sample": first,
-                     "deviations": deviation_record(v)})
-    return {"runs": runs, **medium.figures()}
+        def carried(i: int, kind: str, frame: bytes) -> None:
+            pubs[(i, kind)].put(frame)  # what the water carried, for the recorder
+            published[i] += len(frame)
+
+        if mac == "tdma":
+            def hear(owner: int, frame: bytes, next_slot: int) -> Heard:
+                h, answer = ask({"t": "hear", "owner": owner, "next_slot": next_slot}, frame)
+                return Heard(answer or None, h["slot"], h["tid"], h["lead"])
+
+            medium.run(hear, carried=carried)
+        else:
+            def hear_d(owner: int, frame: bytes, arrival: float) -> tuple[int, int] | None:
+                h, _ = ask({"t": "hear", "owner": owner, "arrival": arrival, "epoch": epoch},
+                           frame)
+                return None if h["placed"] is None else (h["placed"][0], h["placed"][1])
+
+            def sign(owner: int, ref: int, t_s: float) -> bytes:
+                return ask({"t": "sign", "owner": owner, "ref": ref, "t_s": t_s,
+                            "epoch": epoch})[1]
+
+            medium.run(hear_d, sign, carried=carried)
+        session.put(END, b"", congestion_control=_block())
+        runs = []
+        for v in medium.vehicles:
+            first = next((t[0] for t in v.transitions if t[2] == Mode.MPC), None)
+            runs.append({"in_terminal_set": bool(scenario.in_terminal_set(
+                v.history.states[v.k])), "late": v.late, "dry_samples": v.dry_samples,
+                "first_plan_sample": first, "deviations": deviation_record(v)})
+        out = {"runs": runs, **medium.figures(), "published_bytes": published}
+        if hold is not None:
+            print(json.dumps(out), flush=True)
+            hold.wait()
+    return out
 
 
-def run_shared_channel_procs(scenario: Scenario, policy: str, seeds: list[int],
-                             profile: TdmaProfile) -> dict[str, Any]:
-    """:func:`stmpc.bench.channel.run_shared_channel` with the shore, the water and a
-    recorder as three processes over Zenoh on loopback; the same figures, and the recording's
-    bytes per vehicle (``recorded_bytes``) beside the medium's."""
+def run_channel_procs(scenario: Scenario, policy: str, seeds: list[int],
+                      profile: TdmaProfile, mac: str = "tdma") -> dict[str, Any]:
+    """:func:`stmpc.bench.channel.run_shared_channel` (``mac`` tdma) or
+    :func:`~stmpc.bench.channel.run_demand_channel` (dtdma) with the shore, the water and a
+    recorder as three processes over Zenoh on loopback: the same figures, and per vehicle the
+    bytes of the frames the water published (``published_bytes``: a broadcast's parts as the
+    signed frames each vehicle rebuilds) beside what the recording holds
+    (``recorded_bytes``)."""
     from stmpc.demo import (Child, DemoFailed, _await_ready, free_port, private_work_dir,
                             spawn_node)
     from stmpc.logs.reader import read_recording
@@ -135,24 +240,32 @@ def run_shared_channel_procs(scenario: Scenario, policy: str, seeds: list[int],
         key = work / "fleet.key"
         generate_key(key)
         endpoint = f"tcp/127.0.0.1:{free_port()}"
-        common = ["--scenario", scenario.name, "--preset", profile.name, "--key", str(key)]
+        common = ["--scenario", scenario.name, "--preset", profile.name, "--key", str(key),
+                  "--mac", mac]
         mcap = work / "channel.mcap"
         try:
             sim = spawn_node("channel-sim", ["channel-sim", *common, "--seeds",
-                                             ",".join(map(str, seeds)), "--listen", endpoint],
+                                             ",".join(map(str, seeds)), "--listen", endpoint,
+                                             "--hold"],
                              work, registry=children)
+            _await_ready(sim, 60.0)
             rec = spawn_node("recorder", ["record", "--connect", endpoint, "--out", str(mcap),
-                                          "--scenario", scenario.name, "--print-ready"],
+                                          "--scenario", scenario.name, "--print-ready",
+                                          "--max-unflushed-s", "0.1"],
                              work, registry=children)
             _await_ready(rec, 60.0, watch=(sim,))
             master = spawn_node("channel-master", ["channel-master", *common, "--policy",
                                                    policy, "--vehicles", str(len(seeds)),
                                                    "--connect", endpoint],
                                 work, registry=children)
-            s = _report(sim, 600.0)
+            s = _line(sim, 600.0)  # its report; it holds its session open meanwhile
             m = _report(master, 60.0)
-            rec.proc.send_signal(signal.SIGINT)
-            _report(rec, 60.0)
+            # stop the water only once the recording holds every frame it published (or
+            # after 60 s, and the figures say so)
+            _await_recorded(mcap, sum(s["published_bytes"]), 60.0)
+            for child in (sim, rec):
+                child.proc.send_signal(signal.SIGINT)
+                _report(child, 60.0)
         except DemoFailed:
             raise
         finally:
@@ -173,8 +286,45 @@ def run_shared_channel_procs(scenario: Scenario, policy: str, seeds: list[int],
                        "bound_exceedances": checks["bound_exceedances"],
                        "eq24_checks": c["lyapunov_checks"],
                        "eq24_violations": c["lyapunov_violations"]})
-    return {"runs": runs, **{k: v for k, v in s.items() if k != "runs"},
-            "recorded_bytes": recorded, "unreserved": m["unreserved"], "snapped": m["snapped"]}
+    out = {"runs": runs, **{k: v for k, v in s.items() if k != "runs"},
+           "recorded_bytes": recorded, "unreserved": m["unreserved"], "snapped": m["snapped"]}
+    if mac == "dtdma":
+        out["refused"] += m["refused"]
+    return out
+
+
+def _await_recorded(mcap: Any, nbytes: int, timeout_s: float) -> None:
+    """Wait until the recording being written holds ``nbytes`` of frames (the recorder puts
+    what it holds on disk every 0.1 s), or ``timeout_s``."""
+    import threading
+
+    from stmpc.logs.reader import RecordingError, read_recording
+
+    deadline = time.monotonic() + timeout_s
+    tick = threading.Event()  # (never set: its wait is the poll's bounded pause)
+    while time.monotonic() < deadline:
+        try:
+            if read_recording(mcap).bytes() >= nbytes:
+                return
+        except (RecordingError, OSError):
+            pass  # (a file still being written may not read yet)
+        tick.wait(0.05)
+
+
+def _line(child: Any, timeout_s: float) -> dict[str, Any]:
+    """The child's next stdout line, as JSON (it keeps running)."""
+    import select
+
+    from stmpc.demo import DemoFailed
+
+    readable, _, _ = select.select([child.proc.stdout], [], [], timeout_s)
+    line = child.proc.stdout.readline() if readable else ""
+    if not line:
+        code = child.proc.poll()
+        raise DemoFailed(child.name, -1 if code is None else code,
+                         ("" if readable else f"(no report within {timeout_s} s)\n")
+                         + child.stderr())
+    return json.loads(line)
 
 
 def _report(child: Any, timeout_s: float) -> dict[str, Any]:
@@ -189,15 +339,17 @@ def add_channel_parsers(sub: Any) -> None:
     from stmpc.bus.transport import add_transport_flags
 
     for name, helptext, listens in (
-            ("channel-master", "the shore of one emulated TDMA channel (bench channel "
+            ("channel-master", "the shore of one emulated acoustic channel (bench channel "
                                "--processes)", False),
-            ("channel-sim", "the vehicles and the medium of one emulated TDMA channel "
+            ("channel-sim", "the vehicles and the medium of one emulated acoustic channel "
                             "(bench channel --processes)", True)):
         p = sub.add_parser(name, help=helptext)
         p.add_argument("--scenario", default="seed", help="a scenario name or file")
         p.add_argument("--preset", required=True, help="a TDMA preset (model.tdma)")
         p.add_argument("--key", required=True, metavar="FILE", type=fleet_key_file,
                        help="the fleet key")
+        p.add_argument("--mac", default="tdma", choices=("tdma", "dtdma"),
+                       help="tdma: fixed cycles; dtdma: demand-assigned (model.dtdma)")
         if name == "channel-master":
             p.add_argument("--policy", default="tube", help="the trigger rule")
             p.add_argument("--vehicles", type=positive_int, required=True,
@@ -205,6 +357,9 @@ def add_channel_parsers(sub: Any) -> None:
         else:
             p.add_argument("--seeds", required=True, metavar="S,S,...",
                            help="one vehicle per seed, in order")
+            p.add_argument("--hold", action="store_true",
+                           help="print the report, then stay (session open) until SIGINT or "
+                                "SIGTERM: a recorder gets the last frames")
         add_transport_flags(p, listens=listens)
         p.set_defaults(func=_cmd)
 
@@ -225,13 +380,20 @@ def _cmd(a: Any) -> int:
     conf = zenoh_config(options_from_args(a))
     if a.command == "channel-master":
         out = master_main(scenario, policy_name(a.policy), a.vehicles, PRESETS[a.preset], key,
-                          conf)
+                          conf, a.mac)
     else:
         try:
             seeds = [int(s) for s in a.seeds.split(",")]
         except ValueError:
             raise CliError(f"--seeds: not a list of integers: {a.seeds!r}") from None
-        out = sim_main(scenario, seeds, PRESETS[a.preset], key, conf)
+        hold = None
+        if a.hold:
+            from stmpc.bus.cli import stop_on_signals
+
+            hold = stop_on_signals()
+        out = sim_main(scenario, seeds, PRESETS[a.preset], key, conf, a.mac, hold=hold)
+        if hold is not None:
+            return 0  # (the report is out)
     print(json.dumps(out), flush=True)
     return 0
 

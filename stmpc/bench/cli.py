@@ -148,9 +148,6 @@ def _channel(a: argparse.Namespace) -> int:
 
     from stmpc.controller.cli import policies_arg
 
-    if a.processes and a.mac != "tdma":
-        raise CliError("--processes: the fixed-cycle MAC (--mac tdma) only; the demand-"
-                       "assigned one is not built for processes")
     presets = sorted(TDMA_PRESETS) if a.preset == "all" else [a.preset or DEFAULT_PRESET]
     scenarios = list(CHANNEL_SCENARIOS) if a.scenario == "all" else [a.scenario]
     policies = tuple(policies_arg(a.policy)) if a.policy else POLICIES
@@ -325,4 +322,4 @@ def add_bench_parser(sub: Any) -> None:
                    help="the largest fleet tried on the channel")
     p.add_argument("--processes", action="store_true",
                    help="run each trial as real processes over Zenoh (the shore, the vehicles "
-                        "with the medium, a recorder) in lockstep; --mac tdma only")
+                        "with the medium, a recorder) in lockstep")

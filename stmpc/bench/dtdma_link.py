@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import copy
 import math
-import time
 from collections.abc import Callable
 from dataclasses import replace
 from typing import Any, Protocol
@@ -140,6 +139,7 @@ class DemandMaster:
                  fleet_key: bytes, epoch: float) -> None:
         self.plan = p = DemandPlan(scenario, profile, n)
         self.sim = 0.0
+        self.epoch = epoch
         self.controllers: list[Controller] = []
         self.codecs: list[Codec] = []
         for i in range(n):
@@ -150,7 +150,7 @@ class DemandMaster:
             self.controllers.append(c)
             up, down = _keys(fleet_key, i)
             self.codecs.append(Codec(system_id=255, key=down, verify_key=up,
-                                     clock=lambda: epoch + self.sim, limits=p.limits))
+                                     clock=lambda: self.epoch + self.sim, limits=p.limits))
         self.answers: list[InputTrajectory] = []  # by reference: what sign() encodes
         self.refused = 0
         self.unreserved = [0]
@@ -296,7 +296,3 @@ class DemandMedium:
                 "lead_min_samples": p.lead_min, "samples_cap": p.cap,
                 "contention_every_s": p.every}
 
-
-def new_epoch() -> float:
-    """Signing stamps: this run's epoch plus simulated time."""
-    return time.time()
