@@ -597,6 +597,8 @@ def test_a_silent_death_at_two_seconds_each_way_fails_over_within_the_bound() ->
     assert f["reassigned"] >= 1 and f["gaps_measured"] >= 1, row
     assert f["max_gap_s"] <= LinkTimeouts(4.0).failover_bound_s, row
     assert f["dry_samples"] == 0, row
+    # the survivor's plans hold their bounds at every substep (the frozen one's report is lost)
+    assert row["bound_checks"] > 0 and row["bound_exceedances"] == 0, row
 
 
 @pytest.mark.parametrize("args", [["controller", "--fleet", "--controller-id", "a:b"],
