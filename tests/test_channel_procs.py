@@ -69,3 +69,46 @@ def test_a_bad_channel_flag_is_one_line_and_exit_2() -> None:
                          capture_output=True, text=True, timeout=120)
     assert out.returncode == 2 and out.stdout == ""
     assert out.stderr.count("\n") == 1 and "--key" in out.stderr
+
+
+def test_envelopes_that_are_not_the_mediums_are_refused_and_counted(tmp_path) -> None:
+    """A stranger on the emulator's keys (loopback, unsigned envelopes): the master refuses
+    and counts what does not parse, answers nothing for it, and ends on END as usual."""
+    import json
+    import time as _time
+
+    import zenoh
+
+    from stmpc.bench.channel_procs import DOWN, END, MASTER_ALIVE, UP, _pack
+    from stmpc.bus.transport import TransportOptions, zenoh_config
+    from stmpc.demo import free_port
+    from stmpc.protocol import generate_key
+
+    key = tmp_path / "fleet.key"
+    generate_key(key)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    bad = [b"", b"\x00\x00\x00\x00", b"\xff\xff\xff\xff{", _pack({"t": 3}),
+           _pack({"t": "hear"}), _pack({"t": "hear", "owner": 9, "next_slot": 0, "seq": 1},
+                                       b"not a frame"), _pack({"t": "sign", "owner": 0})]
+    with zenoh.open(zenoh_config(TransportOptions(listen=(endpoint,)))) as session:
+        answers: list[bytes] = []
+        session.declare_subscriber(DOWN, lambda s: answers.append(s.payload.to_bytes()))
+        proc = subprocess.Popen([sys.executable, "-m", "stmpc.cli", "channel-master", "--preset",
+                                 "short-10k", "--key", str(key), "--vehicles", "1", "--connect",
+                                 endpoint], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                text=True)
+        try:
+            deadline = _time.monotonic() + 60
+            while not any(r.ok is not None for r in session.liveliness().get(MASTER_ALIVE,
+                                                                             timeout=1.0)):
+                assert _time.monotonic() < deadline and proc.poll() is None, proc.stderr
+            for env in bad:
+                session.put(UP, env)
+            session.put(END, b"")
+            out, err = proc.communicate(timeout=60)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+    assert proc.returncode == 0, err
+    report = json.loads(out.strip().splitlines()[-1])
+    assert report["malformed_envelopes"] == len(bad) and answers == []

@@ -1,21 +1,25 @@
-"""One TDMA channel run by real processes over Zenoh, in lockstep simulated time:
-- the shore, `stmpc channel-master`: the Controllers and the schedule (``TdmaMaster``);
-- the water, `stmpc channel-sim`: the vehicles and the slotted medium (``TdmaMedium``);
+"""One acoustic channel run by real processes over Zenoh, in lockstep simulated time, on
+either MAC (``stmpc.bench.tdma_link``, ``stmpc.bench.dtdma_link``):
+- the shore, `stmpc channel-master`: the Controllers (and the fixed cycle's schedule);
+- the water, `stmpc channel-sim`: the vehicles and the slotted medium (and dtdma's bookings);
 - the recorder, `stmpc record`.
 
 The medium decides what the shore hears and when. It sends each frame heard at the shore to the
 master on ``emulator/channel/up`` and waits for the master's answer on
-``emulator/channel/down``: what the master hears it answers at once, as in process. Every
-frame the medium carries, both ways, it also publishes on the vehicle's own key
+``emulator/channel/down``: what the master hears it answers at once, as in process. On dtdma
+the master books the vehicle's next grant meanwhile, by asking the medium's bookings over the
+same envelopes, and the medium asks the master to sign each answer when it broadcasts it.
+Every frame the medium carries, both ways, it also publishes on the vehicle's own key
 (``stmpc/<id>/state``, ``.../status``, ``.../trajectory``) at its arrival, and the recorder
 records it there. So the recording holds what went over the water.
 
-The envelopes carry a sequence number, the slot clock, the reservation and the lead. They are
-the schedule that travels with the downlink broadcast, out of band (``stmpc.bench.tdma_link``),
-on keys outside ``stmpc/``, so the recording does not count them.
+The envelopes are the emulator's own traffic (the schedule that travels with the downlink
+broadcast, out of band), on keys outside ``stmpc/``, so the recording does not count them. They
+are not signed: the emulator is a bench on loopback, and the frames inside them are. One that
+does not parse is refused and counted (``malformed_envelopes``).
 
-The same two halves run in one process in :func:`stmpc.bench.channel.run_shared_channel`, so
-the two runs agree frame for frame (tests/test_channel_procs.py).
+The same two halves run in one process in ``stmpc.bench.channel``, so the two runs agree frame
+for frame (tests/test_channel_procs.py).
 """
 
 from __future__ import annotations
@@ -26,6 +30,8 @@ import signal
 import struct
 import time
 from typing import TYPE_CHECKING, Any
+
+from stmpc.protocol.errors import RemoteProtocolError
 
 if TYPE_CHECKING:  # (the command line registers these commands without importing CasADi)
     from stmpc.model.scenario import Scenario
@@ -70,12 +76,24 @@ class _Link:
     def put(self, head: dict[str, Any], data: bytes = b"") -> None:
         self.pub.put(_pack(head, data))
 
+    malformed = 0  # envelopes that did not parse: refused, counted
+
     def take(self, timeout_s: float | None = None) -> tuple[dict[str, Any], bytes] | None:
-        try:
-            got = self.inbox.get(timeout=timeout_s)
-        except queue.Empty:
-            raise RuntimeError(f"no answer over the channel within {timeout_s:g} s") from None
-        return None if got is None else _unpack(got)
+        while True:
+            try:
+                got = self.inbox.get(timeout=timeout_s)
+            except queue.Empty:
+                raise RuntimeError(f"no answer over the channel within {timeout_s:g} s"
+                                   ) from None
+            if got is None:
+                return None
+            try:
+                head, data = _unpack(got)
+            except (ValueError, struct.error, UnicodeDecodeError):
+                head = None
+            if isinstance(head, dict) and isinstance(head.get("t"), str):
+                return head, data
+            self.malformed += 1
 
 
 class _RemoteBooking:
@@ -115,27 +133,38 @@ def master_main(scenario: Scenario, policy: str, vehicles: int, profile: TdmaPro
         token = session.liveliness().declare_token(MASTER_ALIVE)  # after the subscribers
         booking = _RemoteBooking(link)
         while (got := link.take()) is not None:
-            head, frame = got
-            if head["t"] == "hear" and mac == "tdma":
-                h = master.hear(head["owner"], frame, head["next_slot"])
-                link.put({"t": "heard", "seq": head["seq"], "slot": h.slot,
-                          "tid": h.trajectory_id, "lead": h.lead_ms}, h.answer or b"")
-            elif head["t"] == "hear":
-                master.epoch = head["epoch"]
-                placed = master.hear(head["owner"], frame, head["arrival"], booking)
-                link.put({"t": "heard", "seq": head["seq"], "placed": placed})
-            elif head["t"] == "sign":
-                master.epoch = head["epoch"]
-                link.put({"t": "signed", "seq": head["seq"]},
-                         master.sign(head["owner"], head["ref"], head["t_s"]))
+            try:
+                _serve(master, mac, link, booking, *got)
+            except (KeyError, IndexError, TypeError, ValueError, RemoteProtocolError):
+                link.malformed += 1  # an envelope that is not the medium's: refused, counted
         token.undeclare()
     unreserved = master.unreserved if mac == "tdma" else master.unreserved[0]
     return {"unreserved": unreserved, "refused": getattr(master, "refused", 0),
+            "malformed_envelopes": link.malformed,
             "snapped": sum(c.policy.snapped for c in master.controllers),
             "vehicles": [{"lyapunov_checks": c.lyapunov_checks,
                           "lyapunov_violations": c.lyapunov_violations,
                           "bounds": [c.bound_record(c_run)]}
                          for c, c_run in zip(master.controllers, master.run_ids, strict=True)]}
+
+
+def _serve(master: Any, mac: str, link: _Link, booking: _RemoteBooking, head: dict[str, Any],
+           frame: bytes) -> None:
+    """One envelope from the medium: a frame heard (answered), or an answer to sign."""
+    if head["t"] == "hear" and mac == "tdma":
+        h = master.hear(int(head["owner"]), frame, int(head["next_slot"]))
+        link.put({"t": "heard", "seq": head["seq"], "slot": h.slot, "tid": h.trajectory_id,
+                  "lead": h.lead_ms}, h.answer or b"")
+    elif head["t"] == "hear":
+        master.epoch = float(head["epoch"])
+        placed = master.hear(int(head["owner"]), frame, float(head["arrival"]), booking)
+        link.put({"t": "heard", "seq": head["seq"], "placed": placed})
+    elif head["t"] == "sign":
+        master.epoch = float(head["epoch"])
+        link.put({"t": "signed", "seq": head["seq"]},
+                 master.sign(int(head["owner"]), int(head["ref"]), float(head["t_s"])))
+    else:
+        raise ValueError(head["t"])
 
 
 def sim_main(scenario: Scenario, seeds: list[int], profile: TdmaProfile, fleet_key: bytes,
@@ -214,7 +243,8 @@ def sim_main(scenario: Scenario, seeds: list[int], profile: TdmaProfile, fleet_k
             runs.append({"in_terminal_set": bool(scenario.in_terminal_set(
                 v.history.states[v.k])), "late": v.late, "dry_samples": v.dry_samples,
                 "first_plan_sample": first, "deviations": deviation_record(v)})
-        out = {"runs": runs, **medium.figures(), "published_bytes": published}
+        out = {"runs": runs, **medium.figures(), "published_bytes": published,
+               "malformed_envelopes": link.malformed}
         if hold is not None:
             print(json.dumps(out), flush=True)
             hold.wait()
@@ -290,6 +320,7 @@ def run_channel_procs(scenario: Scenario, policy: str, seeds: list[int],
            "recorded_bytes": recorded, "unreserved": m["unreserved"], "snapped": m["snapped"]}
     if mac == "dtdma":
         out["refused"] += m["refused"]
+    out["malformed_envelopes"] += m["malformed_envelopes"]
     return out
 
 
