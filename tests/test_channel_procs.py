@@ -43,7 +43,7 @@ def test_real_processes_on_the_slotted_link_equal_the_in_process_run(
     if mac == "tdma":
         assert got["published_bytes"] == got["sent_bytes"]
     for mine, theirs in zip(got["runs"], ref["runs"], strict=True):
-        assert mine == {k: v for k, v in theirs.items() if k != "plan_desyncs"}
+        assert mine == theirs
     assert all(r["in_terminal_set"] for r in got["runs"])
     # the bounds were checked, from the two processes' reports, and held
     assert sum(r["bound_checks"] for r in got["runs"]) > 0
@@ -59,7 +59,6 @@ def test_bench_channel_with_processes_carries_what_it_carries_in_process(mac: st
     got = run_channel_bench(sc, processes=True, **kw)
     assert got.pop("processes") is True
     mine, theirs = got["policies"]["tube"], ref["policies"]["tube"]
-    theirs.pop("plan_desyncs")  # (not checked across processes: not reported)
     assert mine == theirs and mine["vehicles_carried"] >= 1
 
 
@@ -73,13 +72,16 @@ def test_a_bad_channel_flag_is_one_line_and_exit_2() -> None:
 
 def test_envelopes_that_are_not_the_mediums_are_refused_and_counted(tmp_path) -> None:
     """A stranger on the emulator's keys (loopback, unsigned envelopes): the master refuses
-    and counts what does not parse, answers nothing for it, and ends on END as usual."""
+    and counts what does not parse, answers nothing for it, still answers the medium's next
+    envelope, and ends on END as usual."""
     import json
-    import time as _time
+    import threading
 
     import zenoh
 
-    from stmpc.bench.channel_procs import DOWN, END, MASTER_ALIVE, UP, _pack
+    from stmpc.bench.channel_procs import DOWN, END, UP, _pack, _unpack
+    from stmpc.bench.tdma_link import TdmaMedium
+    from stmpc.protocol import load_key
     from stmpc.bus.transport import TransportOptions, zenoh_config
     from stmpc.demo import free_port
     from stmpc.protocol import generate_key
@@ -92,23 +94,40 @@ def test_envelopes_that_are_not_the_mediums_are_refused_and_counted(tmp_path) ->
                                        b"not a frame"), _pack({"t": "sign", "owner": 0})]
     with zenoh.open(zenoh_config(TransportOptions(listen=(endpoint,)))) as session:
         answers: list[bytes] = []
-        session.declare_subscriber(DOWN, lambda s: answers.append(s.payload.to_bytes()))
+        answered = threading.Event()
+        session.declare_subscriber(DOWN, lambda s: (answers.append(s.payload.to_bytes()),
+                                                    answered.set()))
         proc = subprocess.Popen([sys.executable, "-m", "stmpc.cli", "channel-master", "--preset",
                                  "short-10k", "--key", str(key), "--vehicles", "1", "--connect",
                                  endpoint], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                 text=True)
         try:
-            deadline = _time.monotonic() + 60
-            while not any(r.ok is not None for r in session.liveliness().get(MASTER_ALIVE,
-                                                                             timeout=1.0)):
-                assert _time.monotonic() < deadline and proc.poll() is None, proc.stderr
+            up = session.declare_publisher(UP, congestion_control=zenoh.CongestionControl.BLOCK)
+            end = session.declare_publisher(END, congestion_control=zenoh.CongestionControl.BLOCK)
+            matched = threading.Event()
+            listeners = [p.declare_matching_listener(
+                lambda st: matched.set() if st.matching and end.matching_status.matching
+                and up.matching_status.matching else None) for p in (up, end)]
+            if up.matching_status.matching and end.matching_status.matching:
+                matched.set()
+            assert matched.wait(60), proc.stderr  # the master subscribes to both
             for env in bad:
-                session.put(UP, env)
-            session.put(END, b"")
+                up.put(env)
+            # then the medium's own first frame: its answer says every envelope before it
+            # was handled (the master takes them in order; END comes on another key)
+            medium = TdmaMedium(load_scenario("seed"), [0], PRESETS["short-10k"],
+                                load_key(key))
+            start = medium.codecs[0].encode(medium.vehicles[0].begin()[0])
+            up.put(_pack({"t": "hear", "owner": 0, "next_slot": 0, "seq": 1}, start))
+            assert answered.wait(60), proc.stderr
+            end.put(b"")
             out, err = proc.communicate(timeout=60)
+            for listener in listeners:
+                listener.undeclare()
         finally:
             if proc.poll() is None:
                 proc.kill()
     assert proc.returncode == 0, err
     report = json.loads(out.strip().splitlines()[-1])
-    assert report["malformed_envelopes"] == len(bad) and answers == []
+    assert report["malformed_envelopes"] == len(bad)
+    assert len(answers) == 1 and _unpack(answers[0])[0]["seq"] == 1  # the START's answer

@@ -117,7 +117,6 @@ def _carried(scenario: Scenario, policy: str, profile: TdmaProfile, draws: int,
     checks = {"bound_checks": 0, "bound_exceedances": 0, "eq24_checks": 0,
               "eq24_violations": 0, "late_plans": 0,
               "plan_desyncs": 0}  # over every run made for this policy
-    unchecked: set[str] = set()
     bits: list[int] = []
     last: list[dict[str, Any]] = []
     dropped = 0
@@ -129,11 +128,7 @@ def _carried(scenario: Scenario, policy: str, profile: TdmaProfile, draws: int,
             res = run(scenario, policy, list(range(r * n, (r + 1) * n)), profile)
             for one in res["runs"]:
                 for key in checks:
-                    got = one.get("late" if key == "late_plans" else key)
-                    if got is None:  # a check this runner does not make: not counted
-                        unchecked.add(key)
-                    else:
-                        checks[key] += got
+                    checks[key] += one["late" if key == "late_plans" else key]
             at_n += [8 * b for b in res["sent_bytes"]]
             last, dropped = res["runs"], res["dropped"]
             # carried: in xi_f at the end, and never out of plan on the way (a vehicle that
@@ -152,8 +147,7 @@ def _carried(scenario: Scenario, policy: str, profile: TdmaProfile, draws: int,
            "bits_per_vehicle_mission": round(sum(bits) / len(bits)) if bits else 0,
            "dry_samples": sum(one["dry_samples"] for one in last),
            "in_terminal_set": sum(one["in_terminal_set"] for one in last),
-           "first_failure_at": failed_at,
-           **{k: v for k, v in checks.items() if k not in unchecked}}
+           "first_failure_at": failed_at, **checks}
     if best == 0:
         one = last[0]
         first = one["first_plan_sample"]

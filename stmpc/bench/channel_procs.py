@@ -28,6 +28,7 @@ import json
 import queue
 import signal
 import struct
+import threading
 import time
 from typing import TYPE_CHECKING, Any
 
@@ -40,7 +41,6 @@ if TYPE_CHECKING:  # (the command line registers these commands without importin
 __all__ = ["master_main", "run_channel_procs", "sim_main"]
 
 UP, DOWN, END = "emulator/channel/up", "emulator/channel/down", "emulator/channel/end"
-MASTER_ALIVE = "emulator/channel/alive/master"
 ANSWER_TIMEOUT_S = 60.0  # the master's answer to one frame (a solve, on a loaded machine)
 _LEN = struct.Struct("<I")
 
@@ -75,6 +75,20 @@ class _Link:
 
     def put(self, head: dict[str, Any], data: bytes = b"") -> None:
         self.pub.put(_pack(head, data))
+
+    def await_peer(self, timeout_s: float) -> None:
+        """Wait until the other side subscribes to what this end sends: a put before that
+        would be dropped (a liveliness token can be seen before the subscription is)."""
+        matched = threading.Event()
+        listener = self.pub.declare_matching_listener(
+            lambda st: matched.set() if getattr(st, "matching", st) else None)
+        try:
+            if getattr(self.pub.matching_status, "matching", False):
+                matched.set()
+            if not matched.wait(timeout_s):
+                raise RuntimeError(f"no channel master on the bus within {timeout_s:g} s")
+        finally:
+            listener.undeclare()
 
     malformed = 0  # envelopes that did not parse: refused, counted
 
@@ -130,34 +144,47 @@ def master_main(scenario: Scenario, policy: str, vehicles: int, profile: TdmaPro
     with quiet_session(conf) as session:
         link = _Link(session, DOWN, UP)
         session.declare_subscriber(END, lambda s: link.inbox.put(None))
-        token = session.liveliness().declare_token(MASTER_ALIVE)  # after the subscribers
         booking = _RemoteBooking(link)
+        committed: list[dict[str, Any]] = [{} for _ in range(vehicles)]
         while (got := link.take()) is not None:
             try:
-                _serve(master, mac, link, booking, *got)
+                _serve(master, mac, link, booking, committed, *got)
             except (KeyError, IndexError, TypeError, ValueError, RemoteProtocolError):
                 link.malformed += 1  # an envelope that is not the medium's: refused, counted
-        token.undeclare()
     unreserved = master.unreserved if mac == "tdma" else master.unreserved[0]
     return {"unreserved": unreserved, "refused": getattr(master, "refused", 0),
             "malformed_envelopes": link.malformed,
             "snapped": sum(c.policy.snapped for c in master.controllers),
             "vehicles": [{"lyapunov_checks": c.lyapunov_checks,
                           "lyapunov_violations": c.lyapunov_violations,
-                          "bounds": [c.bound_record(c_run)]}
-                         for c, c_run in zip(master.controllers, master.run_ids, strict=True)]}
+                          "bounds": [c.bound_record(c_run)], "committed": mine}
+                         for c, c_run, mine in zip(master.controllers, master.run_ids,
+                                                   committed, strict=True)]}
 
 
-def _serve(master: Any, mac: str, link: _Link, booking: _RemoteBooking, head: dict[str, Any],
-           frame: bytes) -> None:
+def _commit(master: Any, committed: list[dict[str, Any]], owner: int, tid: int | None) -> None:
+    """Keep the states a plan just sent is certified on (``Controller.committed_states``),
+    for the plan-desync check across processes (``stmpc.simulate.plan_desync`` in one)."""
+    states = None if tid is None else master.controllers[owner].committed_states(tid)
+    if states is not None:
+        committed[owner][str(tid)] = states.tolist()
+
+
+def _serve(master: Any, mac: str, link: _Link, booking: _RemoteBooking,
+           committed: list[dict[str, Any]], head: dict[str, Any], frame: bytes) -> None:
     """One envelope from the medium: a frame heard (answered), or an answer to sign."""
     if head["t"] == "hear" and mac == "tdma":
-        h = master.hear(int(head["owner"]), frame, int(head["next_slot"]))
+        owner = int(head["owner"])
+        h = master.hear(owner, frame, int(head["next_slot"]))
+        _commit(master, committed, owner, h.trajectory_id if h.answer else None)
         link.put({"t": "heard", "seq": head["seq"], "slot": h.slot, "tid": h.trajectory_id,
                   "lead": h.lead_ms}, h.answer or b"")
     elif head["t"] == "hear":
+        owner = int(head["owner"])
         master.epoch = float(head["epoch"])
-        placed = master.hear(int(head["owner"]), frame, float(head["arrival"]), booking)
+        placed = master.hear(owner, frame, float(head["arrival"]), booking)
+        _commit(master, committed, owner,
+                None if placed is None else master.answers[placed[0]].trajectory_id)
         link.put({"t": "heard", "seq": head["seq"], "placed": placed})
     elif head["t"] == "sign":
         master.epoch = float(head["epoch"])
@@ -193,11 +220,7 @@ def sim_main(scenario: Scenario, seeds: list[int], profile: TdmaProfile, fleet_k
         # listening now: a recorder started after this line connects at once, and so hears
         # the first frame (one that connected before would be retrying in the background)
         print(json.dumps({"ready": True}), flush=True)
-        deadline = time.monotonic() + wait_s
-        while not any(r.ok is not None for r in session.liveliness().get(MASTER_ALIVE,
-                                                                         timeout=1.0)):
-            if time.monotonic() > deadline:
-                raise RuntimeError(f"no channel master on the bus within {wait_s:g} s")
+        link.await_peer(wait_s)
 
         def ask(head: dict[str, Any], frame: bytes = b"") -> tuple[dict[str, Any], bytes]:
             """Send one request and wait for its answer, serving the master's questions about
@@ -219,12 +242,19 @@ def sim_main(scenario: Scenario, seeds: list[int], profile: TdmaProfile, fleet_k
             pubs[(i, kind)].put(frame)  # what the water carried, for the recorder
             published[i] += len(frame)
 
+        plans: list[list[Any]] = [[] for _ in seeds]  # per vehicle: [id, nominal] taken
+
+        def accepted(i: int, traj: Any) -> None:
+            nominal = medium.vehicles[i].nominal
+            if traj.count and nominal is not None:
+                plans[i].append([traj.trajectory_id, nominal.tolist()])
+
         if mac == "tdma":
             def hear(owner: int, frame: bytes, next_slot: int) -> Heard:
                 h, answer = ask({"t": "hear", "owner": owner, "next_slot": next_slot}, frame)
                 return Heard(answer or None, h["slot"], h["tid"], h["lead"])
 
-            medium.run(hear, carried=carried)
+            medium.run(hear, accepted, carried)
         else:
             def hear_d(owner: int, frame: bytes, arrival: float) -> tuple[int, int] | None:
                 h, _ = ask({"t": "hear", "owner": owner, "arrival": arrival, "epoch": epoch},
@@ -235,7 +265,7 @@ def sim_main(scenario: Scenario, seeds: list[int], profile: TdmaProfile, fleet_k
                 return ask({"t": "sign", "owner": owner, "ref": ref, "t_s": t_s,
                             "epoch": epoch})[1]
 
-            medium.run(hear_d, sign, carried=carried)
+            medium.run(hear_d, sign, accepted, carried)
         session.put(END, b"", congestion_control=_block())
         runs = []
         for v in medium.vehicles:
@@ -243,6 +273,8 @@ def sim_main(scenario: Scenario, seeds: list[int], profile: TdmaProfile, fleet_k
             runs.append({"in_terminal_set": bool(scenario.in_terminal_set(
                 v.history.states[v.k])), "late": v.late, "dry_samples": v.dry_samples,
                 "first_plan_sample": first, "deviations": deviation_record(v)})
+        for r, taken in zip(runs, plans, strict=True):
+            r["plans"] = taken
         out = {"runs": runs, **medium.figures(), "published_bytes": published,
                "malformed_envelopes": link.malformed}
         if hold is not None:
@@ -312,7 +344,8 @@ def run_channel_procs(scenario: Scenario, policy: str, seeds: list[int],
         checks = check_reported(scenario, r["deviations"], c["bounds"])
         runs.append({k: r[k] for k in ("in_terminal_set", "late", "dry_samples",
                                        "first_plan_sample")}
-                    | {"bound_checks": checks["bound_checks"],
+                    | {"plan_desyncs": _desyncs(r["plans"], c["committed"]),
+                       "bound_checks": checks["bound_checks"],
                        "bound_exceedances": checks["bound_exceedances"],
                        "eq24_checks": c["lyapunov_checks"],
                        "eq24_violations": c["lyapunov_violations"]})
@@ -322,6 +355,21 @@ def run_channel_procs(scenario: Scenario, policy: str, seeds: list[int],
         out["refused"] += m["refused"]
     out["malformed_envelopes"] += m["malformed_envelopes"]
     return out
+
+
+def _desyncs(plans: list[list[Any]], committed: dict[str, Any]) -> int:
+    """Plans the vehicle took whose nominal differs from the states the controller certified
+    them on (by more than 1e-9): ``stmpc.simulate.plan_desync``, across the two reports."""
+    import numpy as np
+
+    n = 0
+    for tid, nominal in plans:
+        mine = committed.get(str(tid))
+        if mine is None:
+            continue
+        plan, theirs = np.array(nominal), np.array(mine)[: len(nominal)]
+        n += int(float(np.max(np.abs(plan[: len(theirs)] - theirs))) > 1e-9)
+    return n
 
 
 def _await_recorded(mcap: Any, nbytes: int, timeout_s: float) -> None:
