@@ -32,6 +32,7 @@ from stmpc.model.current import (
     step_current,
 )
 from stmpc.model.kinematics import local_law, wrap_angle
+from stmpc.model.packed import pack
 from stmpc.model.scenario import Scenario
 from stmpc.model.tracking import rollout_tracked
 from stmpc.protocol import (
@@ -338,8 +339,8 @@ class Controller:
         """This run's bounds as JSON: per plan (by its start, ms, with the plan's id) and per
         tracked lead (by its measurement, ms), the bound at every substep the rule relied on,
         for whoever holds the vehicle's deviations (stmpc.simulate.check_reported)."""
-        def table(t: dict[int, tuple[float, ...]]) -> dict[str, list[float]]:
-            return {str(k): list(v) for k, v in t.items()}
+        def table(t: dict[int, tuple[float, ...]]) -> dict[str, str]:
+            return {str(k): pack(np.array(v)) for k, v in t.items()}  # (model.packed)
 
         return {"run_id": run_id, "bounds_sub": table(self.bounds_sub),
                 "plan_ids": {str(k): v for k, v in self.plan_ids.items()},

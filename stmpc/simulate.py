@@ -16,6 +16,7 @@ from stmpc.bus.transport import CONTROLLER_SYSID, VEHICLE_SYSID
 from stmpc.controller.controller import Controller, TriggerRecord
 from stmpc.controller.policies import TriggerPolicy, make_policy
 from stmpc.model.kinematics import state_error
+from stmpc.model.packed import unpack
 from stmpc.model.scenario import Scenario
 from stmpc.protocol import Codec, ContentLimits, InputTrajectory, VehicleState
 from stmpc.vehicle_sim.plant import saturated_microsteps
@@ -223,26 +224,27 @@ def check_reported(scenario: Scenario, deviations: dict[str, Any] | None,
     for start, tid in deviations["plan_ids"].items():
         for r in runs:
             if r["plan_ids"].get(start) == tid and start in r["bounds_sub"]:
-                plan[int(start)] = tuple(r["bounds_sub"][start])
+                plan[int(start)] = tuple(unpack(r["bounds_sub"][start]).tolist())
                 break
     lead: dict[int, tuple[float, ...]] = {}
     for r in runs:
-        for k, v in r["lead_bounds_sub"].items():
+        for k, packed in r["lead_bounds_sub"].items():
+            v = unpack(packed).tolist()
             have = lead.get(int(k))
             lead[int(k)] = tuple(v) if have is None else tuple(
                 min(x, y) for x, y in zip(have, v))
     if not plan and not lead:
         return out
 
-    def arr(key: str, dtype: type) -> np.ndarray:
-        return np.array([np.nan if x is None else x for x in deviations[key]], dtype=dtype)
+    def arr(key: str, dtype: str = "<f8") -> np.ndarray:
+        return unpack(deviations[key], dtype)
 
     h = VehicleHistory.empty(0)
-    h.deviation_sub_m, h.elapsed_sub = arr("deviation_sub_m", float), arr("elapsed_sub", int)
-    h.lead_deviation_sub_m = arr("lead_deviation_sub_m", float)
-    h.lead_elapsed_sub = arr("lead_elapsed_sub", int)
-    h.truth_deviation_sub_m = arr("truth_deviation_sub_m", float)
-    h.nav_bound_sub_m = arr("nav_bound_sub_m", float)
+    h.deviation_sub_m, h.elapsed_sub = arr("deviation_sub_m"), arr("elapsed_sub", "<i4")
+    h.lead_deviation_sub_m = arr("lead_deviation_sub_m")
+    h.lead_elapsed_sub = arr("lead_elapsed_sub", "<i4")
+    h.truth_deviation_sub_m = arr("truth_deviation_sub_m")
+    h.nav_bound_sub_m = arr("nav_bound_sub_m")
     late = set(deviations["late_starts"])
     out["bound_checks"], out["bound_exceedances"] = check_sub_bounds(
         scenario, h, plan, lead, late_starts=late)

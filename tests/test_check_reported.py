@@ -5,10 +5,21 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
+
+from stmpc.model.packed import pack
 from stmpc.model.scenario import load_scenario
 from stmpc.simulate import check_reported
 
 SEED = load_scenario("seed")
+
+
+def _f(values):
+    return pack(np.array([np.nan if x is None else x for x in values], dtype=float))
+
+
+def _i(values):
+    return pack(np.array(values), "<i4")
 
 
 def _deviations(**over):
@@ -17,11 +28,20 @@ def _deviations(**over):
          "lead_deviation_sub_m": [None] * 4, "lead_elapsed_sub": [-1] * 4,
          "truth_deviation_sub_m": [None] * 4, "nav_bound_sub_m": [None] * 4}
     d.update(over)
+    for k in ("deviation_sub_m", "lead_deviation_sub_m", "truth_deviation_sub_m",
+              "nav_bound_sub_m"):
+        d[k] = _f(d[k])
+    for k in ("elapsed_sub", "lead_elapsed_sub"):
+        d[k] = _i(d[k])
     return json.loads(json.dumps(d))  # as it comes off the wire
 
 
-BOUNDS = [{"run_id": 7, "bounds_sub": {"0": [0.0, 0.2, 0.2]}, "plan_ids": {"0": 3},
-           "lead_bounds_sub": {}}]
+def _bounds(run_id, plans, plan_ids, leads):
+    return {"run_id": run_id, "bounds_sub": {k: _f(v) for k, v in plans.items()},
+            "plan_ids": plan_ids, "lead_bounds_sub": {k: _f(v) for k, v in leads.items()}}
+
+
+BOUNDS = [_bounds(7, {"0": [0.0, 0.2, 0.2]}, {"0": 3}, {})]
 
 
 def test_a_deviation_over_its_bound_is_counted() -> None:
@@ -53,18 +73,15 @@ def test_a_tracked_lead_is_checked_against_its_own_bound() -> None:
     dev = _deviations(deviation_sub_m=[None] * 4, elapsed_sub=[-1] * 4,
                       lead_deviation_sub_m=[None, 0.05, 0.5, None],
                       lead_elapsed_sub=[-1, 1, 2, -1])
-    bounds = [{"run_id": 7, "bounds_sub": {}, "plan_ids": {},
-               "lead_bounds_sub": {"0": [0.0, 0.1, 0.1]}}]
+    bounds = [_bounds(7, {}, {}, {"0": [0.0, 0.1, 0.1]})]
     out = check_reported(SEED, dev, bounds)
     assert (out["bound_checks"], out["bound_exceedances"]) == (2, 1)
 
 
 def test_the_bound_is_the_one_of_the_plan_the_vehicle_ran() -> None:
     # two members sent a plan from the same start; the vehicle ran the second one's (id 9)
-    loose = {"run_id": 7, "bounds_sub": {"0": [0.0, 1.0, 1.0]}, "plan_ids": {"0": 3},
-             "lead_bounds_sub": {}}
-    tight = {"run_id": 7, "bounds_sub": {"0": [0.0, 0.2, 0.2]}, "plan_ids": {"0": 9},
-             "lead_bounds_sub": {}}
+    loose = _bounds(7, {"0": [0.0, 1.0, 1.0]}, {"0": 3}, {})
+    tight = _bounds(7, {"0": [0.0, 0.2, 0.2]}, {"0": 9}, {})
     out = check_reported(SEED, _deviations(plan_ids={"0": 9}), [loose, tight])
     assert (out["bound_checks"], out["bound_exceedances"]) == (2, 1)
     out = check_reported(SEED, _deviations(plan_ids={"0": 3}), [loose, tight])
@@ -78,7 +95,16 @@ def test_every_bound_claimed_for_a_lead_must_hold() -> None:
     dev = _deviations(deviation_sub_m=[None] * 4, elapsed_sub=[-1] * 4,
                       lead_deviation_sub_m=[None, 0.15, 0.15, None],
                       lead_elapsed_sub=[-1, 1, 2, -1])
-    a = {"run_id": 7, "bounds_sub": {}, "plan_ids": {}, "lead_bounds_sub": {"0": [0, 1, 1]}}
-    b = {"run_id": 7, "bounds_sub": {}, "plan_ids": {}, "lead_bounds_sub": {"0": [0, 0.1, 1]}}
+    a = _bounds(7, {}, {}, {"0": [0, 1, 1]})
+    b = _bounds(7, {}, {}, {"0": [0, 0.1, 1]})
     out = check_reported(SEED, dev, [a, b])
     assert (out["bound_checks"], out["bound_exceedances"]) == (2, 1)
+
+
+def test_packed_arrays_round_trip_exactly() -> None:
+    from stmpc.model.packed import unpack
+
+    a = np.array([np.nan, 0.1, 1 / 3, -2.5e-300, np.inf])
+    b = unpack(json.loads(json.dumps(pack(a))))
+    assert np.array_equal(a, b, equal_nan=True) and a.tobytes() == b.tobytes()
+    assert unpack(pack(np.array([-1, 0, 7]), "<i4"), "<i4").tolist() == [-1, 0, 7]

@@ -63,6 +63,7 @@ import numpy as np
 
 from stmpc.bus.transport import VEHICLE_SYSID, stream_age_window_s
 from stmpc.model.link import LinkProfile
+from stmpc.model.packed import pack
 from stmpc.model.scenario import Scenario
 from stmpc.protocol import (
     Codec,
@@ -545,15 +546,16 @@ class VehicleRunner:
 def deviation_record(vehicle: Vehicle) -> dict[str, Any]:
     """The vehicle's side of the bound checks, as JSON: per substep up to where the run got,
     the deviation from the plan (or tracked lead) it ran, on its estimate and on the truth,
-    and the navigation's stated bound; None where there was none (no plan, no lead)."""
+    and the navigation's stated bound, NaN where there was none (no plan, no lead); the
+    arrays packed (``model.packed``: float64, the substep counts int32)."""
     h = vehicle.history
     n = vehicle.k * vehicle.plant.substeps + 1
 
-    def floats(a: np.ndarray | None) -> list[float | None]:
-        return [] if a is None else [None if x != x else float(x) for x in a[:n]]
+    def floats(a: np.ndarray | None) -> str:
+        return pack(np.zeros(0) if a is None else a[:n])
 
-    def ints(a: np.ndarray | None) -> list[int]:
-        return [] if a is None else [int(x) for x in a[:n]]
+    def ints(a: np.ndarray | None) -> str:
+        return pack(np.zeros(0) if a is None else a[:n], "<i4")
 
     return {"run_id": vehicle.run_id, "navigated": vehicle.navigated,
             "late_starts": sorted(vehicle.late_starts),
