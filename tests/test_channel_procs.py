@@ -62,12 +62,21 @@ def test_bench_channel_with_processes_carries_what_it_carries_in_process(mac: st
     assert mine == theirs and mine["vehicles_carried"] >= 1
 
 
-def test_a_bad_channel_flag_is_one_line_and_exit_2() -> None:
-    out = subprocess.run([sys.executable, "-m", "stmpc.cli", "channel-master", "--preset",
-                          "short-10k", "--key", "/nonexistent", "--vehicles", "1"],
+@pytest.mark.parametrize(("args", "named"), [
+    (["channel-master", "--key", "/nonexistent", "--vehicles", "1"], "--key"),
+    (["channel-master", "--key", "KEY", "--vehicles", "1", "--policy", "zzz"], "--policy"),
+    (["channel-sim", "--key", "KEY", "--seeds", "0,-1"], "--seeds"),
+    (["channel-sim", "--key", "KEY", "--seeds", "0", "--mac", "x"], "--mac"),
+])
+def test_a_bad_channel_flag_is_one_line_and_exit_2(tmp_path, args, named) -> None:
+    from stmpc.protocol import generate_key
+
+    generate_key(tmp_path / "k")
+    args = [str(tmp_path / "k") if a == "KEY" else a for a in args]
+    out = subprocess.run([sys.executable, "-m", "stmpc.cli", *args, "--preset", "short-10k"],
                          capture_output=True, text=True, timeout=120)
     assert out.returncode == 2 and out.stdout == ""
-    assert out.stderr.count("\n") == 1 and "--key" in out.stderr
+    assert out.stderr.count("\n") == 1 and named in out.stderr
 
 
 def test_envelopes_that_are_not_the_mediums_are_refused_and_counted(tmp_path) -> None:

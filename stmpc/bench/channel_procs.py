@@ -28,6 +28,7 @@ import json
 import queue
 import signal
 import struct
+import sys
 import threading
 import time
 from typing import TYPE_CHECKING, Any
@@ -291,8 +292,7 @@ def run_channel_procs(scenario: Scenario, policy: str, seeds: list[int],
     bytes of the frames the water published (``published_bytes``: a broadcast's parts as the
     signed frames each vehicle rebuilds) beside what the recording holds
     (``recorded_bytes``)."""
-    from stmpc.demo import (Child, DemoFailed, _await_ready, free_port, private_work_dir,
-                            spawn_node)
+    from stmpc.demo import Child, _await_ready, _finish, free_port, private_work_dir, spawn_node
     from stmpc.logs.reader import read_recording
     from stmpc.protocol import generate_key
     from stmpc.simulate import check_reported
@@ -321,15 +321,13 @@ def run_channel_procs(scenario: Scenario, policy: str, seeds: list[int],
                                                    "--connect", endpoint],
                                 work, registry=children)
             s = _line(sim, 600.0)  # its report; it holds its session open meanwhile
-            m = _report(master, 60.0)
+            m = _finish(master, 60.0)
             # stop the water only once the recording holds every frame it published (or
             # after 60 s, and the figures say so)
             _await_recorded(mcap, sum(s["published_bytes"]), 60.0)
             for child in (sim, rec):
                 child.proc.send_signal(signal.SIGINT)
-                _report(child, 60.0)
-        except DemoFailed:
-            raise
+                _finish(child, 60.0)
         finally:
             for ch in children:
                 if ch.proc.poll() is None:
@@ -406,16 +404,11 @@ def _line(child: Any, timeout_s: float) -> dict[str, Any]:
     return json.loads(line)
 
 
-def _report(child: Any, timeout_s: float) -> dict[str, Any]:
-    from stmpc.demo import _finish
-
-    return _finish(child, timeout_s)
-
-
 def add_channel_parsers(sub: Any) -> None:
     from stmpc.bus.args import positive_int
     from stmpc.bus.cli import fleet_key_file
     from stmpc.bus.transport import add_transport_flags
+    from stmpc.controller.cli import policy_name
 
     for name, helptext, listens in (
             ("channel-master", "the shore of one emulated acoustic channel (bench channel "
@@ -430,7 +423,8 @@ def add_channel_parsers(sub: Any) -> None:
         p.add_argument("--mac", default="tdma", choices=("tdma", "dtdma"),
                        help="tdma: fixed cycles; dtdma: demand-assigned (model.dtdma)")
         if name == "channel-master":
-            p.add_argument("--policy", default="tube", help="the trigger rule")
+            p.add_argument("--policy", default="tube", type=policy_name,
+                           help="the trigger rule")
             p.add_argument("--vehicles", type=positive_int, required=True,
                            help="the vehicles on the channel (channel-sim's --seeds)")
         else:
@@ -447,7 +441,6 @@ def _cmd(a: Any) -> int:
     from stmpc.bus.args import CliError
     from stmpc.bus.cli import scenario_arg
     from stmpc.bus.transport import options_from_args, zenoh_config
-    from stmpc.controller.cli import policy_name
     from stmpc.model.tdma import PRESETS
     from stmpc.protocol import load_key
 
@@ -457,22 +450,28 @@ def _cmd(a: Any) -> int:
     scenario = scenario_arg(a.scenario)
     key = load_key(a.key)
     conf = zenoh_config(options_from_args(a))
-    if a.command == "channel-master":
-        out = master_main(scenario, policy_name(a.policy), a.vehicles, PRESETS[a.preset], key,
-                          conf, a.mac)
-    else:
-        try:
-            seeds = [int(s) for s in a.seeds.split(",")]
-        except ValueError:
-            raise CliError(f"--seeds: not a list of integers: {a.seeds!r}") from None
-        hold = None
-        if a.hold:
-            from stmpc.bus.cli import stop_on_signals
+    try:
+        if a.command == "channel-master":
+            out = master_main(scenario, a.policy, a.vehicles, PRESETS[a.preset], key, conf,
+                              a.mac)
+        else:
+            try:
+                seeds = [int(s) for s in a.seeds.split(",")]
+            except ValueError:
+                seeds = []
+            if not seeds or min(seeds) < 0:
+                raise CliError(f"--seeds: not a list of integers >= 0: {a.seeds!r}")
+            hold = None
+            if a.hold:
+                from stmpc.bus.cli import stop_on_signals
 
-            hold = stop_on_signals()
-        out = sim_main(scenario, seeds, PRESETS[a.preset], key, conf, a.mac, hold=hold)
-        if hold is not None:
-            return 0  # (the report is out)
+                hold = stop_on_signals()
+            out = sim_main(scenario, seeds, PRESETS[a.preset], key, conf, a.mac, hold=hold)
+            if hold is not None:
+                return 0  # (the report is out)
+    except RuntimeError as exc:  # the other side never came, or stopped answering
+        print(f"stmpc: {a.command}: {exc}", file=sys.stderr)
+        return 1
     print(json.dumps(out), flush=True)
     return 0
 

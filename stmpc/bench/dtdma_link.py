@@ -15,7 +15,6 @@ Both keep one simulated clock: the signing stamps are a shared epoch plus simula
 
 from __future__ import annotations
 
-import copy
 import math
 from collections.abc import Callable
 from dataclasses import replace
@@ -23,7 +22,6 @@ from typing import Any, Protocol
 
 from stmpc.controller.controller import Controller
 from stmpc.controller.fleet import set_lead
-from stmpc.controller.ocp import Ocp
 from stmpc.controller.policies import make_policy
 from stmpc.controller.slots import GrantPolicy
 from stmpc.model.dtdma import DemandChannel, max_part_samples, min_lead_s, occupancy_s
@@ -37,7 +35,7 @@ from stmpc.protocol.wire import CRC_LEN, HEADER_LEN, LAYOUTS, SIGNATURE_LEN
 from stmpc.vehicle_sim.vehicle import Vehicle
 
 __all__ = ["Booking", "DemandMaster", "DemandMedium", "DemandPlan", "max_frame",
-           "part_bytes_of", "shared_ocp"]
+           "part_bytes_of"]
 
 
 class Booking(Protocol):
@@ -57,20 +55,6 @@ def max_frame(kind: type) -> int:
 
 def part_bytes_of(msg: InputTrajectory) -> int:
     return wire_size(msg, signed=True) - HEADER_LEN - CRC_LEN - SIGNATURE_LEN + PART_BYTES
-
-
-_OCPS: dict[int, tuple[Scenario, Ocp]] = {}
-
-
-def shared_ocp(scenario: Scenario) -> Ocp:
-    """One built OCP per scenario, shared by the controllers of every run (each holds a
-    copy with its own warm start, as the fleet controller's do: its CasADi functions are
-    built once; one thread calls them)."""
-    key = id(scenario)
-    if key not in _OCPS or _OCPS[key][0] is not scenario:
-        _OCPS.clear()
-        _OCPS[key] = (scenario, Ocp(scenario))
-    return _OCPS[key][1]
 
 
 class DemandPlan:
@@ -144,8 +128,7 @@ class DemandMaster:
         self.codecs: list[Codec] = []
         for i in range(n):
             pol = GrantPolicy(make_policy(policy, scenario), p.lead_min, p.lead_min + 2, p.cap)
-            c = Controller(scenario, pol, lead_ms=p.start_lead_ms,
-                           ocp=copy.copy(shared_ocp(scenario)))
+            c = Controller(scenario, pol, lead_ms=p.start_lead_ms)  # (its shared_ocp copy)
             pol.current_lead = lambda c=c: c.min_interval
             self.controllers.append(c)
             up, down = _keys(fleet_key, i)
