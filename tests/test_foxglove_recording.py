@@ -303,7 +303,10 @@ def test_a_plan_heard_before_its_state_is_drawn_from_that_state(demo: tuple[dict
                 ask(a.decode()) == ask(b.decode()):
             swapped[i - 1], swapped[i] = b, a
             moved += 1
-    assert moved >= 3
+        elif a.key.endswith("/trajectory") and b.key.endswith("/state") and \
+                ask(a.decode()) == ask(b.decode()):
+            moved += 1  # the recorder already logged this answer first (under load)
+    assert moved >= 3  # answers just before their own states, in what the view is fed
     by_request = {ask(m): m for m in (f.decode() for f in frames) if isinstance(m, VehicleState)}
     drawn = {}
     for order in ("recorded", "swapped"):
