@@ -315,6 +315,11 @@ def _wait(inbox: queue.Queue[tuple[str, bool]], linger_s: float, ready: threadin
     published before it on the same link (seen with zenoh 1.10: a few of 200 frames put just
     before ``undeclare`` arrive after the DELETE), and a stranger's traffic must not hold the
     end off.
+
+    Rule: once the ended token is seen (the vehicle declares it after its END status is out)
+    and the END has not yet counted, wait for it up to ``drain_max_s``, not ``quiet_s``: the
+    END's attestation can come later than the quiet window (seen beside four busy loops: a
+    recording with no END, so nothing to audit). A stranger's ended token costs at most that.
     """
     vehicle_seen = False
     ended = False  # END status or the ended token: linger_s, not grace_s, once it left
@@ -328,7 +333,10 @@ def _wait(inbox: queue.Queue[tuple[str, bool]], linger_s: float, ready: threadin
         if done:
             now = time.monotonic()
             done_at = done_at or now
-            timeout = min(quiet_s - (now - last_sample_at()), done_at + drain_max_s - now)
+            quiet = quiet_s - (now - last_sample_at())
+            if ended and not over:  # the vehicle said it ended: its END status is due (its
+                quiet = drain_max_s  # data or attestation can trail the token under load)
+            timeout = min(quiet, done_at + drain_max_s - now)
             if timeout <= 0:
                 return False
         elif left_at is not None:

@@ -36,3 +36,38 @@ def test_the_drain_is_bounded_even_if_frames_keep_counting() -> None:
     # the last counted frame is always "now": only drain_max_s ends the drain
     assert _wait(inbox, 2.0, threading.Event(), time.monotonic, quiet_s=0.2,
                  drain_max_s=0.0) is False
+
+
+class _LateEnd(queue.Queue):
+    """An inbox whose END status comes only once the recorder waits on an empty inbox: the
+    status (or its attestation) trailing the vehicle's tokens."""
+
+    def __init__(self, *events: tuple[str, bool]) -> None:
+        super().__init__()
+        for e in events:
+            self.put(e)
+        self.end_taken = False
+
+    def get(self, block: bool = True, timeout: float | None = None) -> tuple[str, bool]:
+        if self.empty() and not self.end_taken:
+            self.end_taken = True
+            return ("end", True)
+        return super().get(block, timeout)
+
+
+def test_an_end_status_trailing_the_ended_token_is_waited_for() -> None:
+    # the vehicle said it ended, then left; no controller; the last counted frame is long
+    # past the quiet window: the recorder still waits (up to drain_max_s) for the END
+    inbox = _LateEnd(("vehicle", True), ("ended", True), ("vehicle", False))
+    assert _wait(inbox, 2.0, threading.Event(), lambda: 0.0, quiet_s=0.0,
+                 drain_max_s=30.0) is False
+    assert inbox.end_taken
+
+
+def test_without_the_ended_token_the_quiet_window_ends_it() -> None:
+    # a vehicle that vanished without saying it ended (frozen, cut off) and no controller
+    # waiting for it: the quiet window, not the drain's bound, ends the recording
+    inbox = _LateEnd(("vehicle", True), ("vehicle", False))
+    assert _wait(inbox, 0.0, threading.Event(), lambda: 0.0, quiet_s=0.0, grace_s=0.0,
+                 drain_max_s=30.0) is False
+    assert not inbox.end_taken
