@@ -47,11 +47,24 @@ class LinkProfile:
         tx = (up_bytes + down_bytes) * 8 / self.bandwidth_bps if self.bandwidth_bps else 0.0
         return 2 * (self.delay_s + self.jitter_s) + tx
 
-    def lead_ms(self, step_ms: int, solve_s: float = 0.05) -> int:
-        """How long before it is needed the vehicle must ask, in whole steps of step_ms (the
-        plant's substep), so that the answer is in the buffer in time."""
-        steps = max(1, math.ceil((self.round_trip_s() + solve_s) * 1000 / step_ms - 1e-9))
-        return steps * step_ms
+    def lead_ms(self, step_ms: int, period_ms: int, solve_s: float = 0.05) -> int:
+        """How long before it is needed the vehicle must ask (:func:`lead_for`), so that the
+        answer is in the buffer in time."""
+        return lead_for((self.round_trip_s() + solve_s) * 1000, step_ms, period_ms)
+
+
+def lead_for(need_ms: float, step_ms: int, period_ms: int) -> int:
+    """The lead for a round trip of ``need_ms``: whole plant substeps (``step_ms``) up to one
+    sample, whole samples (``period_ms``) beyond.
+
+    Rule: a lead longer than one sample is whole samples, so that it can be tracked
+    (docs/theory.md §4.6): over an untracked lead that long the open-loop bound certifies no
+    interval, so the controller makes no promise and eq. 24 has nothing to check (measured:
+    the acoustic-400 demo on a 4.6 s lead, 0 checks). Rounding up costs less than a sample."""
+    lead = step_ms * max(1, math.ceil(need_ms / step_ms - 1e-9))
+    if lead > period_ms:
+        lead = period_ms * math.ceil(lead / period_ms - 1e-9)
+    return lead
 
 
 # The longest lead a controller plans over, in sample periods: the vehicle refuses to ask with

@@ -223,7 +223,7 @@ def _lead(cfg: DemoConfig) -> int:
 
     s = load_scenario(cfg.scenario)
     profile = link_in_force(cfg.scenario, cfg.link, cfg.loss)
-    lead = profile.lead_ms(s.run.period_ms // s.disturbance.substeps)
+    lead = profile.lead_ms(s.run.period_ms // s.disturbance.substeps, s.run.period_ms)
     if cfg.realtime:  # the vehicle would refuse it: say so before anything starts
         check_lead(lead, s, f"--link {profile.name}: its round trip "
                             f"({profile.round_trip_s():.1f} s) needs a lead of {lead} ms")

@@ -53,8 +53,18 @@ def test_time_scale_shrinks_the_link() -> None:
 
 def test_presets_and_bad_values() -> None:
     assert PRESETS["acoustic-400"].delay_s == pytest.approx(1000 / 1500)
-    assert PRESETS["acoustic-400"].lead_ms(200) == 5400  # 5.29 s round trip + solve
-    assert PRESETS["ideal"].lead_ms(200) == 200
+    # 5.29 s round trip + solve: 5.4 s in substeps, longer than a sample: whole samples
+    assert PRESETS["acoustic-400"].lead_ms(200, 1000) == 6000
+    assert PRESETS["ideal"].lead_ms(200, 1000) == 200
+
+
+def test_a_lead_is_substeps_up_to_a_sample_and_whole_samples_beyond() -> None:
+    from stmpc.model.link import lead_for
+    assert lead_for(1.0, 200, 1000) == 200  # at least one substep
+    assert lead_for(601.0, 200, 1000) == 800
+    assert lead_for(1000.0, 200, 1000) == 1000
+    assert lead_for(1000.5, 200, 1000) == 2000  # 1.2 s of substeps: two samples
+    assert lead_for(4400.0, 200, 1000) == 5000
     assert parse_link(None, 0.3).loss == 0.3
     with pytest.raises(ValueError, match="unknown link preset"):
         parse_link("carrier-pigeon")

@@ -89,7 +89,7 @@ def vehicle_main(a: argparse.Namespace) -> int:
     # without --lead-ms the lead starts from the link profile and adapts to
     # the measured round trip (vehicle_sim.runner); --lead-ms fixes it
     lead = a.lead_ms if a.lead_ms is not None else (
-        link.lead_ms(substep_ms) if a.realtime else 0)
+        link.lead_ms(substep_ms, scenario.run.period_ms) if a.realtime else 0)
     check_lead(lead, scenario, None if a.lead_ms is not None else
                f"--link {link.name}: its round trip ({link.round_trip_s():.1f} s) needs a "
                f"lead of {lead} ms")

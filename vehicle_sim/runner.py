@@ -52,7 +52,6 @@ Rules:
 from __future__ import annotations
 
 import json
-import math
 import random
 import time
 from collections.abc import Callable
@@ -62,7 +61,7 @@ from typing import Any
 import numpy as np
 
 from stmpc.bus.transport import VEHICLE_SYSID, stream_age_window_s
-from stmpc.model.link import LinkProfile
+from stmpc.model.link import LinkProfile, lead_for
 from stmpc.model.packed import pack
 from stmpc.model.scenario import Scenario
 from stmpc.protocol import (
@@ -418,8 +417,8 @@ class VehicleRunner:
         v = self.vehicle
         step = v.substep_ms
         need_ms = (self._srtt + 2 * self._rttvar) / self.opts.time_scale * 1000
-        lead = step * max(1, math.ceil(need_ms / step - 1e-9))
-        lead = min(lead, (MAX_LEAD_PERIODS * v.period_ms) // step * step)
+        lead = min(lead_for(need_ms, step, v.period_ms),
+                   (MAX_LEAD_PERIODS * v.period_ms) // step * step)
         if lead_s is not None and rtt_s <= lead_s:
             lead = min(lead, v.lead_ms)  # in time: no longer than it was
         v.lead_ms = lead
