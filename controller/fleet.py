@@ -74,6 +74,7 @@ from stmpc.bus.identity import sweep_whois, validate_vehicle_id, verify_signed, 
 from stmpc.bus.membership import Announcer, Membership, new_incarnation, subscribe_members
 from stmpc.bus.timeouts import CHECK_S, SERVE_S, LinkTimeouts
 from stmpc.bus.transport import CONTROLLER_SYSID, TransportOptions, quiet_session, zenoh_config
+from stmpc.controller.bounds_log import BoundsLog
 from stmpc.controller.controller import Controller
 from stmpc.controller.ocp import Ocp
 from stmpc.controller.policies import make_policy
@@ -130,6 +131,7 @@ class FleetOptions:
     standby: bool = False  # a member that serves only when no other member is live
     link_rtt_s: float = 0.0  # the link's round trip: whois and lease timeouts (bus.timeouts)
     lease_s: float | None = None  # the lease timeout, configured (None: derived)
+    bounds_log: str | None = None  # stream each answer's bounds here (controller.bounds_log)
 
 
 @dataclass
@@ -274,8 +276,10 @@ def _die_with_parent(parent_pid: int, inherited: list[Any]) -> None:
 
 def _shard_main(conn: Any, scenario: Scenario, policy: str, solver: str | None,
                 fixed_interval: int | None, parent_pid: int = 0,
-                inherited: list[Any] | None = None, first_id: int = 1) -> None:
-    """A solver process: the Controllers of its vehicles, one state at a time."""
+                inherited: list[Any] | None = None, first_id: int = 1,
+                stream_bounds: bool = False) -> None:
+    """A solver process: the Controllers of its vehicles, one state at a time (with
+    ``stream_bounds``, each answer comes back with its bounds: controller.bounds_log)."""
     if parent_pid:
         _die_with_parent(parent_pid, inherited or [])
     proto = Ocp(scenario, solver)
@@ -315,11 +319,13 @@ def _shard_main(conn: Any, scenario: Scenario, policy: str, solver: str | None,
         try:
             reply = c.on_state(state)
         except Exception as exc:  # noqa: BLE001 - a state we cannot answer is dropped, said
-            conn.send((None, None, None, f"{type(exc).__name__}: {exc}"))
+            conn.send((None, None, None, f"{type(exc).__name__}: {exc}", None))
             continue
         rec = (c.records[-1].time_ms, c.records[-1].solve_ms) if c.solves > before else None
         figs = [a + b for a, b in zip(totals.get(vid, [0] * 4), _eq24_figures(c), strict=True)]
-        conn.send((reply, rec, figs, None))
+        bound = (c.answer_bound_record(state.run_id or 0, reply, state)
+                 if stream_bounds and reply is not None else None)
+        conn.send((reply, rec, figs, None, bound))
 
 
 def _eq24_figures(c: Controller) -> list[int]:
@@ -350,7 +356,8 @@ class _Shard:
                                                           opts.solver, opts.fixed_interval,
                                                           os.getpid(), inherited,
                                                           first_trajectory_id(
-                                                              opts.controller_id)),
+                                                              opts.controller_id),
+                                                          opts.bounds_log is not None),
                                 daemon=True, name="stmpc-solver")
         self.proc.start()
         child.close()  # the parent's copy of the child's end: EOF reaches the parent too
@@ -458,6 +465,7 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
         ctx = multiprocessing.get_context("fork")
         for _ in range(workers):
             shards.append(_Shard(ctx, scenario, opts, list(shards)))
+    bounds_log = BoundsLog(opts.bounds_log) if opts.bounds_log else None  # (after the fork)
     admitted = [0]
     service = {"ewma_s": SERVICE_PRIOR_S}
     npending = [0]  # vehicles with a request waiting (under cv)
@@ -551,11 +559,12 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
         report.max_queue = max(report.max_queue, npending[0])
         cv.notify_all()
 
-    def _solve(s: _Served, state: VehicleState) -> tuple[Any, Any]:
-        """(reply or None, (time_ms, solve_ms) of a solve or None), here or in the shard."""
+    def _solve(s: _Served, state: VehicleState) -> tuple[Any, Any, Any]:
+        """(reply or None, (time_ms, solve_ms) of a solve or None, (the answer's bounds,
+        the eq. 24 figures) for the bounds log or None), here or in the shard."""
         reset, s.reset = s.reset, False
         if shards:
-            reply, rec, figs, err = shards[s.shard].solve(s.id, state, s.lead, reset)
+            reply, rec, figs, err, bound = shards[s.shard].solve(s.id, state, s.lead, reset)
             if err is not None:
                 n = s.figures.refused.get("solve_error", 0) + 1
                 s.figures.refused["solve_error"] = n
@@ -565,7 +574,7 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
             if figs is not None:
                 (s.figures.lyapunov_violations, s.figures.lyapunov_checks,
                  s.figures.promises_voided, s.figures.unknown_leads) = figs
-            return reply, rec
+            return reply, rec, None if bound is None else (bound, figs)
         if reset and s.controller is not None:
             _retire(s.figures, s.controller, s.ctrl_run)
             s.controller = new_controller(s.lead)
@@ -582,11 +591,17 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
         before = c.solves
         reply = c.on_state(state)
         rec = (c.records[-1].time_ms, c.records[-1].solve_ms) if c.solves > before else None
-        return reply, rec
+        if bounds_log is None or reply is None:
+            return reply, rec, None
+        f = s.figures  # the retired Controllers' figures, and this one's so far
+        figs = [a + b for a, b in zip([f.lyapunov_violations, f.lyapunov_checks,
+                                       f.promises_voided, f.unknown_leads],
+                                      _eq24_figures(c), strict=True)]
+        return reply, rec, (c.answer_bound_record(s.ctrl_run or 0, reply, state), figs)
 
     def _serve(s: _Served, state: VehicleState, due: float) -> None:
         t0 = time.monotonic()
-        reply, rec = _solve(s, state)
+        reply, rec, stream = _solve(s, state)
         # the wall time of an answer, for admission (a float store: no lock needed)
         service["ewma_s"] = 0.9 * service["ewma_s"] + 0.1 * (time.monotonic() - t0)
         if reply is None:
@@ -595,6 +610,8 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
                         request_id=state.request_id)
         with s.lock:
             frame = s.codec.encode(reply)
+        if bounds_log is not None and stream is not None:  # on disk before the plan leaves
+            bounds_log.write(s.id, *stream)
         s.pub.put(frame)
         if attester is not None:  # (s.pub: its own key and stream, see serve)
             session.put(f"stmpc/{s.id}/attest", attester.attest(f"stmpc/{s.id}/trajectory",
@@ -1132,6 +1149,8 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
             if vid in report.vehicles:
                 report.vehicles[vid].bounds += records
         sh.close()
+    if bounds_log is not None:
+        bounds_log.close()
     report.wall_s = time.monotonic() - t_start
     # this process and its solver processes (children's CPU counts once they are joined)
     report.cpu_s = time.process_time() - cpu0 + (
@@ -1169,6 +1188,12 @@ def fleet_main(a: Any) -> int:
         print("stmpc: controller: a fleet key is required (--key FILE, or --unsigned)",
               file=sys.stderr)
         return 2
+    if a.bounds_log is not None:
+        try:
+            open(a.bounds_log, "a", encoding="utf-8").close()  # noqa: SIM115 - a probe
+        except OSError as exc:
+            print(f"stmpc: controller: --bounds-log: {exc.strerror or exc}", file=sys.stderr)
+            return 2
     stop = stop_on_signals()
     opts = FleetOptions(policy=a.policy or DEFAULT_FLEET_POLICY, solver=a.solver,
                         fixed_interval=a.fixed_interval,
@@ -1178,7 +1203,7 @@ def fleet_main(a: Any) -> int:
                         prebuild=a.prebuild or 0, processes=not a.threads,
                         admit_rate=a.admit_rate or 0.0, controller_id=a.controller_id,
                         standby=a.standby, link_rtt_s=a.link_rtt_ms / 1000,
-                        lease_s=a.lease_timeout)
+                        lease_s=a.lease_timeout, bounds_log=a.bounds_log)
     ready = threading.Event()
     if a.print_ready:  # a starter waits for this line before any vehicle publishes
         threading.Thread(target=lambda: ready.wait() and print(

@@ -19,6 +19,7 @@ import pytest
 
 from stmpc.bus.membership import LATE_S, Membership
 from stmpc.bus.timeouts import LinkTimeouts
+from stmpc.controller.bounds_log import read_bounds_log
 from stmpc.controller.controller import Controller
 from stmpc.controller.policies import make_policy
 from stmpc.model.scenario import load_scenario
@@ -373,7 +374,8 @@ def test_one_controller_dies_the_other_takes_its_vehicles_no_double_control(
     share = [v for v in ids if assign(v, ["c1", "c2"]) == "c1"]
     assert share and len(share) < n  # (the hash gives each a share of these four)
     fleet.start_router()
-    c1 = _controller(fleet, "c1", n)
+    log = fleet.tmp / "bounds-c1.jsonl"
+    c1 = _controller(fleet, "c1", n, "--bounds-log", str(log))
     c2 = _controller(fleet, "c2", n)
     for c in (c1, c2):
         wait_in_stderr(c, "announced", 60)
@@ -393,6 +395,20 @@ def test_one_controller_dies_the_other_takes_its_vehicles_no_double_control(
                              r2["vehicles"].get(v, {}).get("bounds", [])) for v in ids]
     assert sum(c["bound_checks"] for c in checks) > 0
     assert sum(c["bound_exceedances"] for c in checks) == 0, checks
+    # c1's plans too, from what it streamed before each went out (controller.bounds_log):
+    # every plan of c1's a vehicle ran adds its checks ("under way" can be a repeat of c1's
+    # first answer, which the vehicle may not have run before the death)
+    streamed = read_bounds_log(log)
+    assert streamed["cut"] == 0 and set(streamed["bounds"]) <= set(share)
+    both = [check_reported(load_scenario("seed"), out["vehicles"][v]["deviations"],
+                           [*r2["vehicles"].get(v, {}).get("bounds", []),
+                            *streamed["bounds"].get(v, [])]) for v in ids]
+    ran_c1 = [(v, start) for v in share
+              for start, tid in out["vehicles"][v]["deviations"]["plan_ids"].items()
+              if any(r["plan_ids"].get(start) == tid for r in streamed["bounds"].get(v, []))]
+    extra = sum(c["bound_checks"] for c in both) - sum(c["bound_checks"] for c in checks)
+    assert extra > 0 if ran_c1 else extra == 0, (extra, ran_c1)
+    assert sum(c["bound_exceedances"] for c in both) == 0, both
     for v in share:  # every vehicle of c1's went to c2 after the kill, and c2 drove it
         lease = out["vehicles"][v]["lease"]
         assert lease["holder"] == "c2"

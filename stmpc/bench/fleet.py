@@ -37,6 +37,7 @@ from stmpc.protocol.keyring import write_member_key
 from stmpc.demo import Child, free_port, in_private_work_dir, spawn_node
 from stmpc.fleet_sim import DEFAULT_LAUNCH_WINDOW_S
 from stmpc.model.scenario import load_scenario
+from stmpc.controller.bounds_log import read_bounds_log
 from stmpc.simulate import check_fleet_reports
 
 __all__ = ["run_fleet_bench", "run_fleet_once"]
@@ -183,6 +184,7 @@ def run_fleet_once(work: Path, vehicles: int, time_scale: float = 1.0, lead_ms: 
                 str(member_keys[cid]), "--mode", "client", "--connect", ep,
                 "--runs", str(max(1, stay)), "--time-scale", str(time_scale),
                 "--until-idle", "5", "--prebuild", str(vehicles), "--controller-id", cid,
+                "--bounds-log", str(work / f"bounds-{cid or '-'}.jsonl"),
                 # the members share this machine's cores: solver workers split them
                 "--workers", str(max(1, (os.cpu_count() or 1) // len(ids))),
                 *(["--standby"] if standby and n == len(ids) - 1 else []),
@@ -250,6 +252,10 @@ def run_fleet_once(work: Path, vehicles: int, time_scale: float = 1.0, lead_ms: 
                 ch.proc.kill()
                 ch.proc.wait()
     t = s["totals"]
+    # what each member streamed as it answered (controller.bounds_log): the killed or frozen
+    # member's plans are checked too, and its eq. 24 figures counted
+    logs = {cid: read_bounds_log(work / f"bounds-{cid or '-'}.jsonl") for cid in ids}
+    lost = {} if killed is None else logs[killed]["eq24"]
     cpu = sum(c["cpu_s"] for c in reports.values()) + killed_cpu
     row = {
         "vehicles": vehicles,
@@ -269,14 +275,20 @@ def run_fleet_once(work: Path, vehicles: int, time_scale: float = 1.0, lead_ms: 
         "member_changes": len(s.get("members") or []),  # the vehicles' view of the members
         "refused_not_holder": t["not_holder"], "refused_old_epoch": t["old_epoch"],
         "refused_handover": t["handover"], "dry_samples": t["dry_samples"],
-        # eq. 24 at the members that finished (a killed or frozen member's figures are lost)
-        **{k: sum(c["totals"].get(src, 0) for c in reports.values()) for k, src in (
-            ("lyapunov_checks", "lyapunov_checks"), ("lyapunov_violations", "lyapunov_violations"),
-            ("lyapunov_voided", "promises_voided"), ("unknown_leads", "unknown_leads"))},
+        # eq. 24 at the members that finished, and at a killed or frozen one up to its last
+        # answer (its bounds log): checks it made after its last answer are lost
+        **{k: sum(c["totals"].get(src, 0) for c in reports.values())
+           + sum(f[i] for f in lost.values()) for i, (k, src) in enumerate((
+               ("lyapunov_violations", "lyapunov_violations"),
+               ("lyapunov_checks", "lyapunov_checks"),
+               ("lyapunov_voided", "promises_voided"), ("unknown_leads", "unknown_leads")))},
         # the certificate's bound at every substep, each vehicle's deviations against the
-        # bounds of every member's plans it ran (a killed or frozen member's are lost: its
-        # plans are not checked, and not counted as checked)
-        **check_fleet_reports(load_scenario(scenario), s, list(reports.values())),
+        # bounds of every member's plans it ran, a killed or frozen member's included
+        **check_fleet_reports(load_scenario(scenario), s, [
+            *reports.values(),
+            *({"vehicles": {vid: {"bounds": b} for vid, b in lg["bounds"].items()}}
+              for lg in logs.values())]),
+        "bounds_log_cut_lines": sum(lg["cut"] for lg in logs.values()),
         "served_by": {cid or "-": sum(1 for v in s["vehicles"].values() if v.get("lease")
                                       and v["lease"]["holder"] == cid) for cid in ids},
     }
