@@ -339,7 +339,17 @@ class Controller:
         """This run's bounds as JSON: per plan (by its start, ms, with the plan's id) and per
         tracked lead (by its measurement, ms), the bound at every substep the rule relied on,
         for whoever holds the vehicle's deviations (stmpc.simulate.check_reported)."""
-        return self._bound_table(run_id, self.bounds_sub, self.plan_ids, self.lead_bounds_sub)
+        return self._bound_table(run_id, self.bounds_sub, self.plan_ids, self.lead_bounds_sub,
+                                 self._held_states(self.plan_ids))
+
+    def _held_states(self, ids: dict[int, int]) -> dict[int, np.ndarray]:
+        """start -> x_hat the plan of that id was certified on, for those still held."""
+        out = {}
+        for start, tid in ids.items():
+            states = self.committed_states(tid)
+            if states is not None:
+                out[start] = states
+        return out
 
     def answer_bound_record(self, run_id: int, traj: InputTrajectory,
                             state: VehicleState) -> dict[str, Any]:
@@ -348,20 +358,22 @@ class Controller:
         answers, so that the plans of a member killed later are checked too)."""
         start, meas = traj.start_ms, state.time_ms
         keep = self.plan_ids.get(start) == traj.trajectory_id and start in self.bounds_sub
+        ids = {start: traj.trajectory_id} if keep else {}
         return self._bound_table(
-            run_id, {start: self.bounds_sub[start]} if keep else {},
-            {start: traj.trajectory_id} if keep else {},
-            {meas: self.lead_bounds_sub[meas]} if meas in self.lead_bounds_sub else {})
+            run_id, {start: self.bounds_sub[start]} if keep else {}, ids,
+            {meas: self.lead_bounds_sub[meas]} if meas in self.lead_bounds_sub else {},
+            self._held_states(ids))
 
     @staticmethod
     def _bound_table(run_id: int, plans: dict[int, tuple[float, ...]], ids: dict[int, int],
-                     leads: dict[int, tuple[float, ...]]) -> dict[str, Any]:
-        def table(t: dict[int, tuple[float, ...]]) -> dict[str, str]:
+                     leads: dict[int, tuple[float, ...]],
+                     states: dict[int, np.ndarray]) -> dict[str, Any]:
+        def table(t: dict[int, Any]) -> dict[str, str]:
             return {str(k): pack(np.array(v)) for k, v in t.items()}  # (model.packed)
 
         return {"run_id": run_id, "bounds_sub": table(plans),
                 "plan_ids": {str(k): v for k, v in ids.items()},
-                "lead_bounds_sub": table(leads)}
+                "lead_bounds_sub": table(leads), "states": table(states)}
 
     def committed_states(self, trajectory_id: int) -> np.ndarray | None:
         """x_hat of a plan sent (one of the last 8), as the bounds assume it, or None."""

@@ -22,7 +22,8 @@ from stmpc.protocol import Codec, ContentLimits, InputTrajectory, VehicleState
 from stmpc.vehicle_sim.plant import saturated_microsteps
 from stmpc.vehicle_sim.vehicle import Vehicle, VehicleHistory
 
-__all__ = ["CodecPair", "RunResult", "check_bounds", "check_fleet_reports", "check_reported",
+__all__ = ["CodecPair", "RunResult", "check_bounds", "check_desyncs", "check_fleet_reports",
+           "check_reported",
            "check_sub_bounds", "closed_loop_cost", "run_inprocess"]
 
 
@@ -259,14 +260,38 @@ def check_reported(scenario: Scenario, deviations: dict[str, Any] | None,
 
 def check_fleet_reports(scenario: Scenario, sim: dict[str, Any],
                         members: list[dict[str, Any]]) -> dict[str, int]:
-    """:func:`check_reported` for every vehicle of a fleet-sim report, against the bounds
-    in every member's report (a fleet controller's), summed."""
+    """:func:`check_reported` and :func:`check_desyncs` for every vehicle of a fleet-sim
+    report, against the bounds in every member's report (a fleet controller's), summed."""
     out = {"bound_checks": 0, "bound_exceedances": 0, "truth_bound_checks": 0,
-           "truth_bound_exceedances": 0}
+           "truth_bound_exceedances": 0, "plan_desync_checks": 0, "plan_desyncs": 0}
     for vid, v in sim["vehicles"].items():
         bounds = [b for r in members for b in r["vehicles"].get(vid, {}).get("bounds", [])]
-        for k, n in check_reported(scenario, v.get("deviations"), bounds).items():
+        for k, n in (check_reported(scenario, v.get("deviations"), bounds)
+                     | check_desyncs(v.get("deviations"), bounds)).items():
             out[k] += n
+    return out
+
+
+def check_desyncs(deviations: dict[str, Any] | None,
+                  bounds: list[dict[str, Any]]) -> dict[str, int]:
+    """:func:`plan_desync` across processes: for every plan the vehicle ran (by its start
+    and id), its own nominal against the states the controller certified it on (a bound
+    record's ``states``), more than 1e-9 apart anywhere on their common stretch: a desync.
+    A plan whose states no record holds is not compared, and not counted as compared."""
+    out = {"plan_desync_checks": 0, "plan_desyncs": 0}
+    if not deviations or "nominals" not in deviations:
+        return out
+    runs = [b for b in bounds if b.get("run_id") == deviations["run_id"]]
+    for start, packed in deviations["nominals"].items():
+        tid = deviations["plan_ids"].get(start)
+        held = next((r["states"][start] for r in runs if r["plan_ids"].get(start) == tid
+                     and start in r.get("states", {})), None)
+        if held is None:
+            continue
+        plan, theirs = unpack(packed).reshape(-1, 3), unpack(held).reshape(-1, 3)
+        k = min(len(plan), len(theirs))
+        out["plan_desync_checks"] += 1
+        out["plan_desyncs"] += int(float(np.max(np.abs(plan[:k] - theirs[:k]))) > 1e-9)
     return out
 
 

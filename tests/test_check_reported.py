@@ -108,3 +108,22 @@ def test_packed_arrays_round_trip_exactly() -> None:
     b = unpack(json.loads(json.dumps(pack(a))))
     assert np.array_equal(a, b, equal_nan=True) and a.tobytes() == b.tobytes()
     assert unpack(pack(np.array([-1, 0, 7]), "<i4"), "<i4").tolist() == [-1, 0, 7]
+
+
+def test_a_plan_whose_nominals_differ_across_the_processes_is_a_desync() -> None:
+    from stmpc.simulate import check_desyncs
+    x = np.array([[0.0, 0.0, 0.0], [1.0, 0.5, 0.1], [2.0, 1.0, 0.2]])
+    held = dict(BOUNDS[0], states={"0": pack(np.vstack([x, [[3.0, 1.5, 0.3]]]))})
+    same = _deviations(nominals={"0": pack(x)})  # shorter: compared on what both hold
+    assert check_desyncs(same, [held]) == {"plan_desync_checks": 1, "plan_desyncs": 0}
+    moved = x.copy()
+    moved[2, 1] += 1e-6
+    off = _deviations(nominals={"0": pack(moved)})
+    assert check_desyncs(off, [held]) == {"plan_desync_checks": 1, "plan_desyncs": 1}
+    # another plan at that start, another run, no states held, no nominals: not compared
+    assert check_desyncs(_deviations(nominals={"0": pack(x)}, plan_ids={"0": 4}),
+                         [held])["plan_desync_checks"] == 0
+    assert check_desyncs(_deviations(run_id=8, nominals={"0": pack(x)}),
+                         [held])["plan_desync_checks"] == 0
+    assert check_desyncs(same, BOUNDS)["plan_desync_checks"] == 0
+    assert check_desyncs(_deviations(), [held])["plan_desync_checks"] == 0

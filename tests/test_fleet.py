@@ -21,7 +21,7 @@ from stmpc.bus.identity import validate_vehicle_id as identity_validate
 from stmpc.protocol import generate_key
 from stmpc.demo import Child, free_port, spawn_node
 from stmpc.fleet_sim import fleet_sysid
-from stmpc.simulate import check_reported, check_sub_bounds, run_inprocess
+from stmpc.simulate import check_desyncs, check_reported, check_sub_bounds, run_inprocess
 
 POLICY = "tube"  # the fleet controller's default rule (controller.fleet.DEFAULT_FLEET_POLICY)
 
@@ -163,6 +163,9 @@ def test_fleet_controller_serves_3_vehicles_equal_to_their_single_runs(fleet, se
         checks = check_reported(seed_scenario, v["deviations"], c["vehicles"][vid]["bounds"])
         sub = check_sub_bounds(seed_scenario, ref.history, ref.bounds_sub, {})
         assert (checks["bound_checks"], checks["bound_exceedances"]) == sub and sub[0] > 0
+        # and the plans' nominals agree across the two processes, as they do in one
+        d = check_desyncs(v["deviations"], c["vehicles"][vid]["bounds"])
+        assert d["plan_desync_checks"] > 0 and d["plan_desyncs"] == ref.plan_desyncs == 0, d
     assert c["totals"]["vehicles"] == 3 and c["totals"]["ended"] == 3
     r = report_recording(mcap, figures=False)
     refs = [run_inprocess(seed_scenario, POLICY, i) for i in range(3)]

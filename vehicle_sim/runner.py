@@ -559,6 +559,7 @@ def deviation_record(vehicle: Vehicle) -> dict[str, Any]:
     return {"run_id": vehicle.run_id, "navigated": vehicle.navigated,
             "late_starts": sorted(vehicle.late_starts),
             "plan_ids": {str(k): v for k, v in vehicle.plan_ids.items()},
+            "nominals": {str(k): pack(v) for k, v in vehicle.nominals.items()},
             "deviation_sub_m": floats(h.deviation_sub_m), "elapsed_sub": ints(h.elapsed_sub),
             "lead_deviation_sub_m": floats(h.lead_deviation_sub_m),
             "lead_elapsed_sub": ints(h.lead_elapsed_sub),

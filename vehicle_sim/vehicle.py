@@ -196,6 +196,8 @@ class Vehicle:
         self.late = 0
         self.late_starts: set[int] = set()  # start_ms of the plans accepted late
         self.plan_ids: dict[int, int] = {}  # start_ms -> id of the plan run from there
+        # start_ms -> x_hat of that plan, the vehicle's own rollout (for the desync check)
+        self.nominals: dict[int, np.ndarray] = {}
         self.unmatched = 0
         self.accepted = 0
         self.ignored = 0
@@ -482,6 +484,7 @@ class Vehicle:
         else:
             start_x = rollout_pieces_current(self._sent[anchor_ms], durations, prefix, c_p)[-1]
         self._plan = rollout_current(start_x, inputs, self.scenario.dt, c_p)
+        self.nominals[traj.start_ms] = self._plan
         self._plan_inputs = inputs
         self._plan_current = c_p
         self._plan_start_k = traj.start_ms // self.period_ms
