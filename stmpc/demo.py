@@ -364,7 +364,7 @@ def _run_demo(cfg: DemoConfig, out_dir: Path, work: Path, lead: int) -> dict[str
     import numpy as np
 
     from stmpc.model.scenario import load_scenario
-    from stmpc.simulate import check_reported, closed_loop_cost
+    from stmpc.simulate import check_desyncs, check_reported, closed_loop_cost
 
     scenario = load_scenario(cfg.scenario)
     cost = closed_loop_cost(scenario, np.array(v["states"]), np.array(v["inputs"])) if (
@@ -398,6 +398,8 @@ def _run_demo(cfg: DemoConfig, out_dir: Path, work: Path, lead: int) -> dict[str
         "lyapunov_voided": c.get("promises_voided", 0),
         # the certificate's bound at every substep, checked here from both processes' reports
         **check_reported(scenario, v.get("deviations"), c.get("bounds", [])),
+        # and the plans' nominals agree (the last 8 plans the controller holds)
+        **check_desyncs(v.get("deviations"), c.get("bounds", [])),
         "published_to_vehicle": c["trajectories_sent"] - c.get("link_dropped", 0),
         "published_to_controller": v["frames_sent"] - v["link_dropped"],
         "recorded": rec,

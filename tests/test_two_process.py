@@ -15,7 +15,7 @@ import pytest
 
 from stmpc.model.scenario import load_scenario
 from stmpc.protocol import Mode, Reason, VehicleState
-from stmpc.simulate import check_reported, check_sub_bounds, run_inprocess
+from stmpc.simulate import check_desyncs, check_reported, check_sub_bounds, run_inprocess
 from tests.procs import Nodes, failsafe_budget_s, interrupted_report, listen_bus
 
 
@@ -72,6 +72,9 @@ def test_realtime_runs_on_the_wall_clock(nodes) -> None:
     # accepted after its start is not checked: its tube's premise did not hold)
     checks = check_reported(load_scenario("seed"), vr["deviations"], cr["bounds"])
     assert checks["bound_checks"] > 0 and checks["bound_exceedances"] == 0, checks
+    # the nominal the vehicle measured its deviation from is the one the bound is about
+    d = check_desyncs(vr["deviations"], cr["bounds"])
+    assert d["plan_desync_checks"] > 0 and d["plan_desyncs"] == 0, d
     # the buffer runs dry only after an answer came later than its plan's start (or was
     # asked again): on a loaded machine a round trip may outgrow the lead the vehicle sized
     assert vr["dry_samples"] == 0 or vr["late_trajectories"] + vr["retries"] > 0, vr
