@@ -27,14 +27,17 @@ class BoundsLog:
         self._file = open(path, "a", encoding="utf-8")  # noqa: SIM115 - closed by close()
         self._lock = threading.Lock()
 
-    def write(self, vehicle_id: str, bound: dict[str, Any], eq24: list[int]) -> None:
+    def write(self, vehicle_id: str, bound: dict[str, Any], eq24: list[int]) -> bool:
+        """Append one line; False once closed (the member is shutting down: the caller then
+        does not send the plan, which would go out with no bound on disk)."""
         line = json.dumps({"vehicle": vehicle_id, "bound": bound, "eq24": list(eq24)},
                           separators=(",", ":"))
         with self._lock:
-            if self._file.closed:  # a worker still answering as the member shuts down
-                return
+            if self._file.closed:
+                return False
             self._file.write(line + "\n")
             self._file.flush()  # in the OS before the plan leaves: a SIGKILL keeps it
+        return True
 
     def close(self) -> None:
         with self._lock:

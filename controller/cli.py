@@ -69,8 +69,9 @@ def add_controller_parser(sub: Any) -> argparse.ArgumentParser:
                    help="a member is dead S s after its last announcement (default: 1 s + "
                         "half --link-rtt-ms)")
     f.add_argument("--bounds-log", default=None, metavar="PATH",
-                   help="append each answer's bounds to PATH (JSON lines) before it is sent, "
-                        "so that the plans of a member killed later are checked too")
+                   help="write each answer's bounds to PATH (JSON lines, the file made afresh) "
+                        "before it is sent, so that the plans of a member killed later are "
+                        "checked too")
     f.add_argument("--print-ready", action="store_true",
                    help='print {"ready": true} on stdout once it listens (before its report)')
     f.add_argument("--threads", action="store_true",

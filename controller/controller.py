@@ -359,10 +359,17 @@ class Controller:
         start, meas = traj.start_ms, state.time_ms
         keep = self.plan_ids.get(start) == traj.trajectory_id and start in self.bounds_sub
         ids = {start: traj.trajectory_id} if keep else {}
+        # the states of the answer just made, without settling it (that is for after the
+        # answer is sent, off the round trip: settle's docstring)
+        u = self._unsettled
+        if u is not None and u[2] == traj.trajectory_id:
+            states = {start: u[4]} if keep else {}
+        else:
+            states = self._held_states(ids)
         return self._bound_table(
             run_id, {start: self.bounds_sub[start]} if keep else {}, ids,
             {meas: self.lead_bounds_sub[meas]} if meas in self.lead_bounds_sub else {},
-            self._held_states(ids))
+            states)
 
     @staticmethod
     def _bound_table(run_id: int, plans: dict[int, tuple[float, ...]], ids: dict[int, int],

@@ -611,7 +611,8 @@ def run_fleet_controller(scenario: Scenario, transport: TransportOptions, opts: 
         with s.lock:
             frame = s.codec.encode(reply)
         if bounds_log is not None and stream is not None:  # on disk before the plan leaves
-            bounds_log.write(s.id, *stream)
+            if not bounds_log.write(s.id, *stream):
+                return  # shutting down: no plan goes out without its bound on disk
         s.pub.put(frame)
         if attester is not None:  # (s.pub: its own key and stream, see serve)
             session.put(f"stmpc/{s.id}/attest", attester.attest(f"stmpc/{s.id}/trajectory",
@@ -1190,7 +1191,7 @@ def fleet_main(a: Any) -> int:
         return 2
     if a.bounds_log is not None:
         try:
-            open(a.bounds_log, "a", encoding="utf-8").close()  # noqa: SIM115 - a probe
+            open(a.bounds_log, "w", encoding="utf-8").close()  # noqa: SIM115 - afresh
         except OSError as exc:
             print(f"stmpc: controller: --bounds-log: {exc.strerror or exc}", file=sys.stderr)
             return 2

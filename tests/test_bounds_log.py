@@ -16,11 +16,12 @@ from stmpc.protocol import VehicleState
 from stmpc.vehicle_sim.vehicle import Vehicle
 
 
-def _run_streaming(tmp_path: Path) -> tuple[Controller, Path, int]:
-    """A lockstep seed run under tube with a 200 ms lead, each answer's record streamed."""
+def _run_streaming(tmp_path: Path, policy: str = "tube", seed: int = 0
+                   ) -> tuple[Controller, Path, int, Vehicle]:
+    """A lockstep seed run with a 200 ms lead, each answer's record streamed."""
     s = load_scenario("seed")
-    vehicle, controller = Vehicle(s, 0, lead_ms=200), Controller(s, make_policy("tube", s),
-                                                                 lead_ms=200)
+    vehicle, controller = Vehicle(s, seed, lead_ms=200), Controller(s, make_policy(policy, s),
+                                                                    lead_ms=200)
     codecs, path, answers = CodecPair(s), tmp_path / "b.jsonl", 0
     log = BoundsLog(path)
     outbox = vehicle.begin()
@@ -38,11 +39,11 @@ def _run_streaming(tmp_path: Path) -> tuple[Controller, Path, int]:
             vehicle.receive(codecs.vehicle.decode(codecs.controller.encode(reply)))
         outbox = vehicle.substep()
     log.close()
-    return controller, path, answers
+    return controller, path, answers, vehicle
 
 
 def test_the_streamed_records_add_up_to_the_full_report(tmp_path: Path) -> None:
-    controller, path, answers = _run_streaming(tmp_path)
+    controller, path, answers, _ = _run_streaming(tmp_path)
     got = read_bounds_log(path)
     assert got["cut"] == 0 and answers > 1 and len(got["bounds"]["auv1"]) == answers
     full = controller.bound_record(got["bounds"]["auv1"][0]["run_id"])
@@ -55,7 +56,7 @@ def test_the_streamed_records_add_up_to_the_full_report(tmp_path: Path) -> None:
 
 
 def test_a_line_cut_short_is_skipped_and_counted(tmp_path: Path) -> None:
-    _, path, answers = _run_streaming(tmp_path)
+    _, path, answers, _ = _run_streaming(tmp_path)
     text = path.read_text()
     path.write_text(text + text.splitlines()[0][:40])  # killed in the middle of a write
     got = read_bounds_log(path)
@@ -73,3 +74,15 @@ def test_an_unwritable_bounds_log_is_one_line(tmp_path: Path) -> None:
     assert p.returncode == 2
     assert p.stderr.strip().splitlines() == [
         "stmpc: controller: --bounds-log: No such file or directory"], p.stderr
+
+
+def test_every_plan_with_a_nominal_is_compared_and_an_empty_answer_is_not(tmp_path) -> None:
+    # structured, seed 1: its last answer is empty ("xi_f by t_n+1"), accepted at a start of
+    # its own, with no rollout to compare; every other plan is compared, and agrees
+    from stmpc.simulate import check_desyncs
+    from stmpc.vehicle_sim.runner import deviation_record
+    _, path, _, vehicle = _run_streaming(tmp_path, "structured", 1)
+    empty = set(vehicle.plan_ids) - set(vehicle.nominals)
+    assert empty and set(vehicle.nominals) < set(vehicle.plan_ids)
+    got = check_desyncs(deviation_record(vehicle), read_bounds_log(path)["bounds"]["auv1"])
+    assert got == {"plan_desync_checks": len(vehicle.nominals), "plan_desyncs": 0}

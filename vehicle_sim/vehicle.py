@@ -459,6 +459,7 @@ class Vehicle:
         self.next_trigger_ms = traj.next_trigger_ms
         self.awaiting_ms = None
         if count == 0:
+            self.nominals.pop(traj.start_ms, None)  # no rollout of its own: nothing to compare
             if traj.start_ms > self.time_ms and self.mode == Mode.MPC:
                 # "xi_f by t_{n+1}", predicted over the lead: keep the plan in force; the check
                 # at each sample switches to the local law on entering xi_f, and if that has
