@@ -295,7 +295,13 @@ class Controller:
             ctx = replace(ctx, lead_tracked=True, lead_residual=float(residual[0]))
         decision = self.policy.decide(ctx)
         if unknown:  # nothing claimed; the next plan, from a state under this one, is certified
-            decision = unclaimed_decision(ctx, decision.flags)
+            # Sent without TRACK: this plan's nominal starts at our zero-input prediction of a
+            # lead we do not know, so the vehicle's nominal differs from ours; tracked over
+            # the next lead, the next plan would start from the closed loop on that nominal on
+            # each side, and every later plan would inherit the difference (measured: 22 of
+            # 55 plans desynced, 8 vehicles, a member frozen, 2 s each way, 5 s leads). Open
+            # loop, the next lead is predicted from the plan's inputs, which both sides share.
+            decision = unclaimed_decision(ctx, decision.flags & ~TrajectoryFlags.TRACK)
             self.unknown_leads += 1
         if decision.interval_samples < self.min_interval:
             # The next measurement cannot come before this plan starts: with one request in

@@ -34,7 +34,7 @@ from stmpc.protocol.member import (
     decode_announcement,
     encode_announcement,
 )
-from stmpc.simulate import check_reported
+from stmpc.simulate import check_desyncs, check_reported
 from stmpc.vehicle_sim.runner import VehicleOptions, VehicleRunner
 from tests.test_fleet import Fleet
 from tests.procs import wait_in_stderr
@@ -289,8 +289,10 @@ def test_a_new_holder_claims_nothing_over_a_lead_on_the_plan_it_did_not_send(
     failover), 1 s lead. The vehicle runs the old holder's plan over the lead, which the new
     one does not know (it predicts zero input there), so that answer claims no bound and no
     decrease; its next answers, over its own plan, are certified as usual, and every bound
-    claimed holds at every sample and substep."""
-    from stmpc.simulate import CodecPair, check_bounds
+    claimed holds at every sample and substep. That answer goes without TRACK: over a
+    tracked lead the next plan would start at the closed loop on its nominal, which the two
+    sides do not share (it desynced every later plan of the vehicle)."""
+    from stmpc.simulate import CodecPair, check_bounds, plan_desync
     from stmpc.vehicle_sim.vehicle import Vehicle
 
     sc, lead = seed_scenario, 1000
@@ -298,16 +300,22 @@ def test_a_new_holder_claims_nothing_over_a_lead_on_the_plan_it_did_not_send(
     old, new = (Controller(sc, make_policy("tube", sc), lead_ms=lead) for _ in range(2))
     codecs = CodecPair(sc)
     asks, outbox = 0, v.begin()
+    compared = desyncs = 0
     while not v.done:
         for msg in outbox:
             state = codecs.controller.decode(codecs.vehicle.encode(msg))
             if not isinstance(state, VehicleState):
                 continue
             asks += 1
-            reply = (old if asks < 2 else new).on_state(state)
+            holder = old if asks < 2 else new
+            reply = holder.on_state(state)
             if reply is not None:
-                v.receive(codecs.vehicle.decode(codecs.controller.encode(reply)))
+                traj = codecs.vehicle.decode(codecs.controller.encode(reply))
+                if v.receive(traj) and traj.start_ms in holder.bounds_sub:  # a claim
+                    compared += 1
+                    desyncs += int(plan_desync(v, holder, traj) > 1e-9)
         outbox = v.substep()
+    assert compared > 2 and desyncs == 0  # the claimed plans: their nominals agree
     assert old.unknown_leads == 0 and new.unknown_leads == 1
     first = min(new.bounds)
     assert new.bounds[first] == () and first not in new.bounds_sub  # claimed nothing
@@ -408,6 +416,11 @@ def test_one_controller_dies_the_other_takes_its_vehicles_no_double_control(
               if any(r["plan_ids"].get(start) == tid for r in streamed["bounds"].get(v, []))]
     extra = sum(c["bound_checks"] for c in both) - sum(c["bound_checks"] for c in checks)
     assert extra > 0 if ran_c1 else extra == 0, (extra, ran_c1)
+    same = [check_desyncs(out["vehicles"][v]["deviations"],
+                          [*r2["vehicles"].get(v, {}).get("bounds", []),
+                           *streamed["bounds"].get(v, [])]) for v in ids]
+    assert sum(d["plan_desync_checks"] for d in same) > 0
+    assert sum(d["plan_desyncs"] for d in same) == 0, same
     assert sum(c["bound_exceedances"] for c in both) == 0, both
     for v in share:  # every vehicle of c1's went to c2 after the kill, and c2 drove it
         lease = out["vehicles"][v]["lease"]
@@ -613,8 +626,11 @@ def test_a_silent_death_at_two_seconds_each_way_fails_over_within_the_bound() ->
     assert f["reassigned"] >= 1 and f["gaps_measured"] >= 1, row
     assert f["max_gap_s"] <= LinkTimeouts(4.0).failover_bound_s, row
     assert f["dry_samples"] == 0, row
-    # the survivor's plans hold their bounds at every substep (the frozen one's report is lost)
+    # both members' plans hold their bounds at every substep (the frozen one's from its
+    # bounds log), and the two sides agree on every claimed plan's nominal (5 s leads are
+    # tracked: a new holder's first answer over a lead it did not know desynced the rest)
     assert row["bound_checks"] > 0 and row["bound_exceedances"] == 0, row
+    assert row["plan_desync_checks"] > 0 and row["plan_desyncs"] == 0, row
 
 
 @pytest.mark.parametrize("args", [["controller", "--fleet", "--controller-id", "a:b"],

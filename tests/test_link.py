@@ -70,3 +70,21 @@ def test_a_lead_is_substeps_up_to_a_sample_and_whole_samples_beyond() -> None:
         parse_link("carrier-pigeon")
     with pytest.raises(ValueError, match="loss"):
         LinkProfile(loss=1.0)
+
+
+def test_the_adaptive_lead_is_whole_samples_beyond_one_even_from_a_starting_lead_that_is_not(
+        ) -> None:
+    from stmpc.model.scenario import load_scenario
+    from stmpc.vehicle_sim.runner import VehicleOptions, VehicleRunner
+    s = load_scenario("seed")  # 1 s samples, 0.2 s substeps
+    r = VehicleRunner(s, VehicleOptions(seed=0, realtime=True, lead_ms=4400),
+                      lambda m, f: None, key=None)
+    r._measured(4.1, lead_s=4.4)  # in time: the lead may not grow from what was measured...
+    assert r.vehicle.lead_ms == 5000  # ...but 4.4 s is not whole samples: 5 s
+    r._measured(0.3, lead_s=5.0)
+    r._measured(0.3, lead_s=5.0)
+    assert r.vehicle.lead_ms % 1000 == 0 or r.vehicle.lead_ms <= 1000
+    fast = VehicleRunner(s, VehicleOptions(seed=0, realtime=True, lead_ms=200),
+                         lambda m, f: None, key=None)
+    fast._measured(0.5)  # a round trip under a sample: substeps
+    assert fast.vehicle.lead_ms == 800  # 0.5 s + 2 x 0.125 s of variation, in substeps
