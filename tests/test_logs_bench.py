@@ -17,7 +17,7 @@ MEDIAN_KEYS = {"solves", "messages", "bytes", "bytes_per_s", "cost"}
 POLICY_KEYS = {"median", "in_terminal_set", "ratio_to_periodic", "recorded_equals_published",
                "dry_sample_share", "link_dropped", "bound_checks", "bound_exceedances",
                "truth_bound_checks", "truth_bound_exceedances", "lyapunov_checks",
-               "lyapunov_violations"}
+               "lyapunov_violations", "plan_desync_checks", "plan_desyncs"}
 
 
 def check_shape(out: dict[str, Any], policies: list[str], seeds: int) -> None:
@@ -60,6 +60,9 @@ def test_bench_on_one_seed_and_two_policies(tmp_path: Path) -> None:
     # claims none: 0 checks, not 0 exceedances
     assert structured["bound_checks"] > 0 and structured["bound_exceedances"] == 0
     assert periodic["bound_checks"] == 0
+    # and the two processes agree on every nominal a bound is about (periodic has none)
+    assert structured["plan_desync_checks"] > 0 and structured["plan_desyncs"] == 0
+    assert periodic["plan_desync_checks"] == 0
 
 
 def _fake_run(bytes_by_policy: dict[str, list[int]]) -> Any:

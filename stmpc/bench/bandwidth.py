@@ -36,7 +36,7 @@ __all__ = ["DEFAULT_POLICIES", "RunFigures", "bar_chart", "run_bandwidth_bench"]
 DEFAULT_POLICIES = ("periodic", "periodic-dual", "seed", "structured", "tube", "fixed", "event")
 BASELINE = "periodic"
 CHECKS = ("bound_checks", "bound_exceedances", "truth_bound_checks", "truth_bound_exceedances",
-          "lyapunov_checks", "lyapunov_violations")
+          "lyapunov_checks", "lyapunov_violations", "plan_desync_checks", "plan_desyncs")
 
 
 @dataclass(frozen=True)
@@ -68,6 +68,8 @@ class RunFigures:
     truth_bound_exceedances: int = 0
     lyapunov_checks: int = 0
     lyapunov_violations: int = 0
+    plan_desync_checks: int = 0  # plans whose nominal was compared on the two sides
+    plan_desyncs: int = 0  # of them, apart by more than 1e-9 (stmpc.simulate.check_desyncs)
 
 
 REALTIME_SCALE = 0.1  # wall seconds per simulated second for runs over a non-ideal link
