@@ -51,6 +51,22 @@ def test_lockstep_two_process_equals_in_process(seed_scenario, nodes, policy, se
     assert cr["refused"] == {} and vr["refused"] == {}
 
 
+def test_lockstep_two_process_in_a_steady_current_checks_every_promise(nodes) -> None:
+    """bluerov2 (a steady 0.14 m/s current): the vehicle holds its plan's estimate (theory
+    §7), so the real processes check every promise, as in process, and agree on every
+    plan's nominal."""
+    sc = load_scenario("bluerov2")
+    v = nodes.vehicle("--scenario", "bluerov2", "--seed", "1")
+    c = nodes.controller("--scenario", "bluerov2", "--policy", "tube")
+    vr, cr = nodes.report(v), nodes.report(c)
+    ref = run_inprocess(sc, "tube", 1)
+    assert cr["trigger_times_s"] == ref.trigger_times_s and cr["solves"] == ref.solves
+    assert (cr["lyapunov_checks"], cr["lyapunov_violations"], cr["promises_voided"]) == (
+        ref.lyapunov_checks, 0, 0) and ref.lyapunov_checks > 0
+    d = check_desyncs(vr["deviations"], cr["bounds"])
+    assert d["plan_desync_checks"] > 0 and d["plan_desyncs"] == 0, d
+
+
 def test_controller_may_start_first(seed_scenario, nodes) -> None:
     c = nodes.controller("--policy", "fixed")
     v = nodes.vehicle("--seed", "1")

@@ -173,6 +173,8 @@ class Vehicle:
         # c_p of model.current, computed from the fields as sent (the controller does the same)
         self.estimator = CurrentEstimator(scenario)
         self._sent_current: dict[int, np.ndarray] = {}  # time_ms -> c_p of that state
+        self._sent_fields: dict[int, dict[str, int]] = {}  # time_ms -> its estimate, as sent
+        self._plan_fields: dict[str, int] | None = None  # the estimate the plan was made with
         # a tracked lead (docs/theory.md 4.6): per state sent, the reference both sides
         # predict over its lead (states, inputs, first sample); the one tracked now
         self._sent_start: dict[int, LeadReference] = {}
@@ -266,7 +268,7 @@ class Vehicle:
             run_id=self.run_id,
             request_id=self._next_request_id(),
             lead_ms=self.lead_ms,
-            **self._current_fields(),
+            **self._fields_to_send(),
             **(VehicleState.velocity_fields(self.plant.nu) if self.plant.lagged else {}),
             **(VehicleState.nav_fields(*self.nav_bound) if self.navigated else {}),
         )
@@ -274,12 +276,16 @@ class Vehicle:
             for t in list(self._sent)[:256]:
                 del self._sent[t]
                 self._sent_current.pop(t, None)
+                self._sent_fields.pop(t, None)
                 self._sent_start.pop(t, None)
                 self._sent_mode.pop(t, None)
         self._sent[msg.time_ms] = np.array([msg.x_m, msg.y_m, msg.heading_rad])
         self._sent_mode[msg.time_ms] = self.mode
         self._sent_current[msg.time_ms] = prediction_current(
             self.scenario, np.array(msg.current), msg.current_error_bound)
+        self._sent_fields[msg.time_ms] = {} if not msg.current_error_bound_c else {
+            k: getattr(msg, k) for k in ("current_x_cmps", "current_y_cmps",
+                                         "current_heading_cradps", "current_error_bound_c")}
         self._requests[msg.request_id] = (msg.time_ms, msg.lead_ms)
         return msg
 
@@ -297,12 +303,28 @@ class Vehicle:
             return {}
         return fields
 
-    def _estimate_moved(self) -> bool:
+    def _fields_to_send(self) -> dict[str, int]:
+        """The estimate a state carries: the one the plan in force was made with while the
+        current is steady and the estimate has not moved by ESTIMATE_REPLAN, else the latest.
+
+        Rule: in a steady current (no drift bound) an estimate's error bound stays valid, so
+        re-sending the plan's own estimate is as sound as sending the new one, and both sides
+        then predict with the plan's c_p: J keeps its meaning, and the eq. 24 promise made on
+        that plan is checked instead of voided (theory 4.5). A drifting current would need
+        the old bound widened by the drift since, which moves c_p: there the latest is sent."""
+        new = self._current_fields()
+        held = self._plan_fields
+        if (held is None or self.mode != Mode.MPC or self._plan is None
+                or self.scenario.disturbance.current_rate_bound > 0.0):
+            return new
+        return held if not self._estimate_moved(new) else new
+
+    def _estimate_moved(self, f: dict[str, int] | None = None) -> bool:
         """The current the plan was predicted with is off the one we would send now by more
         than ESTIMATE_REPLAN: ask for a plan predicted with the new one (the first
         plan is made before anything was measured). In still water and the seed's random
         residual the sent estimate gives c_p = 0 throughout, so this never fires there."""
-        f = self._current_fields()
+        f = self._current_fields() if f is None else f
         sent = np.array([f.get("current_x_cmps", 0), f.get("current_y_cmps", 0),
                          f.get("current_heading_cradps", 0)]) / 100.0
         c_p = prediction_current(self.scenario, sent, f.get("current_error_bound_c", 0) / 100)
@@ -477,6 +499,7 @@ class Vehicle:
         self.buffer.load(traj.start_ms, inputs)
         self._shadow.load(traj.start_ms, inputs)
         c_p = self._sent_current.get(anchor_ms, np.zeros(3))
+        self._plan_fields = self._sent_fields.get(anchor_ms)
         # a tracked lead: the plan starts where its reference ends, and the rest of the
         # lead (an answer that came early) still tracks that reference
         self._lead_ref = self._sent_start.get(anchor_ms)
