@@ -310,7 +310,7 @@ class Vehicle:
         Rule: in a steady current (no drift bound) an estimate's error bound stays valid, so
         re-sending the plan's own estimate is as sound as sending the new one, and both sides
         then predict with the plan's c_p: J keeps its meaning, and the eq. 24 promise made on
-        that plan is checked instead of voided (theory 4.5). A drifting current would need
+        that plan is checked instead of voided (theory 7). A drifting current would need
         the old bound widened by the drift since, which moves c_p: there the latest is sent."""
         new = self._current_fields()
         held = self._plan_fields
