@@ -117,6 +117,7 @@ class Controller:
         self.lyapunov_violations = 0
         self.lyapunov_checks = 0
         self.promises_voided = 0  # the prediction's current changed: another J, no check
+        self.promises_superseded = 0  # re-planned before (or after) the promised instant
         self.unknown_leads = 0  # answers over a lead on a plan not ours: nothing claimed
         self._prev_current = np.zeros(3)
         self.wakeups = 0
@@ -485,7 +486,10 @@ class Controller:
         if d is None or self._prev is None:
             return
         if start_ms != self._prev_time_ms + d.interval_samples * self.scenario.run.period_ms:
-            return  # an early (event, retry) or late trigger: not the promised instant
+            # an early (event, retry, new estimate) or late trigger: not the promised instant;
+            # a promise made for it is neither checked nor void: superseded, counted
+            self.promises_superseded += int(d.promise is not None)
+            return
         promise = d.promise
         if promise is None:
             return

@@ -142,6 +142,7 @@ class ControllerReport:
     repeats: int = 0  # copies of a request already answered (the vehicle repeats retries)
     inline_answers: int = 0  # states handled in Zenoh's callback thread (the rest: main thread)
     promises_voided: int = 0  # eq. 24 promises not checked: the prediction's current moved
+    promises_superseded: int = 0  # not checked either: re-planned at another instant
     # per run: the bounds each plan and tracked lead was certified with
     # (Controller.bound_record), for whoever holds the vehicle's deviations
     bounds: list[dict[str, Any]] = field(default_factory=list)
@@ -537,5 +538,6 @@ def run_controller(scenario: Scenario, transport: TransportOptions, keys: Keys,
     report.lyapunov_violations = sum(c.lyapunov_violations for c in runs)
     report.lyapunov_checks = sum(c.lyapunov_checks for c in runs)
     report.promises_voided = sum(c.promises_voided for c in runs)
+    report.promises_superseded = sum(c.promises_superseded for c in runs)
     report.bounds = [c.bound_record(r) for c, r in zip(runs, [*run_ids, run_id], strict=True)]
     return report

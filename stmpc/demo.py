@@ -396,6 +396,7 @@ def _run_demo(cfg: DemoConfig, out_dir: Path, work: Path, lead: int) -> dict[str
         "lyapunov_violations": c["lyapunov_violations"],
         "lyapunov_checks": c["lyapunov_checks"],
         "lyapunov_voided": c.get("promises_voided", 0),
+        "lyapunov_superseded": c.get("promises_superseded", 0),
         # the certificate's bound at every substep, checked here from both processes' reports
         **check_reported(scenario, v.get("deviations"), c.get("bounds", [])),
         # and the plans' nominals agree (the last 8 plans the controller holds)
@@ -428,7 +429,8 @@ def _print_summary(s: dict[str, Any]) -> None:
           f"(every substep; on the truth: {s['truth_bound_exceedances']} of "
           f"{s['truth_bound_checks']})")
     print(f"  eq. 24 checks        {s['lyapunov_violations']} violated of "
-          f"{s['lyapunov_checks']} ({s['lyapunov_voided']} promises voided)")
+          f"{s['lyapunov_checks']} ({s['lyapunov_voided']} promises voided, "
+          f"{s['lyapunov_superseded']} superseded by an earlier re-plan)")
     print(f"  recording            {s['mcap']}")
     if "autopilot" in s:  # --autopilot-sim
         ap = s["autopilot"]

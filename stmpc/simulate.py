@@ -65,6 +65,7 @@ class RunResult:
     # controller (both must hold the same x_hat for the bounds to mean anything)
     plan_desyncs: int = 0
     promises_voided: int = 0  # the prediction's current changed: no eq. 24 check
+    promises_superseded: int = 0  # re-planned at another instant than the promised one
     # against the truth (docs/theory.md 4.8): the deviation of the true state from the plan,
     # checked against the bound plus the navigation's stated error; the navigation's claim
     # itself at every substep. With perfect navigation these are the checks above.
@@ -154,6 +155,7 @@ def finish(res: RunResult, scenario: Scenario, vehicle: Vehicle, controller: Con
     res.dry_samples = vehicle.dry_samples
     res.wall_s = wall_s
     res.promises_voided = controller.promises_voided
+    res.promises_superseded = controller.promises_superseded
     res.bound_checks, res.bound_exceedances = check_bounds(
         scenario, h, controller.bounds, controller.bounds_sub, vehicle.lead_ms,
         lead_bounds_sub=controller.lead_bounds_sub, late_starts=vehicle.late_starts)

@@ -59,3 +59,13 @@ def test_a_drifting_current_sends_the_latest_estimate() -> None:
     assert s.disturbance.current_rate_bound > 0.0
     r = run_inprocess(s, "structured", 0)
     assert r.promises_voided > 0  # as before: the estimate moves, the promise is void
+
+
+def test_a_promise_replaced_before_its_instant_is_counted_as_superseded() -> None:
+    # gusty: tube promises at every decision, but the vehicle re-plans earlier each time (the
+    # estimate moves): 0 checks, 0 voided, and now the count of what was never checked
+    r = run_inprocess(load_scenario("gusty"), "tube", 0)
+    assert r.lyapunov_checks == 0 and r.promises_voided == 0
+    assert r.promises_superseded > 0
+    s = run_inprocess(load_scenario("seed"), "tube", 0)  # the seed: every promise checked
+    assert s.promises_superseded == 0 and s.lyapunov_checks > 0

@@ -23,7 +23,7 @@ def test_simulate_json_shape() -> None:
                                     "max_deviation_from_periodic_m"}
         assert p["plant"] == "kinematic"
         assert {"bound_exceedances", "bound_checks", "lyapunov_violations", "lyapunov_checks",
-                "lyapunov_voided"} <= set(p)
+                "lyapunov_voided", "lyapunov_superseded"} <= set(p)
         assert isinstance(p["in_terminal_set"], int)
         assert [r["seed"] for r in p["runs"]] == [0, 1]
         for r in p["runs"]:
