@@ -363,18 +363,18 @@ class Controller:
         """:meth:`bound_record` of one answer only: the bound of the plan ``traj`` (from its
         start) and of the lead measured at ``state`` (what a fleet member streams as it
         answers, so that the plans of a member killed later are checked too)."""
-        start, meas = traj.start_ms, state.time_ms
-        keep = self.plan_ids.get(start) == traj.trajectory_id and start in self.bounds_sub
-        ids = {start: traj.trajectory_id} if keep else {}
-        # the states of the answer just made, without settling it (that is for after the
-        # answer is sent, off the round trip: settle's docstring)
-        u = self._unsettled
-        if u is not None and u[2] == traj.trajectory_id:
-            states = {start: u[4]} if keep else {}
-        else:
-            states = self._held_states(ids)
+        start, meas, tid = traj.start_ms, state.time_ms, traj.trajectory_id
+        keep = self.plan_ids.get(start) == tid and start in self.bounds_sub
+        states: dict[int, np.ndarray] = {}
+        if keep:
+            # the answer just made, not settled: settling is for after the send (settle)
+            u = self._unsettled
+            held = u[4] if u is not None and u[2] == tid else self.committed_states(tid)
+            if held is not None:
+                states[start] = held
         return self._bound_table(
-            run_id, {start: self.bounds_sub[start]} if keep else {}, ids,
+            run_id, {start: self.bounds_sub[start]} if keep else {},
+            {start: tid} if keep else {},
             {meas: self.lead_bounds_sub[meas]} if meas in self.lead_bounds_sub else {},
             states)
 

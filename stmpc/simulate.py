@@ -180,8 +180,13 @@ def plan_desync(vehicle: Vehicle, controller: Controller, traj: InputTrajectory)
     mine = controller.committed_states(traj.trajectory_id)
     if plan is None or mine is None or not traj.count:
         return 0.0
-    theirs = mine[: len(plan)]
-    return float(np.max(np.abs(plan[: len(theirs)] - theirs)))
+    return nominals_apart(plan, mine)
+
+
+def nominals_apart(a: np.ndarray, b: np.ndarray) -> float:
+    """max |a - b| over the stretch both nominals cover (a plan desync above 1e-9)."""
+    k = min(len(a), len(b))
+    return float(np.max(np.abs(np.asarray(a)[:k] - np.asarray(b)[:k])))
 
 
 def check_bounds(scenario: Scenario, h: VehicleHistory, bounds: dict[int, tuple[float, ...]],
@@ -290,10 +295,9 @@ def check_desyncs(deviations: dict[str, Any] | None,
                      and start in r.get("states", {})), None)
         if held is None:
             continue
-        plan, theirs = unpack(packed).reshape(-1, 3), unpack(held).reshape(-1, 3)
-        k = min(len(plan), len(theirs))
         out["plan_desync_checks"] += 1
-        out["plan_desyncs"] += int(float(np.max(np.abs(plan[:k] - theirs[:k]))) > 1e-9)
+        out["plan_desyncs"] += int(nominals_apart(unpack(packed).reshape(-1, 3),
+                                                  unpack(held).reshape(-1, 3)) > 1e-9)
     return out
 
 

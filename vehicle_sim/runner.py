@@ -417,12 +417,11 @@ class VehicleRunner:
         v = self.vehicle
         step = v.substep_ms
         need_ms = (self._srtt + 2 * self._rttvar) / self.opts.time_scale * 1000
-        lead = lead_for(need_ms, step, v.period_ms)
         if lead_s is not None and rtt_s <= lead_s:
-            lead = min(lead, v.lead_ms)  # in time: no longer than it was
-        # whole samples beyond one (model.link.lead_for), also from a starting lead that was
-        # not (fleet-sim --lead-ms 4400 stayed at 4.4 s, untracked, by the rule above)
-        v.lead_ms = min(lead_for(lead, step, v.period_ms),
+            need_ms = min(need_ms, v.lead_ms)  # in time: no longer than it was
+        # rounded after that rule (model.link.lead_for: whole samples beyond one), so a
+        # starting lead that was not (fleet-sim --lead-ms 4400) becomes whole samples too
+        v.lead_ms = min(lead_for(need_ms, step, v.period_ms),
                         (MAX_LEAD_PERIODS * v.period_ms) // step * step)
 
     # -- the clock -------------------------------------------------------------------------

@@ -358,23 +358,15 @@ def run_channel_procs(scenario: Scenario, policy: str, seeds: list[int],
 def _desyncs(plans: list[list[Any]], committed: dict[str, Any]) -> int:
     """Plans the vehicle took whose nominal differs from the states the controller certified
     them on (by more than 1e-9): ``stmpc.simulate.plan_desync``, across the two reports."""
-    import numpy as np
+    from stmpc.simulate import nominals_apart
 
-    n = 0
-    for tid, nominal in plans:
-        mine = committed.get(str(tid))
-        if mine is None:
-            continue
-        plan, theirs = np.array(nominal), np.array(mine)[: len(nominal)]
-        n += int(float(np.max(np.abs(plan[: len(theirs)] - theirs))) > 1e-9)
-    return n
+    return sum(int(nominals_apart(nominal, committed[str(tid)]) > 1e-9)
+               for tid, nominal in plans if str(tid) in committed)
 
 
 def _await_recorded(mcap: Any, nbytes: int, timeout_s: float) -> None:
     """Wait until the recording being written holds ``nbytes`` of frames (the recorder puts
     what it holds on disk every 0.1 s), or ``timeout_s``."""
-    import threading
-
     from stmpc.logs.reader import RecordingError, read_recording
 
     deadline = time.monotonic() + timeout_s
